@@ -1,0 +1,109 @@
+"""A simulated campaign as data: terrain, route, formation, the dance, instruments, error sources."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from cpsgraph.sensors.attitude import AttitudeSensorConfig
+from cpsgraph.sensors.odometry import OdometryConfig
+from cpsgraph.sensors.total_station import TotalStationConfig
+from cpsgraph.terrain import TerrainConfig
+
+PARENT = "parent"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ChildSlot(_Strict):
+    """Where a child stops, relative to its anchor parent stop, in that stop's heading frame."""
+
+    name: str
+    forward_m: float
+    left_m: float
+
+
+class FormationConfig(_Strict):
+    children: list[ChildSlot] = Field(
+        default_factory=lambda: [ChildSlot(name="child1", forward_m=5.0, left_m=10.0), ChildSlot(name="child2", forward_m=5.0, left_m=-10.0)],
+        min_length=2,
+    )
+    anchor_stops_ahead: int = Field(1, ge=0, description="children stop around the parent stop this many stops ahead")
+
+    @field_validator("children")
+    @classmethod
+    def _unique_names(cls, children: list[ChildSlot]) -> list[ChildSlot]:
+        names = [c.name for c in children]
+        if len(set(names)) != len(names) or PARENT in names:
+            raise ValueError(f"child names must be unique and not '{PARENT}': {names}")
+        return children
+
+
+class RouteConfig(_Strict):
+    """The parent's stops: every ``step_m`` of arc length along a polyline (or ``n_stops`` of them)."""
+
+    waypoints_xy_m: list[tuple[float, float]] = Field(default_factory=lambda: [(0.0, 0.0), (100.0, 0.0)], min_length=2)
+    step_m: float = Field(10.0, gt=0.0)
+    n_stops: int | None = Field(None, ge=2, description="cap on the number of parent stops, the start included")
+
+
+class DanceStep(_Strict):
+    """One step of the dance: robots that move, children the parent shoots, or a scan."""
+
+    move: list[str] = Field(default_factory=list)
+    shoot: list[str] = Field(default_factory=list)
+    scan: bool = False
+
+
+def fig1_dance(children: list[str]) -> list[DanceStep]:
+    """Paper Fig. 1: children move, parent shoots them, parent moves and shoots them again."""
+    return [DanceStep(move=children), DanceStep(shoot=children), DanceStep(move=[PARENT]), DanceStep(shoot=children, scan=True)]
+
+
+class InstrumentsConfig(_Strict):
+    total_station: TotalStationConfig = Field(default_factory=TotalStationConfig)
+    attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+
+
+class ErrorSourcesConfig(_Strict):
+    """The error sources the paper names (section 2.2, 3.2); all off by default (pure instrument noise)."""
+
+    prism_centering_sigma_m: float = Field(0.0, ge=0.0, description="per-shot 3D offset of the corner cube's apparent centre")
+    inclination_error: bool = Field(False, description="shots are tilt-compensated with the *measured* attitude")
+    tilt_bias_arcsec: float = Field(0.0, ge=0.0, description="1-sigma per-stop bias of the attitude reading")
+    short_range_extra_sigma_m: float = Field(0.0, ge=0.0, description="extra range noise at the 4 m limit, fading to 0")
+    short_range_threshold_m: float = Field(10.0, gt=0.0)
+
+
+class ScenarioConfig(_Strict):
+    name: str = "scenario"
+    seed: int = 0
+    terrain: TerrainConfig = Field(default_factory=TerrainConfig)
+    route: RouteConfig = Field(default_factory=RouteConfig)
+    formation: FormationConfig = Field(default_factory=FormationConfig)
+    dance: list[DanceStep] | Literal["fig1"] = "fig1"
+    instruments: InstrumentsConfig = Field(default_factory=InstrumentsConfig)
+    errors: ErrorSourcesConfig = Field(default_factory=ErrorSourcesConfig)
+    parent_instrument_height_m: float = Field(1.0, ge=0.0)
+    prism_height_m: float = Field(0.6, ge=0.0)
+    noise: bool = Field(True, description="False: a noise-free log (tests)")
+
+    @model_validator(mode="after")
+    def _dance_names_known(self) -> "ScenarioConfig":
+        known = {c.name for c in self.formation.children} | {PARENT}
+        for i, step in enumerate(self.dance_steps()):
+            for name in step.move + step.shoot:
+                if name not in known:
+                    raise ValueError(f"dance step {i}: unknown robot {name!r} (known: {sorted(known)})")
+            if PARENT in step.shoot:
+                raise ValueError(f"dance step {i}: the parent cannot shoot itself")
+        return self
+
+    def dance_steps(self) -> list[DanceStep]:
+        if self.dance == "fig1":
+            return fig1_dance([c.name for c in self.formation.children])
+        return list(self.dance)

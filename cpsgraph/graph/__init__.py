@@ -1,0 +1,1 @@
+"""Log -> factor graph -> batch / iSAM2 solutions with world-frame marginals."""

@@ -1,0 +1,121 @@
+"""Campaign log -> GTSAM factor graph + initial values (fast C++ model or the reference model)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.graph import factors
+from cpsgraph.graph.initialise import InitialGuess, initialise
+
+Model = Literal["fast", "reference"]
+
+
+def station_key(index: int) -> int:
+    """Key of parent stop ``index`` (a body Pose3, or its level pose in the fast model)."""
+    return gtsam.symbol("x", index)
+
+
+def point_key(index: int) -> int:
+    """Key of prism position ``index`` (a Point3)."""
+    return gtsam.symbol("p", index)
+
+
+@dataclass
+class BuiltGraph:
+    log: CampaignLog
+    model: Model
+    graph: gtsam.NonlinearFactorGraph
+    initial: gtsam.Values
+    keys: dict[str, int]
+    guess: InitialGuess
+    # iSAM2: one entry per update: (factor indices into ``graph``, names of the new variables)
+    updates: list[tuple[list[int], list[str]]] = field(default_factory=list)
+
+    def is_station(self, name: str) -> bool:
+        return name in self.log.station_tilt
+
+
+def station_initial_pose(log: CampaignLog, model: Model, name: str, xyz: np.ndarray, yaw: float) -> gtsam.Pose3:
+    if model == "fast":
+        return gtsam.Pose3(gtsam.Rot3.Yaw(yaw), np.asarray(xyz, float))
+    roll, pitch = log.station_tilt[name]
+    return gtsam.Pose3(gtsam.Rot3.Ypr(yaw, pitch, roll), np.asarray(xyz, float))
+
+
+def _station_factors(log: CampaignLog, model: Model, name: str, key: int) -> list[gtsam.NonlinearFactor]:
+    """Attitude and control factors of one stop."""
+    out: list[gtsam.NonlinearFactor] = []
+    control = log.control.get(name)
+    has_yaw_control = control is not None and control.yaw_rad is not None
+    if model == "fast":
+        if has_yaw_control:
+            out.append(factors.level_yaw_prior_factor(key, control.yaw_rad, control.sigma_yaw_rad))
+        else:
+            out.append(factors.level_pin_factor(key))
+    else:
+        roll, pitch = log.station_tilt[name]
+        sigma_roll, sigma_pitch = log.station_tilt_sigma[name]
+        out.append(factors.attitude_factor(key, roll, pitch, float(np.sqrt(sigma_roll * sigma_pitch))))
+        if has_yaw_control:
+            out.append(factors.yaw_prior_factor(key, control.yaw_rad, control.sigma_yaw_rad))
+    if control is not None:
+        out.append(factors.position_prior_factor(key, control.xyz_m, control.sigma_xyz_m))
+    return out
+
+
+def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | None = None) -> BuiltGraph:
+    """All factors of the log, initial values, and the grouping into per-step iSAM2 updates."""
+    guess = guess or initialise(log)
+    keys: dict[str, int] = {}
+    for i, name in enumerate(log.stations):
+        keys[name] = station_key(i)
+    for i, name in enumerate(log.points):
+        keys[name] = point_key(i)
+    for name in log.control:
+        if name not in keys:  # pragma: no cover - read_log rejects controls that nothing uses
+            raise KeyError(name)
+
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    built = BuiltGraph(log, model, graph, initial, keys, guess)
+    added: set[str] = set()
+    shot_factor = factors.level_shot_factor if model == "fast" else factors.shot_factor
+
+    def add_variable(name: str, new_names: list[str], factor_ids: list[int]) -> None:
+        if name in added:
+            return
+        added.add(name)
+        new_names.append(name)
+        key = keys[name]
+        if name in log.station_tilt:
+            xyz, yaw = guess.station_xyz_yaw[name]
+            initial.insert(key, station_initial_pose(log, model, name, xyz, yaw))
+            for f in _station_factors(log, model, name, key):
+                factor_ids.append(graph.size())
+                graph.add(f)
+        else:
+            initial.insert(key, np.asarray(guess.point_xyz[name], float))
+            control = log.control.get(name)
+            if control is not None:
+                factor_ids.append(graph.size())
+                graph.add(factors.point_prior_factor(key, control.xyz_m, control.sigma_xyz_m))
+
+    shots, sigmas = log.shots_rae, log.shot_sigmas_rae
+    for run in guess.update_order:
+        new_names: list[str] = []
+        factor_ids: list[int] = []
+        add_variable(run.station, new_names, factor_ids)
+        s_key = keys[run.station]
+        for i in run.shot_indices:
+            target = log.shot_target[i]
+            add_variable(target, new_names, factor_ids)
+            factor_ids.append(graph.size())
+            graph.add(shot_factor(s_key, keys[target], shots[i], sigmas[i]))
+        built.updates.append((factor_ids, new_names))
+    # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
+    return built

@@ -1,0 +1,152 @@
+"""GTSAM factors for CPS observations.
+
+Two exactly equivalent models of a total-station shot (see geometry.py for the convention):
+
+* the *reference* model, ``shot_factor``: a ``gtsam.CustomFactor`` on the full body ``Pose3`` of the
+  stop and the target ``Point3``; it depends on the stop's position and yaw only, with analytic
+  Jacobians (checked numerically in tests/test_factors.py);
+* the *fast* model, ``level_shot_factor``: GTSAM's C++ ``BearingRangeFactor3D`` on a *level* pose
+  ``Rz(yaw)`` of the stop, with the (azimuth, elevation) covariance mapped into the tangent basis of
+  the measured ``Unit3``.  Because tilt-compensated shots carry no roll/pitch information and the
+  attitude sensor nothing else, the (x, y, z, yaw) problem separates from the tilt; solving it on the
+  level pose (held level by a tight ``AttitudeFactorPose3``) gives the same optimum and marginals.
+  It avoids the ~20 us + 0.11 us x |Values| per call that a Python factor costs inside GTSAM
+  (borglab/gtsam#875).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from cpsgraph.geometry import (
+    FloatArray,
+    predict_shot,
+    shot_jacobians,
+    wrap_angle,
+    yaw_jacobian_wrt_omega,
+    yaw_of,
+)
+
+# A coordinate the control says is fixed gets this sigma rather than a hard constraint:
+# Marginals returns zeros for Constrained priors and Cholesky fails for sigmas far below the
+# problem's scale (DESIGN.md).  Tested against the analytic recursion at 1e-4.
+FIXED_SIGMA_M = 1e-6
+FIXED_SIGMA_RAD = 1e-7
+# Holds the fast model's level pose level; its effect on the (x, y, z, yaw) marginal is of order
+# (LEVEL_PIN_SIGMA_RAD / sigma_angle)^2 ~ 1e-5.
+LEVEL_PIN_SIGMA_RAD = 1e-7
+
+UNIT_Z = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+
+
+def shot_error_and_jacobians(
+    T_world_station: gtsam.Pose3, p_world_target: FloatArray, measured_rae: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Error h(T, p) - z (azimuth wrapped) with Jacobians wrt the Pose3 tangent (3x6) and point (3x3)."""
+    R = T_world_station.rotation().matrix()
+    t = T_world_station.translation()
+    yaw = yaw_of(R)
+    predicted = predict_shot(t, yaw, p_world_target)
+    error = predicted - np.asarray(measured_rae, float)
+    error[1] = wrap_angle(error[1])
+    H_position, H_yaw, H_point = shot_jacobians(t, p_world_target)
+    H_pose = np.empty((3, 6))
+    H_pose[:, 0:3] = H_yaw @ yaw_jacobian_wrt_omega(R)
+    H_pose[:, 3:6] = H_position @ R  # translation tangent is body-frame: dt_world = R dv
+    return error, H_pose, H_point
+
+
+def _shot_callback(measured_rae: FloatArray, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
+    keys = this.keys()
+    error, H_pose, H_point = shot_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), measured_rae)
+    if H is not None:
+        # Must be fresh 2-D arrays of exact shape (DESIGN.md: anything else segfaults later).
+        H[0] = np.ascontiguousarray(H_pose)
+        H[1] = np.ascontiguousarray(H_point)
+    return error
+
+
+def shot_noise(sigmas_rae: FloatArray) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_rae, float))
+
+
+def shot_factor(station_key: int, target_key: int, measured_rae: FloatArray, sigmas_rae: FloatArray) -> gtsam.CustomFactor:
+    """Reference model: CustomFactor on (body Pose3, Point3)."""
+    measured = np.array(measured_rae, dtype=float)
+    return gtsam.CustomFactor(shot_noise(sigmas_rae), [station_key, target_key], partial(_shot_callback, measured))
+
+
+def bearing_unit(azimuth_rad: float, elevation_rad: float) -> FloatArray:
+    ce = np.cos(elevation_rad)
+    return np.array([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad)])
+
+
+def level_shot_noise(measured_rae: FloatArray, sigmas_rae: FloatArray) -> tuple[gtsam.Unit3, gtsam.noiseModel.Base]:
+    """Measured Unit3 and the (bearing tangent, range) noise equivalent to sigmas on (r, az, el)."""
+    _, az, el = measured_rae
+    u = gtsam.Unit3(bearing_unit(az, el))
+    basis = u.basis()  # 3x2 tangent basis at the measured bearing
+    d_bearing_d_az = np.cos(el) * np.array([-np.sin(az), np.cos(az), 0.0])
+    d_bearing_d_el = np.array([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)])
+    M = basis.T @ np.column_stack([d_bearing_d_az, d_bearing_d_el])
+    covariance = np.zeros((3, 3))
+    covariance[0:2, 0:2] = M @ np.diag([sigmas_rae[1] ** 2, sigmas_rae[2] ** 2]) @ M.T
+    covariance[2, 2] = sigmas_rae[0] ** 2
+    return u, gtsam.noiseModel.Gaussian.Covariance(covariance)
+
+
+def level_shot_factor(
+    level_key: int, target_key: int, measured_rae: FloatArray, sigmas_rae: FloatArray
+) -> gtsam.BearingRangeFactor3D:
+    """Fast model: C++ BearingRangeFactor3D on the level pose Rz(yaw) of the stop."""
+    u, noise = level_shot_noise(measured_rae, sigmas_rae)
+    return gtsam.BearingRangeFactor3D(level_key, target_key, u, float(measured_rae[0]), noise)
+
+
+def level_pin_factor(level_key: int) -> gtsam.AttitudeFactorPose3:
+    """Holds a level pose level (gravity along its z axis)."""
+    return gtsam.AttitudeFactorPose3(level_key, UNIT_Z, gtsam.noiseModel.Isotropic.Sigma(2, LEVEL_PIN_SIGMA_RAD), UNIT_Z)
+
+
+def attitude_factor(station_key: int, roll_rad: float, pitch_rad: float, sigma_tilt_rad: float) -> gtsam.AttitudeFactorPose3:
+    """The 2-axis attitude sensor on the full body pose: the measured 'up' in the body frame."""
+    R_tilt = gtsam.Rot3.Ypr(0.0, pitch_rad, roll_rad).matrix()
+    up_body = R_tilt.T @ np.array([0.0, 0.0, 1.0])
+    return gtsam.AttitudeFactorPose3(
+        station_key, UNIT_Z, gtsam.noiseModel.Isotropic.Sigma(2, max(sigma_tilt_rad, FIXED_SIGMA_RAD)), gtsam.Unit3(up_body)
+    )
+
+
+def _yaw_callback(measured_yaw_rad: float, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
+    R = values.atPose3(this.keys()[0]).rotation().matrix()
+    if H is not None:
+        H_pose = np.zeros((1, 6))
+        H_pose[0, 0:3] = yaw_jacobian_wrt_omega(R)[0]
+        H[0] = H_pose
+    return np.array([wrap_angle(yaw_of(R) - measured_yaw_rad)])
+
+
+def yaw_prior_factor(station_key: int, yaw_rad: float, sigma_yaw_rad: float) -> gtsam.CustomFactor:
+    """Prior on the yaw of a body Pose3 (reference model; only control stops use it)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, max(sigma_yaw_rad, FIXED_SIGMA_RAD))
+    return gtsam.CustomFactor(noise, [station_key], partial(_yaw_callback, float(yaw_rad)))
+
+
+def level_yaw_prior_factor(level_key: int, yaw_rad: float, sigma_yaw_rad: float) -> gtsam.PoseRotationPrior3D:
+    """Prior on the yaw of a level pose that also holds it level (replaces its level pin)."""
+    sigmas = np.array([LEVEL_PIN_SIGMA_RAD, LEVEL_PIN_SIGMA_RAD, max(sigma_yaw_rad, FIXED_SIGMA_RAD)])
+    return gtsam.PoseRotationPrior3D(level_key, gtsam.Rot3.Yaw(yaw_rad), gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+
+
+def position_prior_factor(station_key: int, xyz_m: FloatArray, sigmas_xyz_m: FloatArray) -> gtsam.PoseTranslationPrior3D:
+    """Prior on a pose's world-frame translation."""
+    sig = np.maximum(np.asarray(sigmas_xyz_m, float), FIXED_SIGMA_M)
+    return gtsam.PoseTranslationPrior3D(station_key, np.asarray(xyz_m, float), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+def point_prior_factor(point_key: int, xyz_m: FloatArray, sigmas_xyz_m: FloatArray) -> gtsam.PriorFactorPoint3:
+    sig = np.maximum(np.asarray(sigmas_xyz_m, float), FIXED_SIGMA_M)
+    return gtsam.PriorFactorPoint3(point_key, np.asarray(xyz_m, float), gtsam.noiseModel.Diagonal.Sigmas(sig))

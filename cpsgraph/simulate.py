@@ -1,0 +1,227 @@
+"""Scenario -> ground truth + campaign log (the CPS dance of paper Fig. 1, seeded noise)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from cpsgraph.campaign.log import CampaignLog, ControlEntry
+from cpsgraph.campaign.scenario import PARENT, ScenarioConfig
+from cpsgraph.errors import SimulationError
+from cpsgraph.geometry import ARCSEC_TO_RAD, FloatArray, shot_from_offset, wrap_angle
+
+logger = logging.getLogger(__name__)
+
+LineOfSight = Callable[[FloatArray, FloatArray], bool]
+
+
+@dataclass
+class SimulatedCampaign:
+    scenario: ScenarioConfig
+    log: CampaignLog
+    T_world_station: dict[str, gtsam.Pose3]  # true body pose of every parent stop
+    p_world_point: dict[str, FloatArray]  # true prism position of every child stop
+    parent_stops: list[str]  # in order
+    scan_stations: list[str]  # stops where the parent scans
+    cps_step: dict[str, int] = field(default_factory=dict)  # name -> index of the dance step it appeared in
+
+    @property
+    def distance_traveled_m(self) -> float:
+        xyz = np.array([self.T_world_station[s].translation() for s in self.parent_stops])
+        return float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
+
+
+def route_stops(waypoints_xy_m: list[tuple[float, float]], step_m: float, n_stops: int | None) -> tuple[FloatArray, FloatArray]:
+    """Stops every ``step_m`` of arc length along the polyline: (K, 2) xy and (K,) heading."""
+    w = np.asarray(waypoints_xy_m, float)
+    seg = np.diff(w, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    if np.any(seg_len <= 0):
+        raise SimulationError("route: two consecutive waypoints are equal")
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    count = int(np.floor(cum[-1] / step_m + 1e-9)) + 1
+    if n_stops is not None:
+        count = min(count, n_stops) if cum[-1] > 0 else n_stops
+    s = np.arange(count) * step_m
+    if n_stops is not None and count < n_stops:
+        s = np.arange(n_stops) * step_m  # extend straight past the last waypoint
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    frac = (s - cum[idx]) / seg_len[idx]
+    xy = w[idx] + seg[idx] * frac[:, None]
+    heading = np.arctan2(seg[idx, 1], seg[idx, 0])
+    return xy, heading
+
+
+def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None, seed: int | None = None) -> SimulatedCampaign:
+    """Carry out the dance on the terrain and record what the instruments would see."""
+    rng = np.random.default_rng(scenario.seed if seed is None else seed)
+    noise_scale = 1.0 if scenario.noise else 0.0
+    terrain = scenario.terrain
+    ts = scenario.instruments.total_station
+    errors = scenario.errors
+    stops_xy, headings = route_stops(scenario.route.waypoints_xy_m, scenario.route.step_m, scenario.route.n_stops)
+    n_route = len(stops_xy)
+    for k, (x, y) in enumerate(stops_xy):
+        if not terrain.contains(x, y):
+            raise SimulationError(f"parent stop P{k:04d} at ({x:.1f}, {y:.1f}) m is off the terrain")
+    slots = {c.name: c for c in scenario.formation.children}
+    sigma_tilt = scenario.instruments.attitude.sigma_tilt_rad
+
+    T_world_station: dict[str, gtsam.Pose3] = {}
+    tilt_read: dict[str, tuple[float, float]] = {}
+    p_world_point: dict[str, FloatArray] = {}
+    cps_step: dict[str, int] = {}
+    parent_stops: list[str] = []
+    scan_stations: list[str] = []
+    shot_station: list[str] = []
+    shot_target: list[str] = []
+    shots: list[FloatArray] = []
+    child_position: dict[str, str] = {}
+    child_moves = {name: 0 for name in slots}
+    odometry: list[tuple[str, str, float, float, float]] = []
+
+    def place_parent(k: int, step_index: int) -> str:
+        name = f"P{k:04d}"
+        x, y = stops_xy[k]
+        yaw = float(headings[k])
+        roll, pitch = terrain.tilt_for_heading(x, y, yaw)
+        z = float(terrain.height(x, y)) + scenario.parent_instrument_height_m
+        T_world_station[name] = gtsam.Pose3(gtsam.Rot3.Ypr(yaw, pitch, roll), np.array([x, y, z]))
+        bias = rng.normal(0.0, errors.tilt_bias_arcsec * ARCSEC_TO_RAD, 2) if errors.tilt_bias_arcsec > 0 else np.zeros(2)
+        measured = np.array([roll, pitch]) + noise_scale * (rng.normal(0.0, sigma_tilt, 2) + bias)
+        tilt_read[name] = (float(measured[0]), float(measured[1]))
+        parent_stops.append(name)
+        cps_step[name] = step_index
+        return name
+
+    def place_child(child: str, anchor: int, step_index: int) -> str:
+        slot = slots[child]
+        k = min(anchor, n_route - 1)
+        base = stops_xy[k]
+        yaw = headings[k]
+        if anchor > n_route - 1:  # beyond the route: keep walking straight
+            base = base + (anchor - (n_route - 1)) * scenario.route.step_m * np.array([np.cos(yaw), np.sin(yaw)])
+        c, s = np.cos(yaw), np.sin(yaw)
+        x = base[0] + c * slot.forward_m - s * slot.left_m
+        y = base[1] + s * slot.forward_m + c * slot.left_m
+        name = f"{child}_{child_moves[child]:04d}"
+        child_moves[child] += 1
+        if not terrain.contains(x, y):
+            raise SimulationError(f"child stop {name} at ({x:.1f}, {y:.1f}) m is off the terrain")
+        p_world_point[name] = np.array([x, y, float(terrain.height(x, y)) + scenario.prism_height_m])
+        child_position[child] = name
+        cps_step[name] = step_index
+        return name
+
+    def shoot(station: str, target: str) -> None:
+        T = T_world_station[station]
+        p = p_world_point[target]
+        if errors.prism_centering_sigma_m > 0:
+            p = p + noise_scale * rng.normal(0.0, errors.prism_centering_sigma_m, 3)
+        t = T.translation()
+        if line_of_sight is not None and not line_of_sight(t, p_world_point[target]):
+            raise SimulationError(f"shot from {station} to {target} is blocked (no line of sight)")
+        R_true = T.rotation().matrix()
+        d_body = R_true.T @ (p - t)
+        yaw = float(np.arctan2(R_true[1, 0], R_true[0, 0]))
+        roll_pitch = tilt_read[station] if errors.inclination_error else None
+        if roll_pitch is None:
+            R_comp = gtsam.Rot3.Ypr(0.0, *reversed(_true_tilt(R_true, yaw))).matrix()
+        else:
+            R_comp = gtsam.Rot3.Ypr(0.0, roll_pitch[1], roll_pitch[0]).matrix()
+        d_level = R_comp @ d_body
+        r, az, el = shot_from_offset(d_level)
+        if not ts.in_range(r):
+            raise SimulationError(f"shot from {station} to {target}: range {r:.2f} m outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m")
+        sigma_r = float(ts.sigma_range_m(r))
+        extra = 0.0
+        if errors.short_range_extra_sigma_m > 0 and r < errors.short_range_threshold_m:
+            span = max(errors.short_range_threshold_m - ts.min_range_m, 1e-9)
+            extra = errors.short_range_extra_sigma_m * (errors.short_range_threshold_m - r) / span
+        noise = rng.normal(0.0, 1.0, 3) * np.array([np.hypot(sigma_r, extra), ts.sigma_azimuth_rad, ts.sigma_elevation_rad])
+        measured = np.array([r, az, el]) + noise_scale * noise
+        measured[1] = wrap_angle(measured[1])
+        shot_station.append(station)
+        shot_target.append(target)
+        shots.append(measured)
+
+    parent_index = 0
+    current = place_parent(0, 0)
+    steps = scenario.dance_steps()
+    step_counter = 0
+    if not any(PARENT in s.move for s in steps):
+        raise SimulationError("the dance never moves the parent")
+    while parent_index + 1 < n_route:
+        finished = False
+        for step in steps:
+            step_counter += 1
+            for robot in step.move:
+                if robot == PARENT:
+                    if parent_index + 1 >= n_route:
+                        finished = True
+                        break
+                    parent_index += 1
+                    previous = current
+                    current = place_parent(parent_index, step_counter)
+                    odometry.append(_odometry_reading(T_world_station[previous], T_world_station[current], scenario, rng, noise_scale, previous, current))
+                else:
+                    place_child(robot, parent_index + scenario.formation.anchor_stops_ahead, step_counter)
+            if finished:
+                break
+            for child in step.shoot:
+                if child not in child_position:
+                    raise SimulationError(f"dance step {step_counter}: {child} is shot before it has stopped anywhere")
+                shoot(current, child_position[child])
+            if step.scan and (not scan_stations or scan_stations[-1] != current):
+                scan_stations.append(current)
+        if finished:
+            break
+    if not scan_stations or scan_stations[0] != parent_stops[0]:
+        scan_stations.insert(0, parent_stops[0])
+
+    first = parent_stops[0]
+    T0 = T_world_station[first]
+    control = {
+        first: ControlEntry(first, T0.translation().copy(), float(T0.rotation().yaw()), np.zeros(3), 0.0),
+    }
+    shots_rae = np.array(shots).reshape(-1, 3)
+    sigmas = ts.sigmas(shots_rae[:, 0]) if len(shots_rae) else np.zeros((0, 3))
+    sigma_tilt_logged = sigma_tilt
+    log = CampaignLog(
+        shot_station=shot_station,
+        shot_target=shot_target,
+        shots_rae=shots_rae,
+        shot_sigmas_rae=sigmas,
+        station_tilt=tilt_read,
+        station_tilt_sigma={s: (sigma_tilt_logged, sigma_tilt_logged) for s in tilt_read},
+        control=control,
+        odometry=odometry,
+        source=f"simulate({scenario.name}, seed={scenario.seed if seed is None else seed})",
+    )
+    logger.info("simulated %s: %d parent stops, %d shots", scenario.name, len(parent_stops), len(shot_station))
+    return SimulatedCampaign(scenario, log, T_world_station, p_world_point, parent_stops, scan_stations, cps_step)
+
+
+def _true_tilt(R_world_body: FloatArray, yaw: float) -> tuple[float, float]:
+    """(roll, pitch) of a rotation with the given yaw (ZYX)."""
+    ypr = gtsam.Rot3(R_world_body).ypr()
+    return float(ypr[2]), float(ypr[1])
+
+
+def _odometry_reading(T_a: gtsam.Pose3, T_b: gtsam.Pose3, scenario: ScenarioConfig, rng: np.random.Generator, noise_scale: float, a: str, b: str) -> tuple[str, str, float, float, float]:
+    """Wheel odometry of one parent move: planar increments in the start's heading frame, with slip."""
+    odo = scenario.instruments.odometry
+    delta = T_b.translation() - T_a.translation()
+    yaw_a, yaw_b = T_a.rotation().yaw(), T_b.rotation().yaw()
+    c, s = np.cos(yaw_a), np.sin(yaw_a)
+    forward, left = c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1]
+    distance = float(np.linalg.norm(delta))  # wheels roll along the slope
+    scale = 1.0 + noise_scale * (odo.slip_bias + rng.normal(0.0, odo.slip_sigma))
+    horizontal = np.hypot(forward, left)
+    ratio = distance / horizontal if horizontal > 0 else 1.0
+    dyaw = wrap_angle(yaw_b - yaw_a) + noise_scale * rng.normal(0.0, odo.heading_sigma_rad_per_m * distance)
+    return a, b, float(forward * ratio * scale), float(left * ratio * scale), float(dyaw)

@@ -1,0 +1,141 @@
+"""A rerun recording (``.rrd``) of a campaign: scene, stops with covariances, shots, scans, map.
+
+Uses an explicit ``rr.RecordingStream("cpsgraph")`` saved to a file, so nothing global leaks into
+a notebook's own rerun session.  Timeline ``cps_step`` (sequence) is the CPS step index.
+
+Entity layout::
+
+    world/scene                  Mesh3D, static
+    world/stops/<name>           Transform3D + TransformAxes3D at the stop's step
+    world/covariance/<name>      Ellipsoids3D (``ellipsoid_sigma``-sigma, world xyz) at the step
+    world/trajectory/<robot>     LineStrips3D, static: the stops of one robot in step order
+    world/shots                  LineStrips3D at each step: total-station sight lines
+    world/scans/scan_<i>         Points3D at the scan's step (one entity per scan: they accumulate)
+    world/map                    Points3D, static: the assembled map
+
+Read back (rerun-sdk 0.41): ``rr.chunk.RrdReader(path).stream()`` yields ``rr.chunk.Chunk``s with
+``.entity_path``; ``.collect()`` gathers them.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cpsgraph.errors import MappingError
+from cpsgraph.geometry import FloatArray
+from cpsgraph.mapping.export import atomic_path
+from cpsgraph.sensors.laser_scanner import as_pose_matrix
+
+logger = logging.getLogger(__name__)
+
+TIMELINE = "cps_step"
+
+
+def entity_name(name: str) -> str:
+    """A stop or robot name as one entity-path part (``parent/3`` -> ``parent_3``)."""
+    cleaned = re.sub(r"[^A-Za-z0-9_\-]", "_", name)
+    return cleaned or "_"
+
+
+def _robot_of(stop_name: str) -> str:
+    """``"parent/3"``, ``"parent_3"`` or ``"parent"`` -> ``"parent"`` (trajectory grouping)."""
+    return re.split(r"[/:]|_(?=\d+$)", stop_name, maxsplit=1)[0]
+
+
+def _ellipsoid(covariance_xyz: FloatArray, n_sigma: float) -> tuple[FloatArray, FloatArray]:
+    """Half sizes (3,) and rotation quaternion (x, y, z, w) of an ``n_sigma`` covariance ellipsoid."""
+    from scipy.spatial.transform import Rotation
+
+    eigenvalues, eigenvectors = np.linalg.eigh(0.5 * (covariance_xyz + covariance_xyz.T))
+    if np.linalg.det(eigenvectors) < 0.0:
+        eigenvectors[:, 0] *= -1.0
+    half_sizes = n_sigma * np.sqrt(np.clip(eigenvalues, 0.0, None))
+    return half_sizes, Rotation.from_matrix(eigenvectors).as_quat()
+
+
+def write_recording(
+    path: str | Path,
+    scene_mesh: Any | None,
+    stops: Sequence[dict[str, Any]],
+    shots: Sequence[tuple[int, FloatArray, FloatArray]],
+    scans_world: Sequence[tuple[int, FloatArray]],
+    map_points: FloatArray | None,
+    *,
+    ellipsoid_sigma: float = 3.0,
+    axis_length_m: float = 0.5,
+) -> None:
+    """Write one ``.rrd`` file (atomically).
+
+    ``stops``: dicts ``{name, step, T_world_body (4x4 or Pose3), covariance_xyz (3x3, m^2) or None}``;
+    ``shots``: ``(step, from_xyz, to_xyz)`` in the world frame; ``scans_world``: ``(step, points (N, 3))``.
+    """
+    import rerun as rr
+
+    rec = rr.RecordingStream("cpsgraph")
+    rec.set_log_time_enabled(False)  # only the cps_step timeline: no wall-clock noise in the file
+    with atomic_path(path) as tmp:
+        rec.save(tmp)
+        if scene_mesh is not None and len(scene_mesh.triangles):
+            if not scene_mesh.has_vertex_normals():
+                scene_mesh.compute_vertex_normals()
+            rec.log(
+                "world/scene",
+                rr.Mesh3D(
+                    vertex_positions=np.asarray(scene_mesh.vertices, dtype=np.float32),
+                    triangle_indices=np.asarray(scene_mesh.triangles, dtype=np.uint32),
+                    vertex_normals=np.asarray(scene_mesh.vertex_normals, dtype=np.float32),
+                    albedo_factor=[180, 180, 190, 255],
+                ),
+                static=True,
+            )
+
+        tracks: dict[str, list[tuple[int, FloatArray]]] = defaultdict(list)
+        for stop in stops:
+            try:
+                name, step, T = str(stop["name"]), int(stop["step"]), as_pose_matrix(stop["T_world_body"])
+            except KeyError as exc:
+                raise MappingError(f"{path}: a stop lacks the key {exc}") from None
+            entity = entity_name(name)
+            tracks[_robot_of(name)].append((step, T[:3, 3]))
+            rec.set_time(TIMELINE, sequence=step)
+            rec.log(
+                f"world/stops/{entity}",
+                rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+                rr.TransformAxes3D(axis_length_m),
+            )
+            covariance = stop.get("covariance_xyz")
+            if covariance is not None:
+                half_sizes, quat_xyzw = _ellipsoid(np.asarray(covariance, dtype=np.float64), ellipsoid_sigma)
+                rec.log(
+                    f"world/covariance/{entity}",
+                    rr.Ellipsoids3D(
+                        centers=[T[:3, 3]], half_sizes=[half_sizes], quaternions=[quat_xyzw], labels=[name]
+                    ),
+                )
+        for robot, track in tracks.items():
+            positions = np.array([p for _, p in sorted(track, key=lambda sp: sp[0])])
+            rec.log(f"world/trajectory/{entity_name(robot)}", rr.LineStrips3D([positions]), static=True)
+
+        shots_by_step: dict[int, list[FloatArray]] = defaultdict(list)
+        for step, from_xyz, to_xyz in shots:
+            shots_by_step[int(step)].append(np.array([from_xyz, to_xyz], dtype=np.float64))
+        for step, strips in sorted(shots_by_step.items()):
+            rec.set_time(TIMELINE, sequence=step)
+            rec.log("world/shots", rr.LineStrips3D(strips, colors=[[255, 80, 40]]))
+
+        for i, (step, points) in enumerate(scans_world):
+            rec.set_time(TIMELINE, sequence=int(step))
+            rec.log(f"world/scans/scan_{i:03d}", rr.Points3D(np.asarray(points, dtype=np.float32), radii=0.02))
+
+        if map_points is not None:
+            rec.log("world/map", rr.Points3D(np.asarray(map_points, dtype=np.float32), radii=0.02), static=True)
+        rec.flush()
+        rec.disconnect()
+    logger.info("wrote rerun recording %s (%d stops, %d shots, %d scans)", path, len(stops), len(shots), len(scans_world))
