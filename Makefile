@@ -1,0 +1,35 @@
+# Two commands on a fresh machine: `make demo` and `make test` (each creates .venv first).
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+PYTEST_WORKERS ?= 2
+
+.PHONY: demo test bench venv clean experiments
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/cpsgraph demo --out out/demo
+
+test: $(STAMP)
+	XDG_DATA_HOME=$(CURDIR)/.pytest_xdg XDG_CONFIG_HOME=$(CURDIR)/.pytest_xdg XDG_CACHE_HOME=$(CURDIR)/.pytest_xdg \
+	MPLBACKEND=Agg $(BIN)/python -m pytest -n $(PYTEST_WORKERS) tests
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run_all.py
+
+experiments: $(STAMP)
+	$(BIN)/cpsgraph run experiments/kilometre.yaml --out runs/kilometre
+	$(BIN)/cpsgraph run experiments/indoor_hall.yaml --out runs/indoor_hall
+	$(BIN)/cpsgraph run experiments/outdoor_building.yaml --out runs/outdoor_building
+	$(BIN)/cpsgraph run experiments/long_distance.yaml --out runs/long_distance
+
+clean:
+	rm -rf $(VENV) out runs .pytest_cache .pytest_xdg

@@ -1,0 +1,142 @@
+"""The ``cpsgraph`` command: a thin typer layer over library functions.
+
+Every ``CpsError`` becomes one line on stderr and exit code 2; nothing else is caught.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from cpsgraph.errors import CpsError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="CPS factor-graph estimation: simulate, solve, run experiments.")
+console = Console(stderr=True)
+
+
+def _scenario(path_or_name: str):
+    from cpsgraph.campaign.scenario import ScenarioConfig
+    from cpsgraph.config import load_config
+    from cpsgraph.scenarios import builtin_scenario_path
+
+    path = Path(path_or_name)
+    if not path.exists() and builtin_scenario_path(path_or_name) is not None:
+        path = builtin_scenario_path(path_or_name)
+    return load_config(path, ScenarioConfig)
+
+
+@app.command()
+def simulate(
+    scenario: Annotated[str, typer.Argument(help="scenario YAML, or the name of a built-in one (default)")],
+    out: Annotated[Path, typer.Option("--out", help="log folder to write (log + truth.csv)")],
+    seed: Annotated[Optional[int], typer.Option(help="override the scenario's seed")] = None,
+) -> None:
+    """Simulate a campaign: write the campaign log and the ground truth."""
+    from cpsgraph.campaign.log import write_log
+    from cpsgraph.outputs import TRUTH_COLUMNS, truth_rows
+    from cpsgraph.simulate import simulate as run_simulation
+
+    config = _scenario(scenario)
+    campaign = run_simulation(config, seed=seed)
+    write_log(campaign.log, out, extra_files={"truth.csv": (TRUTH_COLUMNS, truth_rows(campaign))})
+    console.print(f"wrote {out}: {len(campaign.parent_stops)} parent stops, {campaign.log.n_shots} shots, {campaign.distance_traveled_m:.1f} m travelled")
+
+
+@app.command()
+def solve(
+    log_dir: Annotated[Path, typer.Argument(help="campaign log folder")],
+    out: Annotated[Path, typer.Option("--out", help="output folder for estimates.csv")],
+    method: Annotated[str, typer.Option(help="batch | isam2")] = "batch",
+    model: Annotated[str, typer.Option(help="fast (C++ factors) | reference (Python CustomFactor)")] = "fast",
+) -> None:
+    """Solve a campaign log; write estimates.csv with world-frame sigmas."""
+    from cpsgraph.campaign.log import read_log
+    from cpsgraph.graph.solve import solve as run_solve
+    from cpsgraph.outputs import write_estimates
+
+    if method not in ("batch", "isam2"):
+        raise CpsError(f"--method must be batch or isam2, not {method!r}")
+    if model not in ("fast", "reference"):
+        raise CpsError(f"--model must be fast or reference, not {model!r}")
+    log = read_log(log_dir)
+    solution = run_solve(log, method=method, model=model)  # type: ignore[arg-type]
+    out.mkdir(parents=True, exist_ok=True)
+    write_estimates(solution, out / "estimates.csv")
+    last = solution.stations[-1]
+    summary = {"log": str(log_dir), "method": method, "model": model, "n_shots": log.n_shots, "n_stations": len(solution.stations),
+               "n_points": len(solution.points), "last_station": last, "last_position_m": solution.position(last).tolist(),
+               "last_sigma_xy_m": solution.sigma_xy_m(last), "solve_s": solution.runtime_s}
+    truth = log_dir / "truth.csv"
+    if truth.is_file():
+        from cpsgraph.outputs import read_truth
+
+        positions, _ = read_truth(truth)
+        summary["last_position_error_m"] = float(((solution.position(last) - positions[last]) ** 2).sum() ** 0.5)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    console.print(f"wrote {out / 'estimates.csv'} ({method}): last stop {last} sigma_xy = {summary['last_sigma_xy_m'] * 1000:.2f} mm")
+
+
+@app.command()
+def run(
+    config: Annotated[Path, typer.Argument(help="experiment YAML (experiments/*.yaml)")],
+    out: Annotated[Path, typer.Option("--out", help="output folder (written whole, or not at all)")],
+) -> None:
+    """Run an experiment config end to end and write results.json and its outputs."""
+    from cpsgraph.experiments import run_experiment
+
+    results = run_experiment(config, out)
+    table = Table(title=f"{config.name} -> {out}")
+    table.add_column("result")
+    table.add_column("value", justify="right")
+    for key, value in results.items():
+        if isinstance(value, (int, float, str)):
+            table.add_row(key, f"{value:.6g}" if isinstance(value, float) else str(value))
+    console.print(table)
+
+
+@app.command()
+def demo(out: Annotated[Path, typer.Option("--out")] = Path("out/demo")) -> None:
+    """Simulate the built-in scenario, solve it in batch and iSAM2, compare with the paper's recursion."""
+    from cpsgraph.experiments.demo import run_demo
+
+    results = run_demo(out)
+    table = Table(title="cpsgraph demo (built-in scenario 'default')")
+    for column in ("quantity", "value"):
+        table.add_column(column)
+    for key, value in results.items():
+        table.add_row(key, f"{value:.6g}" if isinstance(value, float) else str(value))
+    console.print(table)
+    console.print(f"outputs in {out.resolve()}: log/, batch/estimates.csv, isam2/estimates.csv, results.json, error_growth.png")
+
+
+def main() -> None:
+    logging.basicConfig(level=os.environ.get("CPSGRAPH_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
+    try:
+        app(standalone_mode=False)
+    except CpsError as exc:
+        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("interrupted")
+        sys.exit(130)
+    except Exception as exc:  # click usage errors come through here in non-standalone mode
+        import click
+
+        if isinstance(exc, click.exceptions.Exit):
+            sys.exit(exc.exit_code)
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""``make demo``: the built-in scenario simulated, solved (batch and iSAM2), checked against the paper."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cpsgraph.analytic import analytic_covariances
+from cpsgraph.campaign.log import write_log
+from cpsgraph.campaign.scenario import ScenarioConfig
+from cpsgraph.config import load_config
+from cpsgraph.experiments.kilometre import truth_geometry
+from cpsgraph.experiments.output_dir import atomic_output_dir
+from cpsgraph.graph.solve import solve
+from cpsgraph.outputs import TRUTH_COLUMNS, truth_rows, write_estimates
+from cpsgraph.plots import plot_error_growth
+from cpsgraph.scenarios import builtin_scenario_path
+from cpsgraph.simulate import simulate
+
+
+def run_demo(out_dir: Path) -> dict:
+    scenario = load_config(builtin_scenario_path("default"), ScenarioConfig)
+    campaign = simulate(scenario)
+    last = campaign.parent_stops[-1]
+    positions, yaws = truth_geometry(campaign)
+    analytic = analytic_covariances(campaign.log, positions, yaws)
+    with atomic_output_dir(Path(out_dir)) as scratch:
+        write_log(campaign.log, scratch / "log", extra_files={"truth.csv": (TRUTH_COLUMNS, truth_rows(campaign))})
+        results: dict = {"scenario": scenario.name, "parent_stops": len(campaign.parent_stops), "shots": campaign.log.n_shots,
+                         "distance_traveled_m": campaign.distance_traveled_m}
+        solutions = {}
+        for method in ("batch", "isam2"):
+            solution = solve(campaign.log, method)  # type: ignore[arg-type]
+            solutions[method] = solution
+            write_estimates(solution, scratch / method / "estimates.csv")
+            error = float(np.linalg.norm(solution.position(last) - positions[last]))
+            results[f"{method}_final_error_m"] = error
+            results[f"{method}_sigma_xy_m"] = solution.sigma_xy_m(last)
+            results[f"{method}_solve_s"] = solution.runtime_s
+        C_a = analytic[last]
+        results["analytic_sigma_xy_m"] = float(np.sqrt(C_a[0, 0] + C_a[1, 1]))
+        results["batch_vs_analytic_rel"] = float(np.abs(solutions["batch"].covariance(last) - C_a).max() / np.abs(C_a).max())
+        results["final_error_percent"] = 100.0 * results["batch_final_error_m"] / campaign.distance_traveled_m
+        plot_error_growth(campaign, solutions["batch"], scratch / "error_growth.png")
+        (scratch / "results.json").write_text(json.dumps(results, indent=2))
+    return results

@@ -1,0 +1,23 @@
+# The paper's 1 km analysis (section 2.2): Fig. 1 dance repeated 100 times, 10 m per cycle,
+# sigma_r = 3 mm (no ppm term), sigma_phi = sigma_psi = 5 arcsec. Run: cpsgraph run experiments/kilometre.yaml --out runs/kilometre
+kind: kilometre
+scenario:
+  name: kilometre
+  seed: 1
+  noise: false          # covariances only; the geometry is the truth
+  route: {waypoints_xy_m: [[0, 0], [1000, 0]], step_m: 10.0}
+  instruments:
+    total_station: {sigma_range_constant_m: 0.003, sigma_range_ppm: 0.0, sigma_azimuth_arcsec: 5.0, sigma_elevation_arcsec: 5.0}
+formations:
+  - {forward_m: 0.0, left_m: 10.0}
+  - {forward_m: 0.0, left_m: 20.0}
+  - {forward_m: 0.0, left_m: 50.0}
+  - {forward_m: 0.0, left_m: 100.0}
+  - {forward_m: 5.0, left_m: 10.0}
+  - {forward_m: 5.0, left_m: 20.0}
+  - {forward_m: 5.0, left_m: 50.0}
+  - {forward_m: 5.0, left_m: 100.0}
+  - {forward_m: 10.0, left_m: 50.0}
+  - {forward_m: 10.0, left_m: 100.0}
+  - {forward_m: 10.0, left_m: 200.0}
+  - {forward_m: 0.0, left_m: 200.0}
