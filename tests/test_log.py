@@ -1,0 +1,129 @@
+"""The campaign log: round trip, and one clear line for every kind of bad input (library and CLI)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cpsgraph import GraphError, LogFormatError, read_log, solve, write_log
+from cpsgraph.simulate import simulate
+
+from helpers import scenario
+
+CLI = [sys.executable, "-m", "cpsgraph.cli"]
+
+
+@pytest.fixture()
+def log_dir(tmp_path: Path) -> Path:
+    campaign = simulate(scenario(n_stops=4))
+    return write_log(campaign.log, tmp_path / "log")
+
+
+def test_round_trip_preserves_everything(log_dir: Path) -> None:
+    original = simulate(scenario(n_stops=4)).log
+    again = read_log(log_dir)
+    assert again.shot_station == original.shot_station and again.shot_target == original.shot_target
+    assert np.array_equal(again.shots_rae, original.shots_rae)
+    assert np.array_equal(again.shot_sigmas_rae, original.shot_sigmas_rae)
+    assert again.station_tilt == original.station_tilt
+    assert np.array_equal(solve(again).position("P0003"), solve(original).position("P0003"))
+
+
+def test_missing_sigmas_take_instrument_defaults(log_dir: Path) -> None:
+    shots = (log_dir / "shots.csv").read_text().splitlines()
+    header = "station,target,range_m,azimuth_rad,elevation_rad"
+    rows = [",".join(line.split(",")[:5]) for line in shots[1:]]
+    (log_dir / "shots.csv").write_text("\n".join([header, *rows]) + "\n")
+    log = read_log(log_dir)
+    r = log.shots_rae[:, 0]
+    assert np.allclose(log.shot_sigmas_rae[:, 0], 0.003 + 2e-6 * r)
+    assert np.allclose(log.shot_sigmas_rae[:, 1], 5.0 * np.pi / 180 / 3600)
+
+
+def edit(path: Path, row: int, column: str, value: str) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row - 1].split(",")
+    cells[header.index(column)] = value
+    lines[row - 1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+BAD_CASES = {
+    "text in a number": (lambda d: edit(d / "shots.csv", 3, "range_m", "abc"), "shots.csv: row 3: range_m is not a number"),
+    "nan": (lambda d: edit(d / "shots.csv", 2, "azimuth_rad", "nan"), "shots.csv: row 2: azimuth_rad is not finite"),
+    "inf": (lambda d: edit(d / "stations.csv", 2, "roll_rad", "inf"), "stations.csv: row 2: roll_rad is not finite"),
+    "range below 4 m": (lambda d: edit(d / "shots.csv", 4, "range_m", "2.5"), "shots.csv: row 4: range_m 2.5 outside"),
+    "range beyond 400 m": (lambda d: edit(d / "shots.csv", 4, "range_m", "401"), "shots.csv: row 4: range_m 401.0 outside"),
+    "azimuth out of range": (lambda d: edit(d / "shots.csv", 5, "azimuth_rad", "3.5"), "shots.csv: row 5: azimuth_rad 3.5 outside (-pi, pi]"),
+    "negative sigma": (lambda d: edit(d / "shots.csv", 2, "sigma_range_m", "-0.1"), "shots.csv: row 2: sigma_range_m is negative"),
+    "missing column": (
+        lambda d: (d / "control.csv").write_text("name,x_m,y_m,z_m\nP0000,0,0,0\n"),
+        "control.csv: missing column(s) yaw_rad",
+    ),
+    "extra column": (
+        lambda d: (d / "stations.csv").write_text((d / "stations.csv").read_text().replace("station,", "station,colour,", 1)),
+        "stations.csv: unknown column(s) colour",
+    ),
+    "short row": (
+        lambda d: (d / "shots.csv").write_text((d / "shots.csv").read_text() + "P0001,c1_0001,10\n"),
+        "fields, header has",
+    ),
+    "no shots": (lambda d: (d / "shots.csv").write_text((d / "shots.csv").read_text().splitlines()[0] + "\n"), "shots.csv: no shots"),
+    "missing attitude row": (
+        lambda d: (d / "stations.csv").write_text("\n".join(l for l in (d / "stations.csv").read_text().splitlines() if not l.startswith("P0002")) + "\n"),
+        "station P0002 (shots.csv row",
+    ),
+    "no control": (lambda d: (d / "control.csv").write_text((d / "control.csv").read_text().splitlines()[0] + "\n"), "control.csv: no control"),
+    "duplicated control": (
+        lambda d: (d / "control.csv").write_text((d / "control.csv").read_text() + (d / "control.csv").read_text().splitlines()[1] + "\n"),
+        "control.csv: row 3: duplicated control name P0000",
+    ),
+    "missing file": (lambda d: (d / "stations.csv").unlink(), "stations.csv: file not found"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_log_gives_one_clear_error(log_dir: Path, case: str) -> None:
+    damage, expected = BAD_CASES[case]
+    damage(log_dir)
+    with pytest.raises(LogFormatError) as info:
+        read_log(log_dir)
+    assert expected in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_untied_stop_is_named(log_dir: Path) -> None:
+    # A stop whose shots reach only one located point cannot be resected.
+    lines = (log_dir / "shots.csv").read_text().splitlines()
+    kept = [lines[0]] + [l for l in lines[1:] if not (l.startswith("P0002,c2_0001"))]
+    (log_dir / "shots.csv").write_text("\n".join(kept) + "\n")
+    with pytest.raises(GraphError, match="stop P0002 is not tied to the control"):
+        solve(read_log(log_dir))
+
+
+def test_cli_bad_input_is_one_line_without_traceback(log_dir: Path, tmp_path: Path) -> None:
+    edit(log_dir / "shots.csv", 3, "range_m", "abc")
+    result = subprocess.run([*CLI, "solve", str(log_dir), "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    lines = [l for l in result.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and "row 3: range_m is not a number" in lines[0]
+    assert not (tmp_path / "out" / "estimates.csv").exists()
+
+
+def test_cli_missing_log_folder(tmp_path: Path) -> None:
+    result = subprocess.run([*CLI, "solve", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert result.returncode == 2 and "log folder not found" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_cli_bad_scenario_names_the_field(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("route: {step_m: -3}\n")
+    result = subprocess.run([*CLI, "simulate", str(bad), "--out", str(tmp_path / "log")], capture_output=True, text=True)
+    assert result.returncode == 2 and "route.step_m" in result.stderr and "Traceback" not in result.stderr
