@@ -138,4 +138,6 @@ def write_recording(
             rec.log("world/map", rr.Points3D(np.asarray(map_points, dtype=np.float32), radii=0.02), static=True)
         rec.flush()
         rec.disconnect()
-    logger.info("wrote rerun recording %s (%d stops, %d shots, %d scans)", path, len(stops), len(shots), len(scans_world))
+    logger.info(
+        "wrote rerun recording %s (%d stops, %d shots, %d scans)", path, len(stops), len(shots), len(scans_world)
+    )

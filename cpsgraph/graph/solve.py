@@ -91,14 +91,14 @@ class Solution:
 
     def _marginal(self, key: int) -> FloatArray:
         if self._marginals is None:
-            try:
-                if self.method == "isam2":
-                    self._marginals = self.built.isam  # type: ignore[attr-defined]
-                else:
-                    self._marginals = gtsam.Marginals(self.built.graph, self.values)
-            except RuntimeError as exc:
-                raise GraphError(f"marginals failed ({exc}); is every coordinate observed?") from None
-        return np.asarray(self._marginals.marginalCovariance(key))
+            if self.method == "isam2":
+                self._marginals = self.built.isam  # type: ignore[attr-defined]
+            else:
+                self._marginals = batch_marginals(self.built.graph, self.values)
+        try:
+            return np.asarray(self._marginals.marginalCovariance(key))
+        except RuntimeError as exc:
+            raise GraphError(f"marginal covariance failed ({str(exc).strip().splitlines()[0]})") from None
 
     def covariance(self, name: str) -> FloatArray:
         """World-frame marginal: 4x4 over (x, y, z, yaw) for a stop, 3x3 over (x, y, z) for a point."""
@@ -113,6 +113,24 @@ class Solution:
     def sigma_xy_m(self, name: str) -> float:
         C = self.covariance(name)
         return float(np.sqrt(C[0, 0] + C[1, 1]))
+
+
+def batch_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> object:
+    """Marginals by Cholesky; on an ill-conditioned system (metres of drift against 1e-7 rad
+    control sigmas) fall back to a QR factorisation of the same linearisation, through iSAM2."""
+    try:
+        marginals = gtsam.Marginals(graph, values)
+        return marginals
+    except RuntimeError:
+        logger.info("Cholesky marginals failed; using QR")
+    params = isam2_params()
+    params.enableRelinearization = False
+    isam = gtsam.ISAM2(params)
+    try:
+        isam.update(graph, values)
+    except RuntimeError as exc:
+        raise GraphError(f"marginals failed ({str(exc).strip().splitlines()[0]}); is every coordinate observed?") from None
+    return isam
 
 
 def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:

@@ -15,7 +15,7 @@ import numpy as np
 from cpsgraph._open3d import import_open3d
 from cpsgraph.errors import MappingError
 from cpsgraph.geometry import FloatArray
-from cpsgraph.sensors.laser_scanner import ScanPoints, as_pose_matrix
+from cpsgraph.sensors.laser_scanner import ScanPoints, as_pose_matrix, transform_points
 
 logger = logging.getLogger(__name__)
 
@@ -26,7 +26,7 @@ def scan_to_world(points_scanner_xyz: FloatArray, T_world_body: Any, T_body_scan
     if points.ndim != 2 or points.shape[1] != 3:
         raise MappingError(f"points_scanner_xyz must have shape (N, 3), got {points.shape}")
     T_world_scanner = as_pose_matrix(T_world_body) @ as_pose_matrix(T_body_scanner)
-    return points @ T_world_scanner[:3, :3].T + T_world_scanner[:3, 3]
+    return transform_points(points, T_world_scanner[:3, :3], T_world_scanner[:3, 3])
 
 
 def assemble_map(clouds_world_xyz: Sequence[FloatArray], voxel_size_m: float | None) -> FloatArray:
@@ -46,7 +46,9 @@ def assemble_map(clouds_world_xyz: Sequence[FloatArray], voxel_size_m: float | N
     o3d = import_open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
     downsampled = np.asarray(cloud.voxel_down_sample(voxel_size_m).points)
-    logger.debug("map: %d clouds, %d -> %d points (voxel %.3f m)", len(clouds), len(merged), len(downsampled), voxel_size_m)
+    logger.debug(
+        "map: %d clouds, %d -> %d points (voxel %.3f m)", len(clouds), len(merged), len(downsampled), voxel_size_m
+    )
     return downsampled
 
 

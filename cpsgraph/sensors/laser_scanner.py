@@ -91,7 +91,11 @@ class LaserScannerConfig(BaseModel):
         return T
 
     def directions_scanner(self) -> FloatArray:
-        """Unit ray directions (n_table * n_beams, 3) in the scanner frame, table-angle major."""
+        """Unit ray directions (n_table * n_beams, 3) in the scanner frame, table-angle major.
+
+        Row ``k * n_beams + j`` is table angle ``k * table_step`` and slit beam ``j`` (elevation
+        ``slit_min + j * slit_step``), both after decimation.
+        """
         return _ray_directions(
             self.slit_min_elevation_deg,
             self.slit_max_elevation_deg,
@@ -118,6 +122,19 @@ def _ray_directions(
     return directions
 
 
+def transform_points(points_xyz: FloatArray, R: FloatArray, t: FloatArray | None = None) -> FloatArray:
+    """``points @ R.T + t`` for (N, 3) points without BLAS.
+
+    numpy's ``@`` goes to multi-threaded OpenBLAS, whose spinning threads fight Open3D's ray-casting
+    threads: measured 100 ms instead of 1 ms for 260k points right after a cast on 2 cores.
+    ``einsum`` runs single-threaded in ~4 ms.
+    """
+    out = np.einsum("ij,kj->ik", points_xyz, R)
+    if t is not None:
+        out += t
+    return out
+
+
 def as_pose_matrix(T: Any) -> FloatArray:
     """A 4x4 float array from a ``gtsam.Pose3`` or anything array-like of shape (4, 4)."""
     if isinstance(T, gtsam.Pose3):
@@ -135,6 +152,7 @@ class ScanPoints:
     points_scanner_xyz: FloatArray  # (N, 3), m
     T_body_scanner: FloatArray  # (4, 4)
     ranges_m: FloatArray  # (N,) measured ranges (noisy), m
+    ray_index: np.ndarray  # (N,) int: row of LaserScannerConfig.directions_scanner() (table-major)
     n_rays: int  # rays cast, before range gating and masking
 
     def __len__(self) -> int:
@@ -155,12 +173,13 @@ def simulate_scan(
     T_body_scanner = config.T_body_scanner
     T_world_scanner = T_world_body @ T_body_scanner
     directions_scanner = config.directions_scanner()
-    directions_world = directions_scanner @ T_world_scanner[:3, :3].T
+    directions_world = transform_points(directions_scanner, T_world_scanner[:3, :3])
     origins_world = np.broadcast_to(T_world_scanner[:3, 3], directions_world.shape)
     true_range_m = raycaster.cast(origins_world, directions_world)
 
     returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
     ranges_m = true_range_m[returned]
+    ray_index = np.flatnonzero(returned)
     if config.range_sigma_m > 0.0:
         ranges_m = ranges_m + rng.normal(0.0, config.range_sigma_m, size=ranges_m.shape)
     if config.range_quantisation_m > 0.0:
@@ -168,10 +187,10 @@ def simulate_scan(
     points_scanner_xyz = ranges_m[:, None] * directions_scanner[returned]
 
     if config.body_mask is not None:
-        points_body = points_scanner_xyz @ T_body_scanner[:3, :3].T + T_body_scanner[:3, 3]
+        points_body = transform_points(points_scanner_xyz, T_body_scanner[:3, :3], T_body_scanner[:3, 3])
         lo, hi = np.asarray(config.body_mask.min_xyz_m), np.asarray(config.body_mask.max_xyz_m)
         keep = ~np.all((points_body >= lo) & (points_body <= hi), axis=1)
-        points_scanner_xyz, ranges_m = points_scanner_xyz[keep], ranges_m[keep]
+        points_scanner_xyz, ranges_m, ray_index = points_scanner_xyz[keep], ranges_m[keep], ray_index[keep]
 
     if len(points_scanner_xyz) == 0:
         logger.warning(
@@ -179,4 +198,4 @@ def simulate_scan(
             np.round(T_world_body[:3, 3], 3).tolist(), config.min_range_m, config.max_range_m,
         )
     logger.debug("scan: %d rays, %d points", len(directions_scanner), len(points_scanner_xyz))
-    return ScanPoints(points_scanner_xyz, T_body_scanner, ranges_m, len(directions_scanner))
+    return ScanPoints(points_scanner_xyz, T_body_scanner, ranges_m, ray_index, len(directions_scanner))

@@ -1,0 +1,448 @@
+"""Scene geometry: simple primitives -> one triangle mesh -> an Open3D raycasting scene.
+
+A scene is the *truth* the simulated laser scanner and total station see: boxes (walls, pillars,
+clutter, buildings), vertical cylinders (pillars, tree trunks), an optional terrain height-field
+ground and an optional closed hall (floor, four walls, ceiling; faces pointing inwards).
+All coordinates are in the world frame (ENU, z up), metres and radians.
+
+The YAML layout read by :func:`load_scene` is::
+
+    scene:
+      hall: {center_xy_m: [20, 5], size_xyz_m: [50, 20, 8], base_z_m: 0}
+      boxes: [{center_xyz_m: [..], size_xyz_m: [..], yaw_rad: 0.0, name: pillar_1}, ...]
+      cylinders: [{center_xy_m: [..], radius_m: 0.3, height_m: 6, base_z_m: 0}, ...]
+      ground: {min_xy_m: [-50, -50], max_xy_m: [50, 50], step_m: 2}
+    terrain: {...}            # cpsgraph.terrain.TerrainConfig, optional (flat z = 0 by default)
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cpsgraph._open3d import import_open3d
+from cpsgraph.errors import ConfigError, MappingError
+from cpsgraph.geometry import FloatArray
+from cpsgraph.terrain import TerrainConfig
+
+logger = logging.getLogger(__name__)
+
+DISTANCE_MAX_EDGE_M = 1.0  # see SceneRaycaster._build_distance_scene
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
+# The 12 triangles of a unit box with corners indexed by bits (x, y, z): counter-clockwise seen
+# from outside, so normals point outwards.
+_BOX_CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=float) - 0.5
+_BOX_TRIANGLES = np.array(
+    [
+        [0, 2, 3], [0, 3, 1],  # z-
+        [4, 5, 7], [4, 7, 6],  # z+
+        [0, 1, 5], [0, 5, 4],  # y-
+        [2, 6, 7], [2, 7, 3],  # y+
+        [0, 4, 6], [0, 6, 2],  # x-
+        [1, 3, 7], [1, 7, 5],  # x+
+    ],
+    dtype=np.int64,
+)
+
+
+def _check_positive(size_xyz_m: Vec3) -> Vec3:
+    if min(size_xyz_m) <= 0.0:
+        raise ValueError(f"must be > 0 in every axis, got {list(size_xyz_m)}")
+    return size_xyz_m
+
+
+class BoxConfig(BaseModel):
+    """An oriented box: centre, full size along its own axes, yaw about world z."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    center_xyz_m: Vec3
+    size_xyz_m: Vec3
+    yaw_rad: float = 0.0
+    name: str = ""
+
+    @field_validator("size_xyz_m")
+    @classmethod
+    def _positive_size(cls, size_xyz_m: Vec3) -> Vec3:
+        return _check_positive(size_xyz_m)
+
+
+class CylinderConfig(BaseModel):
+    """A vertical cylinder standing on ``base_z_m`` (closed with caps)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    center_xy_m: Vec2
+    radius_m: float = Field(gt=0.0)
+    height_m: float = Field(gt=0.0)
+    base_z_m: float = 0.0
+    segments: int = Field(24, ge=3, description="facets around the circumference")
+    name: str = ""
+
+
+class GroundConfig(BaseModel):
+    """A terrain height-field mesh z = terrain.height(x, y) over [min_xy, max_xy] sampled every ``step_m``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_xy_m: Vec2
+    max_xy_m: Vec2
+    step_m: float = Field(1.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> GroundConfig:
+        if not (self.max_xy_m[0] > self.min_xy_m[0] and self.max_xy_m[1] > self.min_xy_m[1]):
+            raise ValueError(f"max_xy_m {list(self.max_xy_m)} must exceed min_xy_m {list(self.min_xy_m)}")
+        return self
+
+
+class HallConfig(BaseModel):
+    """A closed axis-aligned room seen from inside: floor at ``base_z_m``, 4 walls, ceiling."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    center_xy_m: Vec2
+    size_xyz_m: Vec3
+    base_z_m: float = 0.0
+
+    @field_validator("size_xyz_m")
+    @classmethod
+    def _positive_size(cls, size_xyz_m: Vec3) -> Vec3:
+        return _check_positive(size_xyz_m)
+
+
+class SceneConfig(BaseModel):
+    """The primitives of one scene; at least one must be present."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    description: str = ""
+    hall: HallConfig | None = None
+    boxes: list[BoxConfig] = Field(default_factory=list)
+    cylinders: list[CylinderConfig] = Field(default_factory=list)
+    ground: GroundConfig | None = None
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> SceneConfig:
+        if self.hall is None and self.ground is None and not self.boxes and not self.cylinders:
+            raise ValueError("scene has no geometry (give at least one of hall, boxes, cylinders, ground)")
+        return self
+
+
+# --------------------------------------------------------------------------- primitive meshes
+
+
+def _rot_z(yaw_rad: float) -> FloatArray:
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def box_vertices_triangles(box: BoxConfig) -> tuple[FloatArray, np.ndarray]:
+    """Vertices (8, 3) world and outward triangles (12, 3) of an oriented box."""
+    vertices_world = (_BOX_CORNERS * np.asarray(box.size_xyz_m)) @ _rot_z(box.yaw_rad).T + np.asarray(box.center_xyz_m)
+    return vertices_world, _BOX_TRIANGLES.copy()
+
+
+def hall_vertices_triangles(hall: HallConfig) -> tuple[FloatArray, np.ndarray]:
+    """The hall as a box whose triangles are wound inwards (normals face the room's inside)."""
+    sx, sy, sz = hall.size_xyz_m
+    box = BoxConfig(
+        center_xyz_m=(hall.center_xy_m[0], hall.center_xy_m[1], hall.base_z_m + 0.5 * sz), size_xyz_m=(sx, sy, sz)
+    )
+    vertices_world, triangles = box_vertices_triangles(box)
+    return vertices_world, triangles[:, ::-1].copy()
+
+
+def cylinder_vertices_triangles(cyl: CylinderConfig) -> tuple[FloatArray, np.ndarray]:
+    """A closed vertical prism with ``segments`` facets approximating the cylinder, outward normals."""
+    n = cyl.segments
+    angles_rad = 2.0 * np.pi * np.arange(n) / n
+    ring_xy = np.stack([cyl.radius_m * np.cos(angles_rad), cyl.radius_m * np.sin(angles_rad)], axis=1)
+    ring_xy += np.asarray(cyl.center_xy_m)
+    z0, z1 = cyl.base_z_m, cyl.base_z_m + cyl.height_m
+    bottom = np.column_stack([ring_xy, np.full(n, z0)])
+    top = np.column_stack([ring_xy, np.full(n, z1)])
+    centers = np.array([[*cyl.center_xy_m, z0], [*cyl.center_xy_m, z1]])
+    vertices_world = np.vstack([bottom, top, centers])
+    i = np.arange(n)
+    j = (i + 1) % n
+    c_bottom, c_top = 2 * n, 2 * n + 1
+    sides = np.vstack([np.stack([i, j, n + j], axis=1), np.stack([i, n + j, n + i], axis=1)])
+    caps = np.vstack(
+        [np.stack([np.full(n, c_bottom), j, i], axis=1), np.stack([np.full(n, c_top), n + i, n + j], axis=1)]
+    )
+    return vertices_world, np.vstack([sides, caps]).astype(np.int64)
+
+
+def ground_vertices_triangles(ground: GroundConfig, terrain: TerrainConfig) -> tuple[FloatArray, np.ndarray]:
+    """A regular grid on the terrain, triangles counter-clockwise seen from above (normals up)."""
+    nx = max(1, int(np.ceil((ground.max_xy_m[0] - ground.min_xy_m[0]) / ground.step_m)))
+    ny = max(1, int(np.ceil((ground.max_xy_m[1] - ground.min_xy_m[1]) / ground.step_m)))
+    xs = np.linspace(ground.min_xy_m[0], ground.max_xy_m[0], nx + 1)
+    ys = np.linspace(ground.min_xy_m[1], ground.max_xy_m[1], ny + 1)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")  # vertex (ix, iy) -> ix * (ny + 1) + iy
+    vertices_world = np.column_stack([gx.ravel(), gy.ravel(), np.asarray(terrain.height(gx, gy)).ravel()])
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    v00 = (ix * (ny + 1) + iy).ravel()
+    v10, v01, v11 = v00 + (ny + 1), v00 + 1, v00 + (ny + 1) + 1
+    triangles = np.vstack([np.stack([v00, v10, v11], axis=1), np.stack([v00, v11, v01], axis=1)])
+    return vertices_world, triangles.astype(np.int64)
+
+
+def scene_vertices_triangles(scene: SceneConfig, terrain: TerrainConfig) -> tuple[FloatArray, np.ndarray]:
+    """All primitives merged into one (vertices (V, 3) world, triangles (F, 3)) pair."""
+    parts: list[tuple[FloatArray, np.ndarray]] = []
+    if scene.hall is not None:
+        parts.append(hall_vertices_triangles(scene.hall))
+    if scene.ground is not None:
+        parts.append(ground_vertices_triangles(scene.ground, terrain))
+    parts.extend(box_vertices_triangles(b) for b in scene.boxes)
+    parts.extend(cylinder_vertices_triangles(c) for c in scene.cylinders)
+    vertices, triangles, offset = [], [], 0
+    for v, t in parts:
+        vertices.append(v)
+        triangles.append(t + offset)
+        offset += len(v)
+    return np.vstack(vertices), np.vstack(triangles)
+
+
+def build_scene_mesh(scene: SceneConfig, terrain: TerrainConfig) -> Any:
+    """The scene as one legacy ``open3d.geometry.TriangleMesh`` (world frame) with vertex normals."""
+    o3d = import_open3d()
+    vertices_world, triangles = scene_vertices_triangles(scene, terrain)
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(vertices_world), o3d.utility.Vector3iVector(triangles.astype(np.int32))
+    )
+    mesh.compute_triangle_normals()
+    mesh.compute_vertex_normals()
+    logger.debug("scene mesh: %d vertices, %d triangles", len(vertices_world), len(triangles))
+    return mesh
+
+
+# --------------------------------------------------------------------------- raycasting
+
+
+class SceneRaycaster:
+    """Ray casts, line-of-sight tests and point-to-surface distances against a scene mesh.
+
+    Wraps ``open3d.t.geometry.RaycastingScene`` (float32 inside: ~3e-5 m resolution at 300 m,
+    far below the instruments' noise).  Surfaces are hit from either side.
+    """
+
+    def __init__(self, mesh: Any) -> None:
+        o3d = import_open3d()
+        if len(mesh.triangles) == 0:
+            raise MappingError("cannot raycast an empty mesh (0 triangles)")
+        self.mesh = mesh
+        self._vertices_xyz = np.asarray(mesh.vertices, dtype=np.float64)
+        self._triangles = np.asarray(mesh.triangles, dtype=np.int64)
+        # Open3D works in float32: cast in a frame centred on the scene to keep the resolution
+        # at ~1e-5 m over a few hundred metres.
+        self._origin_xyz = 0.5 * (self._vertices_xyz.min(axis=0) + self._vertices_xyz.max(axis=0))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor((self._vertices_xyz - self._origin_xyz).astype(np.float32)),
+            o3d.core.Tensor(self._triangles.astype(np.uint32)),
+        )
+        self._o3c = o3d.core
+        self._distance_scene: tuple[Any, FloatArray] | None = None
+
+    @classmethod
+    def from_scene(cls, scene: SceneConfig, terrain: TerrainConfig) -> SceneRaycaster:
+        return cls(build_scene_mesh(scene, terrain))
+
+    def cast(self, origins_xyz: FloatArray, directions_xyz: FloatArray) -> FloatArray:
+        """Distance (m) along each ray to the first surface, ``inf`` on a miss; shape (N,).
+
+        Directions need not be unit: they are normalised here (Open3D's ``t_hit`` is in units
+        of the direction's length).
+        """
+        return self._cast_raw(origins_xyz, directions_xyz)["t_hit"].numpy().astype(np.float64)
+
+    def _cast_raw(self, origins_xyz: FloatArray, directions_xyz: FloatArray) -> dict[str, Any]:
+        origins = np.asarray(origins_xyz, dtype=np.float64).reshape(-1, 3)
+        directions = np.asarray(directions_xyz, dtype=np.float64).reshape(-1, 3)
+        if origins.shape != directions.shape:
+            raise MappingError(f"origins {origins.shape} and directions {directions.shape} differ in shape")
+        norms = np.linalg.norm(directions, axis=1, keepdims=True)
+        if np.any(norms == 0.0):
+            raise MappingError("a ray direction has zero length")
+        rays = np.empty((len(origins), 6), dtype=np.float32)
+        rays[:, :3] = origins - self._origin_xyz
+        rays[:, 3:] = directions / norms
+        return self._scene.cast_rays(self._o3c.Tensor(rays))
+
+    def cast_with_normals(self, origins_xyz: FloatArray, directions_xyz: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Like :meth:`cast`, also returning the unit normal (N, 3) of each hit triangle (NaN on a miss)."""
+        hits = self._cast_raw(origins_xyz, directions_xyz)
+        t_hit = hits["t_hit"].numpy().astype(np.float64)
+        normals = hits["primitive_normals"].numpy().astype(np.float64)
+        normals[~np.isfinite(t_hit)] = np.nan
+        return t_hit, normals
+
+    def line_of_sight_many(self, a_xyz: FloatArray, b_xyz: FloatArray, clearance_m: float = 0.05) -> np.ndarray:
+        """(N,) bool: the segment a->b is free of surfaces, ignoring ``clearance_m`` at each end.
+
+        The clearance lets an end point sit on (or just behind) a surface, e.g. an instrument
+        standing on the floor or a prism mounted on a wall.
+        """
+        a = np.asarray(a_xyz, dtype=np.float64).reshape(-1, 3)
+        b = np.asarray(b_xyz, dtype=np.float64).reshape(-1, 3)
+        d = b - a
+        length_m = np.linalg.norm(d, axis=1)
+        visible = length_m <= 2.0 * clearance_m
+        todo = ~visible
+        if np.any(todo):
+            u = d[todo] / length_m[todo, None]
+            t_hit = self.cast(a[todo] + clearance_m * u, u)
+            visible[todo] = t_hit >= length_m[todo] - 2.0 * clearance_m
+        return visible
+
+    def line_of_sight(self, a_xyz: FloatArray, b_xyz: FloatArray, clearance_m: float = 0.05) -> bool:
+        """True when nothing blocks the segment a->b (see :meth:`line_of_sight_many`)."""
+        return bool(self.line_of_sight_many(a_xyz, b_xyz, clearance_m)[0])
+
+    def distance_to_surface(self, points_xyz: FloatArray) -> FloatArray:
+        """Unsigned distance (m) of each point to the nearest surface, shape (N,).
+
+        Open3D finds the nearest triangle (``compute_closest_points``); the distance to it is then
+        computed in float64 here.  Open3D's own float32 ``compute_distance`` is off by up to ~5 mm
+        on long, thin triangles (a 48 x 0.6 m box face), as large as the scanner noise.
+        """
+        points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.empty(0)
+        if self._distance_scene is None:
+            self._distance_scene = self._build_distance_scene()
+        scene, corners_xyz = self._distance_scene
+        query = self._o3c.Tensor((points - self._origin_xyz).astype(np.float32))
+        triangle_ids = scene.compute_closest_points(query)["primitive_ids"].numpy().astype(np.int64)
+        corners = corners_xyz[triangle_ids]  # (N, 3 corners, 3)
+        return point_triangle_distance(points, corners[:, 0], corners[:, 1], corners[:, 2])
+
+    def _build_distance_scene(self) -> tuple[Any, FloatArray]:
+        """A copy of the mesh without long thin triangles, for closest-triangle queries.
+
+        Open3D picks the wrong (neighbouring) triangle by millimetres near the edges of long thin
+        triangles; bisecting them keeps its float32 error at the micrometre level.  Cracks from the
+        non-conforming split do not matter for distances (they do for rays: the ray scene keeps
+        the original mesh).
+        """
+        corners_xyz = subdivide_thin_triangles(self._vertices_xyz[self._triangles], DISTANCE_MAX_EDGE_M)
+        scene = import_open3d().t.geometry.RaycastingScene()
+        flat = (corners_xyz.reshape(-1, 3) - self._origin_xyz).astype(np.float32)
+        triangles = np.arange(len(flat), dtype=np.uint32).reshape(-1, 3)
+        scene.add_triangles(self._o3c.Tensor(flat), self._o3c.Tensor(triangles))
+        logger.debug("distance scene: %d -> %d triangles", len(self._triangles), len(corners_xyz))
+        return scene, corners_xyz
+
+
+def subdivide_thin_triangles(corners_xyz: FloatArray, max_edge_m: float, max_aspect: float = 4.0) -> FloatArray:
+    """Bisect triangles (F, 3 corners, 3) at their longest edge while that edge is longer than
+    ``max_edge_m`` and the triangle is thin (longest edge / its altitude > ``max_aspect``; a right
+    isosceles triangle has 2, and keeps it when bisected)."""
+    done, todo = [], np.asarray(corners_xyz, dtype=np.float64)
+    while len(todo):
+        edges = np.stack([todo[:, 1] - todo[:, 0], todo[:, 2] - todo[:, 1], todo[:, 0] - todo[:, 2]], axis=1)
+        lengths = np.linalg.norm(edges, axis=2)
+        longest = lengths.max(axis=1)
+        double_area = np.linalg.norm(np.cross(edges[:, 0], edges[:, 1]), axis=1)
+        long = (longest > max_edge_m) & (longest**2 > max_aspect * np.maximum(double_area, 1e-300))
+        done.append(todo[~long])
+        tri, k = todo[long], np.argmax(lengths[long], axis=1)
+        # Rotate corners so the longest edge is corner0 -> corner1, then split it.
+        order = (np.arange(3)[None, :] + k[:, None]) % 3
+        tri = np.take_along_axis(tri, order[:, :, None], axis=1)
+        mid = 0.5 * (tri[:, 0] + tri[:, 1])
+        todo = np.concatenate(
+            [np.stack([tri[:, 0], mid, tri[:, 2]], axis=1), np.stack([mid, tri[:, 1], tri[:, 2]], axis=1)]
+        )
+    return np.concatenate(done)
+
+
+def point_triangle_distance(p: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
+    """Exact float64 distance of points p (N, 3) to triangles (a, b, c) (each (N, 3)).
+
+    Closest point by Voronoi regions (Ericson, Real-Time Collision Detection, 5.1.5), vectorised.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    bp = p - b
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    cp = p - c
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v_face, w_face = vb / denom, vc / denom
+        closest = a + v_face[:, None] * ab + w_face[:, None] * ac  # interior (default)
+        t_ab, t_ac = d1 / (d1 - d3), d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        regions = [  # later entries win: same precedence as Ericson's early returns, reversed
+            ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + t_bc[:, None] * (c - b)),
+            ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + t_ac[:, None] * ac),
+            ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + t_ab[:, None] * ab),
+            ((d6 >= 0) & (d5 <= d6), c),
+            ((d3 >= 0) & (d4 <= d3), b),
+            ((d1 <= 0) & (d2 <= 0), a),
+        ]
+    for mask, point in regions:
+        closest = np.where(mask[:, None], point, closest)
+    return np.linalg.norm(p - closest, axis=1)
+
+
+def _dot(u: FloatArray, v: FloatArray) -> FloatArray:
+    return np.einsum("ij,ij->i", u, v)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _format_validation_error(source: str, section: str, error: ValidationError) -> str:
+    """One line: ``file: section.field.0.sub: message (+k more)``."""
+    first = error.errors()[0]
+    location = ".".join([section, *(str(part) for part in first["loc"])])
+    more = f" (+{error.error_count() - 1} more)" if error.error_count() > 1 else ""
+    return f"{source}: {location}: {first['msg']}{more}"
+
+
+def parse_scene(data: Any, source: str = "<scene>") -> tuple[SceneConfig, TerrainConfig]:
+    """Validate a mapping ``{scene: ..., terrain: ...}``; ``ConfigError`` names ``source`` and the field."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping with keys 'scene' and optional 'terrain'")
+    unknown = sorted(set(data) - {"scene", "terrain"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown top-level key(s) {unknown} (expected 'scene', 'terrain')")
+    if "scene" not in data:
+        raise ConfigError(f"{source}: scene: field required")
+    parsed: list[BaseModel] = []
+    for key, model in (("scene", SceneConfig), ("terrain", TerrainConfig)):
+        try:
+            parsed.append(model.model_validate(data.get(key) or {}))
+        except ValidationError as exc:
+            raise ConfigError(_format_validation_error(source, key, exc)) from None
+    scene, terrain = parsed
+    assert isinstance(scene, SceneConfig) and isinstance(terrain, TerrainConfig)
+    return scene, terrain
+
+
+def load_scene(path: str | Path) -> tuple[SceneConfig, TerrainConfig]:
+    """Read a scene YAML (top-level ``scene:`` and optional ``terrain:``)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scene file ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    return parse_scene(data, str(path))
