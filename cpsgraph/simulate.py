@@ -57,7 +57,12 @@ def route_stops(waypoints_xy_m: list[tuple[float, float]], step_m: float, n_stop
 
 
 def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None, seed: int | None = None) -> SimulatedCampaign:
-    """Carry out the dance on the terrain and record what the instruments would see."""
+    """Carry out the dance on the terrain and record what the instruments would see.
+
+    ``line_of_sight(a_xyz, b_xyz) -> bool`` (e.g. ``SceneRaycaster.line_of_sight``) makes shots
+    exist only between robots in sight: each child stop is chosen among candidate offsets so that
+    every parent stop that will shoot it sees it, and each parent move must be drivable.
+    """
     rng = np.random.default_rng(scenario.seed if seed is None else seed)
     noise_scale = 1.0 if scenario.noise else 0.0
     terrain = scenario.terrain
@@ -98,32 +103,89 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
         cps_step[name] = step_index
         return name
 
-    def place_child(child: str, anchor: int, step_index: int) -> str:
+    def child_candidates(child: str, anchor: int) -> list[FloatArray]:
         slot = slots[child]
         k = min(anchor, n_route - 1)
         base = stops_xy[k]
         yaw = headings[k]
         if anchor > n_route - 1:  # beyond the route: keep walking straight
             base = base + (anchor - (n_route - 1)) * scenario.route.step_m * np.array([np.cos(yaw), np.sin(yaw)])
-        c, s = np.cos(yaw), np.sin(yaw)
-        x = base[0] + c * slot.forward_m - s * slot.left_m
-        y = base[1] + s * slot.forward_m + c * slot.left_m
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        out = []
+        for scale in scenario.visibility.lateral_scales if line_of_sight is not None else [1.0]:
+            for shift in scenario.visibility.forward_shifts_m if line_of_sight is not None else [0.0]:
+                forward, left = slot.forward_m + shift, slot.left_m * scale
+                x = base[0] + c * forward - s_ * left
+                y = base[1] + s_ * forward + c * left
+                out.append(np.array([x, y, float(terrain.height(x, y)) + scenario.prism_height_m]))
+        return out
+
+    def place_child(child: str, anchor: int, step_index: int, shooters_ahead: int) -> str:
         name = f"{child}_{child_moves[child]:04d}"
+        viewers = [T_world_station[current].translation()] + [
+            station_position(k) for k in range(parent_index + 1, min(parent_index + 1 + shooters_ahead, n_route))
+        ]
+        chosen = None
+        for p in child_candidates(child, anchor):
+            if not terrain.contains(p[0], p[1]):
+                continue
+            ranges = [float(np.linalg.norm(p - v)) for v in viewers]
+            if not all(ts.min_range_m <= r <= ts.max_range_m for r in ranges):
+                continue
+            if line_of_sight is not None and not all(line_of_sight(v, p) for v in viewers):
+                continue
+            chosen = p
+            break
+        if chosen is None:
+            where = child_candidates(child, anchor)[0]
+            raise SimulationError(
+                f"child stop {name} (near {where[0]:.1f}, {where[1]:.1f} m): no candidate position is in sight and in "
+                f"{ts.min_range_m:g}-{ts.max_range_m:g} m range of parent stop(s) P{parent_index:04d}"
+                f"..P{min(parent_index + shooters_ahead, n_route - 1):04d}"
+            )
         child_moves[child] += 1
-        if not terrain.contains(x, y):
-            raise SimulationError(f"child stop {name} at ({x:.1f}, {y:.1f}) m is off the terrain")
-        p_world_point[name] = np.array([x, y, float(terrain.height(x, y)) + scenario.prism_height_m])
+        p_world_point[name] = chosen
         child_position[child] = name
         cps_step[name] = step_index
         return name
 
+    def station_position(k: int) -> FloatArray:
+        x, y = stops_xy[k]
+        return np.array([x, y, float(terrain.height(x, y)) + scenario.parent_instrument_height_m])
+
+    landmark_xyz = {
+        lm.name: np.array([lm.xy_m[0], lm.xy_m[1], float(terrain.height(*lm.xy_m)) + lm.height_m]) for lm in scenario.landmarks
+    }
+    p_world_point.update(landmark_xyz)
+    landmarks_done: set[str] = set()
+
+    def shoot_landmarks(station: str, stop_number: int) -> None:
+        rule = scenario.landmark_rule
+        if not landmark_xyz or station in landmarks_done:
+            return
+        landmarks_done.add(station)
+        if rule.mode == "budget" and stop_number % rule.every_n_stops != 0:
+            return
+        t = T_world_station[station].translation()
+        visible = []
+        for name, p in landmark_xyz.items():
+            r = float(np.linalg.norm(p - t))
+            if ts.min_range_m <= r <= ts.max_range_m and (line_of_sight is None or line_of_sight(t, p)):
+                visible.append((r, name))
+        visible.sort()
+        if rule.mode == "budget":
+            visible = visible[: rule.max_per_stop]
+        for _, name in visible:
+            shoot(station, name)
+
     def shoot(station: str, target: str) -> None:
         T = T_world_station[station]
         p = p_world_point[target]
+        p_prism = p
         if errors.prism_centering_sigma_m > 0:
             p = p + noise_scale * rng.normal(0.0, errors.prism_centering_sigma_m, 3)
         t = T.translation()
-        if line_of_sight is not None and not line_of_sight(t, p_world_point[target]):
+        if line_of_sight is not None and not line_of_sight(t, p_prism):
             raise SimulationError(f"shot from {station} to {target} is blocked (no line of sight)")
         R_true = T.rotation().matrix()
         d_body = R_true.T @ (p - t)
@@ -152,30 +214,34 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
     parent_index = 0
     current = place_parent(0, 0)
     steps = scenario.dance_steps()
-    step_counter = 0
     if not any(PARENT in s.move for s in steps):
         raise SimulationError("the dance never moves the parent")
+    shooters_ahead = _parent_moves_until_next_move(steps)
+    step_counter = 0
     while parent_index + 1 < n_route:
         finished = False
-        for step in steps:
+        for step_number, step in enumerate(steps):
             step_counter += 1
             for robot in step.move:
                 if robot == PARENT:
                     if parent_index + 1 >= n_route:
                         finished = True
                         break
+                    _check_drivable(line_of_sight, terrain, scenario, stops_xy, parent_index)
                     parent_index += 1
                     previous = current
                     current = place_parent(parent_index, step_counter)
                     odometry.append(_odometry_reading(T_world_station[previous], T_world_station[current], scenario, rng, noise_scale, previous, current))
                 else:
-                    place_child(robot, parent_index + scenario.formation.anchor_stops_ahead, step_counter)
+                    place_child(robot, parent_index + scenario.formation.anchor_stops_ahead, step_counter, shooters_ahead[(step_number, robot)])
             if finished:
                 break
             for child in step.shoot:
                 if child not in child_position:
                     raise SimulationError(f"dance step {step_counter}: {child} is shot before it has stopped anywhere")
                 shoot(current, child_position[child])
+            if step.shoot:
+                shoot_landmarks(current, parent_index)
             if step.scan and (not scan_stations or scan_stations[-1] != current):
                 scan_stations.append(current)
         if finished:
@@ -188,6 +254,14 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
     control = {
         first: ControlEntry(first, T0.translation().copy(), float(T0.rotation().yaw()), np.zeros(3), 0.0),
     }
+    for lm in scenario.landmarks:
+        if lm.surveyed:
+            control[lm.name] = ControlEntry(lm.name, landmark_xyz[lm.name].copy(), None, np.full(3, lm.sigma_xyz_m), 0.0)
+    seen = set(shot_target)
+    for name in list(landmark_xyz):
+        if name not in seen:
+            p_world_point.pop(name)
+            control.pop(name, None)
     shots_rae = np.array(shots).reshape(-1, 3)
     sigmas = ts.sigmas(shots_rae[:, 0]) if len(shots_rae) else np.zeros((0, 3))
     sigma_tilt_logged = sigma_tilt
@@ -204,6 +278,35 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
     )
     logger.info("simulated %s: %d parent stops, %d shots", scenario.name, len(parent_stops), len(shot_station))
     return SimulatedCampaign(scenario, log, T_world_station, p_world_point, parent_stops, scan_stations, cps_step)
+
+
+def _parent_moves_until_next_move(steps: list) -> dict[tuple[int, str], int]:
+    """For each (step, child) that moves a child: how many parent moves follow before it moves again."""
+    out: dict[tuple[int, str], int] = {}
+    n = len(steps)
+    for i, step in enumerate(steps):
+        for robot in step.move:
+            if robot == PARENT:
+                continue
+            count = 0
+            for j in range(1, n + 1):
+                later = steps[(i + j) % n]
+                if robot in later.move:
+                    break
+                count += later.move.count(PARENT)
+            out[(i, robot)] = count
+    return out
+
+
+def _check_drivable(line_of_sight: LineOfSight | None, terrain, scenario: ScenarioConfig, stops_xy: FloatArray, k: int) -> None:
+    """The parent drives straight from stop k to k+1: nothing may stand in the way."""
+    if line_of_sight is None:
+        return
+    h = scenario.visibility.path_check_height_m
+    a = np.array([*stops_xy[k], float(terrain.height(*stops_xy[k])) + h])
+    b = np.array([*stops_xy[k + 1], float(terrain.height(*stops_xy[k + 1])) + h])
+    if not line_of_sight(a, b):
+        raise SimulationError(f"parent stop P{k + 1:04d} is unreachable from P{k:04d}: the straight drive is blocked")
 
 
 def _true_tilt(R_world_body: FloatArray, yaw: float) -> tuple[float, float]:

@@ -143,3 +143,18 @@ def test_pose_covariance_to_world_matches_sampling() -> None:
         out.append(np.concatenate([X.translation(), [wrap_angle(yaw_of(X.rotation().matrix()) - 2.0)]]))
     empirical = np.cov(np.array(out).T)
     assert relative_difference(C, empirical) < 0.05
+
+
+def test_vectorised_level_factors_equal_the_scalar_ones() -> None:
+    rng = np.random.default_rng(5)
+    n = 20
+    z = np.column_stack([rng.uniform(5, 300, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.5, 0.5, n)])
+    sig = np.column_stack([rng.uniform(0.002, 0.01, n), rng.uniform(1e-5, 5e-5, n), rng.uniform(1e-5, 5e-5, n)])
+    bulk = factors.level_shot_factors([1] * n, [2 + i for i in range(n)], z, sig)
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(gtsam.Rot3.Yaw(0.3), np.array([1.0, 2.0, 0.5])))
+    for i in range(n):
+        values.insert(2 + i, rng.uniform(-100, 100, 3))
+    for i in range(n):
+        single = factors.level_shot_factor(1, 2 + i, z[i], sig[i])
+        assert bulk[i].error(values) == pytest.approx(single.error(values), rel=1e-12)

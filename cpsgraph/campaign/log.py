@@ -123,6 +123,32 @@ def _number(path: Path, row: int, column: str, text: str, *, allow_empty: bool =
     return value
 
 
+def _float_column(path: Path, body: list[tuple[int, list[str]]], index: int, column: str, allow_empty: bool = False) -> np.ndarray:
+    """One numeric column in bulk; NaN marks an allowed empty cell.  On any bad cell, the per-row
+    parser names the first offending row."""
+    texts = [cells[index] for _, cells in body]
+    try:
+        if allow_empty:
+            values = np.array([t if t != "" else "nan" for t in texts], dtype=float)
+            bad = ~np.isfinite(values) & np.array([t != "" for t in texts])
+        else:
+            values = np.array(texts, dtype=float)
+            bad = ~np.isfinite(values)
+        if not bad.any():
+            return values
+    except ValueError:
+        pass
+    for row, cells in body:
+        _number(path, row, column, cells[index], allow_empty=allow_empty)
+    raise _fail(path, f"column {column} could not be read")  # pragma: no cover - the loop raises
+
+
+def _first_bad(path: Path, row_numbers: list[int], bad: np.ndarray, message) -> None:
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise _fail(path, f"row {row_numbers[i]}: {message(i)}")
+
+
 def _sigma(path: Path, row: int, column: str, text: str) -> float | None:
     value = _number(path, row, column, text, allow_empty=True)
     if value is not None and value < 0:
@@ -153,41 +179,29 @@ def read_log(
     if not body:
         raise _fail(path, "no shots")
     col = {name: header.index(name) for name in header}
-    n = len(body)
-    stations, targets = [], []
-    shots = np.empty((n, 3))
-    sigmas = np.empty((n, 3))
-    default_angles = (ts.sigma_azimuth_rad, ts.sigma_elevation_rad)
-    for i, (row, cells) in enumerate(body):
-        station = _name(path, row, "station", cells[col["station"]])
-        target = _name(path, row, "target", cells[col["target"]])
+    stations = [cells[col["station"]] for _, cells in body]
+    targets = [cells[col["target"]] for _, cells in body]
+    row_numbers = [row for row, _ in body]
+    for row, station, target in zip(row_numbers, stations, targets):
+        if station == "" or target == "":
+            raise _fail(path, f"row {row}: {'station' if station == '' else 'target'} is empty")
         if station == target:
             raise _fail(path, f"row {row}: station {station} shoots itself")
-        r = _number(path, row, "range_m", cells[col["range_m"]])
-        az = _number(path, row, "azimuth_rad", cells[col["azimuth_rad"]])
-        el = _number(path, row, "elevation_rad", cells[col["elevation_rad"]])
-        if not ts.in_range(r):
-            raise _fail(path, f"row {row}: range_m {r} outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m")
-        if not (-math.pi < az <= math.pi):
-            raise _fail(path, f"row {row}: azimuth_rad {az} outside (-pi, pi]")
-        if not (-math.pi / 2 < el < math.pi / 2):
-            raise _fail(path, f"row {row}: elevation_rad {el} outside (-pi/2, pi/2)")
-        values = [None, None, None]
-        for j, name in enumerate(SHOT_SIGMA_COLUMNS):
-            if name in col:
-                values[j] = _sigma(path, row, name, cells[col[name]])
-        sig = (
-            values[0] if values[0] is not None else float(ts.sigma_range_m(r)),
-            values[1] if values[1] is not None else default_angles[0],
-            values[2] if values[2] is not None else default_angles[1],
-        )
-        if min(sig) <= 0:
-            raise _fail(path, f"row {row}: a shot sigma of 0 is not a measurement noise; give a positive sigma")
-        stations.append(station)
-        targets.append(target)
-        shots[i] = (r, az, el)
-        sigmas[i] = sig
-    both = set(stations) & set(targets)
+    shots = np.column_stack([_float_column(path, body, col[c], c) for c in ("range_m", "azimuth_rad", "elevation_rad")])
+    r, az, el = shots[:, 0], shots[:, 1], shots[:, 2]
+    _first_bad(path, row_numbers, ~ts.in_range(r), lambda i: f"range_m {r[i]} outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m")
+    _first_bad(path, row_numbers, ~((az > -math.pi) & (az <= math.pi)), lambda i: f"azimuth_rad {az[i]} outside (-pi, pi]")
+    _first_bad(path, row_numbers, ~(np.abs(el) < math.pi / 2), lambda i: f"elevation_rad {el[i]} outside (-pi/2, pi/2)")
+    defaults = np.column_stack([ts.sigma_range_m(r), np.full_like(r, ts.sigma_azimuth_rad), np.full_like(r, ts.sigma_elevation_rad)])
+    sigmas = defaults
+    for j, name in enumerate(SHOT_SIGMA_COLUMNS):
+        if name in col:
+            given = _float_column(path, body, col[name], name, allow_empty=True)
+            _first_bad(path, row_numbers, given < 0, lambda i: f"{name} is negative: {given[i]}")
+            sigmas[:, j] = np.where(np.isnan(given), defaults[:, j], given)
+    _first_bad(path, row_numbers, ~(sigmas > 0).all(axis=1), lambda i: "a shot sigma of 0 is not a measurement noise; give a positive sigma")
+    target_set = set(targets)
+    both = set(stations) & target_set
     if both:
         raise _fail(path, f"name(s) used both as station and as target: {', '.join(sorted(both))}")
 
@@ -200,7 +214,7 @@ def read_log(
         station = _name(path, row, "station", cells[col["station"]])
         if station in tilt:
             raise _fail(path, f"row {row}: station {station} appears twice")
-        if station in both or station in set(targets):
+        if station in target_set:
             raise _fail(path, f"row {row}: {station} is a shot target, not a station")
         roll = _number(path, row, "roll_rad", cells[col["roll_rad"]])
         pitch = _number(path, row, "pitch_rad", cells[col["pitch_rad"]])
@@ -223,7 +237,7 @@ def read_log(
         raise _fail(path, "no control: at least the first parent stop must be known")
     col = {name: header.index(name) for name in header}
     control: dict[str, ControlEntry] = {}
-    known = set(stations) | set(targets)
+    known = set(stations) | target_set
     for row, cells in body:
         name = _name(path, row, "name", cells[col["name"]])
         if name in control:
@@ -232,7 +246,7 @@ def read_log(
             raise _fail(path, f"row {row}: control {name} is neither a station nor a shot target")
         xyz = np.array([_number(path, row, c, cells[col[c]]) for c in ("x_m", "y_m", "z_m")])
         yaw = _number(path, row, "yaw_rad", cells[col["yaw_rad"]], allow_empty=True)
-        if yaw is not None and name in set(targets):
+        if yaw is not None and name in target_set:
             raise _fail(path, f"row {row}: {name} is a point (prism), its yaw_rad must be empty")
         sig = [(_sigma(path, row, c, cells[col[c]]) if c in col else None) for c in CONTROL_SIGMA_COLUMNS]
         sig = [0.0 if s is None else s for s in sig]

@@ -79,6 +79,32 @@ class ErrorSourcesConfig(_Strict):
     short_range_threshold_m: float = Field(10.0, gt=0.0)
 
 
+class LandmarkConfig(_Strict):
+    """A stable landmark: a fixed prism (or surveyed target) shared by many stops (back-projection)."""
+
+    name: str
+    xy_m: tuple[float, float]
+    height_m: float = Field(1.0, description="above the terrain")
+    surveyed: bool = Field(False, description="True: its position goes into control.csv")
+    sigma_xyz_m: float = Field(0.0, ge=0.0, description="control sigma when surveyed (0 = fixed)")
+
+
+class LandmarkRuleConfig(_Strict):
+    """When the parent shoots landmarks: every stop in sight and range, or a budget."""
+
+    mode: Literal["all_in_sight", "budget"] = "all_in_sight"
+    max_per_stop: int = Field(2, ge=1, description="budget mode: at most this many (nearest first)")
+    every_n_stops: int = Field(1, ge=1, description="budget mode: only every n-th parent stop")
+
+
+class VisibilityConfig(_Strict):
+    """How the dance adapts a child's stop to keep line of sight (when a scene is given)."""
+
+    lateral_scales: list[float] = Field(default_factory=lambda: [1.0, 0.75, 1.25, 0.5, 1.5, 0.35])
+    forward_shifts_m: list[float] = Field(default_factory=lambda: [0.0, -2.0, 2.0, -4.0, 4.0])
+    path_check_height_m: float = Field(0.3, ge=0.0, description="height above terrain of the parent's drive check")
+
+
 class ScenarioConfig(_Strict):
     name: str = "scenario"
     seed: int = 0
@@ -91,6 +117,9 @@ class ScenarioConfig(_Strict):
     parent_instrument_height_m: float = Field(1.0, ge=0.0)
     prism_height_m: float = Field(0.6, ge=0.0)
     noise: bool = Field(True, description="False: a noise-free log (tests)")
+    landmarks: list[LandmarkConfig] = Field(default_factory=list)
+    landmark_rule: LandmarkRuleConfig = Field(default_factory=LandmarkRuleConfig)
+    visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
 
     @model_validator(mode="after")
     def _dance_names_known(self) -> "ScenarioConfig":

@@ -9,6 +9,7 @@ import gtsam
 import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.geometry import offset_from_shot
 from cpsgraph.graph import factors
 from cpsgraph.graph.initialise import InitialGuess, initialise
 
@@ -35,6 +36,9 @@ class BuiltGraph:
     guess: InitialGuess
     # iSAM2: one entry per update: (factor indices into ``graph``, names of the new variables)
     updates: list[tuple[list[int], list[str]]] = field(default_factory=list)
+    offsets: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # level-frame offset of each shot
+    shots_of_station: dict[str, list[int]] = field(default_factory=dict)
+    shots_of_target: dict[str, list[int]] = field(default_factory=dict)
 
     def is_station(self, name: str) -> bool:
         return name in self.log.station_tilt
@@ -82,10 +86,11 @@ def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | N
 
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
-    built = BuiltGraph(log, model, graph, initial, keys, guess)
+    built = BuiltGraph(log, model, graph, initial, keys, guess, offsets=offset_from_shot(log.shots_rae))
+    for i, (station, target) in enumerate(zip(log.shot_station, log.shot_target)):
+        built.shots_of_station.setdefault(station, []).append(i)
+        built.shots_of_target.setdefault(target, []).append(i)
     added: set[str] = set()
-    shot_factor = factors.level_shot_factor if model == "fast" else factors.shot_factor
-
     def add_variable(name: str, new_names: list[str], factor_ids: list[int]) -> None:
         if name in added:
             return
@@ -106,6 +111,12 @@ def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | N
                 graph.add(factors.point_prior_factor(key, control.xyz_m, control.sigma_xyz_m))
 
     shots, sigmas = log.shots_rae, log.shot_sigmas_rae
+    if model == "fast":
+        order = [i for run in guess.update_order for i in run.shot_indices]
+        made = factors.level_shot_factors(
+            [keys[log.shot_station[i]] for i in order], [keys[log.shot_target[i]] for i in order], shots[order], sigmas[order]
+        )
+        shot_factors = dict(zip(order, made))
     for run in guess.update_order:
         new_names: list[str] = []
         factor_ids: list[int] = []
@@ -115,7 +126,7 @@ def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | N
             target = log.shot_target[i]
             add_variable(target, new_names, factor_ids)
             factor_ids.append(graph.size())
-            graph.add(shot_factor(s_key, keys[target], shots[i], sigmas[i]))
+            graph.add(shot_factors[i] if model == "fast" else factors.shot_factor(s_key, keys[target], shots[i], sigmas[i]))
         built.updates.append((factor_ids, new_names))
     # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
     return built

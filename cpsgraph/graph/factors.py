@@ -98,6 +98,31 @@ def level_shot_noise(measured_rae: FloatArray, sigmas_rae: FloatArray) -> tuple[
     return u, gtsam.noiseModel.Gaussian.Covariance(covariance)
 
 
+def level_shot_factors(
+    level_keys: list[int], target_keys: list[int], measured_rae: FloatArray, sigmas_rae: FloatArray
+) -> list[gtsam.BearingRangeFactor3D]:
+    """Vectorised :func:`level_shot_factor` for many shots (same noise mapping, numpy in bulk)."""
+    z = np.asarray(measured_rae, float)
+    sig = np.asarray(sigmas_rae, float)
+    az, el = z[:, 1], z[:, 2]
+    ce, se, ca, sa = np.cos(el), np.sin(el), np.cos(az), np.sin(az)
+    bearings = np.column_stack([ce * ca, ce * sa, se])
+    D = np.empty((len(z), 3, 2))  # d bearing / d (az, el)
+    D[:, :, 0] = np.column_stack([-ce * sa, ce * ca, np.zeros_like(az)])
+    D[:, :, 1] = np.column_stack([-se * ca, -se * sa, ce])
+    units = [gtsam.Unit3(b) for b in bearings]
+    bases = np.array([u.basis() for u in units])  # (N, 3, 2), GTSAM's own tangent basis
+    M = np.einsum("nki,nkj->nij", bases, D)  # basis^T D: (N, 2, 2)
+    covariance = np.zeros((len(z), 3, 3))
+    covariance[:, 0:2, 0:2] = np.einsum("nij,nj,nkj->nik", M, sig[:, 1:3] ** 2, M)
+    covariance[:, 2, 2] = sig[:, 0] ** 2
+    Covariance = gtsam.noiseModel.Gaussian.Covariance
+    return [
+        gtsam.BearingRangeFactor3D(a, b, u, r, Covariance(C))
+        for a, b, u, r, C in zip(level_keys, target_keys, units, z[:, 0].tolist(), covariance)
+    ]
+
+
 def level_shot_factor(
     level_key: int, target_key: int, measured_rae: FloatArray, sigmas_rae: FloatArray
 ) -> gtsam.BearingRangeFactor3D:

@@ -9,6 +9,7 @@ order, repeating until nothing new is located; whatever stays unknown is not tie
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,19 +45,25 @@ def station_runs(log: CampaignLog) -> list[StationRun]:
 
 
 def resect(points_world_xyz: FloatArray, offsets_level_xyz: FloatArray) -> tuple[FloatArray, float]:
-    """Station (xyz, yaw) from >= 2 known points and their level-frame offsets: p = t + Rz(yaw) v."""
-    p = np.asarray(points_world_xyz, float)
-    v = np.asarray(offsets_level_xyz, float)
-    p_c = p[:, :2] - p[:, :2].mean(axis=0)
-    v_c = v[:, :2] - v[:, :2].mean(axis=0)
-    cross = np.sum(v_c[:, 0] * p_c[:, 1] - v_c[:, 1] * p_c[:, 0])
-    dot = np.sum(v_c[:, 0] * p_c[:, 0] + v_c[:, 1] * p_c[:, 1])
-    yaw = float(np.arctan2(cross, dot))
-    c, s = np.cos(yaw), np.sin(yaw)
-    R = np.array([[c, -s], [s, c]])
-    t_xy = p[:, :2].mean(axis=0) - R @ v[:, :2].mean(axis=0)
-    t_z = float(np.mean(p[:, 2] - v[:, 2]))
-    return np.array([t_xy[0], t_xy[1], t_z]), yaw
+    """Station (xyz, yaw) from >= 2 known points and their level-frame offsets: p = t + Rz(yaw) v.
+
+    Closed-form 2-D Procrustes on the centred horizontal coordinates (plain floats: this runs
+    once per stop, on two or three points).
+    """
+    p = np.asarray(points_world_xyz, float).tolist()
+    v = np.asarray(offsets_level_xyz, float).tolist()
+    n = len(p)
+    pm = [sum(q[j] for q in p) / n for j in range(3)]
+    vm = [sum(q[j] for q in v) / n for j in range(3)]
+    cross = dot = 0.0
+    for (px, py, _), (vx, vy, _) in zip(p, v):
+        px, py, vx, vy = px - pm[0], py - pm[1], vx - vm[0], vy - vm[1]
+        cross += vx * py - vy * px
+        dot += vx * px + vy * py
+    yaw = math.atan2(cross, dot)
+    c, s = math.cos(yaw), math.sin(yaw)
+    t = np.array([pm[0] - (c * vm[0] - s * vm[1]), pm[1] - (s * vm[0] + c * vm[1]), pm[2] - vm[2]])
+    return t, yaw
 
 
 def locate_point(station_xyz: FloatArray, station_yaw: float, offset_level_xyz: FloatArray) -> FloatArray:

@@ -13,7 +13,8 @@ import numpy as np
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.geometry import FloatArray, pose_covariance_to_world_xyz_yaw
-from cpsgraph.graph.build import BuiltGraph, Model, build_graph
+from cpsgraph.graph.build import BuiltGraph, Model, build_graph, station_initial_pose
+from cpsgraph.graph.initialise import locate_point, try_locate_station
 
 logger = logging.getLogger(__name__)
 
@@ -32,8 +33,10 @@ def isam2_params() -> gtsam.ISAM2Params:
 
 def lm_params() -> gtsam.LevenbergMarquardtParams:
     params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(1e-12)
+    # Relative 1e-10: tighter only makes LM creep along the flat directions of very long
+    # chains (46 iterations instead of 3 at 4000 cycles, for sub-sigma changes).
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
     params.setMaxIterations(100)
     return params
 
@@ -150,15 +153,10 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
                 new_factors = gtsam.NonlinearFactorGraph()
                 for i in factor_ids:
                     new_factors.add(built.graph.at(i))
-                new_values = gtsam.Values()
-                current = isam.calculateEstimate() if iterations and new_names else None
-                for name in new_names:
-                    key = built.keys[name]
-                    _insert_from_current(built, new_values, key, name, current)
-                isam.update(new_factors, new_values)
+                isam.update(new_factors, _new_values_from_estimate(built, isam, new_names, first=iterations == 0))
                 iterations += 1
         except RuntimeError as exc:
-            raise GraphError(f"iSAM2 update {iterations} failed: {exc}") from None
+            raise GraphError(f"iSAM2 update {iterations} failed: {str(exc).strip().splitlines()[0]}") from None
         values = isam.calculateEstimate()
         built.isam = isam  # type: ignore[attr-defined]
     else:
@@ -166,66 +164,57 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
     return Solution(built, method, values, time.perf_counter() - start, iterations)
 
 
-def _insert_from_current(built: BuiltGraph, new_values: gtsam.Values, key: int, name: str, current: gtsam.Values | None) -> None:
-    """New variables start from the sequential procedure re-run on the current estimate (DESIGN.md)."""
-    if current is None:
+def _new_values_from_estimate(built: BuiltGraph, isam: gtsam.ISAM2, new_names: list[str], first: bool) -> gtsam.Values:
+    """Start new variables from the sequential procedure re-run on iSAM2's current estimate of
+    the variables they hang on (DESIGN.md: not from a stale batch guess); per-key estimates keep
+    each update O(1) instead of O(n)."""
+    new_values = gtsam.Values()
+    if first:
+        for name in new_names:
+            key = built.keys[name]
+            new_values.insert(key, built.initial.atPose3(key) if built.is_station(name) else built.initial.atPoint3(key))
+        return new_values
+    log = built.log
+    offsets = built.offsets
+    located: dict[str, tuple[np.ndarray, float]] = {}
+
+    def point_estimate(target: str) -> np.ndarray | None:
+        key = built.keys[target]
+        if isam.valueExists(key):
+            return np.asarray(isam.calculateEstimatePoint3(key), float)
+        return None
+
+    for name in new_names:
+        key = built.keys[name]
         if built.is_station(name):
-            new_values.insert(key, built.initial.atPose3(key))
+            shots = built.shots_of_station[name]
+            points = {}
+            for i in shots:
+                p = point_estimate(log.shot_target[i])
+                if p is not None:
+                    points[log.shot_target[i]] = p
+            found = try_locate_station(log, name, shots, offsets, points, None)
+            if found is None:
+                xyz, yaw = built.guess.station_xyz_yaw[name]
+            else:
+                xyz, yaw = found
+            located[name] = (np.asarray(xyz, float), float(yaw))
+            new_values.insert(key, station_initial_pose(log, built.model, name, xyz, yaw))
         else:
-            new_values.insert(key, built.initial.atPoint3(key))
-        return
-    from cpsgraph.graph.initialise import locate_point, resect, try_locate_station
-    from cpsgraph.geometry import offset_from_shot
-
-    log = built.log
-    if built.is_station(name):
-        indices = [i for i, s in enumerate(log.shot_station) if s == name] if name not in _station_index_cache(built) else _station_index_cache(built)[name]
-        points = {t: np.asarray(current.atPoint3(built.keys[t])) for t in {log.shot_target[i] for i in indices} if current.exists(built.keys[t])}
-        located = try_locate_station(log, name, indices, built_offsets(built), points, None)
-        if located is None:
-            new_values.insert(key, built.initial.atPose3(key))
-            return
-        from cpsgraph.graph.build import station_initial_pose
-
-        new_values.insert(key, station_initial_pose(log, built.model, name, located[0], located[1]))
-    else:
-        new_values.insert(key, _point_from_current(built, name, current, new_values))
-
-
-def built_offsets(built: BuiltGraph) -> FloatArray:
-    cached = getattr(built, "_offsets", None)
-    if cached is None:
-        from cpsgraph.geometry import offset_from_shot
-
-        cached = offset_from_shot(built.log.shots_rae)
-        built._offsets = cached  # type: ignore[attr-defined]
-    return cached
-
-
-def _station_index_cache(built: BuiltGraph) -> dict[str, list[int]]:
-    cached = getattr(built, "_station_shots", None)
-    if cached is None:
-        cached = {}
-        for i, s in enumerate(built.log.shot_station):
-            cached.setdefault(s, []).append(i)
-        built._station_shots = cached  # type: ignore[attr-defined]
-    return cached
-
-
-def _point_from_current(built: BuiltGraph, name: str, current: gtsam.Values, new_values: gtsam.Values) -> FloatArray:
-    from cpsgraph.graph.initialise import locate_point
-
-    log = built.log
-    for i, target in enumerate(log.shot_target):
-        if target != name:
-            continue
-        station_key = built.keys[log.shot_station[i]]
-        source = current if current.exists(station_key) else new_values if new_values.exists(station_key) else None
-        if source is None:
-            continue
-        T = source.atPose3(station_key)
-        return locate_point(T.translation(), T.rotation().yaw(), built_offsets(built)[i])
-    return np.asarray(built.initial.atPoint3(built.keys[name]), float)
+            p = None
+            for i in built.shots_of_target[name]:
+                station = log.shot_station[i]
+                if station in located:
+                    t, yaw = located[station]
+                elif isam.valueExists(built.keys[station]):
+                    T = isam.calculateEstimatePose3(built.keys[station])
+                    t, yaw = T.translation(), T.rotation().yaw()
+                else:
+                    continue
+                p = locate_point(t, yaw, offsets[i])
+                break
+            new_values.insert(key, p if p is not None else built.initial.atPoint3(key))
+    return new_values
 
 
 def solve(log: CampaignLog, method: Method = "batch", model: Model = "fast") -> Solution:
