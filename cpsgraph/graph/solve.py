@@ -25,9 +25,12 @@ def isam2_params() -> gtsam.ISAM2Params:
     """Settings measured on this problem (DESIGN.md): QR, no wildfire threshold, 0.01 relinearisation."""
     params = gtsam.ISAM2Params()
     params.setFactorization("QR")
-    params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(0.0))
+    # Wildfire 1e-7 (0.1 um / 0.1 urad): the default 1e-3 leaves mm-scale estimates stale, 0 makes
+    # every update back-substitute through the whole tree (4x slower at 1000 cycles, same answer).
+    params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(1e-7))
     params.setRelinearizeThreshold(0.01)
     params.relinearizeSkip = 1
+    params.enablePartialRelinearizationCheck = True
     return params
 
 
