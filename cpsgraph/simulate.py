@@ -28,6 +28,11 @@ class SimulatedCampaign:
     parent_stops: list[str]  # in order
     scan_stations: list[str]  # stops where the parent scans
     cps_step: dict[str, int] = field(default_factory=dict)  # name -> index of the dance step it appeared in
+    diagnostics: dict = field(default_factory=dict)  # e.g. landmarks seen once (reported, left out)
+
+    @property
+    def landmark_names(self) -> list[str]:
+        return [lm.name for lm in self.scenario.landmarks if lm.name in self.p_world_point]
 
     @property
     def distance_traveled_m(self) -> float:
@@ -257,11 +262,22 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
     for lm in scenario.landmarks:
         if lm.surveyed:
             control[lm.name] = ControlEntry(lm.name, landmark_xyz[lm.name].copy(), None, np.full(3, lm.sigma_xyz_m), 0.0)
-    seen = set(shot_target)
-    for name in list(landmark_xyz):
-        if name not in seen:
-            p_world_point.pop(name)
-            control.pop(name, None)
+    # A landmark seen by no stop is dropped; one seen by a single unsurveyed stop constrains
+    # nothing else: it is reported (diagnostics) and its shot left out, not kept as a weak constraint.
+    counts = {name: shot_target.count(name) for name in landmark_xyz}
+    unseen = [n for n, c in counts.items() if c == 0]
+    seen_once = [n for n, c in counts.items() if c == 1 and n not in control]
+    if seen_once:
+        logger.warning("landmark(s) seen from one stop only, left out: %s", ", ".join(seen_once))
+        keep = [i for i, t in enumerate(shot_target) if t not in set(seen_once)]
+        shot_station[:] = [shot_station[i] for i in keep]
+        shot_target[:] = [shot_target[i] for i in keep]
+        shots[:] = [shots[i] for i in keep]
+    for name in unseen + seen_once:
+        p_world_point.pop(name)
+        control.pop(name, None)
+    diagnostics = {"landmarks_unseen": unseen, "landmarks_seen_once": seen_once,
+                   "landmark_shots": sum(c for n, c in counts.items() if n not in seen_once)}
     shots_rae = np.array(shots).reshape(-1, 3)
     sigmas = ts.sigmas(shots_rae[:, 0]) if len(shots_rae) else np.zeros((0, 3))
     sigma_tilt_logged = sigma_tilt
@@ -277,7 +293,7 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
         source=f"simulate({scenario.name}, seed={scenario.seed if seed is None else seed})",
     )
     logger.info("simulated %s: %d parent stops, %d shots", scenario.name, len(parent_stops), len(shot_station))
-    return SimulatedCampaign(scenario, log, T_world_station, p_world_point, parent_stops, scan_stations, cps_step)
+    return SimulatedCampaign(scenario, log, T_world_station, p_world_point, parent_stops, scan_stations, cps_step, diagnostics)
 
 
 def _parent_moves_until_next_move(steps: list) -> dict[tuple[int, str], int]:
