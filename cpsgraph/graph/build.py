@@ -3,17 +3,29 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Literal
 
 import gtsam
 import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.errors import GraphError
 from cpsgraph.geometry import offset_from_shot
 from cpsgraph.graph import factors
 from cpsgraph.graph.initialise import InitialGuess, initialise
 
 Model = Literal["fast", "reference"]
+
+
+@dataclass(frozen=True)
+class ExtraFactor:
+    """A factor beyond the log (e.g. an ICP relative pose): the variables it joins and a maker
+    called with their keys.  iSAM2 adds it in the update that brings its last variable."""
+
+    names: tuple[str, ...]
+    make: Callable[[list[int]], gtsam.NonlinearFactor]
+    label: str = "extra"
 
 
 def station_key(index: int) -> int:
@@ -72,7 +84,9 @@ def _station_factors(log: CampaignLog, model: Model, name: str, key: int) -> lis
     return out
 
 
-def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | None = None) -> BuiltGraph:
+def build_graph(
+    log: CampaignLog, model: Model = "fast", guess: InitialGuess | None = None, extra_factors: list[ExtraFactor] | None = None
+) -> BuiltGraph:
     """All factors of the log, initial values, and the grouping into per-step iSAM2 updates."""
     guess = guess or initialise(log)
     keys: dict[str, int] = {}
@@ -129,4 +143,13 @@ def build_graph(log: CampaignLog, model: Model = "fast", guess: InitialGuess | N
             graph.add(shot_factors[i] if model == "fast" else factors.shot_factor(s_key, keys[target], shots[i], sigmas[i]))
         built.updates.append((factor_ids, new_names))
     # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
+    if extra_factors:
+        update_of = {name: k for k, (_, names) in enumerate(built.updates) for name in names}
+        for extra in extra_factors:
+            missing = [n for n in extra.names if n not in keys]
+            if missing:
+                raise GraphError(f"{extra.label} factor refers to unknown variable(s) {', '.join(missing)}")
+            k = max(update_of[n] for n in extra.names)
+            built.updates[k][0].append(graph.size())
+            graph.add(extra.make([keys[n] for n in extra.names]))
     return built

@@ -13,7 +13,7 @@ import numpy as np
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.geometry import FloatArray, pose_covariance_to_world_xyz_yaw
-from cpsgraph.graph.build import BuiltGraph, Model, build_graph, station_initial_pose
+from cpsgraph.graph.build import BuiltGraph, ExtraFactor, Model, build_graph, station_initial_pose
 from cpsgraph.graph.initialise import locate_point, try_locate_station
 
 logger = logging.getLogger(__name__)
@@ -220,9 +220,14 @@ def _new_values_from_estimate(built: BuiltGraph, isam: gtsam.ISAM2, new_names: l
     return new_values
 
 
-def solve(log: CampaignLog, method: Method = "batch", model: Model = "fast") -> Solution:
-    """Build the graph of a log and solve it; ``model='reference'`` uses the Python CustomFactor."""
-    built = build_graph(log, model)
+def solve(log: CampaignLog, method: Method = "batch", model: Model = "fast", extra_factors: list[ExtraFactor] | None = None) -> Solution:
+    """Build the graph of a log and solve it; ``model='reference'`` uses the Python CustomFactor.
+
+    ``extra_factors`` (e.g. ICP relative poses between body poses) need the reference model: the
+    fast model's variables are level poses, not body poses."""
+    if extra_factors and model != "reference":
+        raise GraphError("extra factors on body poses need model='reference'")
+    built = build_graph(log, model, extra_factors=extra_factors)
     solution = solve_built(built, method)
     logger.info("%s solve (%s model): %d shots, %.3f s", method, model, log.n_shots, solution.runtime_s)
     return solution

@@ -15,4 +15,4 @@ class OdometryConfig(BaseModel):
 
     slip_bias: float = Field(0.02, description="mean fractional distance lost to slip (wheels over-count)")
     slip_sigma: float = Field(0.02, ge=0.0, description="1-sigma fractional slip per move")
-    heading_sigma_rad_per_m: float = Field(0.005, ge=0.0)
+    heading_sigma_rad_per_m: float = Field(0.002, ge=0.0)
