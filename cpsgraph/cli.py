@@ -103,6 +103,26 @@ def run(
 
 
 @app.command()
+def compare(
+    config: Annotated[Path, typer.Argument(help="comparison YAML (experiments/compare_*.yaml)")],
+    out: Annotated[Path, typer.Option("--out", help="output folder (written whole, or not at all)")],
+    trials: Annotated[Optional[int], typer.Option("--trials", help="override the config's number of trials")] = None,
+) -> None:
+    """CPS vs CPS+back-projection vs CPS+ICP vs ICP alone vs dead reckoning, same campaigns and seeds."""
+    from cpsgraph.experiments.compare import METRICS, run_compare
+
+    comparison = run_compare(config, out, trials=trials)
+    table = Table(title=f"{comparison['_meta']['name']}: {comparison['_meta']['trials']} trials -> {out}")
+    table.add_column("method")
+    for metric in METRICS:
+        table.add_column(metric, justify="right")
+    for method, row in comparison.items():
+        if not method.startswith("_"):
+            table.add_row(method, *(f"{row[m]['mean']:.4g} ± {row[m]['std']:.2g}" for m in METRICS))
+    console.print(table)
+
+
+@app.command()
 def demo(out: Annotated[Path, typer.Option("--out")] = Path("out/demo")) -> None:
     """Simulate the built-in scenario, solve it in batch and iSAM2, compare with the paper's recursion."""
     from cpsgraph.experiments.demo import run_demo

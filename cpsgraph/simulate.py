@@ -280,6 +280,8 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
                    "landmark_shots": sum(c for n, c in counts.items() if n not in seen_once)}
     shots_rae = np.array(shots).reshape(-1, 3)
     sigmas = ts.sigmas(shots_rae[:, 0]) if len(shots_rae) else np.zeros((0, 3))
+    if errors.sigmas_include_error_sources and errors.any_enabled() and len(shots_rae):
+        sigmas = np.sqrt(sigmas**2 + error_budget_variances(shots_rae, errors, ts.min_range_m, sigma_tilt))
     sigma_tilt_logged = sigma_tilt
     log = CampaignLog(
         shot_station=shot_station,
@@ -294,6 +296,31 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
     )
     logger.info("simulated %s: %d parent stops, %d shots", scenario.name, len(parent_stops), len(shot_station))
     return SimulatedCampaign(scenario, log, T_world_station, p_world_point, parent_stops, scan_stations, cps_step, diagnostics)
+
+
+def error_budget_variances(shots_rae: FloatArray, errors, min_range_m: float, sigma_tilt_rad: float) -> FloatArray:
+    """Per-shot (range, azimuth, elevation) variances of the enabled error sources (first order).
+
+    Centring: a 3-D offset of sigma c moves the range by c and the angles by c / r (azimuth by
+    c / (r cos el)).  Inclination: a tilt error d turns the line of sight by d in elevation and by
+    d tan(el) in azimuth.  Short range: the extra range noise, fading to 0 at the threshold.
+    """
+    r, el = shots_rae[:, 0], shots_rae[:, 2]
+    var = np.zeros((len(r), 3))
+    c = errors.prism_centering_sigma_m
+    if c > 0:
+        var[:, 0] += c**2
+        var[:, 1] += (c / (r * np.cos(el))) ** 2
+        var[:, 2] += (c / r) ** 2
+    if errors.inclination_error:
+        tilt_var = sigma_tilt_rad**2 + (errors.tilt_bias_arcsec * ARCSEC_TO_RAD) ** 2
+        var[:, 2] += tilt_var
+        var[:, 1] += tilt_var * np.tan(el) ** 2
+    if errors.short_range_extra_sigma_m > 0:
+        span = max(errors.short_range_threshold_m - min_range_m, 1e-9)
+        extra = errors.short_range_extra_sigma_m * np.clip((errors.short_range_threshold_m - r) / span, 0.0, None)
+        var[:, 0] += extra**2
+    return var
 
 
 def _parent_moves_until_next_move(steps: list) -> dict[tuple[int, str], int]:

@@ -77,6 +77,14 @@ class ErrorSourcesConfig(_Strict):
     tilt_bias_arcsec: float = Field(0.0, ge=0.0, description="1-sigma per-stop bias of the attitude reading")
     short_range_extra_sigma_m: float = Field(0.0, ge=0.0, description="extra range noise at the 4 m limit, fading to 0")
     short_range_threshold_m: float = Field(10.0, gt=0.0)
+    sigmas_include_error_sources: bool = Field(
+        True,
+        description="write each shot's sigma with the enabled sources' 1-sigma budget added (as a careful user "
+        "would), so the marginals stay honest; False logs the bare instrument sigmas",
+    )
+
+    def any_enabled(self) -> bool:
+        return bool(self.prism_centering_sigma_m or self.inclination_error or self.short_range_extra_sigma_m)
 
 
 class LandmarkConfig(_Strict):
