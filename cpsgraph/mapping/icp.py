@@ -13,11 +13,16 @@ considering"); its output goes back into the graph as a between-pose factor
   ``get_information_matrix_from_point_clouds`` is the same order but for a *left* perturbation in
   the target frame (``Exp(xi) * T``, checked numerically against ``[-[q]x, I]`` at the target
   points), and assumes 1 m point noise; it is converted here with the adjoint
-  ``Lambda_right = Ad_T^T Lambda_left Ad_T``.  It is far too confident as a covariance
-  (DESIGN.md): calibrate it before use (:mod:`cpsgraph.mapping.icp_calibration`).
-* A registration is *accepted* only if it converged, overlaps enough (``fitness``), fits well
-  (``inlier_rmse_m``) and moved no further from the initial guess than ``max_correction_*``:
-  a refinement of a centimetre-accurate CPS prior that moves metres has found another minimum.
+  ``Lambda_right = Ad_T^T Lambda_left Ad_T``.  Its scale is not a covariance: as-is (1 m noise)
+  it is ~400x *under*-confident for GICP in the simulated hall, read with the scanner's
+  1/sigma_range^2 it is ~30x *over*-confident (DESIGN.md's 10-50x); calibrate it before use
+  (:mod:`cpsgraph.mapping.icp_calibration`).
+* A registration is *accepted* only if it converged (one more iteration moves it less than
+  ``converged_*``), overlaps enough (``fitness``), optionally fits well (``max_inlier_rmse_m``),
+  has a positive-definite information and moved no further from the initial guess than
+  ``max_correction_*``: a refinement of a centimetre-accurate CPS prior that moves metres has
+  slid along a degenerate direction or found another minimum.  Outdoors (ground + one wall) GICP
+  slides metres from a 3 cm prior in about a third of the pairs; this rule is what catches it.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from cpsgraph.sensors.laser_scanner import as_pose_matrix, transform_points
 logger = logging.getLogger(__name__)
 
 IcpBackend = Literal["open3d_gicp", "open3d_point_to_plane", "kiss_icp"]
+DEFAULT_VOXEL_SIZE_M: dict[str, float] = {"open3d_gicp": 0.1, "open3d_point_to_plane": 0.1, "kiss_icp": 0.3}
 
 
 class IcpConfig(BaseModel):
@@ -48,7 +54,11 @@ class IcpConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     backend: IcpBackend = "open3d_gicp"
-    voxel_size_m: float = Field(0.1, gt=0.0, description="downsampling voxel (KISS-ICP: its map voxel)")
+    voxel_size_m: float | None = Field(
+        None, gt=0.0,
+        description="downsampling voxel; None = 0.1 m for Open3D, 0.3 m for KISS-ICP (its map voxel: its "
+        "correspondence search only looks at neighbouring voxels, so small voxels stall on sparse scans)",
+    )
     max_correspondence_distance_m: float = Field(0.5, gt=0.0)
     max_iterations: int = Field(50, ge=1)
     relative_fitness: float = Field(1e-7, ge=0.0, description="Open3D convergence: change in fitness")
@@ -66,11 +76,23 @@ class IcpConfig(BaseModel):
     converged_translation_m: float = Field(2e-3, gt=0.0)
     converged_rotation_rad: float = Field(2e-4, gt=0.0)
     # acceptance
-    min_fitness: float = Field(0.3, ge=0.0, le=1.0, description="inlier fraction of the source (overlap)")
-    max_inlier_rmse_m: float = Field(0.2, gt=0.0)
+    min_fitness: float = Field(
+        0.6, ge=0.0, le=1.0,
+        description="inlier fraction of the source (overlap). Indoor-hall pairs 3-8 m apart: 0.74-0.91; a 2 m "
+        "slide along the hall that KISS-ICP does not undo: ~0.53; outdoors (mostly ground): 0.4-0.9",
+    )
+    max_inlier_rmse_m: float | None = Field(
+        None, gt=0.0, description="reject above this inlier RMSE; None = off (point-to-point RMSE mostly "
+        "measures the scan's sampling density, ~0.1-0.2 m here)"
+    )
     min_points: int = Field(100, ge=6)
     max_correction_translation_m: float = Field(0.3, gt=0.0, description="reject if ICP moves further from the prior")
     max_correction_rotation_rad: float = Field(0.035, gt=0.0, description="reject if ICP turns further (2 deg)")
+
+    @property
+    def voxel_m(self) -> float:
+        """The voxel size in use (m): ``voxel_size_m`` or the backend's default."""
+        return float(self.voxel_size_m if self.voxel_size_m is not None else DEFAULT_VOXEL_SIZE_M[self.backend])
 
 
 @dataclass
@@ -140,9 +162,9 @@ def _downsample(points: FloatArray, config: IcpConfig) -> FloatArray:
     if config.backend == "kiss_icp":
         from kiss_icp.voxelization import voxel_down_sample
 
-        return np.asarray(voxel_down_sample(points, config.voxel_size_m), dtype=np.float64)
+        return np.asarray(voxel_down_sample(points, config.voxel_m), dtype=np.float64)
     o3d = import_open3d()
-    return np.asarray(_cloud(o3d, points).voxel_down_sample(config.voxel_size_m).points, dtype=np.float64)
+    return np.asarray(_cloud(o3d, points).voxel_down_sample(config.voxel_m).points, dtype=np.float64)
 
 
 def _o3d_criteria(o3d: Any, config: IcpConfig, max_iterations: int) -> Any:
@@ -174,7 +196,7 @@ def _kiss_map(points: FloatArray, config: IcpConfig, T_world_points: FloatArray 
     from kiss_icp.mapping import VoxelHashMap
 
     voxel_map = VoxelHashMap(
-        voxel_size=config.voxel_size_m,
+        voxel_size=config.voxel_m,
         max_distance=config.kiss_max_distance_m,
         max_points_per_voxel=config.kiss_max_points_per_voxel,
     )
@@ -207,8 +229,8 @@ def _kiss_frames(points: FloatArray, config: IcpConfig) -> tuple[FloatArray, Flo
     """KISS-ICP's two-level voxelisation: (map frame at voxel/2, registration source at 1.5 voxel)."""
     from kiss_icp.voxelization import voxel_down_sample
 
-    frame = np.asarray(voxel_down_sample(points, 0.5 * config.voxel_size_m), dtype=np.float64)
-    source = np.asarray(voxel_down_sample(frame, 1.5 * config.voxel_size_m), dtype=np.float64)
+    frame = np.asarray(voxel_down_sample(points, 0.5 * config.voxel_m), dtype=np.float64)
+    source = np.asarray(voxel_down_sample(frame, 1.5 * config.voxel_m), dtype=np.float64)
     return frame, source
 
 
@@ -223,7 +245,7 @@ def _decide(
         reasons.append("not converged")
     if fitness < config.min_fitness:
         reasons.append(f"fitness {fitness:.3f} < {config.min_fitness}")
-    if fitness > 0 and rmse_m > config.max_inlier_rmse_m:
+    if config.max_inlier_rmse_m is not None and fitness > 0 and rmse_m > config.max_inlier_rmse_m:
         reasons.append(f"inlier RMSE {rmse_m:.3f} m > {config.max_inlier_rmse_m} m")
     if corr_t_m > config.max_correction_translation_m:
         reasons.append(f"moved {corr_t_m:.3f} m from the prior (> {config.max_correction_translation_m} m)")
@@ -280,7 +302,7 @@ def register(
         if config.normal_radius_factor is None:
             search = o3d.geometry.KDTreeSearchParamKNN(knn=config.normal_max_nn)
         else:
-            radius_m = config.normal_radius_factor * config.voxel_size_m
+            radius_m = config.normal_radius_factor * config.voxel_m
             search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=config.normal_max_nn)
         if config.backend == "open3d_gicp":
             source_cloud.estimate_covariances(search)

@@ -1,0 +1,402 @@
+"""A calibrated, robust noise model for ICP relative-pose factors.
+
+Open3D's ``get_information_matrix_from_point_clouds`` is ``sum J^T J`` over the correspondences with
+unit (1 m) point noise: its *scale* says nothing about the real registration error, which is
+dominated by correlated effects (different sampling of the same surfaces by two scans, range
+noise, occlusion edges), not by independent point noise.  So before an ICP result becomes a
+``BetweenFactorPose3`` its covariance is calibrated by simulation:
+
+1. random pairs of stops in the scene (3-8 m apart, line of sight, clear of obstacles), true poses
+   on the terrain; one simulated scan at each;
+2. ``register`` from the truth perturbed the way a CPS prior would be (a few cm, a few mrad);
+3. error ``e = Logmap(T_true^-1 T_est)`` in the GTSAM Pose3 tangent [rot; trans];
+4. two models fitted on the training trials:
+
+   * ``"inflation"``: ``Sigma = k * inv(information)``, ``k`` set so that the training NEES has
+     mean 6 (or median = the chi2(6) median) -- keeps the per-registration geometry
+     (a corridor is weak along its axis);
+   * ``"empirical"``: one fixed 6x6 ``Sigma = mean(e e^T)`` over the training trials;
+
+5. the mode whose held-out (test) NEES mean is closest to 6 (in log ratio) is chosen.
+
+NEES of a 6-dof error under a consistent covariance is chi2(6): mean 6, 95 % quantile 12.59.
+
+The factor's noise model is wrapped in a robust kernel (Cauchy by default: redescending, so a
+gross mis-registration that slipped through the acceptance rules is almost ignored; Huber keeps a
+constant pull and a precise ICP factor 2 m off can still drag a cm-level CPS solution by cm).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+from scipy import stats
+
+from cpsgraph.errors import MappingError
+from cpsgraph.geometry import FloatArray
+from cpsgraph.mapping.icp import IcpConfig, Registration, register
+from cpsgraph.scene import SceneConfig, SceneRaycaster
+from cpsgraph.sensors.laser_scanner import LaserScannerConfig, simulate_scan, transform_points
+from cpsgraph.terrain import TerrainConfig
+
+logger = logging.getLogger(__name__)
+
+CalibrationMode = Literal["inflation", "empirical"]
+RobustKernel = Literal["cauchy", "huber", "none"]
+
+CHI2_6_MEAN = 6.0
+CHI2_6_MEDIAN = float(stats.chi2.median(6))  # 5.348
+CHI2_6_P95 = float(stats.chi2.ppf(0.95, 6))  # 12.592
+DEFAULT_ROBUST_K = float(np.sqrt(CHI2_6_P95))  # 3.55: whitened-norm threshold at the chi2(6) 95 % point
+
+
+@dataclass
+class IcpTrial:
+    """One simulated registration against the truth."""
+
+    T_i_j_true: FloatArray  # (4, 4) T_target_source truth (target = stop i, source = stop j)
+    registration: Registration
+    error_tangent: FloatArray  # (6,) Logmap(T_true^-1 T_est), [rot rad; trans m]
+    distance_m: float
+
+    @property
+    def raw_nees(self) -> float:
+        e = self.error_tangent
+        return float(e @ self.registration.information_6x6 @ e)
+
+
+@dataclass
+class IcpNoiseCalibration:
+    """The chosen noise model for ICP between-factors, with its consistency figures."""
+
+    mode: CalibrationMode
+    inflation: float  # k of Sigma = k * inv(information) (fitted even when mode == "empirical")
+    covariance_6x6: FloatArray  # empirical fixed covariance, [rot; trans] (fitted even when mode == "inflation")
+    train_nees_mean: float  # of the chosen mode
+    test_nees_mean: float
+    test_nees_chi2_p95_fraction: float  # held-out fraction with NEES < chi2(6) 95 % quantile
+    n_rejected: int  # registrations rejected by the acceptance rules (train + test)
+    n_train: int = 0  # accepted trials used
+    n_test: int = 0
+    raw_train_nees_mean: float = float("nan")  # Open3D's information used as-is
+    raw_test_nees_mean: float = float("nan")
+    raw_test_nees_median: float = float("nan")
+    alternative: dict[str, float] = field(default_factory=dict)  # the other mode's test figures
+    robust_kernel: RobustKernel = "cauchy"
+    robust_k: float = DEFAULT_ROBUST_K
+
+    def covariance_for(self, registration: Registration) -> FloatArray:
+        """6x6 covariance [rot; trans] of this registration's ``T_target_source``."""
+        if self.mode == "empirical":
+            return np.array(self.covariance_6x6, dtype=np.float64)
+        info = np.asarray(registration.information_6x6, dtype=np.float64)
+        try:
+            cov = self.inflation * np.linalg.inv(info)
+        except np.linalg.LinAlgError as exc:
+            raise MappingError(f"registration information is singular: {exc}") from exc
+        return 0.5 * (cov + cov.T)
+
+    def noise_model(self, registration: Registration) -> gtsam.noiseModel.Base:
+        """Gaussian with :meth:`covariance_for`, wrapped in the robust kernel."""
+        gaussian = gtsam.noiseModel.Gaussian.Covariance(self.covariance_for(registration))
+        if self.robust_kernel == "none":
+            return gaussian
+        if self.robust_kernel == "huber":
+            estimator = gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k)
+        else:
+            estimator = gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k)
+        return gtsam.noiseModel.Robust.Create(estimator, gaussian)
+
+
+def icp_between_factor(
+    key_i: int, key_j: int, registration: Registration, calibration: IcpNoiseCalibration
+) -> gtsam.BetweenFactorPose3:
+    """``BetweenFactorPose3(x_i, x_j, T_i_j)`` from a registration with target = scan i, source = scan j.
+
+    For body poses ``T_i_j = T_world_i^-1 T_world_j``.  A rejected registration raises
+    :class:`MappingError` (do not put it in the graph).
+    """
+    if not registration.accepted:
+        raise MappingError(f"refusing a factor from a rejected registration: {registration.reason}")
+    return gtsam.BetweenFactorPose3(
+        key_i, key_j, gtsam.Pose3(registration.T_target_source), calibration.noise_model(registration)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# fitting (pure, on arrays)
+
+
+def nees(errors_tangent: FloatArray, covariances: FloatArray) -> FloatArray:
+    """(n,) e^T Sigma^-1 e for errors (n, 6) and covariances (n, 6, 6) or one (6, 6)."""
+    E = np.asarray(errors_tangent, dtype=np.float64).reshape(-1, 6)
+    C = np.asarray(covariances, dtype=np.float64)
+    if C.ndim == 2:
+        C = np.broadcast_to(C, (len(E), 6, 6))
+    return np.einsum("ni,ni->n", E, np.linalg.solve(C, E[..., None])[..., 0])
+
+
+def fit_inflation(raw_nees: FloatArray, statistic: Literal["mean", "median"] = "mean") -> float:
+    """k such that NEES / k has mean 6 (or median = chi2(6) median) on these trials."""
+    d = np.asarray(raw_nees, dtype=np.float64)
+    if len(d) == 0:
+        raise MappingError("no accepted trials to fit an inflation factor")
+    if statistic == "median":
+        return float(np.median(d) / CHI2_6_MEDIAN)
+    return float(np.mean(d) / CHI2_6_MEAN)
+
+
+def fit_empirical_covariance(errors_tangent: FloatArray) -> FloatArray:
+    """Second moment about zero (a bias is part of the error), 6x6 [rot; trans]."""
+    E = np.asarray(errors_tangent, dtype=np.float64).reshape(-1, 6)
+    if len(E) < 7:
+        raise MappingError(f"an empirical 6x6 covariance needs >= 7 trials, got {len(E)}")
+    C = np.einsum("ni,nj->ij", E, E) / len(E)
+    return 0.5 * (C + C.T)
+
+
+# --------------------------------------------------------------------------------------------
+# simulation
+
+
+def _region(scene: SceneConfig) -> tuple[tuple[float, float], tuple[float, float]]:
+    if scene.hall is not None:
+        cx, cy = scene.hall.center_xy_m
+        sx, sy, _ = scene.hall.size_xyz_m
+        margin_m = 2.0
+        return (cx - sx / 2 + margin_m, cy - sy / 2 + margin_m), (cx + sx / 2 - margin_m, cy + sy / 2 - margin_m)
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for box in scene.boxes:
+        half = 0.5 * np.hypot(box.size_xyz_m[0], box.size_xyz_m[1])
+        lo = np.minimum(lo, np.asarray(box.center_xyz_m[:2]) - half)
+        hi = np.maximum(hi, np.asarray(box.center_xyz_m[:2]) + half)
+    for cyl in scene.cylinders:
+        lo = np.minimum(lo, np.asarray(cyl.center_xy_m) - cyl.radius_m)
+        hi = np.maximum(hi, np.asarray(cyl.center_xy_m) + cyl.radius_m)
+    if not np.all(np.isfinite(lo)):
+        if scene.ground is None:
+            raise MappingError("cannot choose a sampling region for this scene: pass region_min/max_xy_m")
+        lo, hi = np.asarray(scene.ground.min_xy_m, float), np.asarray(scene.ground.max_xy_m, float)
+        return tuple(lo + 5.0), tuple(hi - 5.0)  # type: ignore[return-value]
+    lo, hi = lo - 10.0, hi + 10.0
+    if scene.ground is not None:
+        lo = np.maximum(lo, np.asarray(scene.ground.min_xy_m) + 5.0)
+        hi = np.minimum(hi, np.asarray(scene.ground.max_xy_m) - 5.0)
+    return (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
+
+
+def _inside_obstacle(scene: SceneConfig, xy: FloatArray, margin_m: float) -> bool:
+    for box in scene.boxes:
+        c, s = np.cos(box.yaw_rad), np.sin(box.yaw_rad)
+        d = xy - np.asarray(box.center_xyz_m[:2])
+        local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+        if np.all(np.abs(local) <= 0.5 * np.asarray(box.size_xyz_m[:2]) + margin_m):
+            return True
+    for cyl in scene.cylinders:
+        if np.hypot(*(xy - np.asarray(cyl.center_xy_m))) <= cyl.radius_m + margin_m:
+            return True
+    return False
+
+
+def _body_pose(terrain: TerrainConfig, x_m: float, y_m: float, yaw_rad: float) -> gtsam.Pose3:
+    roll, pitch = terrain.tilt_for_heading(x_m, y_m, yaw_rad)
+    z_m = float(terrain.height(x_m, y_m))
+    return gtsam.Pose3(gtsam.Rot3.Ypr(yaw_rad, pitch, roll), np.array([x_m, y_m, z_m]))
+
+
+def sample_pose_pairs(
+    scene: SceneConfig,
+    terrain: TerrainConfig,
+    raycaster: SceneRaycaster,
+    scanner_config: LaserScannerConfig,
+    n: int,
+    rng: np.random.Generator,
+    distance_range_m: tuple[float, float] = (3.0, 8.0),
+    region_min_xy_m: tuple[float, float] | None = None,
+    region_max_xy_m: tuple[float, float] | None = None,
+    clearance_m: float = 1.0,
+    max_yaw_change_rad: float = np.pi,
+) -> list[tuple[gtsam.Pose3, gtsam.Pose3]]:
+    """n pairs of true body poses, ``distance_range_m`` apart, clear of obstacles, scanners in sight."""
+    if region_min_xy_m is None or region_max_xy_m is None:
+        auto_lo, auto_hi = _region(scene)
+        region_min_xy_m = region_min_xy_m or auto_lo
+        region_max_xy_m = region_max_xy_m or auto_hi
+    lo, hi = np.asarray(region_min_xy_m, float), np.asarray(region_max_xy_m, float)
+    mount = np.asarray(scanner_config.mount_xyz_m)
+    pairs: list[tuple[gtsam.Pose3, gtsam.Pose3]] = []
+    attempts = 0
+    while len(pairs) < n:
+        attempts += 1
+        if attempts > 200 * max(n, 1):
+            raise MappingError(f"could only place {len(pairs)} of {n} scan pairs in the region {lo}..{hi}")
+        xy_i = rng.uniform(lo, hi)
+        heading = rng.uniform(-np.pi, np.pi)
+        xy_j = xy_i + rng.uniform(*distance_range_m) * np.array([np.cos(heading), np.sin(heading)])
+        if np.any(xy_j < lo) or np.any(xy_j > hi):
+            continue
+        if _inside_obstacle(scene, xy_i, clearance_m) or _inside_obstacle(scene, xy_j, clearance_m):
+            continue
+        yaw_i = rng.uniform(-np.pi, np.pi)
+        yaw_j = yaw_i + rng.uniform(-max_yaw_change_rad, max_yaw_change_rad)
+        T_i = _body_pose(terrain, *xy_i, yaw_i)
+        T_j = _body_pose(terrain, *xy_j, yaw_j)
+        a, b = T_i.transformFrom(mount), T_j.transformFrom(mount)
+        if not raycaster.line_of_sight(a, b):
+            continue
+        if np.min(raycaster.distance_to_surface(np.vstack([a, b]))) < 0.5 * clearance_m:
+            continue
+        pairs.append((T_i, T_j))
+    return pairs
+
+
+def scan_body_points(
+    raycaster: SceneRaycaster, T_world_body: gtsam.Pose3, scanner_config: LaserScannerConfig, rng: np.random.Generator
+) -> FloatArray:
+    """One simulated scan, in the body frame (scanner points moved by ``T_body_scanner``)."""
+    scan = simulate_scan(raycaster, T_world_body, scanner_config, rng)
+    T_bs = scan.T_body_scanner
+    return transform_points(scan.points_scanner_xyz, T_bs[:3, :3], T_bs[:3, 3])
+
+
+def perturb_pose(T: FloatArray, sigma_rotation_rad: float, sigma_translation_m: float, rng: np.random.Generator) -> FloatArray:
+    """``T * Exp(xi)``, xi ~ N(0, diag(sigma_rot^2 I3, sigma_trans^2 I3)): a CPS-like prior."""
+    xi = np.concatenate([rng.normal(0.0, sigma_rotation_rad, 3), rng.normal(0.0, sigma_translation_m, 3)])
+    return (gtsam.Pose3(T) * gtsam.Pose3.Expmap(xi)).matrix()
+
+
+def simulate_icp_trials(
+    scene: SceneConfig,
+    terrain: TerrainConfig,
+    scanner_config: LaserScannerConfig,
+    icp_config: IcpConfig,
+    n: int,
+    rng: np.random.Generator,
+    raycaster: SceneRaycaster | None = None,
+    prior_sigma_translation_m: float = 0.03,
+    prior_sigma_rotation_rad: float = 0.003,
+    **pair_options: object,
+) -> list[IcpTrial]:
+    """n simulated registrations (accepted or not) with their errors against the truth."""
+    raycaster = raycaster or SceneRaycaster.from_scene(scene, terrain)
+    pairs = sample_pose_pairs(scene, terrain, raycaster, scanner_config, n, rng, **pair_options)  # type: ignore[arg-type]
+    trials = []
+    for T_i, T_j in pairs:
+        target = scan_body_points(raycaster, T_i, scanner_config, rng)
+        source = scan_body_points(raycaster, T_j, scanner_config, rng)
+        T_ij = T_i.between(T_j)
+        T_init = perturb_pose(T_ij.matrix(), prior_sigma_rotation_rad, prior_sigma_translation_m, rng)
+        result = register(source, target, T_init, icp_config)
+        error = np.asarray(gtsam.Pose3.Logmap(T_ij.inverse() * gtsam.Pose3(result.T_target_source)))
+        trials.append(IcpTrial(T_ij.matrix(), result, error, float(np.linalg.norm(T_ij.translation()))))
+    return trials
+
+
+def _stats(d: FloatArray) -> dict[str, float]:
+    return {
+        "nees_mean": float(np.mean(d)),
+        "nees_median": float(np.median(d)),
+        "chi2_p95_fraction": float(np.mean(d < CHI2_6_P95)),
+    }
+
+
+def calibrate_from_trials(
+    train: Sequence[IcpTrial],
+    test: Sequence[IcpTrial],
+    inflation_statistic: Literal["mean", "median"] = "mean",
+    mode: CalibrationMode | None = None,
+    robust_kernel: RobustKernel = "cauchy",
+    robust_k: float = DEFAULT_ROBUST_K,
+) -> IcpNoiseCalibration:
+    """Fit both models on the accepted training trials, score on the accepted test trials, choose."""
+    n_rejected = sum(not t.registration.accepted for t in (*train, *test))
+    train_ok = [t for t in train if t.registration.accepted]
+    test_ok = [t for t in test if t.registration.accepted]
+    if len(train_ok) < 7 or len(test_ok) < 1:
+        raise MappingError(
+            f"too few accepted registrations to calibrate: {len(train_ok)} train, {len(test_ok)} test "
+            f"({n_rejected} rejected)"
+        )
+    E_train = np.array([t.error_tangent for t in train_ok])
+    E_test = np.array([t.error_tangent for t in test_ok])
+    raw_train = np.array([t.raw_nees for t in train_ok])
+    raw_test = np.array([t.raw_nees for t in test_ok])
+
+    k = fit_inflation(raw_train, inflation_statistic)
+    C = fit_empirical_covariance(E_train)
+    figures = {
+        "inflation": (_stats(raw_train / k), _stats(raw_test / k)),
+        "empirical": (_stats(nees(E_train, C)), _stats(nees(E_test, C))),
+    }
+    if mode is None:
+        mode = min(figures, key=lambda m: abs(np.log(figures[m][1]["nees_mean"] / CHI2_6_MEAN)))  # type: ignore[assignment]
+    assert mode is not None
+    other = "empirical" if mode == "inflation" else "inflation"
+    chosen_train, chosen_test = figures[mode]
+    alternative = {f"{other}_train_nees_mean": figures[other][0]["nees_mean"]}
+    alternative.update({f"{other}_test_{key}": value for key, value in figures[other][1].items()})
+    alternative[f"{mode}_test_nees_median"] = chosen_test["nees_median"]
+    calibration = IcpNoiseCalibration(
+        mode=mode,
+        inflation=k,
+        covariance_6x6=C,
+        train_nees_mean=chosen_train["nees_mean"],
+        test_nees_mean=chosen_test["nees_mean"],
+        test_nees_chi2_p95_fraction=chosen_test["chi2_p95_fraction"],
+        n_rejected=n_rejected,
+        n_train=len(train_ok),
+        n_test=len(test_ok),
+        raw_train_nees_mean=float(np.mean(raw_train)),
+        raw_test_nees_mean=float(np.mean(raw_test)),
+        raw_test_nees_median=float(np.median(raw_test)),
+        alternative=alternative,
+        robust_kernel=robust_kernel,
+        robust_k=robust_k,
+    )
+    logger.info(
+        "ICP noise calibration: mode %s, inflation %.3g, NEES train %.2f test %.2f (%.0f %% < chi2 95 %%), "
+        "raw Open3D NEES test mean %.3g; %s; %d rejected",
+        mode, k, calibration.train_nees_mean, calibration.test_nees_mean,
+        100 * calibration.test_nees_chi2_p95_fraction, calibration.raw_test_nees_mean, alternative, n_rejected,
+    )
+    return calibration
+
+
+def calibrate_icp_noise(
+    scene: SceneConfig,
+    terrain: TerrainConfig,
+    scanner_config: LaserScannerConfig,
+    icp_config: IcpConfig,
+    n_train: int,
+    n_test: int,
+    rng: np.random.Generator,
+    *,
+    inflation_statistic: Literal["mean", "median"] = "mean",
+    mode: CalibrationMode | None = None,
+    robust_kernel: RobustKernel = "cauchy",
+    robust_k: float = DEFAULT_ROBUST_K,
+    prior_sigma_translation_m: float = 0.03,
+    prior_sigma_rotation_rad: float = 0.003,
+    raycaster: SceneRaycaster | None = None,
+    **pair_options: object,
+) -> IcpNoiseCalibration:
+    """Simulate ``n_train + n_test`` registrations in the scene and fit the ICP noise model.
+
+    ``mode=None`` picks the model more consistent on the held-out trials; ``pair_options`` go to
+    :func:`sample_pose_pairs` (``distance_range_m``, ``region_min_xy_m``, ``region_max_xy_m``, ...).
+    """
+    raycaster = raycaster or SceneRaycaster.from_scene(scene, terrain)
+    common = dict(
+        raycaster=raycaster,
+        prior_sigma_translation_m=prior_sigma_translation_m,
+        prior_sigma_rotation_rad=prior_sigma_rotation_rad,
+        **pair_options,
+    )
+    train = simulate_icp_trials(scene, terrain, scanner_config, icp_config, n_train, rng, **common)  # type: ignore[arg-type]
+    test = simulate_icp_trials(scene, terrain, scanner_config, icp_config, n_test, rng, **common)  # type: ignore[arg-type]
+    return calibrate_from_trials(train, test, inflation_statistic, mode, robust_kernel, robust_k)
