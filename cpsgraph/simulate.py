@@ -253,6 +253,11 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
             break
     if not scan_stations or scan_stations[0] != parent_stops[0]:
         scan_stations.insert(0, parent_stops[0])
+    if scenario.scan_stride > 1:
+        kept = scan_stations[:: scenario.scan_stride]
+        if kept[-1] != scan_stations[-1]:
+            kept.append(scan_stations[-1])
+        scan_stations = kept
 
     first = parent_stops[0]
     T0 = T_world_station[first]

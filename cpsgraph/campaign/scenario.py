@@ -125,6 +125,7 @@ class ScenarioConfig(_Strict):
     parent_instrument_height_m: float = Field(1.0, ge=0.0)
     prism_height_m: float = Field(0.6, ge=0.0)
     noise: bool = Field(True, description="False: a noise-free log (tests)")
+    scan_stride: int = Field(1, ge=1, description="scan at every n-th stop a dance step marks for scanning (sparse runs)")
     landmarks: list[LandmarkConfig] = Field(default_factory=list)
     landmark_rule: LandmarkRuleConfig = Field(default_factory=LandmarkRuleConfig)
     visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
