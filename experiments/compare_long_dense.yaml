@@ -1,0 +1,14 @@
+# Long outdoor route (324 m, 10 m climb), DENSE: a scan at every one of the 33 stops (~10 m apart).
+kind: compare
+name: long_dense
+experiment: long_distance.yaml
+overrides:
+  scanner: {decimation: 4}
+landmarks:                   # prisms beside the route every ~80 m
+  - {name: LM_000, xy_m: [2.0, 25.0], height_m: 2.0}
+  - {name: LM_080, xy_m: [80.0, -25.0], height_m: 2.0}
+  - {name: LM_160, xy_m: [160.0, 25.0], height_m: 2.0}
+  - {name: LM_240, xy_m: [240.0, -25.0], height_m: 2.0}
+  - {name: LM_320, xy_m: [322.0, 25.0], height_m: 2.0}
+trials: 20
+workers: 2

@@ -1,0 +1,15 @@
+# Long outdoor route, SPARSE: a scan at every 4th stop (9 scans, ~40 m apart).
+kind: compare
+name: long_sparse
+experiment: long_distance.yaml
+overrides:
+  scanner: {decimation: 4}
+  scenario: {scan_stride: 4}
+landmarks:
+  - {name: LM_000, xy_m: [2.0, 25.0], height_m: 2.0}
+  - {name: LM_080, xy_m: [80.0, -25.0], height_m: 2.0}
+  - {name: LM_160, xy_m: [160.0, 25.0], height_m: 2.0}
+  - {name: LM_240, xy_m: [240.0, -25.0], height_m: 2.0}
+  - {name: LM_320, xy_m: [322.0, 25.0], height_m: 2.0}
+trials: 20
+workers: 2

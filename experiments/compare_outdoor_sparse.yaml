@@ -1,0 +1,13 @@
+# Outdoor block, SPARSE as in paper section 3.3: 13 scans from every second stop (~12 m apart).
+kind: compare
+name: outdoor_sparse
+experiment: outdoor_building.yaml
+overrides:
+  scanner: {decimation: 4}
+landmarks:
+  - {name: LM_sw, xy_m: [-8.0, -7.0], height_m: 2.0}
+  - {name: LM_se, xy_m: [50.0, -9.0], height_m: 2.0}
+  - {name: LM_e, xy_m: [55.0, 16.0], height_m: 2.0}
+  - {name: LM_nw, xy_m: [-11.0, 39.0], height_m: 2.0}
+trials: 20
+workers: 2
