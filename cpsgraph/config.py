@@ -14,18 +14,19 @@ from cpsgraph.errors import ConfigError
 ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
-def format_validation_error(source: str, exc: ValidationError) -> str:
+def format_validation_error(source: str, exc: ValidationError, section: str = "") -> str:
+    """``file: section.field.0.sub: message (and k more)``."""
     first = exc.errors()[0]
-    where = ".".join(str(part) for part in first["loc"]) or "<root>"
+    where = ".".join([*([section] if section else []), *(str(part) for part in first["loc"])]) or "<root>"
     more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
     return f"{source}: {where}: {first['msg']}{more}"
 
 
-def validate_config(data: object, model: type[ModelT], source: str = "<config>") -> ModelT:
+def validate_config(data: object, model: type[ModelT], source: str = "<config>", section: str = "") -> ModelT:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(source, exc)) from None
+        raise ConfigError(format_validation_error(source, exc, section)) from None
 
 
 def read_yaml(path: str | os.PathLike[str]) -> dict:

@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cpsgraph._open3d import import_open3d
+from cpsgraph.config import read_yaml, validate_config
 from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.terrain import TerrainConfig
@@ -406,14 +406,6 @@ def _dot(u: FloatArray, v: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- loading
 
 
-def _format_validation_error(source: str, section: str, error: ValidationError) -> str:
-    """One line: ``file: section.field.0.sub: message (+k more)``."""
-    first = error.errors()[0]
-    location = ".".join([section, *(str(part) for part in first["loc"])])
-    more = f" (+{error.error_count() - 1} more)" if error.error_count() > 1 else ""
-    return f"{source}: {location}: {first['msg']}{more}"
-
-
 def parse_scene(data: Any, source: str = "<scene>") -> tuple[SceneConfig, TerrainConfig]:
     """Validate a mapping ``{scene: ..., terrain: ...}``; ``ConfigError`` names ``source`` and the field."""
     if not isinstance(data, dict):
@@ -423,26 +415,11 @@ def parse_scene(data: Any, source: str = "<scene>") -> tuple[SceneConfig, Terrai
         raise ConfigError(f"{source}: unknown top-level key(s) {unknown} (expected 'scene', 'terrain')")
     if "scene" not in data:
         raise ConfigError(f"{source}: scene: field required")
-    parsed: list[BaseModel] = []
-    for key, model in (("scene", SceneConfig), ("terrain", TerrainConfig)):
-        try:
-            parsed.append(model.model_validate(data.get(key) or {}))
-        except ValidationError as exc:
-            raise ConfigError(_format_validation_error(source, key, exc)) from None
-    scene, terrain = parsed
-    assert isinstance(scene, SceneConfig) and isinstance(terrain, TerrainConfig)
+    scene = validate_config(data.get("scene") or {}, SceneConfig, source, section="scene")
+    terrain = validate_config(data.get("terrain") or {}, TerrainConfig, source, section="terrain")
     return scene, terrain
 
 
 def load_scene(path: str | Path) -> tuple[SceneConfig, TerrainConfig]:
     """Read a scene YAML (top-level ``scene:`` and optional ``terrain:``)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read scene file ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_scene(data, str(path))
+    return parse_scene(read_yaml(path), str(path))

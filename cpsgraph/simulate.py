@@ -30,6 +30,13 @@ class SimulatedCampaign:
     cps_step: dict[str, int] = field(default_factory=dict)  # name -> index of the dance step it appeared in
     diagnostics: dict = field(default_factory=dict)  # e.g. landmarks seen once (reported, left out)
 
+    def truth_geometry(self) -> tuple[dict[str, FloatArray], dict[str, float]]:
+        """True positions of every stop and point, and yaws of the stops (for the analytic recursion)."""
+        positions = {name: T.translation() for name, T in self.T_world_station.items()}
+        positions.update(self.p_world_point)
+        yaws = {name: float(T.rotation().yaw()) for name, T in self.T_world_station.items()}
+        return positions, yaws
+
     @property
     def landmark_names(self) -> list[str]:
         return [lm.name for lm in self.scenario.landmarks if lm.name in self.p_world_point]

@@ -31,7 +31,4 @@ def scenario(
 
 
 def truth_geometry(campaign: SimulatedCampaign) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    positions = {name: T.translation() for name, T in campaign.T_world_station.items()}
-    positions.update(campaign.p_world_point)
-    yaws = {name: float(T.rotation().yaw()) for name, T in campaign.T_world_station.items()}
-    return positions, yaws
+    return campaign.truth_geometry()

@@ -200,7 +200,7 @@ def test_bad_scene_file_names_file_and_field(tmp_path: Path) -> None:
         parse_scene({"scene": {"boxes": []}, "extra": 1}, "y.yaml")
     with pytest.raises(ConfigError, match="no geometry"):
         parse_scene({"scene": {}}, "y.yaml")
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="missing.yaml: file not found"):
         load_scene(tmp_path / "missing.yaml")
 
 

@@ -135,6 +135,8 @@ def _registration_counts(registrations: list[Registration]) -> dict[str, int]:
 def run_trial(args: tuple) -> dict:
     """One campaign, every method.  Top-level so that a process pool can run it."""
     experiment, experiment_path, trial_seed, icp_config_data, calibration, methods, n_points = args
+    trial_start = time.perf_counter()
+    icp_s = 0.0
     config, scene, terrain = load_mapping_experiment(experiment, Path(experiment_path))
     raycaster = _raycaster(str(experiment_path) + json.dumps(experiment.get("overrides", {}), sort_keys=True), scene, terrain)
     icp_config = IcpConfig.model_validate(icp_config_data)
@@ -182,11 +184,14 @@ def run_trial(args: tuple) -> dict:
     if "icp_only" in methods:
         t0 = time.perf_counter()
         chain = icp_chain(scans_body, dr_relative, icp_config)
+        icp_s += time.perf_counter() - t0
         record("icp_only", chain_poses(chain, dr_poses[0], use_rejected=False), time.perf_counter() - t0)
         icp_counts["icp_only"] = _registration_counts(chain)
     if "icp_kiss" in methods:
         t0 = time.perf_counter()
-        record("icp_kiss", kiss_icp_pipeline(scans_body, dr_relative, icp_config, T_world_first=dr_poses[0]), time.perf_counter() - t0)
+        kiss_poses = kiss_icp_pipeline(scans_body, dr_relative, icp_config, T_world_first=dr_poses[0])
+        icp_s += time.perf_counter() - t0
+        record("icp_kiss", kiss_poses, time.perf_counter() - t0)
 
     for with_bp in (False, True):
         name = "cps_bp" if with_bp else "cps"
@@ -202,7 +207,9 @@ def run_trial(args: tuple) -> dict:
             continue
         t0 = time.perf_counter()
         relative = [np.linalg.inv(a) @ b for a, b in zip(cps_poses[:-1], cps_poses[1:])]
+        t_icp = time.perf_counter()
         chain = icp_chain(scans_body, relative, icp_config)
+        icp_s += time.perf_counter() - t_icp
         extra = []
         for i, reg in enumerate(chain):
             if reg.accepted:
@@ -220,6 +227,8 @@ def run_trial(args: tuple) -> dict:
         "landmarks_seen_once": campaign.diagnostics.get("landmarks_seen_once", []),
         "methods": results,
         "icp_counts": icp_counts,
+        "trial_runtime_s": time.perf_counter() - trial_start,
+        "icp_runtime_s": icp_s,
     }
 
 
@@ -321,6 +330,8 @@ def run_compare(config_path: str | os.PathLike[str], out_dir: str | os.PathLike[
         "_meta": {
             "name": config.name, "trials": config.trials, "workers": config.workers, "wall_time_s": wall_s,
             "calibration_s": calibration_s, **meta,
+            "cpu_time_trials_s": float(sum(t["trial_runtime_s"] for t in results)),
+            "icp_share_of_trial_time": float(sum(t["icp_runtime_s"] for t in results) / max(sum(t["trial_runtime_s"] for t in results), 1e-12)),
             "icp_calibration": {"mode": calibration.mode, "inflation": calibration.inflation, "test_nees_mean": calibration.test_nees_mean,
                                 "test_nees_chi2_p95_fraction": calibration.test_nees_chi2_p95_fraction,
                                 "raw_test_nees_mean": calibration.raw_test_nees_mean, "n_rejected": calibration.n_rejected},

@@ -11,7 +11,6 @@ from cpsgraph.analytic import analytic_covariances
 from cpsgraph.campaign.log import write_log
 from cpsgraph.campaign.scenario import ScenarioConfig
 from cpsgraph.config import load_config
-from cpsgraph.experiments.kilometre import truth_geometry
 from cpsgraph.experiments.output_dir import atomic_output_dir
 from cpsgraph.graph.solve import solve
 from cpsgraph.outputs import TRUTH_COLUMNS, truth_rows, write_estimates
@@ -24,7 +23,7 @@ def run_demo(out_dir: Path) -> dict:
     scenario = load_config(builtin_scenario_path("default"), ScenarioConfig)
     campaign = simulate(scenario)
     last = campaign.parent_stops[-1]
-    positions, yaws = truth_geometry(campaign)
+    positions, yaws = campaign.truth_geometry()
     analytic = analytic_covariances(campaign.log, positions, yaws)
     with atomic_output_dir(Path(out_dir)) as scratch:
         write_log(campaign.log, scratch / "log", extra_files={"truth.csv": (TRUTH_COLUMNS, truth_rows(campaign))})

@@ -20,7 +20,7 @@ from cpsgraph.campaign.scenario import ScenarioConfig
 from cpsgraph.config import validate_config
 from cpsgraph.experiments.output_dir import atomic_output_dir
 from cpsgraph.graph.solve import solve
-from cpsgraph.simulate import SimulatedCampaign, simulate
+from cpsgraph.simulate import simulate
 
 logger = logging.getLogger(__name__)
 
@@ -39,13 +39,6 @@ class KilometreConfig(BaseModel):
     scenario: ScenarioConfig
     formations: list[FormationCandidate] = Field(min_length=1)
     paper_sigma_xy2_m2: float = PAPER_SIGMA_XY2_M2
-
-
-def truth_geometry(campaign: SimulatedCampaign) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    positions = {name: T.translation() for name, T in campaign.T_world_station.items()}
-    positions.update(campaign.p_world_point)
-    yaws = {name: float(T.rotation().yaw()) for name, T in campaign.T_world_station.items()}
-    return positions, yaws
 
 
 def with_formation(scenario: ScenarioConfig, candidate: FormationCandidate) -> ScenarioConfig:
@@ -70,7 +63,7 @@ def run_kilometre(data: dict, config_path: Path, out_dir: Path) -> dict:
         scenario = with_formation(config.scenario, candidate)
         campaign = simulate(scenario)
         last = campaign.parent_stops[-1]
-        positions, yaws = truth_geometry(campaign)
+        positions, yaws = campaign.truth_geometry()
         analytic = sigma_xy2(analytic_covariances(campaign.log, positions, yaws)[last])
         sweep.append({"forward_m": candidate.forward_m, "left_m": candidate.left_m, "sigma_xy2_analytic_m2": analytic})
         logger.info("formation %s: analytic %.5f m^2", candidate, analytic)
@@ -79,7 +72,7 @@ def run_kilometre(data: dict, config_path: Path, out_dir: Path) -> dict:
     scenario = with_formation(config.scenario, chosen)
     campaign = simulate(scenario)
     last = campaign.parent_stops[-1]
-    positions, yaws = truth_geometry(campaign)
+    positions, yaws = campaign.truth_geometry()
     analytic_C = analytic_covariances(campaign.log, positions, yaws)[last]
     batch = solve(campaign.log, "batch")
     isam2 = solve(campaign.log, "isam2")

@@ -44,7 +44,7 @@ from cpsgraph.campaign.scenario import ScenarioConfig
 from cpsgraph.config import validate_config
 from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.experiments.output_dir import atomic_output_dir
-from cpsgraph.geometry import FloatArray
+from cpsgraph.geometry import FloatArray, wrap_angle
 from cpsgraph.graph.solve import Solution, solve
 from cpsgraph.mapping import assemble_map, map_accuracy, scan_to_world, write_las, write_mesh_ply, write_ply, write_tum
 from cpsgraph.outputs import TRUTH_COLUMNS, truth_rows
@@ -188,12 +188,8 @@ def positioning_metrics(campaign: SimulatedCampaign, solution: Solution) -> dict
         "final_sigma_xyz_m": sigma_xyz,
         "final_sigma_yaw_deg": float(np.degrees(np.sqrt(C[3, 3]))),
         "final_error_over_sigma": error / sigma_xyz if sigma_xyz > 0 else float("inf"),
-        "final_yaw_error_deg": float(np.degrees(_wrap(solution.yaw(last) - campaign.T_world_station[last].rotation().yaw()))),
+        "final_yaw_error_deg": float(np.degrees(wrap_angle(solution.yaw(last) - campaign.T_world_station[last].rotation().yaw()))),
     }
-
-
-def _wrap(angle: float) -> float:
-    return float((angle + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 def _stats(distances_m: FloatArray) -> dict[str, float]:
