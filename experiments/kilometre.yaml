@@ -21,3 +21,6 @@ formations:
   - {forward_m: 10.0, left_m: 100.0}
   - {forward_m: 10.0, left_m: 200.0}
   - {forward_m: 0.0, left_m: 200.0}
+  - {forward_m: 5.0, left_m: 80.0}
+  - {forward_m: 5.0, left_m: 150.0}
+  - {forward_m: 20.0, left_m: 100.0}
