@@ -22,7 +22,7 @@ Method = Literal["batch", "isam2"]
 
 
 def isam2_params() -> gtsam.ISAM2Params:
-    """Settings measured on this problem (DESIGN.md): QR, no wildfire threshold, 0.01 relinearisation."""
+    """Settings measured on this problem (DESIGN.md, docs/design-notes.md): QR, wildfire 1e-7, relinearise at 0.01."""
     params = gtsam.ISAM2Params()
     params.setFactorization("QR")
     # Wildfire 1e-7 (0.1 um / 0.1 urad): the default 1e-3 leaves mm-scale estimates stale, 0 makes
@@ -53,6 +53,7 @@ class Solution:
     values: gtsam.Values
     runtime_s: float
     iterations: int
+    isam: gtsam.ISAM2 | None = None  # the incremental solver (method "isam2"): its marginals are exact QR ones
     _marginals: object = None
     _covariance_cache: dict[str, FloatArray] = field(default_factory=dict)
 
@@ -97,8 +98,8 @@ class Solution:
 
     def _marginal(self, key: int) -> FloatArray:
         if self._marginals is None:
-            if self.method == "isam2":
-                self._marginals = self.built.isam  # type: ignore[attr-defined]
+            if self.isam is not None:
+                self._marginals = self.isam
             else:
                 self._marginals = batch_marginals(self.built.graph, self.values)
         try:
@@ -161,10 +162,9 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
         except RuntimeError as exc:
             raise GraphError(f"iSAM2 update {iterations} failed: {str(exc).strip().splitlines()[0]}") from None
         values = isam.calculateEstimate()
-        built.isam = isam  # type: ignore[attr-defined]
     else:
         raise GraphError(f"unknown method {method!r}: use batch or isam2")
-    return Solution(built, method, values, time.perf_counter() - start, iterations)
+    return Solution(built, method, values, time.perf_counter() - start, iterations, isam=isam if method == "isam2" else None)
 
 
 def _new_values_from_estimate(built: BuiltGraph, isam: gtsam.ISAM2, new_names: list[str], first: bool) -> gtsam.Values:
