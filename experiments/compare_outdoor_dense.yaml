@@ -19,3 +19,7 @@ landmarks:                   # prisms on the trees around the block
   - {name: LM_nw, xy_m: [-11.0, 39.0], height_m: 2.0}
 trials: 20
 workers: 2
+icp:
+  min_fitness: 0.35        # outdoors most points are ground or far walls: good pairs score 0.4-0.9
+calibration_train_pairs: 40
+calibration_test_pairs: 25

@@ -11,3 +11,7 @@ landmarks:
   - {name: LM_nw, xy_m: [-11.0, 39.0], height_m: 2.0}
 trials: 20
 workers: 2
+icp:
+  min_fitness: 0.35
+calibration_train_pairs: 40
+calibration_test_pairs: 25

@@ -41,7 +41,13 @@ from cpsgraph.graph.build import ExtraFactor
 from cpsgraph.graph.solve import solve
 from cpsgraph.mapping.assemble import scan_to_world
 from cpsgraph.mapping.icp import IcpConfig, Registration, chain_poses, icp_chain, kiss_icp_pipeline
-from cpsgraph.mapping.icp_calibration import IcpNoiseCalibration, calibrate_icp_noise, icp_between_factor
+from cpsgraph.mapping.icp_calibration import (
+    IcpNoiseCalibration,
+    calibrate_from_trials,
+    calibrate_icp_noise,
+    icp_between_factor,
+    icp_trials_for_pairs,
+)
 from cpsgraph.scene import SceneRaycaster
 from cpsgraph.sensors.laser_scanner import simulate_scan
 from cpsgraph.simulate import simulate
@@ -66,6 +72,9 @@ class CompareConfig(BaseModel):
     icp: IcpConfig = Field(default_factory=IcpConfig)
     calibration_train_pairs: int = Field(30, ge=4)
     calibration_test_pairs: int = Field(20, ge=4)
+    calibration_pairs: Literal["route", "scene"] = Field(
+        "route", description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
+        "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)")
     trials: int = Field(20, ge=1)
     workers: int = Field(2, ge=1)
     seed: int = 1000
@@ -235,6 +244,33 @@ def run_trial(args: tuple) -> dict:
 # ----------------------------------------------------------------------------- the whole comparison
 
 
+def route_pose_pairs(mapping_config, raycaster: SceneRaycaster, n: int, rng: np.random.Generator) -> list[tuple[gtsam.Pose3, gtsam.Pose3]]:
+    """True poses of consecutive scan stops along the route, jittered (0.5 m, 0.1 rad) so that
+    calibration pairs are held out from, but distributed like, the pairs the methods register."""
+    campaign = simulate(mapping_config.scenario.model_copy(update={"noise": False}), line_of_sight=raycaster.line_of_sight)
+    stops = [campaign.T_world_station[s] for s in campaign.scan_stations]
+    if len(stops) < 2:
+        raise ConfigError("ICP calibration needs at least two scan stops")
+    pairs = []
+    for _ in range(n):
+        k = int(rng.integers(len(stops) - 1))
+        jittered = []
+        for T in (stops[k], stops[k + 1]):
+            xi = np.concatenate([[0.0, 0.0], [rng.normal(0.0, 0.1)], rng.normal(0.0, 0.5, 2), [0.0]])
+            jittered.append(T.retract(xi))
+        pairs.append((jittered[0], jittered[1]))
+    return pairs
+
+
+def calibrate_on_route(mapping_config, scene, terrain, config: CompareConfig, rng: np.random.Generator) -> IcpNoiseCalibration:
+    raycaster = SceneRaycaster.from_scene(scene, terrain)
+    trials = icp_trials_for_pairs(
+        route_pose_pairs(mapping_config, raycaster, config.calibration_train_pairs + config.calibration_test_pairs, rng),
+        raycaster, mapping_config.scanner, config.icp, rng,
+    )
+    return calibrate_from_trials(trials[: config.calibration_train_pairs], trials[config.calibration_train_pairs :])
+
+
 def summarise(trials: list[dict], methods: list[str]) -> dict:
     summary: dict[str, Any] = {}
     for method in methods:
@@ -301,9 +337,12 @@ def run_compare(config_path: str | os.PathLike[str], out_dir: str | os.PathLike[
     mapping_config, scene, terrain = load_mapping_experiment(experiment, experiment_path)
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
-    calibration: IcpNoiseCalibration = calibrate_icp_noise(
-        scene, terrain, mapping_config.scanner, config.icp, config.calibration_train_pairs, config.calibration_test_pairs, rng
-    )
+    if config.calibration_pairs == "scene":
+        calibration: IcpNoiseCalibration = calibrate_icp_noise(
+            scene, terrain, mapping_config.scanner, config.icp, config.calibration_train_pairs, config.calibration_test_pairs, rng
+        )
+    else:
+        calibration = calibrate_on_route(mapping_config, scene, terrain, config, rng)
     calibration_s = time.perf_counter() - start
     jobs = [(experiment, str(experiment_path), config.seed + k, config.icp.model_dump(), calibration, config.methods, config.map_accuracy_points)
             for k in range(config.trials)]

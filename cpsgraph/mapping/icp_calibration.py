@@ -285,6 +285,19 @@ def simulate_icp_trials(
     """n simulated registrations (accepted or not) with their errors against the truth."""
     raycaster = raycaster or SceneRaycaster.from_scene(scene, terrain)
     pairs = sample_pose_pairs(scene, terrain, raycaster, scanner_config, n, rng, **pair_options)  # type: ignore[arg-type]
+    return icp_trials_for_pairs(pairs, raycaster, scanner_config, icp_config, rng, prior_sigma_translation_m, prior_sigma_rotation_rad)
+
+
+def icp_trials_for_pairs(
+    pairs: Sequence[tuple[gtsam.Pose3, gtsam.Pose3]],
+    raycaster: SceneRaycaster,
+    scanner_config: LaserScannerConfig,
+    icp_config: IcpConfig,
+    rng: np.random.Generator,
+    prior_sigma_translation_m: float = 0.03,
+    prior_sigma_rotation_rad: float = 0.003,
+) -> list[IcpTrial]:
+    """Registrations of given true pose pairs (e.g. drawn along a campaign's route), from perturbed priors."""
     trials = []
     for T_i, T_j in pairs:
         target = scan_body_points(raycaster, T_i, scanner_config, rng)
