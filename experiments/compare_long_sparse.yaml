@@ -13,3 +13,7 @@ landmarks:
   - {name: LM_320, xy_m: [322.0, 25.0], height_m: 2.0}
 trials: 20
 workers: 2
+icp:
+  min_fitness: 0.35        # mostly ground and trees: good pairs 10 m apart score 0.4-0.8
+calibration_train_pairs: 40
+calibration_test_pairs: 25
