@@ -34,7 +34,7 @@ from cpsgraph.baselines import dead_reckoning
 from cpsgraph.campaign.filters import without_targets
 from cpsgraph.campaign.scenario import LandmarkConfig, LandmarkRuleConfig
 from cpsgraph.config import read_yaml, validate_config
-from cpsgraph.errors import ConfigError
+from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.experiments.mapping_run import deep_update, load_mapping_experiment
 from cpsgraph.experiments.output_dir import atomic_output_dir
 from cpsgraph.graph.build import ExtraFactor
@@ -221,7 +221,7 @@ def run_trial(args: tuple) -> dict:
         icp_s += time.perf_counter() - t_icp
         extra = []
         for i, reg in enumerate(chain):
-            if reg.accepted:
+            if reg.accepted and calibration is not None:
                 extra.append(ExtraFactor((stations[i], stations[i + 1]),
                                          lambda keys, reg=reg: icp_between_factor(keys[0], keys[1], reg, calibration), "icp"))
         refined = solve(log, "batch", model="reference", extra_factors=extra)
@@ -337,12 +337,20 @@ def run_compare(config_path: str | os.PathLike[str], out_dir: str | os.PathLike[
     mapping_config, scene, terrain = load_mapping_experiment(experiment, experiment_path)
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
-    if config.calibration_pairs == "scene":
-        calibration: IcpNoiseCalibration = calibrate_icp_noise(
-            scene, terrain, mapping_config.scanner, config.icp, config.calibration_train_pairs, config.calibration_test_pairs, rng
-        )
-    else:
-        calibration = calibrate_on_route(mapping_config, scene, terrain, config, rng)
+    calibration: IcpNoiseCalibration | None
+    calibration_failure = ""
+    try:
+        if config.calibration_pairs == "scene":
+            calibration = calibrate_icp_noise(
+                scene, terrain, mapping_config.scanner, config.icp, config.calibration_train_pairs, config.calibration_test_pairs, rng
+            )
+        else:
+            calibration = calibrate_on_route(mapping_config, scene, terrain, config, rng)
+    except MappingError as exc:
+        # ICP that cannot be calibrated here (e.g. no pair registers at this spacing) gets no factor in
+        # the graph: cps_icp then equals cps, and the reason goes into comparison.json.
+        calibration, calibration_failure = None, str(exc)
+        logger.warning("ICP calibration failed, no ICP factors will be used: %s", exc)
     calibration_s = time.perf_counter() - start
     jobs = [(experiment, str(experiment_path), config.seed + k, config.icp.model_dump(), calibration, config.methods, config.map_accuracy_points)
             for k in range(config.trials)]
@@ -371,9 +379,12 @@ def run_compare(config_path: str | os.PathLike[str], out_dir: str | os.PathLike[
             "calibration_s": calibration_s, **meta,
             "cpu_time_trials_s": float(sum(t["trial_runtime_s"] for t in results)),
             "icp_share_of_trial_time": float(sum(t["icp_runtime_s"] for t in results) / max(sum(t["trial_runtime_s"] for t in results), 1e-12)),
-            "icp_calibration": {"mode": calibration.mode, "inflation": calibration.inflation, "test_nees_mean": calibration.test_nees_mean,
-                                "test_nees_chi2_p95_fraction": calibration.test_nees_chi2_p95_fraction,
-                                "raw_test_nees_mean": calibration.raw_test_nees_mean, "n_rejected": calibration.n_rejected},
+            "icp_calibration": (
+                {"mode": calibration.mode, "inflation": calibration.inflation, "test_nees_mean": calibration.test_nees_mean,
+                 "test_nees_chi2_p95_fraction": calibration.test_nees_chi2_p95_fraction,
+                 "raw_test_nees_mean": calibration.raw_test_nees_mean, "n_rejected": calibration.n_rejected}
+                if calibration is not None else {"mode": "unavailable", "reason": calibration_failure}
+            ),
             "landmarks_seen_once": sorted({n for t in results for n in t["landmarks_seen_once"]}),
             "icp_not_converged": {m: row["icp"]["not_converged"] for m, row in summary.items() if "icp" in row},
             "icp_rejected": {m: row["icp"]["rejected"] for m, row in summary.items() if "icp" in row},
