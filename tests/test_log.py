@@ -127,3 +127,10 @@ def test_cli_bad_scenario_names_the_field(tmp_path: Path) -> None:
     bad.write_text("route: {step_m: -3}\n")
     result = subprocess.run([*CLI, "simulate", str(bad), "--out", str(tmp_path / "log")], capture_output=True, text=True)
     assert result.returncode == 2 and "route.step_m" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("args", [["solv", "x"], ["solve"], ["solve", "x", "--out", "y", "--method", "newton"]])
+def test_cli_usage_errors_are_short_and_nonzero(args: list[str], tmp_path: Path) -> None:
+    result = subprocess.run([*CLI, *args], capture_output=True, text=True, cwd=tmp_path)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr and "Traceback" not in result.stdout

@@ -88,3 +88,17 @@ def test_solution_api_shapes() -> None:
     assert solution.covariance("P0004").shape == (4, 4)
     assert solution.covariance(solution.points[0]).shape == (3, 3)
     assert np.all(np.linalg.eigvalsh(solution.covariance("P0004")) > 0)
+
+
+def test_paper_recursion_is_conservative_when_children_stay_for_two_parent_stops() -> None:
+    """Paper section 3.2 end: the parent moves twice while the children stay.  The recursion does not
+    use the first resection's shots to improve the children, so its covariance can only be larger than
+    the batch marginal (the difference is positive semi-definite), and it must not be wildly larger."""
+    dance = [{"move": ["c1", "c2"]}, {"shoot": ["c1", "c2"]}, {"move": ["parent"]}, {"shoot": ["c1", "c2"]},
+             {"move": ["parent"]}, {"shoot": ["c1", "c2"]}]
+    campaign = simulate(scenario(n_stops=21, children=((0.0, 10.0), (0.0, -10.0)), dance=dance))
+    last = campaign.parent_stops[-1]
+    analytic = analytic_covariances(campaign.log, *truth_geometry(campaign))[last]
+    batch = solve(campaign.log).covariance(last)
+    assert np.linalg.eigvalsh(analytic - batch).min() > -1e-6 * np.abs(analytic).max()
+    assert np.all(np.diag(batch) / np.diag(analytic) > 0.5)
