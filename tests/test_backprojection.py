@@ -63,3 +63,23 @@ def test_landmark_seen_once_is_reported_and_left_out() -> None:
     campaign = simulate(scenario(n_stops=12, landmarks=[*LANDMARKS, lonely]))
     assert campaign.diagnostics["landmarks_seen_once"] == ["far"]
     assert "far" not in campaign.log.shot_target and "far" not in campaign.p_world_point
+
+
+def test_isam2_equals_batch_with_landmarks() -> None:
+    campaign = simulate(bp_scenario())
+    batch, isam2 = solve(campaign.log, "batch"), solve(campaign.log, "isam2")
+    for name in batch.stations + batch.points:
+        assert np.linalg.norm(batch.position(name) - isam2.position(name)) < 1e-4
+    last = batch.stations[-1]
+    assert np.abs(batch.covariance(last) - isam2.covariance(last)).max() < 5e-3 * np.abs(batch.covariance(last)).max()
+
+
+def test_budget_rule_limits_landmark_shots() -> None:
+    every = simulate(bp_scenario())
+    budget = simulate(bp_scenario(landmark_rule={"mode": "budget", "max_per_stop": 1, "every_n_stops": 2}))
+    n_every = every.diagnostics["landmark_shots"]
+    n_budget = budget.diagnostics["landmark_shots"]
+    stops = len(budget.parent_stops)
+    assert n_budget <= (stops + 1) // 2 < n_every
+    shooting = {s for s, t in zip(budget.log.shot_station, budget.log.shot_target) if t in set(budget.landmark_names)}
+    assert all(int(s[1:]) % 2 == 0 for s in shooting)
