@@ -5,7 +5,7 @@
     sol.position("P0010"), sol.covariance("P0010")  # (3,) world metres, 4x4 over (x, y, z, yaw)
 """
 
-from cpsgraph.analytic import analytic_covariances
+from cpsgraph.analytic import analytic_covariances, sequential_information_covariances
 from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log
 from cpsgraph.campaign.scenario import ScenarioConfig
 from cpsgraph.errors import ConfigError, CpsError, GraphError, LogFormatError, MappingError, SimulationError
@@ -27,6 +27,7 @@ __all__ = [
     "SimulationError",
     "Solution",
     "analytic_covariances",
+    "sequential_information_covariances",
     "read_log",
     "simulate",
     "solve",

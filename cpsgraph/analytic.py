@@ -14,6 +14,12 @@ the robots' current states: a parent stop is (x, y, z, theta), a child stop (a p
   ``B K_1 Sigma``.  Measurement errors are independent per shot (the paper's shared ``Theta`` is
   read as shared variances).
 
+The paper's recursion does not re-use a resection's shots to improve the children it shot: exact
+for the Fig. 1 dance (every child moves between resections), conservative when children stay for
+several parent stops (a test shows the difference is positive semi-definite).
+:func:`sequential_information_covariances` is the exact generalisation for any schedule (landmarks
+included), still independent of GTSAM.
+
 The shot Jacobians are geometry.shot_jacobians: the same (r, az, el) model the graph uses, so the
 recursion and the factor graph are two independent computations of one estimator's covariance.
 """
@@ -162,3 +168,89 @@ def _resect(log: CampaignLog, state: _JointCovariance, s: str, t_s: FloatArray, 
     B = Sigma_0 @ A.T @ W  # Eq. (14)
     cross = B @ K1 @ state.P[idx_c, :]  # Eq. (16), against every state still held
     state.add(s, Sigma_0, cross)
+
+
+def sequential_information_covariances(
+    log: CampaignLog,
+    position_world: Mapping[str, FloatArray],
+    yaw_rad: Mapping[str, float],
+) -> dict[str, FloatArray]:
+    """Exact linear covariance for ANY schedule (re-observations, landmarks, children that stay).
+
+    A GTSAM-independent generalisation of the recursion: the shots are linearised at the given
+    geometry and accumulated in information form over the variables still in use, each variable
+    marginalised (Schur complement) after its last shot.  For the variables alive at the end - the
+    last stop, the last children, landmarks - this is the batch marginal of the linearised problem.
+    Control coordinates with sigma 0 are not variables (their columns are dropped).
+    Returns 4x4 (x, y, z, theta) / 3x3 (x, y, z) covariances of those final variables.
+    """
+    last_use: dict[str, int] = {}
+    for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target)):
+        last_use[s] = i
+        last_use[t] = i
+    last_run_start = station_runs(log)[-1].shot_indices[0]
+    final = {n for n, i in last_use.items() if i >= last_run_start}  # the last stop and what it shot
+    free: dict[str, np.ndarray] = {}  # name -> indices of its free coordinates
+    prior: dict[str, np.ndarray] = {}
+    for name in set(log.shot_station) | set(log.shot_target):
+        size = 4 if name in log.station_tilt else 3
+        entry = log.control.get(name)
+        if entry is None:
+            free[name] = np.arange(size)
+            prior[name] = np.zeros(size)
+            continue
+        sigmas = np.concatenate([entry.sigma_xyz_m, [entry.sigma_yaw_rad]])[:size] if size == 4 else entry.sigma_xyz_m
+        if size == 4 and entry.yaw_rad is None:
+            sigmas = np.concatenate([entry.sigma_xyz_m, [np.inf]])
+        free[name] = np.flatnonzero(sigmas > 0)
+        with np.errstate(divide="ignore"):
+            prior[name] = np.where(np.isinf(sigmas), 0.0, 1.0 / np.where(sigmas > 0, sigmas, 1.0) ** 2)[free[name]]
+
+    names: list[str] = []
+    Lambda = np.zeros((0, 0))
+
+    def index(name: str) -> np.ndarray:
+        start = 0
+        for n in names:
+            if n == name:
+                return np.arange(start, start + len(free[n]))
+            start += len(free[n])
+        raise KeyError(name)
+
+    def ensure(name: str) -> None:
+        nonlocal Lambda
+        if name in names:
+            return
+        k = len(free[name])
+        grown = np.zeros((Lambda.shape[0] + k, Lambda.shape[0] + k))
+        grown[: Lambda.shape[0], : Lambda.shape[0]] = Lambda
+        grown[Lambda.shape[0] :, Lambda.shape[0] :] = np.diag(prior[name])
+        Lambda = grown
+        names.append(name)
+
+    for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target)):
+        ensure(s)
+        ensure(t)
+        H_t, H_yaw, H_p = shot_jacobians(np.asarray(position_world[s], float), np.asarray(position_world[t], float))
+        J_s = np.hstack([H_t, H_yaw])[:, free[s]]
+        J_t = H_p[:, free[t]]
+        W = np.diag(1.0 / log.shot_sigmas_rae[i] ** 2)
+        J = np.hstack([J_s, J_t])
+        idx = np.concatenate([index(s), index(t)])
+        Lambda[np.ix_(idx, idx)] += J.T @ W @ J
+        for name in (s, t):
+            if last_use[name] == i and name not in final:
+                drop = index(name)
+                keep = np.setdiff1d(np.arange(Lambda.shape[0]), drop)
+                L_kd = Lambda[np.ix_(keep, drop)]
+                Lambda = Lambda[np.ix_(keep, keep)] - L_kd @ np.linalg.solve(Lambda[np.ix_(drop, drop)], L_kd.T)
+                names.remove(name)
+    covariance = np.linalg.inv(Lambda)
+    out: dict[str, FloatArray] = {}
+    for name in names:
+        size = 4 if name in log.station_tilt else 3
+        C = np.zeros((size, size))
+        idx = index(name)
+        C[np.ix_(free[name], free[name])] = covariance[np.ix_(idx, idx)]
+        out[name] = C
+    return out

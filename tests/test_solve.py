@@ -102,3 +102,24 @@ def test_paper_recursion_is_conservative_when_children_stay_for_two_parent_stops
     batch = solve(campaign.log).covariance(last)
     assert np.linalg.eigvalsh(analytic - batch).min() > -1e-6 * np.abs(analytic).max()
     assert np.all(np.diag(batch) / np.diag(analytic) > 0.5)
+
+
+LANDMARKS = [{"name": f"L{i}", "xy_m": (x, 30.0 if i % 2 else -30.0), "height_m": 1.5} for i, x in enumerate(range(0, 120, 40))]
+TWO_STOP_DANCE = [{"move": ["c1", "c2"]}, {"shoot": ["c1", "c2"]}, {"move": ["parent"]}, {"shoot": ["c1", "c2"]},
+                  {"move": ["parent"]}, {"shoot": ["c1", "c2"]}]
+
+
+@pytest.mark.parametrize("case", ["fig1", "two_parent_stops", "landmarks"])
+def test_exact_sequential_information_equals_batch_for_any_schedule(case: str) -> None:
+    from cpsgraph.analytic import sequential_information_covariances
+
+    extra = {"two_parent_stops": {"dance": TWO_STOP_DANCE}, "landmarks": {"landmarks": LANDMARKS}}.get(case, {})
+    campaign = simulate(scenario(n_stops=21, slope=(0.06, -0.03), **extra))
+    last = campaign.parent_stops[-1]
+    exact = sequential_information_covariances(campaign.log, *truth_geometry(campaign))
+    assert last in exact
+    batch = solve(campaign.log).covariance(last)
+    assert rel(exact[last], batch) < 2e-3
+    if case == "fig1":  # where the paper's recursion is exact, the two GTSAM-free computations agree
+        paper = analytic_covariances(campaign.log, *truth_geometry(campaign))[last]
+        assert rel(exact[last], paper) < 1e-6
