@@ -57,7 +57,7 @@ def solve(
     method: Annotated[str, typer.Option(help="batch | isam2")] = "batch",
     model: Annotated[str, typer.Option(help="fast (C++ factors) | reference (Python CustomFactor)")] = "fast",
 ) -> None:
-    """Solve a campaign log; write estimates.csv with world-frame sigmas."""
+    """Solve a campaign log; write estimates.csv (world-frame sigmas), trajectory.tum and summary.json."""
     from cpsgraph.campaign.log import read_log
     from cpsgraph.graph.solve import solve as run_solve
     from cpsgraph.outputs import write_estimates
@@ -70,6 +70,10 @@ def solve(
     solution = run_solve(log, method=method, model=model)  # type: ignore[arg-type]
     out.mkdir(parents=True, exist_ok=True)
     write_estimates(solution, out / "estimates.csv")
+    from cpsgraph.mapping.export import write_tum
+
+    # The parent's stops as a TUM trajectory (t = stop index) for evo.
+    write_tum(out / "trajectory.tum", list(range(len(solution.stations))), [solution.pose(s) for s in solution.stations])
     last = solution.stations[-1]
     summary = {"log": str(log_dir), "method": method, "model": model, "n_shots": log.n_shots, "n_stations": len(solution.stations),
                "n_points": len(solution.points), "last_station": last, "last_position_m": solution.position(last).tolist(),
@@ -81,7 +85,8 @@ def solve(
         positions, _ = read_truth(truth)
         summary["last_position_error_m"] = float(((solution.position(last) - positions[last]) ** 2).sum() ** 0.5)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    console.print(f"wrote {out / 'estimates.csv'} ({method}): last stop {last} sigma_xy = {summary['last_sigma_xy_m'] * 1000:.2f} mm")
+    console.print(f"wrote {out}/estimates.csv, trajectory.tum, summary.json ({method}): last stop {last} "
+                  f"sigma_xy = {summary['last_sigma_xy_m'] * 1000:.2f} mm")
 
 
 @app.command()
