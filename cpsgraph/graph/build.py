@@ -94,9 +94,6 @@ def build_graph(
         keys[name] = station_key(i)
     for i, name in enumerate(log.points):
         keys[name] = point_key(i)
-    for name in log.control:
-        if name not in keys:  # pragma: no cover - read_log rejects controls that nothing uses
-            raise KeyError(name)
 
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
@@ -105,6 +102,7 @@ def build_graph(
         built.shots_of_station.setdefault(station, []).append(i)
         built.shots_of_target.setdefault(target, []).append(i)
     added: set[str] = set()
+
     def add_variable(name: str, new_names: list[str], factor_ids: list[int]) -> None:
         if name in added:
             return
