@@ -43,12 +43,12 @@ def test_comparison_json_holds_every_method_and_metric(comparison_dir: Path) -> 
 
 def test_notebook_executes_on_the_comparison(comparison_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CPSGRAPH_NB_RESULTS", str(comparison_dir))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     notebook = nbformat.read(REPO / "notebooks" / "cps_vs_icp.ipynb", as_version=4)
     NotebookClient(notebook, timeout=120, kernel_name="python3", resources={"metadata": {"path": str(REPO / "notebooks")}}).execute()
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     assert any(o.get("output_type") == "display_data" for o in outputs)
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 3  # error growth, histograms, ICP failures
 
 
 def test_bad_compare_config_names_the_field(tmp_path: Path) -> None:
