@@ -12,7 +12,7 @@ import numpy as np
 from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.campaign.scenario import PARENT, ScenarioConfig
 from cpsgraph.errors import SimulationError
-from cpsgraph.geometry import ARCSEC_TO_RAD, FloatArray, shot_from_offset, wrap_angle
+from cpsgraph.geometry import ARCSEC_TO_RAD, FloatArray, predict_shot, shot_from_offset, wrap_angle, yaw_of
 
 logger = logging.getLogger(__name__)
 
@@ -200,15 +200,11 @@ def simulate(scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None,
         if line_of_sight is not None and not line_of_sight(t, p_prism):
             raise SimulationError(f"shot from {station} to {target} is blocked (no line of sight)")
         R_true = T.rotation().matrix()
-        d_body = R_true.T @ (p - t)
-        yaw = float(np.arctan2(R_true[1, 0], R_true[0, 0]))
-        roll_pitch = tilt_read[station] if errors.inclination_error else None
-        if roll_pitch is None:
-            R_comp = gtsam.Rot3.Ypr(0.0, *reversed(_true_tilt(R_true, yaw))).matrix()
-        else:
-            R_comp = gtsam.Rot3.Ypr(0.0, roll_pitch[1], roll_pitch[0]).matrix()
-        d_level = R_comp @ d_body
-        r, az, el = shot_from_offset(d_level)
+        if errors.inclination_error:  # the instrument levels its body-frame shot with the *measured* tilt
+            roll, pitch = tilt_read[station]
+            r, az, el = shot_from_offset(gtsam.Rot3.Ypr(0.0, pitch, roll).matrix() @ (R_true.T @ (p - t)))
+        else:  # perfect tilt compensation: the shot in the frame Rz(yaw)
+            r, az, el = predict_shot(t, yaw_of(R_true), p)
         if not ts.in_range(r):
             raise SimulationError(f"shot from {station} to {target}: range {r:.2f} m outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m")
         sigma_r = float(ts.sigma_range_m(r))
@@ -362,12 +358,6 @@ def _check_drivable(line_of_sight: LineOfSight | None, terrain, scenario: Scenar
     b = np.array([*stops_xy[k + 1], float(terrain.height(*stops_xy[k + 1])) + h])
     if not line_of_sight(a, b):
         raise SimulationError(f"parent stop P{k + 1:04d} is unreachable from P{k:04d}: the straight drive is blocked")
-
-
-def _true_tilt(R_world_body: FloatArray, yaw: float) -> tuple[float, float]:
-    """(roll, pitch) of a rotation with the given yaw (ZYX)."""
-    ypr = gtsam.Rot3(R_world_body).ypr()
-    return float(ypr[2]), float(ypr[1])
 
 
 def _odometry_reading(T_a: gtsam.Pose3, T_b: gtsam.Pose3, scenario: ScenarioConfig, rng: np.random.Generator, noise_scale: float, a: str, b: str) -> tuple[str, str, float, float, float]:

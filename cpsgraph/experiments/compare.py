@@ -147,7 +147,7 @@ def run_trial(args: tuple) -> dict:
     trial_start = time.perf_counter()
     icp_s = 0.0
     config, scene, terrain = load_mapping_experiment(experiment, Path(experiment_path))
-    raycaster = _raycaster(str(experiment_path) + json.dumps(experiment.get("overrides", {}), sort_keys=True), scene, terrain)
+    raycaster = _raycaster(scene.model_dump_json() + terrain.model_dump_json(), scene, terrain)
     icp_config = IcpConfig.model_validate(icp_config_data)
     rng = np.random.default_rng(trial_seed)
     campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=trial_seed)
