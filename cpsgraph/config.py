@@ -7,11 +7,17 @@ from pathlib import Path
 from typing import TypeVar
 
 import yaml
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from cpsgraph.errors import ConfigError
 
 ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+class StrictModel(BaseModel):
+    """Base of every configuration: an unknown field is an error, not silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 def format_validation_error(source: str, exc: ValidationError, section: str = "") -> str:

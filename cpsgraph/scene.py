@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from cpsgraph._open3d import import_open3d
-from cpsgraph.config import read_yaml, validate_config
+from cpsgraph.config import StrictModel, read_yaml, validate_config
 from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.terrain import TerrainConfig
@@ -59,26 +59,20 @@ def _check_positive(size_xyz_m: Vec3) -> Vec3:
     return size_xyz_m
 
 
-class BoxConfig(BaseModel):
+PositiveSize3 = Annotated[Vec3, AfterValidator(_check_positive)]
+
+
+class BoxConfig(StrictModel):
     """An oriented box: centre, full size along its own axes, yaw about world z."""
 
-    model_config = ConfigDict(extra="forbid")
-
     center_xyz_m: Vec3
-    size_xyz_m: Vec3
+    size_xyz_m: PositiveSize3
     yaw_rad: float = 0.0
     name: str = ""
 
-    @field_validator("size_xyz_m")
-    @classmethod
-    def _positive_size(cls, size_xyz_m: Vec3) -> Vec3:
-        return _check_positive(size_xyz_m)
 
-
-class CylinderConfig(BaseModel):
+class CylinderConfig(StrictModel):
     """A vertical cylinder standing on ``base_z_m`` (closed with caps)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     center_xy_m: Vec2
     radius_m: float = Field(gt=0.0)
@@ -88,10 +82,8 @@ class CylinderConfig(BaseModel):
     name: str = ""
 
 
-class GroundConfig(BaseModel):
+class GroundConfig(StrictModel):
     """A terrain height-field mesh z = terrain.height(x, y) over [min_xy, max_xy] sampled every ``step_m``."""
-
-    model_config = ConfigDict(extra="forbid")
 
     min_xy_m: Vec2
     max_xy_m: Vec2
@@ -104,25 +96,16 @@ class GroundConfig(BaseModel):
         return self
 
 
-class HallConfig(BaseModel):
+class HallConfig(StrictModel):
     """A closed axis-aligned room seen from inside: floor at ``base_z_m``, 4 walls, ceiling."""
 
-    model_config = ConfigDict(extra="forbid")
-
     center_xy_m: Vec2
-    size_xyz_m: Vec3
+    size_xyz_m: PositiveSize3
     base_z_m: float = 0.0
 
-    @field_validator("size_xyz_m")
-    @classmethod
-    def _positive_size(cls, size_xyz_m: Vec3) -> Vec3:
-        return _check_positive(size_xyz_m)
 
-
-class SceneConfig(BaseModel):
+class SceneConfig(StrictModel):
     """The primitives of one scene; at least one must be present."""
-
-    model_config = ConfigDict(extra="forbid")
 
     description: str = ""
     hall: HallConfig | None = None

@@ -6,15 +6,14 @@ Robots stand on it: the simulator takes each stop's height and body tilt from th
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from cpsgraph.config import StrictModel
 from cpsgraph.geometry import FloatArray
 
 
-class TerrainConfig(BaseModel):
+class TerrainConfig(StrictModel):
     """z(x, y) = z0 + slope_x * x + slope_y * y + amplitude * sin(2 pi x / wavelength) * cos(2 pi y / wavelength)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     z0_m: float = 0.0
     slope_x: float = Field(0.0, description="dz/dx, dimensionless (0.05 = 5 % grade)")

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
+from cpsgraph.config import StrictModel
 from cpsgraph.sensors.attitude import AttitudeSensorConfig
 from cpsgraph.sensors.odometry import OdometryConfig
 from cpsgraph.sensors.total_station import TotalStationConfig
@@ -14,11 +15,7 @@ from cpsgraph.terrain import TerrainConfig
 PARENT = "parent"
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class ChildSlot(_Strict):
+class ChildSlot(StrictModel):
     """Where a child stops, relative to its anchor parent stop, in that stop's heading frame."""
 
     name: str
@@ -26,7 +23,7 @@ class ChildSlot(_Strict):
     left_m: float
 
 
-class FormationConfig(_Strict):
+class FormationConfig(StrictModel):
     children: list[ChildSlot] = Field(
         default_factory=lambda: [ChildSlot(name="child1", forward_m=5.0, left_m=10.0), ChildSlot(name="child2", forward_m=5.0, left_m=-10.0)],
         min_length=2,
@@ -42,7 +39,7 @@ class FormationConfig(_Strict):
         return children
 
 
-class RouteConfig(_Strict):
+class RouteConfig(StrictModel):
     """The parent's stops: every ``step_m`` of arc length along a polyline (or ``n_stops`` of them)."""
 
     waypoints_xy_m: list[tuple[float, float]] = Field(default_factory=lambda: [(0.0, 0.0), (100.0, 0.0)], min_length=2)
@@ -50,7 +47,7 @@ class RouteConfig(_Strict):
     n_stops: int | None = Field(None, ge=2, description="cap on the number of parent stops, the start included")
 
 
-class DanceStep(_Strict):
+class DanceStep(StrictModel):
     """One step of the dance: robots that move, children the parent shoots, or a scan."""
 
     move: list[str] = Field(default_factory=list)
@@ -63,13 +60,13 @@ def fig1_dance(children: list[str]) -> list[DanceStep]:
     return [DanceStep(move=children), DanceStep(shoot=children), DanceStep(move=[PARENT]), DanceStep(shoot=children, scan=True)]
 
 
-class InstrumentsConfig(_Strict):
+class InstrumentsConfig(StrictModel):
     total_station: TotalStationConfig = Field(default_factory=TotalStationConfig)
     attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
 
 
-class ErrorSourcesConfig(_Strict):
+class ErrorSourcesConfig(StrictModel):
     """The error sources the paper names (section 2.2, 3.2); all off by default (pure instrument noise)."""
 
     prism_centering_sigma_m: float = Field(0.0, ge=0.0, description="per-shot 3D offset of the corner cube's apparent centre")
@@ -87,7 +84,7 @@ class ErrorSourcesConfig(_Strict):
         return bool(self.prism_centering_sigma_m or self.inclination_error or self.short_range_extra_sigma_m)
 
 
-class LandmarkConfig(_Strict):
+class LandmarkConfig(StrictModel):
     """A stable landmark: a fixed prism (or surveyed target) shared by many stops (back-projection)."""
 
     name: str
@@ -97,7 +94,7 @@ class LandmarkConfig(_Strict):
     sigma_xyz_m: float = Field(0.0, ge=0.0, description="control sigma when surveyed (0 = fixed)")
 
 
-class LandmarkRuleConfig(_Strict):
+class LandmarkRuleConfig(StrictModel):
     """When the parent shoots landmarks: every stop in sight and range, or a budget."""
 
     mode: Literal["all_in_sight", "budget"] = "all_in_sight"
@@ -105,7 +102,7 @@ class LandmarkRuleConfig(_Strict):
     every_n_stops: int = Field(1, ge=1, description="budget mode: only every n-th parent stop")
 
 
-class VisibilityConfig(_Strict):
+class VisibilityConfig(StrictModel):
     """How the dance adapts a child's stop to keep line of sight (when a scene is given)."""
 
     lateral_scales: list[float] = Field(default_factory=lambda: [1.0, 0.75, 1.25, 0.5, 1.5, 0.35])
@@ -113,7 +110,7 @@ class VisibilityConfig(_Strict):
     path_check_height_m: float = Field(0.3, ge=0.0, description="height above terrain of the parent's drive check")
 
 
-class ScenarioConfig(_Strict):
+class ScenarioConfig(StrictModel):
     name: str = "scenario"
     seed: int = 0
     terrain: TerrainConfig = Field(default_factory=TerrainConfig)

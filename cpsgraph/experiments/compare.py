@@ -28,12 +28,12 @@ from typing import Any, Literal
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cpsgraph.baselines import dead_reckoning
 from cpsgraph.campaign.filters import without_targets
 from cpsgraph.campaign.scenario import LandmarkConfig, LandmarkRuleConfig
-from cpsgraph.config import read_yaml, validate_config
+from cpsgraph.config import StrictModel, read_yaml, validate_config
 from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.experiments.mapping_run import deep_update, load_mapping_experiment
 from cpsgraph.experiments.output_dir import atomic_output_dir
@@ -48,6 +48,7 @@ from cpsgraph.mapping.icp_calibration import (
     icp_between_factor,
     icp_trials_for_pairs,
 )
+from cpsgraph.progress import progress_bar
 from cpsgraph.scene import SceneRaycaster
 from cpsgraph.sensors.laser_scanner import simulate_scan
 from cpsgraph.simulate import simulate
@@ -59,9 +60,7 @@ EXTRA_METHODS = ("icp_kiss",)
 METRICS = ("final_error_percent", "ate_rmse_m", "map_accuracy_rms_m", "runtime_s")
 
 
-class CompareConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class CompareConfig(StrictModel):
     kind: Literal["compare"] = "compare"
     name: str
     description: str = ""
@@ -354,11 +353,8 @@ def run_compare(config_path: str | os.PathLike[str], out_dir: str | os.PathLike[
     calibration_s = time.perf_counter() - start
     jobs = [(experiment, str(experiment_path), config.seed + k, config.icp.model_dump(), calibration, config.methods, config.map_accuracy_points)
             for k in range(config.trials)]
-    show = progress if progress is not None else os.isatty(2)
-    from cpsgraph.experiments.mapping_run import _progress
-
     results: list[dict] = []
-    with _progress(show) as bar:
+    with progress_bar(progress) as bar:
         task = bar.add_task(f"compare {config.name}", total=len(jobs))
         if config.workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=min(config.workers, len(jobs))) as pool:

@@ -13,11 +13,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cpsgraph.analytic import analytic_covariances
 from cpsgraph.campaign.scenario import ScenarioConfig
-from cpsgraph.config import validate_config
+from cpsgraph.config import StrictModel, validate_config
 from cpsgraph.experiments.output_dir import atomic_output_dir
 from cpsgraph.graph.solve import solve
 from cpsgraph.simulate import simulate
@@ -27,14 +27,12 @@ logger = logging.getLogger(__name__)
 PAPER_SIGMA_XY2_M2 = 0.0203
 
 
-class FormationCandidate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FormationCandidate(StrictModel):
     forward_m: float
     left_m: float = Field(gt=0.0, description="children at +left and -left")
 
 
-class KilometreConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class KilometreConfig(StrictModel):
     kind: str = "kilometre"
     scenario: ScenarioConfig
     formations: list[FormationCandidate] = Field(min_length=1)

@@ -31,21 +31,21 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cpsgraph.campaign.log import write_log
 from cpsgraph.campaign.scenario import ScenarioConfig
-from cpsgraph.config import validate_config
+from cpsgraph.config import StrictModel, validate_config
 from cpsgraph.errors import ConfigError, MappingError
 from cpsgraph.experiments.output_dir import atomic_output_dir
 from cpsgraph.geometry import FloatArray, wrap_angle
 from cpsgraph.graph.solve import Solution, solve
+from cpsgraph.progress import progress_bar
 from cpsgraph.mapping import assemble_map, map_accuracy, scan_to_world, write_las, write_mesh_ply, write_ply, write_tum
 from cpsgraph.outputs import TRUTH_COLUMNS, truth_rows
 from cpsgraph.scene import SceneConfig, SceneRaycaster, build_scene_mesh, load_scene
@@ -85,11 +85,7 @@ OUTPUT_FILES = (
 )
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class PaperFigures(_Strict):
+class PaperFigures(StrictModel):
     """What the paper reports for this experiment (for the side-by-side comparison)."""
 
     final_error_percent: float = Field(gt=0.0)
@@ -99,7 +95,7 @@ class PaperFigures(_Strict):
     section: str = ""
 
 
-class MappingExperimentConfig(_Strict):
+class MappingExperimentConfig(StrictModel):
     kind: Literal["mapping"] = "mapping"
     name: str
     description: str = ""
@@ -201,16 +197,6 @@ def _stats(distances_m: FloatArray) -> dict[str, float]:
     }
 
 
-def _progress(enabled: bool):
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=Console(stderr=True), transient=True, disable=not enabled,
-    )
-
-
 def _shot_step(campaign: SimulatedCampaign, station: str, target: str) -> int:
     """The CPS step a shot belongs to: the step after the later of its two ends stopped.
 
@@ -237,8 +223,6 @@ def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | N
     start = time.perf_counter()
     config_path = Path(config_path)
     config, scene, terrain = load_mapping_experiment(data, config_path)
-    if progress is None:
-        progress = sys.stderr.isatty()
     seed = config.effective_seed
     timings: dict[str, float] = {}
 
@@ -247,7 +231,7 @@ def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | N
         timings[stage] = now - t0
         return now
 
-    with atomic_output_dir(Path(out_dir)) as scratch, _progress(progress) as bar:
+    with atomic_output_dir(Path(out_dir)) as scratch, progress_bar(progress) as bar:
         task = bar.add_task(f"{config.name}: scene", total=None)
         t = time.perf_counter()
         mesh = build_scene_mesh(scene, terrain)

@@ -35,9 +35,10 @@ from typing import Any, Literal
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from cpsgraph._open3d import import_open3d
+from cpsgraph.config import StrictModel
 from cpsgraph.errors import MappingError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.sensors.laser_scanner import as_pose_matrix, transform_points
@@ -48,10 +49,8 @@ IcpBackend = Literal["open3d_gicp", "open3d_point_to_plane", "kiss_icp"]
 DEFAULT_VOXEL_SIZE_M: dict[str, float] = {"open3d_gicp": 0.1, "open3d_point_to_plane": 0.1, "kiss_icp": 0.3}
 
 
-class IcpConfig(BaseModel):
+class IcpConfig(StrictModel):
     """Registration settings and the acceptance rules (all SI)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     backend: IcpBackend = "open3d_gicp"
     voxel_size_m: float | None = Field(

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from cpsgraph.config import StrictModel
 from cpsgraph.geometry import ARCSEC_TO_RAD
 
 
-class AttitudeSensorConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class AttitudeSensorConfig(StrictModel):
     # MD900T class inclinometers resolve a few arcsec and are accurate to ~0.01 deg = 36 arcsec.
     sigma_tilt_arcsec: float = Field(36.0, ge=0.0, description="1-sigma of roll and of pitch")
 

@@ -26,8 +26,9 @@ from typing import Any, Protocol
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from cpsgraph.config import StrictModel
 from cpsgraph.errors import ConfigError
 from cpsgraph.geometry import FloatArray
 
@@ -38,10 +39,8 @@ Vec3 = tuple[float, float, float]
 REAL_SCAN_DURATION_S = 37.8  # one full 3-D scan of the CPS-V parent (paper §3.1)
 
 
-class BodyMaskConfig(BaseModel):
+class BodyMaskConfig(StrictModel):
     """Axis-aligned box in the *body* frame; returns inside it (the robot itself) are dropped."""
-
-    model_config = ConfigDict(extra="forbid")
 
     min_xyz_m: Vec3 = (-0.6, -0.45, -0.2)
     max_xyz_m: Vec3 = (0.6, 0.45, 0.7)
@@ -53,10 +52,8 @@ class BodyMaskConfig(BaseModel):
         return self
 
 
-class LaserScannerConfig(BaseModel):
+class LaserScannerConfig(StrictModel):
     """LMS200 + yaw table; defaults from paper Table 2 (80 m, 180°, 10 mm / 0.5°)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     slit_min_elevation_deg: float = Field(-90.0, ge=-90.0, le=90.0)
     slit_max_elevation_deg: float = Field(90.0, ge=-90.0, le=90.0)

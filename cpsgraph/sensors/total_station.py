@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from cpsgraph.config import StrictModel
 from cpsgraph.geometry import ARCSEC_TO_RAD, FloatArray
 
 
-class TotalStationConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class TotalStationConfig(StrictModel):
     sigma_range_constant_m: float = Field(0.003, ge=0.0)
     sigma_range_ppm: float = Field(2.0, ge=0.0, description="parts per million of the range")
     sigma_azimuth_arcsec: float = Field(5.0, ge=0.0)
