@@ -288,14 +288,25 @@ def import_gama_command(
     network: Annotated[Path, typer.Argument(help="GNU Gama gama-local XML network (.gkf)")],
     out: Annotated[Path, typer.Option("--out", help="campaign log folder to write (format 2)")],
     overwrite: Overwrite = False,
+    heights: Annotated[
+        str,
+        typer.Option(
+            "--heights",
+            help="exact: instrument/target heights as setup and prism ties (default); "
+            "gama: slope distances and zenith angles reduced to the marks as gama-local does",
+        ),
+    ] = "exact",
 ) -> None:
     """Import a gama-local network; say in one line each what is left out, as Gama does."""
+    from cpsgraph.campaign.gama import HEIGHT_MODELS
     from cpsgraph.campaign.log import write_log
     from cpsgraph.estimation.screening import screened_gama_import
     from cpsgraph.io.atomic import prepare_output
 
+    if heights not in HEIGHT_MODELS:
+        raise CpsError(f"--heights must be {' or '.join(HEIGHT_MODELS)}, not {heights!r}")
     prepare_output(out, overwrite, inputs=[network])
-    imported = screened_gama_import(network)
+    imported = screened_gama_import(network, heights)
     write_log(imported.log, out, overwrite=overwrite)
     for note in imported.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)

@@ -75,7 +75,8 @@ def test_adjusted_coordinates_and_sigmas_match_gama(solution) -> None:
         worst_m = max(worst_m, float(np.abs(solution.position(name) - gama["enu"][name]).max()))
         sigma = np.sqrt(np.diag(solution.covariance(name)))
         worst_sigma = max(worst_sigma, float(np.abs(sigma / gama["sigma_enu"][name] - 1).max()))
-    # measured: 1.17 mm (east of 1013-1015), sigma 0.21 %; see docs/campaign_log.md on Gama's reductions
+    # measured: 1.17 mm (east of 1013-1015), sigma 0.21 %: the exact height model, not Gama's reduction
+    # (--heights gama: 0.21 mm, tests/test_gama_heights.py; why, docs/campaign_log.md)
     assert worst_m < 1.2e-3
     assert worst_sigma < 0.02
 
@@ -213,7 +214,8 @@ def test_standardized_residuals_and_redundancy_match_gama(imported, solution) ->
             dq.append(c.redundancy - qrr)
     dw, dq = np.abs(dw), np.abs(dq)
     # measured: median |dw| 0.005, 95 % within 0.08; the largest, 0.97 of 32.9, is the distance between
-    # the fixed points 04-1057/1 and 04-1057, which Gama reduces for heights without its zenith angle
+    # the fixed points 04-1057/1 and 04-1057, which Gama reduces for heights with the zenith angle it
+    # leaves out (tests/test_gama_heights.py: with --heights gama every |dw| is within 0.011)
     assert len(dw) == 249 and np.median(dw) < 0.01 and np.percentile(dw, 95) < 0.1 and dw.max() < 1.0
     assert len(dq) == 190 and np.percentile(dq, 95) < 0.01
 

@@ -17,6 +17,14 @@ What maps to what (units and conventions from Gama's input manual, folded into d
 
 Gama leaves out observations whose absolute term (from approximate coordinates) exceeds ``tol-abs``
 and coordinates that no observation determines; so does the importer, one note line each.
+
+Heights (``heights=``): ``"exact"`` (the default) keeps ``from_dh``/``to_dh`` as setup and prism ties,
+so every shot is modelled from the instrument centre to the reflector; ``"gama"`` reduces each slope
+distance and zenith angle to the marks before the adjustment, as gama-local does (its reduced values
+are the ``<obs>`` of its output): with d = s sin z, v = s cos z of the *measured* pair of the same
+shot, z' = atan2(d, v + hi - ht) and s' = hypot(d, v + hi - ht) (1 - ht / R), R = 6 378 137 m.  The
+formula is read off Gama's published output (zoltan-test_3d_dms: all 57 reduced zenith angles to
+1e-4 cc, all 59 reduced slope distances to 0.3 um; tests/test_gama.py); Gama's manual does not state it.
 """
 
 from __future__ import annotations
@@ -38,6 +46,10 @@ GON_TO_RAD = math.pi / 200.0
 FREE_SIGMA_M = 1e4  # a coordinate Gama adjusts on a partly fixed point
 AXES = {"n": (0.0, 1.0), "s": (0.0, -1.0), "e": (1.0, 0.0), "w": (-1.0, 0.0)}
 TILT_SIGMA_RAD = 1e-4  # setups are levelled tripods: the tilt is not used by levelled shots
+# The radius of gama-local's reduction of slope distances (fitted to its output: the WGS84 semi-major
+# axis reproduces all 59 reduced distances of zoltan-test_3d_dms to 0.3 um).
+GAMA_EARTH_RADIUS_M = 6378137.0
+HEIGHT_MODELS = ("exact", "gama")
 
 
 @dataclass
@@ -366,13 +378,43 @@ def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row])
     )
 
 
-def import_gama(path: str | Path) -> GamaImport:
+def reduce_heights_like_gama(reader: _Reader) -> None:
+    """Reduce every slope distance and zenith angle to the marks (instrument and target heights 0)
+    from the measured pair of its shot, as gama-local does (module docstring); directions need no
+    reduction.  A component whose shot lacks the other one cannot be reduced so and is refused."""
+    for row in reader.rows:
+        hi = reader.setups[row.station][1] or 0.0
+        ht = row.target_height_m or 0.0
+        s, el = row.rae[0], row.rae[2]
+        if hi == 0.0 and ht == 0.0:
+            continue
+        if math.isnan(s) != math.isnan(el):
+            raise LogFormatError(
+                f"{reader.path}: {row.element}: --heights gama reduces a slope distance with the zenith "
+                "angle of the same shot (and back); this one has no partner: use --heights exact"
+            )
+        if math.isnan(s):
+            continue
+        d, v = s * math.cos(el), s * math.sin(el) + hi - ht
+        row.rae[0] = math.hypot(d, v) * (1.0 - ht / GAMA_EARTH_RADIUS_M)
+        row.rae[2] = math.atan2(v, d)
+        row.target_height_m = 0.0
+    for station, (point, _) in reader.setups.items():
+        reader.setups[station] = (point, 0.0)
+
+
+def import_gama(path: str | Path, heights: str = "exact") -> GamaImport:
     """Read a gama-local network into a campaign log; ``notes`` say what is left out.  The screening
     of gross absolute terms needs approximate coordinates (the estimation stage): see
-    :func:`cpsgraph.estimation.screening.gross_absolute_terms` and :meth:`GamaImport.leave_out`."""
+    :func:`cpsgraph.estimation.screening.gross_absolute_terms` and :meth:`GamaImport.leave_out`.
+    ``heights``: ``"exact"`` (setup and prism ties) or ``"gama"`` (reduced to the marks as Gama does)."""
+    if heights not in HEIGHT_MODELS:
+        raise LogFormatError(f"heights={heights!r} is not one of {', '.join(HEIGHT_MODELS)}")
     reader = _Reader(Path(path))
     reader.read_points()
     reader.read_observations()
+    if heights == "gama":
+        reduce_heights_like_gama(reader)
     notes: list[str] = []
     control = _control(reader, notes)
     if not control:

@@ -57,7 +57,8 @@ def _mean_orientations(log: CampaignLog, offsets: list[np.ndarray]) -> dict[str,
     }
 
 
-def screened_gama_import(path: str | Path) -> GamaImport:
-    """A gama-local network as a log, without what Gama leaves out (notes say what, one line each)."""
-    imported = import_gama(path)
+def screened_gama_import(path: str | Path, heights: str = "exact") -> GamaImport:
+    """A gama-local network as a log, without what Gama leaves out (notes say what, one line each);
+    ``heights`` as in :func:`cpsgraph.campaign.gama.import_gama`."""
+    imported = import_gama(path, heights)
     return imported.leave_out(gross_absolute_terms(imported.log, imported.tol_abs_m))
