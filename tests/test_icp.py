@@ -278,3 +278,45 @@ def test_between_factor_frames_and_rejection() -> None:
     np.testing.assert_allclose(_calibration("inflation").covariance_for(registration), np.eye(6) * 1e-4)
     with pytest.raises(MappingError, match="rejected"):
         icp_between_factor(X(1), X(2), _registration(T_i.between(T_j), accepted=False), _calibration())
+
+
+def _small_correlated_covariance() -> np.ndarray:
+    """A precise registration (10 urad, 0.1 mm) whose yaw and x errors correlate (rho = 0.8): every
+    off-diagonal entry is below 1e-9 in absolute value, where GTSAM's "smart" constructor goes diagonal."""
+    sigmas = np.array([1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4])
+    rho = np.eye(6)
+    rho[2, 3] = rho[3, 2] = 0.8
+    rho[0, 4] = rho[4, 0] = -0.6
+    return rho * np.outer(sigmas, sigmas)
+
+
+@pytest.mark.parametrize("mode", ["empirical", "inflation"])
+@pytest.mark.parametrize("kernel", ["none", "cauchy"])
+def test_icp_noise_model_keeps_the_intended_covariance(mode: str, kernel: str) -> None:
+    C = _small_correlated_covariance()
+    assert np.max(np.abs(C - np.diag(np.diag(C)))) < 1e-9
+    # the case this test guards: GTSAM's default constructor would silently drop the correlations
+    assert isinstance(gtsam.noiseModel.Gaussian.Covariance(C), gtsam.noiseModel.Diagonal)
+    calibration = _calibration(mode, kernel)
+    calibration.covariance_6x6 = C
+    registration = _registration(_pose(1.0, 2.0, 0.3))
+    registration.information_6x6 = np.linalg.inv(C)  # inflation 1: covariance_for = C again
+    model = calibration.noise_model(registration)
+    gaussian = model.noise() if kernel != "none" else model
+    np.testing.assert_allclose(gaussian.R().T @ gaussian.R(), np.linalg.inv(C), rtol=1e-9)
+    errors = np.random.default_rng(3).multivariate_normal(np.zeros(6), C, size=20)
+    whitened = np.array([np.sum(gaussian.whiten(e) ** 2) for e in errors])
+    np.testing.assert_allclose(whitened, nees(errors, C), rtol=1e-9)
+
+
+def test_icp_noise_model_of_a_simulated_registration(pair: dict) -> None:
+    """On a real GICP registration (inflation mode): the factor's information is k^-1 times the
+    registration's, entry by entry (the correlations of a hall pair are strong: a hall is weak along its axis)."""
+    source_target = pair["scans"][4]
+    registration = register(source_target[1], source_target[0], pair["T_guess"], IcpConfig())
+    assert registration.accepted
+    calibration = _calibration("inflation", "none")
+    calibration.inflation = 30.0
+    model = calibration.noise_model(registration)
+    info = np.asarray(registration.information_6x6) / 30.0
+    np.testing.assert_allclose(model.R().T @ model.R(), 0.5 * (info + info.T), rtol=1e-6, atol=1e-9 * np.abs(info).max())

@@ -38,6 +38,7 @@ import numpy as np
 from scipy import stats
 
 from cpsgraph.errors import MappingError
+from cpsgraph.estimation.factors import gaussian_noise
 from cpsgraph.geometry import FloatArray
 from cpsgraph.registration.icp import Registration
 
@@ -99,8 +100,14 @@ class IcpNoiseCalibration:
         return 0.5 * (cov + cov.T)
 
     def noise_model(self, registration: Registration) -> gtsam.noiseModel.Base:
-        """Gaussian with :meth:`covariance_for`, wrapped in the robust kernel."""
-        gaussian = gtsam.noiseModel.Gaussian.Covariance(self.covariance_for(registration))
+        """Gaussian with :meth:`covariance_for`, wrapped in the robust kernel.
+
+        Built with ``factors.gaussian_noise`` (``smart=False``): GTSAM's default constructor turns a
+        covariance whose off-diagonal entries are ALL below 1e-9 (absolute) into a diagonal one: a
+        precise registration (10 urad, 0.1 mm: cross terms sigma_i sigma_j rho <= 1e-9) would silently
+        lose every correlation (tests/test_icp.py).  The calibrated covariances of the comparisons are
+        far above that (experiments/README.md, "CPS vs ICP"), so their figures did not move."""
+        gaussian = gaussian_noise(self.covariance_for(registration))
         if self.robust_kernel == "none":
             return gaussian
         if self.robust_kernel == "huber":
