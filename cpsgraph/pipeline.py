@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -112,12 +113,18 @@ def solve_stage(folder: CampaignFolder, options: MapOptions) -> tuple[Solution, 
     """The campaign's log (without the landmark shots unless ``options.landmarks``), solved with the
     quality control of ``cpsgraph solve`` (global test, w-tests, MDB; no snooping: a flagged shot is
     reported, the map is built from the adjustment as it stands)."""
+    return solve_log(folder.log, folder.info.landmarks, options)
+
+
+def solve_log(
+    log: CampaignLog, landmark_names: Iterable[str], options: MapOptions
+) -> tuple[Solution, Any, dict[str, Any]]:
+    """:func:`solve_stage` on a log in memory (``cpsgraph compare`` solves its simulated campaigns here)."""
     from cpsgraph.estimation.build import build_graph
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
     from cpsgraph.estimation.snooping import solve_with_quality_control
 
-    log = folder.log
-    landmarks = set(folder.info.landmarks) & set(log.shot_target)
+    landmarks = set(landmark_names) & set(log.shot_target)
     dropped = 0
     if landmarks and not options.landmarks:
         plain = without_targets(log, landmarks)
@@ -151,30 +158,53 @@ def refine_stage(folder: CampaignFolder, solution: Solution, options: MapOptions
     between-factor with the calibrated noise (``icp.yaml``); the log is solved again with them.
 
     Scans are read two at a time (the previous one is kept, in the body frame)."""
+    settings = read_icp_calibration(folder)
+    T_body_scanner = folder.rig.T_body_scanner
+
+    def body(stop: str) -> FloatArray:
+        points_scanner = read_scan(folder.scan_files[stop], folder.rig).points_scanner_xyz
+        return scan_to_world(points_scanner, np.eye(4), T_body_scanner)
+
+    scans_body = ((stop, body(stop)) for stop in folder.scan_stations)
+    refined, figures, _ = refine_with_icp(
+        solution, scans_body, settings.icp, settings.calibration(), options.method, settings.noise.note
+    )
+    return refined, figures
+
+
+def refine_with_icp(
+    solution: Solution,
+    scans_body: Iterable[tuple[str, FloatArray]],
+    icp: Any,
+    calibration: Any,
+    method: str,
+    note: str = "",
+) -> tuple[Solution, dict[str, Any], list[Any]]:
+    """:func:`refine_stage` on scans given as ``(stop, points in the body frame)`` in scan order (an
+    iterable: only two are held at a time).  ``calibration=None`` (ICP that could not be calibrated)
+    registers but adds no factor.  Returns the re-solved solution, the ``icp`` figures and the
+    registrations (entry i: scan i+1 registered onto scan i)."""
     from cpsgraph.estimation.build import ExtraFactor
     from cpsgraph.registration.icp import register
     from cpsgraph.registration.noise_model import icp_between_factor
 
-    settings = read_icp_calibration(folder)
-    calibration = settings.calibration()
-    T_body_scanner = folder.rig.T_body_scanner
-    stops = folder.scan_stations
     extra: list[ExtraFactor] = []
     counts = {"registrations": 0, "accepted": 0, "rejected": 0, "not_converged": 0}
+    registrations = []
+    stops: list[str] = []
     previous = None
-    for stop in stops:
-        body = scan_to_world(
-            read_scan(folder.scan_files[stop], folder.rig).points_scanner_xyz, np.eye(4), T_body_scanner
-        )
+    for stop, body in scans_body:
+        stops.append(stop)
         if previous is not None:
             before, cloud_before = previous
             T_initial = np.linalg.inv(solution.pose(before).matrix()) @ solution.pose(stop).matrix()
-            registration = register(body, cloud_before, T_initial, settings.icp)
+            registration = register(body, cloud_before, T_initial, icp)
+            registrations.append(registration)
             counts["registrations"] += 1
             counts["accepted"] += int(registration.accepted)
             counts["rejected"] += int(not registration.accepted)
             counts["not_converged"] += int(not registration.converged)
-            if registration.accepted:
+            if registration.accepted and calibration is not None:
                 extra.append(
                     ExtraFactor(
                         (before, stop),
@@ -183,16 +213,17 @@ def refine_stage(folder: CampaignFolder, solution: Solution, options: MapOptions
                     )
                 )
         previous = (stop, body)
-    refined = solve(solution.log, method=options.method, model="reference", extra_factors=extra)
+    refined = solve(solution.log, method=method, model="reference", extra_factors=extra)  # type: ignore[arg-type]
     moved = [float(np.linalg.norm(refined.position(s) - solution.position(s))) for s in stops]
-    return refined, {
+    figures = {
         "icp": {
             **counts,
-            "noise_mode": calibration.mode,
-            "note": settings.noise.note,
+            "noise_mode": calibration.mode if calibration is not None else "none",
+            "note": note,
             "max_scan_pose_change_m": max(moved) if moved else 0.0,
         }
     }
+    return refined, figures, registrations
 
 
 @dataclass

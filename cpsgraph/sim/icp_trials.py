@@ -25,7 +25,7 @@ from cpsgraph.registration.noise_model import (
     calibrate_from_trials,
 )
 from cpsgraph.sensors.laser_scanner import LaserScannerConfig
-from cpsgraph.sim.scan import simulate_scan
+from cpsgraph.sim.scan import ScannerEffectsConfig, simulate_scan
 from cpsgraph.sim.scene import SceneConfig, SceneRaycaster
 from cpsgraph.sim.terrain import TerrainConfig
 
@@ -120,10 +120,15 @@ def sample_pose_pairs(
 
 
 def scan_body_points(
-    raycaster: SceneRaycaster, T_world_body: gtsam.Pose3, scanner_config: LaserScannerConfig, rng: np.random.Generator
+    raycaster: SceneRaycaster,
+    T_world_body: gtsam.Pose3,
+    scanner_config: LaserScannerConfig,
+    rng: np.random.Generator,
+    effects: ScannerEffectsConfig | None = None,
 ) -> FloatArray:
-    """One simulated scan, in the body frame (scanner points moved by ``T_body_scanner``)."""
-    scan = simulate_scan(raycaster, T_world_body, scanner_config, rng)
+    """One simulated scan, in the body frame (scanner points moved by ``T_body_scanner``); ``effects``:
+    the scanner's error sources (``scenario.errors.scanner``; None = range noise only)."""
+    scan = simulate_scan(raycaster, T_world_body, scanner_config, rng, effects=effects)
     T_bs = scan.T_body_scanner
     return transform_points(scan.points_scanner_xyz, T_bs[:3, :3], T_bs[:3, 3])
 
@@ -146,13 +151,14 @@ def simulate_icp_trials(
     raycaster: SceneRaycaster | None = None,
     prior_sigma_translation_m: float = 0.03,
     prior_sigma_rotation_rad: float = 0.003,
+    effects: ScannerEffectsConfig | None = None,
     **pair_options: object,
 ) -> list[IcpTrial]:
     """n simulated registrations (accepted or not) with their errors against the truth."""
     raycaster = raycaster or SceneRaycaster.from_scene(scene, terrain)
     pairs = sample_pose_pairs(scene, terrain, raycaster, scanner_config, n, rng, **pair_options)  # type: ignore[arg-type]
     return icp_trials_for_pairs(
-        pairs, raycaster, scanner_config, icp_config, rng, prior_sigma_translation_m, prior_sigma_rotation_rad
+        pairs, raycaster, scanner_config, icp_config, rng, prior_sigma_translation_m, prior_sigma_rotation_rad, effects
     )
 
 
@@ -164,12 +170,13 @@ def icp_trials_for_pairs(
     rng: np.random.Generator,
     prior_sigma_translation_m: float = 0.03,
     prior_sigma_rotation_rad: float = 0.003,
+    effects: ScannerEffectsConfig | None = None,
 ) -> list[IcpTrial]:
     """Registrations of given true pose pairs (e.g. drawn along a campaign's route), from perturbed priors."""
     trials = []
     for T_i, T_j in pairs:
-        target = scan_body_points(raycaster, T_i, scanner_config, rng)
-        source = scan_body_points(raycaster, T_j, scanner_config, rng)
+        target = scan_body_points(raycaster, T_i, scanner_config, rng, effects)
+        source = scan_body_points(raycaster, T_j, scanner_config, rng, effects)
         T_ij = T_i.between(T_j)
         T_init = perturb_pose(T_ij.matrix(), prior_sigma_rotation_rad, prior_sigma_translation_m, rng)
         result = register(source, target, T_init, icp_config)
@@ -194,6 +201,7 @@ def calibrate_icp_noise(
     prior_sigma_translation_m: float = 0.03,
     prior_sigma_rotation_rad: float = 0.003,
     raycaster: SceneRaycaster | None = None,
+    effects: ScannerEffectsConfig | None = None,
     **pair_options: object,
 ) -> IcpNoiseCalibration:
     """Simulate ``n_train + n_test`` registrations in the scene and fit the ICP noise model.
@@ -206,6 +214,7 @@ def calibrate_icp_noise(
         raycaster=raycaster,
         prior_sigma_translation_m=prior_sigma_translation_m,
         prior_sigma_rotation_rad=prior_sigma_rotation_rad,
+        effects=effects,
         **pair_options,
     )
     train = simulate_icp_trials(scene, terrain, scanner_config, icp_config, n_train, rng, **common)  # type: ignore[arg-type]

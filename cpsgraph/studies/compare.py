@@ -70,7 +70,10 @@ class CompareConfig(StrictModel):
     trials: int = Field(20, ge=1)
     workers: int = Field(2, ge=1)
     seed: int = 1000
-    map_accuracy_points: int = Field(30000, ge=100, description="map points sampled for accuracy, per method")
+    map_accuracy_points: int | None = Field(
+        30000, ge=100, description="raw map points measured for accuracy (the same sample for every method of a "
+        "trial); null: every point, as `cpsgraph map`"
+    )
     methods: list[str] = Field(default_factory=lambda: [*METHODS, *EXTRA_METHODS])
 
 
@@ -141,6 +144,7 @@ def calibrate_on_route(
         mapping_config.scanner,
         config.icp,
         rng,
+        effects=mapping_config.scenario.errors.scanner,
     )
     return calibrate_from_trials(trials[: config.calibration_train_pairs], trials[config.calibration_train_pairs :])
 
@@ -229,7 +233,11 @@ def calibrate(loaded: LoadedCompare, rng: np.random.Generator) -> tuple[IcpNoise
     try:
         if config.calibration_pairs == "scene":
             pairs = (config.calibration_train_pairs, config.calibration_test_pairs)
-            return calibrate_icp_noise(loaded.scene, loaded.terrain, mapping.scanner, config.icp, *pairs, rng), ""
+            effects = mapping.scenario.errors.scanner
+            calibration = calibrate_icp_noise(
+                loaded.scene, loaded.terrain, mapping.scanner, config.icp, *pairs, rng, effects=effects
+            )
+            return calibration, ""
         return calibrate_on_route(mapping, loaded.scene, loaded.terrain, config, rng), ""
     except MappingError as exc:
         logger.warning("ICP calibration failed, no ICP factors will be used: %s", exc)
@@ -251,6 +259,8 @@ def _calibration_meta(calibration: IcpNoiseCalibration | None, failure: str) -> 
 
 def _meta(config: CompareConfig, results: list[dict], summary: dict, timings_s: dict[str, float]) -> dict:
     trial_s = sum(t["trial_runtime_s"] for t in results)
+    # the same points at the true poses: the scanner's own floor, one figure per trial (any method's)
+    floors = [next(iter(t["methods"].values()))["map_accuracy_true_poses_rms_m"] for t in results if t["methods"]]
     return {
         "name": config.name,
         "trials": config.trials,
@@ -258,6 +268,7 @@ def _meta(config: CompareConfig, results: list[dict], summary: dict, timings_s: 
         **timings_s,
         "n_scans": results[0]["n_scans"],
         "distance_traveled_m": results[0]["distance_traveled_m"],
+        "map_accuracy_true_poses_rms_m": float(np.mean(floors)) if floors else None,
         "cpu_time_trials_s": float(trial_s),
         "icp_share_of_trial_time": float(sum(t["icp_runtime_s"] for t in results) / max(trial_s, 1e-12)),
         "landmarks_seen_once": sorted({n for t in results for n in t["landmarks_seen_once"]}),
