@@ -319,4 +319,5 @@ def test_icp_noise_model_of_a_simulated_registration(pair: dict) -> None:
     calibration.inflation = 30.0
     model = calibration.noise_model(registration)
     info = np.asarray(registration.information_6x6) / 30.0
-    np.testing.assert_allclose(model.R().T @ model.R(), 0.5 * (info + info.T), rtol=1e-6, atol=1e-9 * np.abs(info).max())
+    expected = 0.5 * (info + info.T)
+    np.testing.assert_allclose(model.R().T @ model.R(), expected, rtol=1e-6, atol=1e-9 * np.abs(info).max())
