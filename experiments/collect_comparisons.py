@@ -36,9 +36,12 @@ def main() -> None:
                 f"{100 * cal['test_nees_chi2_p95_fraction']:.0f} % under the χ²(6) 95 % quantile; raw Open3D NEES "
                 f"{cal['raw_test_nees_mean']:.3g})"
             )
+        floor = meta.get("map_accuracy_true_poses_rms_m")
+        floor_text = f" Map floor (the same points at the true poses): {1000 * floor:.1f} mm RMS." if floor else ""
         print(
-            f"Wall time {meta['wall_time_s']:.0f} s on 2 workers (calibration {meta['calibration_s']:.0f} s); "
-            f"ICP is {100 * meta['icp_share_of_trial_time']:.0f} % of the trials' compute. {cal_text}.\n"
+            f"Wall time {meta['wall_time_s']:.0f} s on {meta['workers']} workers "
+            f"(calibration {meta['calibration_s']:.0f} s); "
+            f"ICP is {100 * meta['icp_share_of_trial_time']:.0f} % of the trials' compute. {cal_text}.{floor_text}\n"
         )
 
 
