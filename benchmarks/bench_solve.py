@@ -6,7 +6,11 @@ values (computed outside its timing), solved by one LM run / one iSAM2 update pe
 of the last stop.  Ours: ``read_log`` from disk + ``solve`` + ``covariance(last)`` (initialisation
 included).  Also the Python ``CustomFactor`` reference model, at the smallest size.
 
-    python benchmarks/bench_solve.py [--cycles 250 1000 4000] [--repeats 3]
+    python benchmarks/bench_solve.py [--cycles 250 1000 4000] [--repeats 3] [--clock wall|cpu] [--no-reference]
+
+``--clock cpu`` times with the process's CPU time: on this shared 2-core machine the wall clock of one
+run swung 0.56-0.75 s for the same C++ LM graph (other engineers' jobs), while GTSAM here runs on one
+thread (no TBB), so CPU time is the same work and far less noisy.
 """
 
 from __future__ import annotations
@@ -77,12 +81,16 @@ def peer_graph(log, guess, keys):
     return graph, per_update
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = CLOCKS["wall"]
+
+
 def best_of(repeats: int, fn):
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(clock() - start)
     return min(times)
 
 
@@ -147,10 +155,14 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, nargs="+", default=[250, 1000, 4000])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
+    parser.add_argument("--no-reference", action="store_true", help="skip the slow CustomFactor reference run")
     args = parser.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
     rows = []
     for c in args.cycles:
-        rows.append(bench(c, args.repeats, with_reference=(c == min(args.cycles))))
+        rows.append(bench(c, args.repeats, with_reference=not args.no_reference and c == min(args.cycles)))
         print(json.dumps(rows[-1]), flush=True)
     print(
         f"{'cycles':>7} {'shots':>6} {'ours LM':>9} {'C++ LM':>9} {'ratio':>6} {'ours iSAM2':>10} "
