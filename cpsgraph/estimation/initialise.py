@@ -16,7 +16,7 @@ import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
-from cpsgraph.geometry import FloatArray, offset_from_shot, world_from_level, wrap_angle
+from cpsgraph.geometry import FloatArray, offset_from_shot, wrap_angle
 
 
 @dataclass
@@ -52,8 +52,13 @@ def resect(points_world_xyz: FloatArray, offsets_level_xyz: FloatArray) -> tuple
     Closed-form 2-D Procrustes on the centred horizontal coordinates (plain floats: this runs
     once per stop, on two or three points).
     """
-    p = np.asarray(points_world_xyz, float).tolist()
-    v = np.asarray(offsets_level_xyz, float).tolist()
+    xyz, yaw = _resect_floats(
+        np.asarray(points_world_xyz, float).tolist(), np.asarray(offsets_level_xyz, float).tolist()
+    )
+    return np.asarray(xyz, float), yaw
+
+
+def _resect_floats(p: list[list[float]], v: list[list[float]]) -> tuple[list[float], float]:
     n = len(p)
     pm = [sum(q[j] for q in p) / n for j in range(3)]
     vm = [sum(q[j] for q in v) / n for j in range(3)]
@@ -63,11 +68,25 @@ def resect(points_world_xyz: FloatArray, offsets_level_xyz: FloatArray) -> tuple
         cross += vx * py - vy * px
         dot += vx * px + vy * py
     yaw = math.atan2(cross, dot)
-    return np.asarray(pm, float) - world_from_level(yaw, vm), yaw
+    w = _world_from_level_floats(yaw, vm)
+    return [pm[0] - w[0], pm[1] - w[1], pm[2] - w[2]], yaw
+
+
+def _world_from_level_floats(yaw_rad: float, v: list[float]) -> list[float]:
+    """``Rz(yaw) v`` in plain floats, the same operations as geometry.world_from_level (the sequential
+    procedure rotates one 3-vector at a time: 0.3 us here against 10 us through numpy, measured)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]
+
+
+def _locate_floats(t: list[float], yaw_rad: float, v: list[float]) -> list[float]:
+    w = _world_from_level_floats(yaw_rad, v)
+    return [t[0] + w[0], t[1] + w[1], t[2] + w[2]]
 
 
 def locate_point(station_xyz: FloatArray, station_yaw: float, offset_level_xyz: FloatArray) -> FloatArray:
-    return np.asarray(station_xyz, float) + world_from_level(station_yaw, offset_level_xyz)
+    t = np.asarray(station_xyz, float).tolist()
+    return np.asarray(_locate_floats(t, station_yaw, np.asarray(offset_level_xyz, float).tolist()), float)
 
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -205,6 +224,75 @@ def _intersect_pending(log: CampaignLog, guess: InitialGuess, azimuth: FloatArra
 def initialise(log: CampaignLog) -> InitialGuess:
     """Sequential CPS initial values for every stop and point, or a GraphError naming the first untied stop."""
     offsets, azimuth = level_offsets(log)
+    return _common_case_initialise(log, offsets, azimuth) or _general_initialise(log, offsets, azimuth)
+
+
+def _common_case_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArray) -> InitialGuess | None:
+    """The sequential procedure for the common log (every shot complete, no setups, no target
+    heights) in plain floats; None whenever the general procedure is needed (intersections, an
+    untied stop and its error).  Same operations as the general one, so the same values to the bit
+    (tests/test_fast_path.py).  Measured 32 -> 12 ms CPU at 1000 cycles: the general procedure pays
+    numpy calls on 3-vectors per shot."""
+    if log.station_point or np.any(log.shot_target_height_m) or np.isnan(offsets).any():
+        return None
+    guess = InitialGuess(level_offsets=offsets, level_azimuth=azimuth)
+    control_position = _control_guess(log, guess)
+    stations = {n: (xyz.tolist(), yaw) for n, (xyz, yaw) in guess.station_xyz_yaw.items()}
+    points = {n: xyz.tolist() for n, xyz in guess.point_xyz.items()}
+    off, targets = offsets.tolist(), log.shot_target
+    shots_by_station: dict[str, list[int]] = {}
+    for i, s in enumerate(log.shot_station):
+        shots_by_station.setdefault(s, []).append(i)
+    pending = station_runs(log)
+    while pending:
+        still: list[StationRun] = []
+        for run in pending:
+            located = stations.get(run.station)
+            if located is None:
+                located = _locate_station_floats(
+                    log, shots_by_station[run.station], off, azimuth, points, control_position.get(run.station)
+                )
+                if located is None:
+                    still.append(run)
+                    continue
+                stations[run.station] = located
+            t, yaw = located
+            for i in run.shot_indices:
+                if targets[i] not in points:
+                    points[targets[i]] = _locate_floats(t, yaw, off[i])
+            guess.update_order.append(run)
+        if len(still) == len(pending):
+            return None
+        pending = still
+    if not stations.keys() >= log.station_tilt.keys():
+        return None
+    guess.station_xyz_yaw = {n: (np.asarray(t, float), float(yaw)) for n, (t, yaw) in stations.items()}
+    guess.point_xyz = {n: np.asarray(p, float) for n, p in points.items()}
+    return guess
+
+
+def _locate_station_floats(
+    log: CampaignLog,
+    shots: list[int],
+    off: list[list[float]],
+    azimuth: FloatArray,
+    points: dict[str, list[float]],
+    known_xyz: FloatArray | None,
+) -> tuple[list[float], float] | None:
+    """try_locate_station for a stop with complete shots to points without target heights."""
+    if known_xyz is not None:
+        yaw = _yaw_from_azimuths(log, shots, known_xyz, azimuth, points)
+        return None if yaw is None else (known_xyz.tolist(), yaw)
+    first: dict[str, int] = {}
+    for i in shots:
+        if log.shot_target[i] in points:
+            first.setdefault(log.shot_target[i], i)
+    if len(first) < 2:
+        return None
+    return _resect_floats([points[log.shot_target[i]] for i in first.values()], [off[i] for i in first.values()])
+
+
+def _general_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArray) -> InitialGuess:
     guess = InitialGuess(level_offsets=offsets, level_azimuth=azimuth)
     stations, points = guess.station_xyz_yaw, guess.point_xyz
     control_position = _control_guess(log, guess)
