@@ -63,8 +63,10 @@ def _plain_csv_rows(text: str) -> Rows | None:
 def _csv_rows(path: Path, text: str) -> Rows:
     """Non-blank rows with spreadsheet numbering (header = row 1), cells stripped."""
     plain = _plain_csv_rows(text)
-    if plain is not None:
-        return plain
+    return plain if plain is not None else _general_csv_rows(path, text)
+
+
+def _general_csv_rows(path: Path, text: str) -> Rows:
     reader = csv.reader(io.StringIO(text, newline=""))
     rows: Rows = []
     while True:

@@ -239,10 +239,76 @@ def build_graph(
     for i, (station, target) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
         built.shots_of_station.setdefault(station, []).append(i)
         built.shots_of_target.setdefault(target, []).append(i)
-    adder = _Adder(built, prisms)
     order = [i for run in guess.update_order for i in run.shot_indices]
     shot_factors = _shot_factor_list(log, model, keys, shot_end, order)
-    for run in guess.update_order:
+    if not _add_common_case(built, shot_factors):
+        _add_general(built, shot_factors)
+    # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
+    if extra_factors:
+        _add_extra_factors(built, extra_factors)
+    return built
+
+
+def _is_common_case(built: BuiltGraph) -> bool:
+    """Level poses, complete shots, no prisms, no setups: the log most campaigns write."""
+    log = built.log
+    return (
+        uses_level_poses(log, built.model)
+        and not built.prisms
+        and not log.station_point
+        and not np.isnan(log.shots_rae).any()
+    )
+
+
+def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> bool:
+    """The variables and factors of the common log, straight-line in update order: the same graph,
+    values and updates as :func:`_add_general` (tests/test_fast_path.py), without its per-variable
+    method calls and branches.  Measured: build_graph 56 -> 40 ms CPU at 1000 cycles.  False if the log
+    needs the general adder."""
+    if not _is_common_case(built):
+        return False
+    log, model, graph, initial, keys = built.log, built.model, built.graph, built.initial, built.keys
+    stations, points, control = built.guess.station_xyz_yaw, built.guess.point_xyz, log.control
+    targets, shot_index = log.shot_target, built.shot_factor_index
+    added: set[str] = set()
+    n = graph.size()
+    for run in built.guess.update_order:
+        new_names: list[str] = []
+        factor_ids: list[int] = []
+        if run.station not in added:
+            added.add(run.station)
+            new_names.append(run.station)
+            key = keys[run.station]
+            xyz, yaw = stations[run.station]
+            initial.insert(key, gtsam.Pose3(gtsam.Rot3.Yaw(yaw), np.asarray(xyz, float)))
+            for f in _station_factors(log, model, run.station, key):
+                factor_ids.append(n)
+                graph.add(f)
+                n += 1
+        for i in run.shot_indices:
+            target = targets[i]
+            if target not in added:
+                added.add(target)
+                new_names.append(target)
+                initial.insert(keys[target], np.asarray(points[target], float))
+                entry = control.get(target)
+                if entry is not None:
+                    factor_ids.append(n)
+                    graph.add(factors.point_prior_factor(keys[target], entry.xyz_m, entry.sigma_xyz_m))
+                    n += 1
+            shot_index[i] = n
+            factor_ids.append(n)
+            graph.add(shot_factors[i])
+            n += 1
+        built.updates.append((factor_ids, new_names))
+    return True
+
+
+def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> None:
+    """Any log: prisms, setups, partial shots, body poses, the reference model."""
+    graph, shot_end = built.graph, built.shot_end
+    adder = _Adder(built, built.prisms)
+    for run in built.guess.update_order:
         new_names: list[str] = []
         factor_ids: list[int] = []
         adder.add(run.station, new_names, factor_ids)
@@ -252,10 +318,6 @@ def build_graph(
             factor_ids.append(graph.size())
             graph.add(shot_factors[i])
         built.updates.append((factor_ids, new_names))
-    # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
-    if extra_factors:
-        _add_extra_factors(built, extra_factors)
-    return built
 
 
 def _add_extra_factors(built: BuiltGraph, extra_factors: list[ExtraFactor]) -> None:

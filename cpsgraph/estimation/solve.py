@@ -183,6 +183,13 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
 def _check_finite(built: BuiltGraph, values: gtsam.Values, method: str) -> None:
     """A solve that overflowed (e.g. a control coordinate of 1e308) is reported here, naming the log's
     largest coordinate, rather than later as an unwritable output file."""
+    # Every Pose3 and Point3 at once (two C++ calls: 0.6 ms instead of 10 ms for 4000 variables at
+    # 1000 cycles); only a non-finite one sends us to the per-variable loop that names it.
+    if (
+        np.isfinite(gtsam.utilities.extractPose3(values)).all()
+        and np.isfinite(gtsam.utilities.extractPoint3(values)).all()
+    ):
+        return
     for name, key in built.keys.items():
         xyz = values.atPose3(key).translation() if built.is_station(name) else values.atPoint3(key)
         if not np.all(np.isfinite(xyz)):
