@@ -155,8 +155,15 @@ def try_locate_station(
             first.setdefault(log.shot_target[i], i)
     if len(first) < 2:
         return None
-    idx = list(first.values())
-    return resect(np.array([prism_position(log, i, point_xyz) for i in idx]), offsets[idx])
+    # Plain floats (prism z = point z + height, as prism_position): this runs once per stop in every
+    # iSAM2 update, where numpy on 3-vectors cost 0.35 of the 1.05 s profiled for 3000 stops.
+    heights, targets = log.shot_target_height_m, log.shot_target
+    prisms = []
+    for i in first.values():
+        x, y, z = point_xyz[targets[i]].tolist()
+        prisms.append([x, y, z + float(heights[i])])
+    xyz, yaw = _resect_floats(prisms, offsets[list(first.values())].tolist())
+    return np.asarray(xyz, float), yaw
 
 
 def _intersect(
