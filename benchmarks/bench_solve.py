@@ -94,6 +94,17 @@ def best_of(repeats: int, fn):
     return min(times)
 
 
+def best_of_pair(repeats: int, ours, peer) -> tuple[float, float]:
+    """Best of ``repeats`` for each, ours and the peer alternating: under the shifting load of a shared
+    machine (load average 2-23 on 2 cores during one evening) blocks of one then the other saw
+    different loads, e.g. the same C++ iSAM2 graph at 0.29 s in one run and 0.47 s in the next."""
+    ours_s, peer_s = [], []
+    for _ in range(repeats):
+        ours_s.append(best_of(1, ours))
+        peer_s.append(best_of(1, peer))
+    return min(ours_s), min(peer_s)
+
+
 def bench(cycles: int, repeats: int, with_reference: bool) -> dict:
     campaign = campaign_for(cycles)
     log = campaign.log
@@ -133,10 +144,8 @@ def bench(cycles: int, repeats: int, with_reference: bool) -> dict:
             isam.marginalCovariance(built.keys[last])
 
         row = {"cycles": cycles, "shots": log.n_shots}
-        row["ours_batch_s"] = best_of(repeats, ours_batch)
-        row["peer_batch_s"] = best_of(repeats, peer_batch)
-        row["ours_isam2_s"] = best_of(repeats, ours_isam2)
-        row["peer_isam2_s"] = best_of(repeats, peer_isam2)
+        row["ours_batch_s"], row["peer_batch_s"] = best_of_pair(repeats, ours_batch, peer_batch)
+        row["ours_isam2_s"], row["peer_isam2_s"] = best_of_pair(repeats, ours_isam2, peer_isam2)
         row["batch_ratio"] = row["ours_batch_s"] / row["peer_batch_s"]
         row["isam2_ratio"] = row["ours_isam2_s"] / row["peer_isam2_s"]
         if with_reference:
