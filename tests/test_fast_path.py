@@ -23,7 +23,8 @@ from cpsgraph.estimation import build as build_module
 from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.initialise import _common_case_initialise, _general_initialise, level_offsets
 from cpsgraph.estimation.solve import solve_built
-from cpsgraph.sim.simulate import simulate
+from cpsgraph.sim.instrument_frame import instrument_frame_log
+from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 
 from helpers import scenario
 
@@ -92,8 +93,19 @@ def test_plain_csv_rows_equal_the_general_reader(text: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def common_log() -> CampaignLog:
-    return simulate(scenario(n_stops=12, children=((5.0, 10.0), (5.0, -10.0), (-4.0, 12.0)))).log
+def campaign() -> SimulatedCampaign:
+    return simulate(scenario(n_stops=12, children=((5.0, 10.0), (5.0, -10.0), (-4.0, 12.0)), slope=(0.12, 0.05)))
+
+
+@pytest.fixture(scope="module")
+def common_log(campaign: SimulatedCampaign) -> CampaignLog:
+    return campaign.log
+
+
+@pytest.fixture(scope="module")
+def instrument_log(campaign: SimulatedCampaign) -> CampaignLog:
+    """Shots in the stops' tilted body frames, tilt a state per stop."""
+    return instrument_frame_log(campaign, np.random.default_rng(1))
 
 
 def _with_more_control(log: CampaignLog) -> CampaignLog:
@@ -109,9 +121,13 @@ def _with_more_control(log: CampaignLog) -> CampaignLog:
     return replace(log, control=control)
 
 
-@pytest.fixture(scope="module", params=["plain", "more control"])
-def any_common_log(request: pytest.FixtureRequest, common_log: CampaignLog) -> CampaignLog:
-    return common_log if request.param == "plain" else _with_more_control(common_log)
+@pytest.fixture(scope="module", params=["plain", "more control", "instrument frame"])
+def any_common_log(request: pytest.FixtureRequest, common_log: CampaignLog, instrument_log: CampaignLog) -> CampaignLog:
+    return {
+        "plain": common_log,
+        "more control": _with_more_control(common_log),
+        "instrument frame": instrument_log,
+    }[request.param]
 
 
 def test_attitude_and_odometry_rows_read_as_written(common_log: CampaignLog, tmp_path: Path) -> None:
@@ -177,15 +193,8 @@ def test_a_duplicated_attitude_row_is_named(common_log: CampaignLog, tmp_path: P
         read_log(log_dir)
 
 
-def _instrument(log: CampaignLog) -> CampaignLog:
-    from dataclasses import replace
-
-    return replace(log, settings=log.settings.model_copy(update={"shot_frame": "instrument", "format_version": 2}))
-
-
-@pytest.mark.parametrize("frame", ["levelled", "instrument"])
-def test_float_initialisation_equals_the_general_one_to_the_bit(any_common_log: CampaignLog, frame: str) -> None:
-    log = any_common_log if frame == "levelled" else _instrument(any_common_log)
+def test_float_initialisation_equals_the_general_one_to_the_bit(any_common_log: CampaignLog) -> None:
+    log = any_common_log
     offsets, azimuth = level_offsets(log)
     fast = _common_case_initialise(log, offsets, azimuth)
     general = _general_initialise(log, offsets, azimuth)
@@ -201,7 +210,9 @@ def test_float_initialisation_equals_the_general_one_to_the_bit(any_common_log: 
         assert np.array_equal(fast.point_xyz[name], xyz)
 
 
-def test_fast_paths_step_aside_for_setups_heights_and_partial_shots(common_log: CampaignLog) -> None:
+def test_fast_paths_step_aside_for_setups_heights_and_partial_shots(
+    common_log: CampaignLog, instrument_log: CampaignLog
+) -> None:
     heights = common_log.with_shots(list(range(common_log.n_shots)))
     heights.shot_target_height_m[5] = 1.5
     partial = common_log.with_shots(list(range(common_log.n_shots)))
@@ -212,8 +223,8 @@ def test_fast_paths_step_aside_for_setups_heights_and_partial_shots(common_log: 
         assert _common_case_initialise(log, *level_offsets(log)) is None
         assert not build_module._is_common_case(build_graph(log))
     assert build_module._is_common_case(build_graph(common_log))
+    assert build_module._is_common_case(build_graph(instrument_log))
     assert not build_module._is_common_case(build_graph(common_log, "reference"))
-    assert not build_module._is_common_case(build_graph(_instrument(common_log)))
 
 
 def _general_build(log: CampaignLog, monkeypatch: pytest.MonkeyPatch) -> BuiltGraph:

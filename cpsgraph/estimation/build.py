@@ -250,14 +250,9 @@ def build_graph(
 
 
 def _is_common_case(built: BuiltGraph) -> bool:
-    """Level poses, complete shots, no prisms, no setups: the log most campaigns write."""
+    """C++ factors, complete shots, no prisms, no setups: the log most campaigns write (either frame)."""
     log = built.log
-    return (
-        uses_level_poses(log, built.model)
-        and not built.prisms
-        and not log.station_point
-        and not np.isnan(log.shots_rae).any()
-    )
+    return built.model == "fast" and not built.prisms and not log.station_point and not np.isnan(log.shots_rae).any()
 
 
 def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> bool:
@@ -280,7 +275,7 @@ def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearF
             new_names.append(run.station)
             key = keys[run.station]
             xyz, yaw = stations[run.station]
-            initial.insert(key, gtsam.Pose3(gtsam.Rot3.Yaw(yaw), np.asarray(xyz, float)))
+            initial.insert(key, station_initial_pose(log, model, run.station, xyz, yaw))
             for f in _station_factors(log, model, run.station, key):
                 factor_ids.append(n)
                 graph.add(f)
