@@ -9,6 +9,7 @@ for what they do not handle (setups, target heights, partial shots, bad cells)."
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import gtsam
@@ -77,12 +78,22 @@ CSV_TEXTS = [
     'a,b\n"1\n",2\n',  # a quoted line break: not plain
     "a,b\n1\t,2\n",
     "a,b\n\u00e91,2\n",  # non-ASCII: the general loop
+    "a,b\r1,2\r\r3,4\r",  # old Mac line ends
+    "a,b\n1,\n,2\n1,2,3\n",  # empty cells, a long row (read_table refuses it)
+    "a,b\n1\x002,3\n",  # NUL: a csv error in the general reader
+    "a\n" + "x" * 200_000 + "\n",  # beyond csv's field limit: the general reader's error
 ]
 
 
 @pytest.mark.parametrize("text", CSV_TEXTS)
 def test_plain_csv_rows_equal_the_general_reader(text: str) -> None:
-    general = csvtable._general_csv_rows(Path("t.csv"), text)
+    try:
+        general = csvtable._general_csv_rows(Path("t.csv"), text)
+    except LogFormatError as error:
+        assert csvtable._plain_csv_rows(text) is None
+        with pytest.raises(LogFormatError, match=re.escape(str(error))):
+            csvtable._csv_rows(Path("t.csv"), text)
+        return
     plain = csvtable._plain_csv_rows(text)
     if plain is not None:
         assert plain == general

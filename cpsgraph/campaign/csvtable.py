@@ -41,23 +41,24 @@ def _decode(path: Path, data: bytes) -> str:
         raise fail(path, f"row {row}: not UTF-8 text (byte 0x{data[exc.start]:02x})") from None
 
 
-# Characters str.strip() removes from an ASCII cell, besides the line ends; with none of them and no
-# quote in the text, no cell needs stripping and every physical line is one csv row.
-_STRIPPED_ASCII = (" ", "\t", "\x0b", "\x0c", "\x1c", "\x1d", "\x1e", "\x1f", '"')
+# Characters str.strip() removes from an ASCII cell besides the line ends (which are also every line
+# break str.splitlines knows beyond csv's \r, \n, \r\n), the quote, and NUL (a csv error): with none of
+# them a row is a line split at its commas, exactly as csv.reader reads it.
+_NOT_PLAIN = (" ", "\t", "\x0b", "\x0c", "\x1c", "\x1d", "\x1e", "\x1f", '"', "\x00")
 
 
 def _plain_csv_rows(text: str) -> Rows | None:
-    """The rows of a plain table (ASCII, no quotes, nothing to strip) in one ``list(reader)``, or None.
+    """The rows of a plain table (ASCII, no quotes, nothing to strip), or None for the general reader.
 
-    Measured: 3.9 ms instead of 5.9 ms for 4000 shot rows (the general loop pays a ``next`` and a
-    ``try`` per row, and a strip per cell).  ``str.isascii`` is O(1) and each ``in`` a C scan."""
-    if not text.isascii() or any(c in text for c in _STRIPPED_ASCII):
+    Measured for the 4000 rows of a 1000-cycle shots.csv: 2.5 ms, against 5.2 ms for ``csv.reader``
+    and 5.9 ms for the general loop (a ``next``, a ``try`` per row and a strip per cell).
+    ``str.isascii`` is O(1) and each ``in`` one C scan."""
+    if not text.isascii() or any(c in text for c in _NOT_PLAIN):
         return None
-    try:
-        rows = list(csv.reader(io.StringIO(text, newline="")))
-    except csv.Error:
-        return None  # the general loop names the row
-    return [(number, cells) for number, cells in enumerate(rows, 1) if any(cells)]
+    lines = text.splitlines()
+    if lines and max(map(len, lines)) > csv.field_size_limit():
+        return None  # the general reader names the row with the over-long field
+    return [(number, cells) for number, cells in enumerate((line.split(",") for line in lines), 1) if any(cells)]
 
 
 def _csv_rows(path: Path, text: str) -> Rows:
