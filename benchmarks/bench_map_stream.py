@@ -132,7 +132,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
     write_ply(out / "map.ply", result.voxel_map.points_xyz)
     seconds = time.perf_counter() - t0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
-    main_thread = ("read", "transform", "voxelise", "wait", "ply")  # laz and e57 run in the writer thread
+    main_thread = ("read", "transform", "voxelise", "wait", "ply")  # laz and e57 run in writer threads
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
     return {
@@ -167,7 +167,9 @@ def main() -> int:
             if args.phase == "floor"
             else phase_map(args.workdir, args.stops, args.format, args.voxel)
         )
-        result["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        result["peak_rss_bytes"] = usage.ru_maxrss * 1024
+        result["cpu_seconds"] = usage.ru_utime + usage.ru_stime  # all threads, imports included
         print(json.dumps(result))
         return 0
 
@@ -190,20 +192,22 @@ def main() -> int:
     print(f"campaign      {args.stops} stops x {args.points} points = {n / 1e6:.1f} M points ({args.format} scans)")
     if generate_s:
         print(f"generated     in {generate_s:.0f} s (not timed below)")
+    floor_cpu_s = min(floor_before["cpu_seconds"], floor_after["cpu_seconds"])
     print(
         f"floor (read)  {floor_s:.1f} s = {n / floor_s / 1e6:.2f} M points/s "
-        f"(runs: {floor_before['seconds']:.1f} s, {floor_after['seconds']:.1f} s)"
+        f"(runs: {floor_before['seconds']:.1f} s, {floor_after['seconds']:.1f} s; CPU {floor_cpu_s:.1f} s)"
     )
     print(
         f"end to end    {mapped['seconds']:.1f} s = {n / mapped['seconds'] / 1e6:.2f} M points/s "
-        "(read, transform, voxelise, map.laz + map.e57 + map.ply)"
+        f"(read, transform, voxelise, map.laz + map.e57 + map.ply; CPU {mapped['cpu_seconds']:.1f} s)"
     )
     print(
         f"ratio         {ratio:.2f}x the read floor (goal <= {GOAL_RATIO:.1f}x): "
         f"{'met' if ratio <= GOAL_RATIO else 'NOT met'}"
     )
+    print(f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time (the work done, all threads)")
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
-    print("              (laz and e57 in the writer thread, overlapping read/transform/voxelise)")
+    print("              (laz and e57 in writer threads of their own, overlapping read/transform/voxelise)")
     print(f"voxel map     {mapped['voxels']} voxels of {args.voxel} m")
     print(
         f"peak memory   {peak_gib:.2f} GiB RSS (goal < {GOAL_PEAK_GIB:.0f} GB): "

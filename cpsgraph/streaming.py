@@ -4,13 +4,16 @@ For each stop, in order: read its scan file (:func:`cpsgraph.campaign.scans.read
 to the world with ``T_world_body @ T_body_scanner``, add them to the
 :class:`~cpsgraph.mapping.stream.StreamingVoxelMap`, append them (world frame, scan id, intensity) to
 the LAZ and (scanner frame + pose ``T_world_scanner``) to the E57, then drop them.  The voxel map holds
-the rest; at most three scans' points are in memory at once (the one being read and voxelised, and up to
-two queued for the writers).
+the rest; at most four scans' points are in memory at once (the one being read and voxelised, and up to
+two queued and one being written by the slower writer).
 
-The LAZ and E57 writers run in one background thread (lazrs' compression and libE57's writes spend
-their time outside the Python interpreter), so on a multi-core machine writing overlaps reading and
-voxelising.  An error in the writer thread is raised in the caller at the next scan (or at the end);
-the output files then never appear (:mod:`cpsgraph.io.atomic`).
+The LAZ and the E57 writer each run in a background thread of their own (lazrs' compression and libE57's
+writes spend most of their time outside the Python interpreter, with the GIL released), so on a
+multi-core machine writing overlaps reading and voxelising, and the two writers overlap each other
+(measured on the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.19 us, LAZ
+0.31 us, E57 0.12 us: with one writer thread the LAZ and E57 writes were serialised behind each other).
+An error in a writer thread is raised in the caller at the next scan (or at the end); the output files
+then never appear (:mod:`cpsgraph.io.atomic`).
 
 The scan id of a stop is its position in ``stops`` (0, 1, ...); ``StreamResult.scan_names[i]`` is
 the station of scan id ``i`` (stored as LAS ``point_source_id`` and E57 scan name).
@@ -50,7 +53,7 @@ class StreamResult:
     scan_names: list[str]  # station of each scan id
     n_points: int  # raw points streamed
     stage_seconds: dict[str, float]  # wall time per stage: read, transform, voxelise, laz, e57 (the last two
-    # in the writer thread, overlapping the others), wait (the caller blocked on a full writer queue)
+    # in writer threads of their own, overlapping the others), wait (the caller blocked on a full writer queue)
 
 
 def stream_campaign_map(
@@ -70,22 +73,26 @@ def stream_campaign_map(
     voxel_map = StreamingVoxelMap(voxel_size_m)
     clock = _StageClock()
     with contextlib.ExitStack() as stack:
-        laz = stack.enter_context(open_laz_writer(laz_path)) if laz_path is not None else None
-        e57 = stack.enter_context(open_e57_writer(e57_path)) if e57_path is not None else None
-        writer = stack.enter_context(_BackgroundWriter(laz, e57, clock)) if laz or e57 else None
+        outputs = []  # the files first: the threads are joined (and raise) before any file is closed
+        if laz_path is not None:
+            outputs.append(("laz", _laz_writer(stack.enter_context(open_laz_writer(laz_path)))))
+        if e57_path is not None:
+            outputs.append(("e57", _e57_writer(stack.enter_context(open_e57_writer(e57_path)))))
+        writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
         for scan_id, (station, path) in enumerate(stops):
             scan = clock.run("read", read_scan, path, rig)
             T_world_scanner = as_pose_matrix(T_world_body[station]) @ T_body_scanner
             points_world = clock.run(
                 "transform", transform_points, scan.points_scanner_xyz, T_world_scanner[:3, :3], T_world_scanner[:3, 3]
             )
+            item = (scan_id, station, scan, points_world, T_world_scanner)
+            for writer in writers:  # first, so the writers work while this thread voxelises
+                clock.run("wait", writer.submit, item)
             clock.run("voxelise", voxel_map.add, points_world, scan_id, scan.intensity)
-            if writer is not None:
-                clock.run("wait", writer.submit, scan_id, station, scan, points_world, T_world_scanner)
             if on_scan is not None:
                 clock.run("on_scan", on_scan, station, scan, points_world)
             logger.debug("streamed %s: %d points (%d so far)", station, len(scan), voxel_map.n_points)
-            del scan, points_world
+            del scan, points_world, item
         voxels = clock.run("voxelise", voxel_map.result, True)  # release the tiles into the result
     return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds)
 
@@ -106,26 +113,46 @@ class _StageClock:
                 self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
 
 
-class _BackgroundWriter:
-    """One thread appending each scan to the LAZ and E57 writers, fed through a queue of two scans."""
+Item = tuple[int, str, Any, Any, Any]  # scan id, station, Scan, world points, T_world_scanner
+
+
+def _laz_writer(laz: Any) -> Callable[[Item], None]:
+    def write(item: Item) -> None:
+        scan_id, _, scan, points_world, _ = item
+        laz.append(points_world, scan_id, las_intensity(scan.intensity), scan.time_s)
+
+    return write
+
+
+def _e57_writer(e57: Any) -> Callable[[Item], None]:
+    def write(item: Item) -> None:
+        _, station, scan, _, T_world_scanner = item
+        if len(scan):  # E57 holds no empty scan: a stop that saw nothing is left out
+            e57.append(station, scan.points_scanner_xyz, T_world_scanner, scan.intensity)
+
+    return write
+
+
+class _WriterThread:
+    """One thread applying ``write`` to each submitted scan, fed through a queue of two scans."""
 
     _DONE = object()
 
-    def __init__(self, laz: Any, e57: Any, clock: _StageClock) -> None:
-        self._laz, self._e57, self._clock = laz, e57, clock
+    def __init__(self, stage: str, write: Callable[[Item], None], clock: _StageClock) -> None:
+        self._stage, self._write, self._clock = stage, write, clock
         self._queue: queue.Queue = queue.Queue(maxsize=2)
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._work, name="cpsgraph-map-writer", daemon=True)
+        self._thread = threading.Thread(target=self._work, name=f"cpsgraph-map-{stage}", daemon=True)
 
-    def __enter__(self) -> _BackgroundWriter:
+    def __enter__(self) -> _WriterThread:
         self._thread.start()
         return self
 
-    def submit(self, scan_id: int, station: str, scan: Any, points_world: Any, T_world_scanner: Any) -> None:
+    def submit(self, item: Item) -> None:
         self._raise_if_failed()
         while self._thread.is_alive():
             try:
-                self._queue.put((scan_id, station, scan, points_world, T_world_scanner), timeout=0.5)
+                self._queue.put(item, timeout=0.5)
                 return
             except queue.Full:
                 continue
@@ -149,12 +176,6 @@ class _BackgroundWriter:
     def _work(self) -> None:
         try:
             while (item := self._queue.get()) is not self._DONE:
-                scan_id, station, scan, points_world, T_world_scanner = item
-                if self._laz is not None:
-                    intensity = las_intensity(scan.intensity)
-                    self._clock.run("laz", self._laz.append, points_world, scan_id, intensity, scan.time_s)
-                if self._e57 is not None and len(scan):  # E57 holds no empty scan: a stop that saw nothing is left out
-                    points = scan.points_scanner_xyz
-                    self._clock.run("e57", self._e57.append, station, points, T_world_scanner, scan.intensity)
+                self._clock.run(self._stage, self._write, item)
         except BaseException as exc:  # handed to the caller's thread, raised there
             self._error = exc

@@ -27,8 +27,10 @@ def _pose(yaw_rad: float, xyz: tuple[float, float, float]) -> np.ndarray:
 
 
 def _reference(points: np.ndarray, scan_ids: np.ndarray, voxel_m: float, origin: np.ndarray) -> dict[tuple, tuple]:
-    """Independent one-shot voxelisation: {voxel index: (centroid, count, first scan)} with a dict."""
-    index = np.floor((points - origin) / voxel_m).astype(np.int64)
+    """Independent one-shot voxelisation: {voxel index: (centroid, count, first scan)} with a dict.
+
+    Voxel k spans [k - 1/2, k + 1/2) voxel sizes around ``origin`` (centres on the multiples)."""
+    index = np.floor((points - origin) / voxel_m + 0.5).astype(np.int64)
     uniq, inverse, counts = np.unique(index, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     sums = np.zeros((len(uniq), 3))
@@ -38,10 +40,11 @@ def _reference(points: np.ndarray, scan_ids: np.ndarray, voxel_m: float, origin:
     return {tuple(k): (s / c, c, f) for k, s, c, f in zip(uniq, sums, counts, first, strict=True)}
 
 
-def test_voxel_map_equals_one_shot_reference() -> None:
+@pytest.mark.parametrize("batch_voxels", [1, 5000, 10**6])  # merged per scan, every few scans, once at the end
+def test_voxel_map_equals_one_shot_reference(batch_voxels: int) -> None:
     rng = np.random.default_rng(1)
     voxel_m = 0.1  # tiles of 12.8 m: the clouds below straddle several
-    vmap = StreamingVoxelMap(voxel_m)
+    vmap = StreamingVoxelMap(voxel_m, batch_voxels=batch_voxels)
     clouds, ids = [], []
     for scan_id in range(12):
         points = rng.normal([scan_id * 0.5, 0.0, 0.0], 2.0, (3000, 3)) + 1000.0  # overlapping, far from 0
@@ -56,7 +59,7 @@ def test_voxel_map_equals_one_shot_reference() -> None:
     np.testing.assert_array_equal(released.scan_id, result.scan_id)
     reference = _reference(np.vstack(clouds), np.concatenate(ids), voxel_m, vmap.origin_xyz_m)
     assert len(result) == len(reference)
-    index = np.floor((result.points_xyz - vmap.origin_xyz_m) / voxel_m).astype(np.int64)
+    index = np.floor((result.points_xyz - vmap.origin_xyz_m) / voxel_m + 0.5).astype(np.int64)
     for k, centroid, count, scan_id in zip(index, result.points_xyz, result.count, result.scan_id, strict=True):
         ref_centroid, ref_count, ref_first = reference[tuple(k)]
         assert count == ref_count and scan_id == ref_first
@@ -64,6 +67,24 @@ def test_voxel_map_equals_one_shot_reference() -> None:
     assert result.count.sum() == vmap.n_points == 12 * 3000
     # intensity = scan id here: a voxel's mean intensity lies between its first scan and the last
     assert np.all(result.intensity >= result.scan_id - 1e-9) and np.all(result.intensity <= 11 + 1e-9)
+
+
+def test_voxel_grid_centres_on_world_multiples_so_a_plane_at_zero_is_one_layer() -> None:
+    """A floor at z = 0 with 10 mm noise fills one layer of 5 cm voxels (boundaries at +-2.5 cm), wherever
+    the first point lies; with boundaries at the multiples (floor(z / v)) it would fill two."""
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(-0.0249, 3.9749, (200_000, 2))  # 80 voxels a side: centres 0, 0.05, ..., 3.95 m
+    z = np.clip(rng.normal(0.0, 0.010, len(xy)), -0.024, 0.024)
+    floor = np.column_stack([xy, z])
+    for first, apart in (([0.0, 0.0, 0.0], 0), ([3.21, -7.777, 1.234], 1)):  # the grid does not depend on it
+        vmap = StreamingVoxelMap(0.05)
+        vmap.add(np.array([first]), 0)
+        vmap.add(floor, 1)
+        result = vmap.result()
+        assert len(result) == 80 * 80 + apart  # one layer: 4 m / 5 cm squared (+ the first point's own voxel)
+        np.testing.assert_allclose(np.round(vmap.origin_xyz_m / 0.05) * 0.05, vmap.origin_xyz_m, atol=1e-12)
+    two_layers = len(np.unique(np.floor(floor / 0.05).astype(np.int64), axis=0))
+    assert two_layers > 1.9 * 80 * 80  # the rule not taken: noise straddles z = 0
 
 
 def test_voxel_map_memory_grows_with_voxels_not_points() -> None:
@@ -88,7 +109,7 @@ def test_voxel_map_memory_grows_with_voxels_not_points() -> None:
     raw_bytes = n_scans * n_points * 3 * 8
     one_scan = n_points * 200  # one scan: the test's own arrays, keys, np.unique and bincount temporaries
     bound = 3 * len(result) * BYTES_PER_VOXEL + one_scan
-    assert len(result) < 3 * 80 * 80  # three 8 m walls at 0.1 m
+    assert len(result) < 3 * 81 * 81  # three 8 m walls at 0.1 m (81 voxels a side: half voxels at both edges)
     assert peak - base < bound < raw_bytes / 4, (peak - base, bound, raw_bytes)
 
 
@@ -177,7 +198,7 @@ def test_stream_campaign_map_matches_batch_transform(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.bincount(laz.scan_id), [4000, 4000, 4000])
     assert np.all(laz.intensity == round(0.5 * 65535))
     assert len(read_e57_scans(tmp_path / "map.e57")) == 3
-    origin = np.floor(world[0][0] / 0.5) * 0.5  # the grid is anchored at the first point's voxel
+    origin = np.round(world[0][0] / 0.5) * 0.5  # voxel centres on the world multiples of the voxel size
     reference = _reference(np.vstack(world), np.repeat([0, 1, 2], 4000), 0.5, origin)
     expected = np.array(sorted(tuple(c) for c, _, _ in reference.values()))
     got = np.array(sorted(tuple(c) for c in result.voxel_map.points_xyz))
@@ -186,7 +207,11 @@ def test_stream_campaign_map_matches_batch_transform(tmp_path: Path) -> None:
         stream_campaign_map([("S9", stops[0][1])], poses, rig, 0.5)
 
 
-def test_writer_thread_error_reaches_the_caller_and_no_file_appears(tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize(("failing", "fail_at"), [("laz", 0), ("laz", 3), ("e57", 3)])  # 3: the last scan
+def test_writer_thread_error_reaches_the_caller_and_no_file_appears(
+    tmp_path: Path, monkeypatch, failing: str, fail_at: int
+) -> None:
+    import cpsgraph.io.e57 as e57_module
     import cpsgraph.io.laz as laz_module
 
     points = np.random.default_rng(6).uniform(-5, 5, (500, 3))
@@ -195,13 +220,18 @@ def test_writer_thread_error_reaches_the_caller_and_no_file_appears(tmp_path: Pa
         write_scan(tmp_path / f"S{i}.ply", Scan(points))
         stops.append((f"S{i}", tmp_path / f"S{i}.ply"))
     poses = {f"S{i}": _pose(0.0, (float(i), 0.0, 0.0)) for i in range(4)}
+    writer = laz_module.LazWriter if failing == "laz" else e57_module.E57Writer
+    original = writer.append
 
-    def failing_append(self, points_xyz, scan_id, intensity=None, gps_time_s=None):  # noqa: ANN001
-        raise MappingError(f"disk full while writing scan {scan_id}")
+    def failing_append(self, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003
+        scan = args[1] if failing == "laz" else int(args[0][1:])  # laz: (points, scan_id); e57: (name, ...)
+        if scan == fail_at:
+            raise MappingError(f"disk full while writing scan {scan}")
+        return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(laz_module.LazWriter, "append", failing_append)
+    monkeypatch.setattr(writer, "append", failing_append)
     out = tmp_path / "out"
     out.mkdir()
-    with pytest.raises(MappingError, match="disk full while writing scan 0"):
+    with pytest.raises(MappingError, match=f"disk full while writing scan {fail_at}"):
         stream_campaign_map(stops, poses, RigConfig(), 0.5, out / "map.laz", out / "map.e57")
     assert list(out.iterdir()) == []

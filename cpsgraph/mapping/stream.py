@@ -1,23 +1,35 @@
 """Streaming voxel map: scans added one by one; memory grows with the number of voxels, not of raw points.
 
-Voxel hashing with numpy: a point's voxel is ``floor((p - origin) / voxel_size_m)`` (21 bits per axis:
-+-2^20 voxels around the first point, +-52 km at 5 cm).  Voxels are grouped in cubic *tiles* of
-``2^TILE_BITS`` voxels a side (6.4 m at 5 cm); each tile keeps its voxels' keys sorted, with per voxel
-the sum of its points (float64, relative to the map's origin), their count, the first scan that
-reached it and the sum and count of intensities: :data:`BYTES_PER_VOXEL` bytes per voxel.
+The grid: voxel ``k`` (per axis) holds the points with ``(k - 1/2) v <= p < (k + 1/2) v`` in world
+coordinates, i.e. the voxel *centres* lie on the world multiples of the voxel size ``v`` and the
+boundaries half-way between them.  Why not boundaries at the multiples (``floor(p / v)``, PCL's and
+Open3D's rule): surfaces at round coordinates (the floor at z = 0 of a world frame set on the floor,
+walls of a building laid out in round metres) would then lie exactly on a boundary, and their range noise
+would split them into two layers of half-filled voxels: measured on the demo building, 16 % more voxels
+for the same points (docs/scale.md).  Any fixed grid splits some surfaces; this one does not split the
+ones a world frame is usually anchored on.  The grid is world-anchored (not anchored at a scan), so maps
+of different runs or of different tiles share their voxel boundaries.
 
-Adding a scan: its points are reduced to their voxels (one ``np.unique`` over int64 keys whose high
-bits are the tile, + ``np.bincount``), then each touched tile merges its share (``np.searchsorted``,
-add in place, scatter the new voxels).  A scan only touches the tiles within its range, so a merge
-costs the size of those tiles, not of the whole map; no raw point is kept.  Peak memory: the map, one
-scan's points and their reduction, and one tile's copy during its merge (measured in
-``tests/test_map_stream.py`` and ``benchmarks/bench_map_stream.py``).
+Voxel hashing with numpy: a point's voxel index is ``floor((p - origin) / v + 1/2)`` with ``origin`` the
+world multiple of ``v`` nearest the first point (21 bits per axis: +-2^20 voxels, +-52 km at 5 cm).
+Voxels are grouped in cubic *tiles* of ``2^TILE_BITS`` voxels a side (6.4 m at 5 cm); each tile keeps its
+voxels' keys sorted, with per voxel the sum of its points (float64, relative to the map's origin), their
+count, the first scan that reached it and the sum and count of intensities: :data:`BYTES_PER_VOXEL` bytes
+per voxel.  The map's points are the voxel centroids (the mean of each voxel's points, the rule of
+``open3d.geometry.PointCloud.voxel_down_sample``), not the voxel centres.
+
+Adding a scan: its points are reduced to their voxels (one ``np.unique`` over int64 keys whose high bits
+are the tile, + ``np.bincount``) and the reduction is queued.  When the queue holds ``batch_voxels``
+voxels (a few scans: consecutive scans see mostly the same voxels), the queued reductions are reduced
+together (one stable sort) and each touched tile merges its share (``np.searchsorted``, add in place,
+scatter the new voxels).  A merge costs the size of the touched tiles, so batching divides that cost by
+the scans in a batch (measured: merging each scan on its own was 2/3 of the voxel map's time on the
+benchmark's corridor; each scan touches ~100 tiles).  No raw point is kept.  Peak memory: the map, the
+queue (``batch_voxels`` x 52 bytes), one scan's points and their reduction, and one tile's copy during its
+merge (measured in ``tests/test_map_stream.py`` and ``benchmarks/bench_map_stream.py``).
 
 (Open3D's ``core.HashMap`` was measured first: 1.6-10 s per 250 k-key ``activate`` on this machine,
 against ~0.05 s for the numpy reduction, so numpy it is.)
-
-The map's points are the voxel centroids (the mean of each voxel's points, the rule of
-``open3d.geometry.PointCloud.voxel_down_sample``, on a grid anchored at the first point's voxel).
 """
 
 from __future__ import annotations
@@ -66,6 +78,38 @@ class VoxelMap:
         return len(self.points_xyz)
 
 
+@dataclass(frozen=True)
+class _Reduced:
+    """Voxels of one scan or batch, keys sorted and unique: sums relative to the map's origin, first scan."""
+
+    keys: np.ndarray  # int64: tile in the high bits, local voxel key below
+    sum: np.ndarray  # (n, 3) float64
+    count: np.ndarray  # uint32
+    scan: np.ndarray  # int32: the first scan (in the order added) that reached the voxel
+    isum: np.ndarray  # float64
+    icount: np.ndarray  # uint32
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @staticmethod
+    def combine(parts: list[_Reduced]) -> _Reduced:
+        """One reduction of several (in the order added: a voxel's first scan is that of its first part)."""
+        if len(parts) == 1:
+            return parts[0]
+        keys = np.concatenate([r.keys for r in parts])
+        order = np.argsort(keys, kind="stable")  # timsort: the parts are sorted runs; stable keeps the add order
+        keys = keys[order]
+        first = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+
+        def total(name: str) -> np.ndarray:
+            values = np.concatenate([getattr(r, name) for r in parts])[order]
+            return np.add.reduceat(values, first, axis=0).astype(values.dtype, copy=False)
+
+        scan = np.concatenate([r.scan for r in parts])[order][first]
+        return _Reduced(keys[first], total("sum"), total("count"), scan, total("isum"), total("icount"))
+
+
 @dataclass
 class _Tile:
     keys: np.ndarray = field(default_factory=lambda: np.empty(0, np.uint32))  # local voxel key, sorted
@@ -78,8 +122,11 @@ class _Tile:
     def arrays(self) -> tuple[np.ndarray, ...]:
         return self.keys, self.sum, self.count, self.scan, self.isum, self.icount
 
-    def merge(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, scan: int, isum, icount) -> None:
-        """Add sorted unique ``keys`` with their sums; new keys get ``scan`` as their first scan."""
+    def merge(self, keys: np.ndarray, part: _Reduced, a: int, b: int) -> int:
+        """Add rows ``a:b`` of ``part`` (local ``keys``, sorted, unique); new voxels keep their first scan.
+
+        Returns the number of new voxels."""
+        sums, counts, isum, icount = part.sum[a:b], part.count[a:b], part.isum[a:b], part.icount[a:b]
         position = np.searchsorted(self.keys, keys)
         present = np.zeros(len(keys), dtype=bool)
         inside = position < len(self.keys)
@@ -91,13 +138,12 @@ class _Tile:
         self.icount[at] += icount[present]
         new = ~present
         if not np.any(new):
-            return
+            return 0
         # old entry i moves up by the number of new keys inserted at or before it
         where = position[new]
         new_at = where + np.arange(len(where))
         old_at = np.arange(len(self.keys)) + np.cumsum(np.bincount(where, minlength=len(self.keys) + 1))[:-1]
-        scans = np.full(len(where), scan, dtype=np.int32)
-        additions = (keys[new], sums[new], counts[new], scans, isum[new], icount[new])
+        additions = (keys[new], sums[new], counts[new], part.scan[a:b][new], isum[new], icount[new])
         merged = []
         for old, added in zip(self.arrays(), additions, strict=True):
             out = np.empty((len(old) + len(added), *old.shape[1:]), dtype=old.dtype)
@@ -105,31 +151,45 @@ class _Tile:
             out[new_at] = added
             merged.append(out)
         self.keys, self.sum, self.count, self.scan, self.isum, self.icount = merged
+        return len(where)
 
 
 class StreamingVoxelMap:
-    """``vmap = StreamingVoxelMap(0.05); vmap.add(points_world, scan_id, intensity); vmap.result()``."""
+    """``vmap = StreamingVoxelMap(0.05); vmap.add(points_world, scan_id, intensity); vmap.result()``.
 
-    def __init__(self, voxel_size_m: float):
+    ``batch_voxels``: reductions of scans are queued until they hold this many voxels (52 bytes each: the
+    default 1 M is ~50 MB, ~8 scans of the benchmark's 250 k points), or as many as the map already holds
+    if that is fewer, so the queue never outgrows the map; then they are merged into the tiles together.
+    """
+
+    def __init__(self, voxel_size_m: float, batch_voxels: int = 1_000_000):
         if not voxel_size_m > 0.0:
             raise MappingError(f"voxel_size_m must be > 0, got {voxel_size_m}")
         self.voxel_size_m = float(voxel_size_m)
+        self.batch_voxels = int(batch_voxels)
         self.origin_xyz_m: FloatArray | None = None
         self.n_points = 0
         self._tiles: dict[int, _Tile] = {}
+        self._queue: list[_Reduced] = []
+        self._queued = 0  # voxels in the queue
+        self._merged = 0  # voxels in the tiles
 
     @property
     def n_voxels(self) -> int:
-        return sum(len(tile.keys) for tile in self._tiles.values())
+        self._flush()
+        return self._merged
 
     @property
     def n_tiles(self) -> int:
+        self._flush()
         return len(self._tiles)
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the map's arrays."""
-        return sum(a.nbytes for tile in self._tiles.values() for a in tile.arrays())
+        """Bytes held by the map's arrays (tiles and queued reductions)."""
+        tiles = sum(a.nbytes for tile in self._tiles.values() for a in tile.arrays())
+        queued = sum(getattr(r, name).nbytes for r in self._queue for name in _Reduced.__dataclass_fields__)
+        return tiles + queued
 
     def add(self, points_world_xyz: FloatArray, scan_id: int, intensity: np.ndarray | None = None) -> None:
         """Add one scan's world-frame points (N, 3) with its scan id and optional per-point intensity."""
@@ -140,8 +200,8 @@ class StreamingVoxelMap:
             return
         if not np.all(np.isfinite(points)):
             raise MappingError(f"scan {scan_id}: non-finite point coordinates")
-        if self.origin_xyz_m is None:
-            self.origin_xyz_m = np.floor(points[0] / self.voxel_size_m) * self.voxel_size_m
+        if self.origin_xyz_m is None:  # a world multiple of the voxel size: the grid stays world-anchored
+            self.origin_xyz_m = np.round(points[0] / self.voxel_size_m) * self.voxel_size_m
         relative = points - self.origin_xyz_m
         keys = self._keys_of(relative, scan_id)
         unique_keys, inverse = np.unique(keys, return_inverse=True)
@@ -154,29 +214,44 @@ class StreamingVoxelMap:
         else:
             values = np.asarray(intensity, dtype=np.float64).reshape(len(points))
             isum, icount = np.bincount(inverse, weights=values, minlength=n), counts
-        tile_ids = unique_keys >> (3 * TILE_BITS)
-        local = (unique_keys & _LOCAL_MASK).astype(np.uint32)
-        starts = np.concatenate([[0], np.flatnonzero(np.diff(tile_ids)) + 1, [n]])
-        for a, b in zip(starts[:-1], starts[1:], strict=True):
-            tile = self._tiles.setdefault(int(tile_ids[a]), _Tile())
-            tile.merge(local[a:b], sums[a:b], counts[a:b], scan_id, isum[a:b], icount[a:b])
+        self._queue.append(_Reduced(unique_keys, sums, counts, np.full(n, scan_id, np.int32), isum, icount))
+        self._queued += n
         self.n_points += len(points)
+        if self._queued >= min(self.batch_voxels, max(self._merged, 1)):
+            self._flush()
+
+    def _flush(self) -> None:
+        """Merge the queued reductions into the tiles."""
+        if not self._queue:
+            return
+        part = _Reduced.combine(self._queue)
+        self._queue, self._queued = [], 0
+        tile_ids = part.keys >> (3 * TILE_BITS)
+        local = (part.keys & _LOCAL_MASK).astype(np.uint32)
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(tile_ids)) + 1, [len(part)]])
+        for a, b in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True):
+            self._merged += self._tiles.setdefault(int(tile_ids[a]), _Tile()).merge(local[a:b], part, a, b)
 
     def _keys_of(self, relative_xyz: FloatArray, scan_id: int) -> np.ndarray:
         """int64 keys: tile (3 x 14 bits) in the high bits, voxel within the tile (3 x 7 bits) below."""
-        index = np.floor(relative_xyz / self.voxel_size_m).astype(np.int64) + _BIAS
+        index = relative_xyz / self.voxel_size_m
+        index += 0.5 + _BIAS  # voxel k spans [k - 1/2, k + 1/2) voxel sizes around the origin
+        np.floor(index, out=index)
         if index.min() < 0 or index.max() > _MASK:
             reach_m = _BIAS * self.voxel_size_m
             raise MappingError(
                 f"scan {scan_id}: points lie more than {reach_m:.0f} m from the map's first point "
                 f"(voxel keys cover +-{_BIAS} voxels of {self.voxel_size_m} m): tile the map (docs/scale.md)"
             )
+        index = index.astype(np.int64)
         tile_bits = _BITS - TILE_BITS
-        tile = index >> TILE_BITS
-        voxel = index & ((1 << TILE_BITS) - 1)
-        tile_key = (tile[:, 0] << (2 * tile_bits)) | (tile[:, 1] << tile_bits) | tile[:, 2]
-        voxel_key = (voxel[:, 0] << (2 * TILE_BITS)) | (voxel[:, 1] << TILE_BITS) | voxel[:, 2]
-        return (tile_key << (3 * TILE_BITS)) | voxel_key
+        key = np.zeros(len(index), np.int64)
+        for axis in range(3):
+            shift = 2 - axis  # x in the highest bits
+            column = index[:, axis]
+            key |= (column >> TILE_BITS) << (3 * TILE_BITS + shift * tile_bits)
+            key |= (column & ((1 << TILE_BITS) - 1)) << (shift * TILE_BITS)
+        return key
 
     def result(self, release: bool = False) -> VoxelMap:
         """The map so far: centroids, counts, first scan id and mean intensity per voxel.
@@ -184,6 +259,7 @@ class StreamingVoxelMap:
         Filled tile by tile into preallocated arrays (no whole-map temporaries).  ``release=True`` frees
         each tile once copied, so the map's memory is handed over to the result (the map is then empty).
         """
+        self._flush()
         keys = sorted(self._tiles)
         n = self.n_voxels
         if n == 0:
@@ -209,4 +285,6 @@ class StreamingVoxelMap:
             any_intensity = any_intensity or bool(np.any(tile.icount))
             start = stop
             del tile
+        if release:
+            self._merged = 0
         return VoxelMap(centroids, count, scan_id, intensity if any_intensity else None)
