@@ -179,6 +179,26 @@ def test_e57_one_scan_and_pose_per_stop(tmp_path: Path) -> None:
     )
 
 
+def test_e57_stores_scanner_frame_points_in_single_precision_within_2e_minus_24_of_their_range(tmp_path: Path) -> None:
+    """pye57 writes cartesianX/Y/Z as float32: each coordinate read back is the float32 nearest the one
+    written, so a world point (double pose) is off by at most 2^-24 of its range (4.8 um at 80 m)."""
+    rng = np.random.default_rng(8)
+    directions = rng.normal(size=(5000, 3))
+    directions /= np.linalg.norm(directions, axis=1)[:, None]
+    points = directions * rng.uniform(0.5, 400.0, (5000, 1))  # up to a long-range TLS's 400 m
+    T = _pose(2.1, (512_345.678, 5_612_345.678, 312.5))  # a projected grid: the pose carries the big numbers
+    with open_e57_writer(tmp_path / "map.e57") as e57:
+        e57.append("S0", points, T, intensity=rng.uniform(0.0, 1.0, len(points)))
+    (scan,) = read_e57_scans(tmp_path / "map.e57")
+    np.testing.assert_array_equal(scan.points_scanner_xyz, points.astype(np.float32).astype(np.float64))
+    np.testing.assert_array_equal(scan.T_world_scanner[:3, 3], T[:3, 3])  # the pose is double
+    np.testing.assert_allclose(scan.T_world_scanner[:3, :3], T[:3, :3], atol=1e-15)  # via a quaternion
+    ranges = np.linalg.norm(points, axis=1)
+    world_error = np.linalg.norm((scan.points_scanner_xyz - points) @ T[:3, :3].T, axis=1)
+    assert np.all(world_error <= 2.0**-24 * ranges * (1 + 1e-9))
+    assert world_error.max() > 2.0**-26 * 400.0  # it is single precision (double would be ~1e-14 m)
+
+
 def test_stream_campaign_map_matches_batch_transform(tmp_path: Path) -> None:
     rng = np.random.default_rng(5)
     rig = RigConfig()

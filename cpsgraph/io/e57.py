@@ -1,10 +1,19 @@
 """E57 (ASTM E2807) written scan by scan with pye57: one scan per stop, points in its scanner frame, with its pose.
 
 Each stop's scan is stored as TLS software expects registered scans: points in the scan's own frame
-(``cartesianX/Y/Z``, float64 m, plus ``intensity`` when given) and the scan's ``pose`` = the
-scanner's pose in the world, ``T_world_scanner`` (rotation as a unit quaternion w, x, y, z and a
-translation), so ``p_world = R p + t``.  CloudCompare, Cyclone, RealWorks and PDAL place each scan
-with that pose.  Time stamps are not written (pye57 supports no ``timeStamp`` field).
+(``cartesianX/Y/Z``, m, plus ``intensity`` when given) and the scan's ``pose`` = the scanner's pose in
+the world, ``T_world_scanner`` (rotation as a unit quaternion w, x, y, z and a translation, double
+precision), so ``p_world = R p + t``.  CloudCompare, Cyclone, RealWorks and PDAL place each scan with
+that pose.  Time stamps are not written (pye57 supports no ``timeStamp`` field).
+
+Precision: pye57 (0.4) declares ``cartesianX/Y/Z`` and ``intensity`` as single-precision ``FloatNode`` fields,
+and that is kept on purpose: the coordinates stored are the scanner-frame ones (at most the scanner's
+range from its origin), and the pose that places them is double.  Rounding to float32 moves a point by
+at most 2^-24 of its range per axis (``|p32 - p| <= 2^-24 |p|``; the rotation preserves it): 4.8 um at
+80 m (the LMS200's reach), 24 um at 400 m, against 10-15 mm of LMS200 range noise and the 0.1 mm steps
+of ``map.laz``; it halves the file (4 instead of 8 bytes per coordinate).  World-frame coordinates
+would not fit in single precision (6 cm steps at 1000 km of projected easting), which is why they are
+never written here.  Tested in ``tests/test_map_stream.py``.
 
 Scans are written one at a time (memory: one scan), into a temporary file renamed into place when the
 writer closes without error (:func:`cpsgraph.io.atomic.atomic_path`).
@@ -44,7 +53,7 @@ class E57Writer:
         if not (np.all(np.isfinite(points)) and np.all(np.isfinite(T))):
             raise MappingError(f"{self._target}: scan {name!r}: non-finite points or pose")
         x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-        data = {"cartesianX": points[:, 0].copy(), "cartesianY": points[:, 1].copy(), "cartesianZ": points[:, 2].copy()}
+        data = {"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2]}  # pye57 copies
         if intensity is not None:
             data["intensity"] = np.ascontiguousarray(np.asarray(intensity, dtype=np.float64).reshape(len(points)))
         self._e57.write_scan_raw(data, name=str(name), rotation=np.array([w, x, y, z]), translation=T[:3, 3].copy())

@@ -63,18 +63,23 @@ class LazWriter:
             raise MappingError(f"{self._target}: points must have shape (N, 3), got {points.shape}")
         if len(points) == 0:
             return
-        if not np.all(np.isfinite(points)):
-            raise MappingError(f"{self._target}: non-finite point coordinates")
         if self._writer is None:
+            if not np.all(np.isfinite(points)):
+                raise MappingError(f"{self._target}: non-finite point coordinates")
             self._open(points)
-        steps = (points - self._header.offsets) / LAS_SCALE_M
-        if np.any(np.abs(steps) >= _MAX_STEPS):
+        steps = points - self._header.offsets  # one temporary, rounded in place
+        steps /= LAS_SCALE_M
+        np.rint(steps, out=steps)
+        low, high = steps.min(), steps.max()  # NaN and inf show here: no separate isfinite pass
+        if not (np.isfinite(low) and np.isfinite(high)):
+            raise MappingError(f"{self._target}: non-finite point coordinates")
+        if low <= -_MAX_STEPS or high >= _MAX_STEPS:
             raise MappingError(
                 f"{self._target}: a point lies more than {_MAX_STEPS * LAS_SCALE_M / 1000:.0f} km from the file's "
                 f"offset {self._header.offsets.tolist()} (LAS int32 coordinates at {LAS_SCALE_M} m)"
             )
         record = laspy.ScaleAwarePointRecord.zeros(len(points), header=self._header)
-        record.X, record.Y, record.Z = (np.round(steps[:, i]).astype(np.int32) for i in range(3))
+        record.X, record.Y, record.Z = steps[:, 0], steps[:, 1], steps[:, 2]  # laspy casts into the int32 fields
         record.point_source_id = _scan_ids(self._target, scan_id, len(points))
         if intensity is not None:
             record.intensity = _uint16(self._target, intensity, len(points))
