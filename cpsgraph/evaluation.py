@@ -14,7 +14,8 @@ Definitions (the figures of ``summary.json``):
   frame is fixed by the control, as in the paper);
 * map accuracy is measured on the RAW world points of every scan (before voxelisation: averaging in
   a voxel hides range noise and rounds corners), unsigned point-to-mesh distances; the same scans
-  placed with the true poses give the noise floor (``*_true_poses_*``).
+  placed with the true poses give the noise floor (``*_true_poses_*``); summarised scan by scan in
+  fixed memory (:class:`MapAccuracy`: mean, RMS and maximum exact, p95 within 3.4e-4 relative).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 from cpsgraph.campaign.truth import POSES_FILE, SCENE_FILE, read_truth_poses
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import FloatArray, wrap_angle
-from cpsgraph.mapping.accuracy import MeshDistance, distance_stats
+from cpsgraph.mapping.accuracy import MeshDistance, StreamingDistanceStats
 
 
 @dataclass
@@ -125,21 +126,26 @@ def error_growth_table(solution: Any, stations: Sequence[str], truth: Truth) -> 
 
 
 class MapAccuracy:
-    """Distances of the raw scan points to the mesh, accumulated scan by scan (float32 distances)."""
+    """Distances of the raw scan points to the mesh, summarised scan by scan in fixed memory.
+
+    Nothing per point is kept (the distances of a 75 M-point campaign would be 600 MB): counts, mean,
+    RMS and maximum are exact, the 95th percentile comes from a fine histogram, within 3.4e-4 of its
+    value (:class:`~cpsgraph.mapping.accuracy.StreamingDistanceStats`).
+    """
 
     def __init__(self, truth: Truth) -> None:
         self.truth = truth
-        self._estimate: list[np.ndarray] = []
-        self._true_poses: list[np.ndarray] = []
+        self._estimate = StreamingDistanceStats()
+        self._true_poses = StreamingDistanceStats()
 
     def add(self, points_world_estimate: FloatArray, points_world_true: FloatArray) -> None:
         if len(points_world_estimate):
-            self._estimate.append(self.truth.distance_to_surface(points_world_estimate).astype(np.float32))
-            self._true_poses.append(self.truth.distance_to_surface(points_world_true).astype(np.float32))
+            self._estimate.add(self.truth.distance_to_surface(points_world_estimate))
+            self._true_poses.add(self.truth.distance_to_surface(points_world_true))
 
     def figures(self) -> dict[str, float]:
-        accuracy = distance_stats(np.concatenate(self._estimate))
-        floor = distance_stats(np.concatenate(self._true_poses))
+        accuracy = self._estimate.stats()
+        floor = self._true_poses.stats()
         return {
             "map_accuracy_mean_m": accuracy["mean_m"],
             "map_accuracy_rms_m": accuracy["rms_m"],

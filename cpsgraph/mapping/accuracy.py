@@ -83,6 +83,82 @@ def distance_stats(distances_m: FloatArray) -> dict[str, float]:
     }
 
 
+class StreamingDistanceStats:
+    """:func:`distance_stats` of distances given in batches, in fixed memory (~280 kB, whatever the count).
+
+    ``count``, ``mean_m``, ``rms_m`` and ``max_m`` are exact (float64 running sums and maximum: equal to
+    the in-memory figures up to float64 summation rounding, ~1e-15 relative).  ``p95_m`` (any percentile)
+    is approximate: distances are counted in a histogram of logarithmic bins, ``BINS_PER_OCTAVE`` per
+    factor of 2 from ``MIN_M`` (1 um) to ~17 km (34 octaves; below 1 um one bin, above 17 km one bin),
+    and the two order statistics that ``np.percentile`` interpolates between are each replaced by their
+    bin's geometric centre, clipped to the exact minimum and maximum.  Error against ``np.percentile``:
+    at most ``2^(1/2048) - 1 = 3.4e-4`` of the value, +0.5 um for values under 1 um (tested in
+    ``tests/test_evaluation_stream.py``): 0.01 mm on a 30 mm p95.
+    """
+
+    MIN_M = 1e-6
+    BINS_PER_OCTAVE = 1024
+    OCTAVES = 34
+    RELATIVE_TOLERANCE = 2.0 ** (0.5 / BINS_PER_OCTAVE) - 1.0
+    ABSOLUTE_TOLERANCE_M = 0.5 * MIN_M
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._sum = 0.0
+        self._sum_sq = 0.0
+        self._min = np.inf
+        self._max = -np.inf
+        self._bins = np.zeros(self.OCTAVES * self.BINS_PER_OCTAVE + 2, np.int64)  # underflow, bins, overflow
+
+    def add(self, distances_m: FloatArray) -> None:
+        d = np.asarray(distances_m, dtype=np.float64).reshape(-1)
+        if len(d) == 0:
+            return
+        if not np.all(np.isfinite(d)) or d.min() < 0.0:
+            raise MappingError("distances must be finite and >= 0")
+        self.count += len(d)
+        self._sum += float(np.sum(d))
+        self._sum_sq += float(np.dot(d, d))
+        self._min, self._max = min(self._min, float(d.min())), max(self._max, float(d.max()))
+        with np.errstate(divide="ignore"):
+            octave = np.log2(d / self.MIN_M)  # -inf for 0: the underflow bin
+        index = np.clip(np.floor(octave * self.BINS_PER_OCTAVE), -1, len(self._bins) - 2).astype(np.int64) + 1
+        self._bins += np.bincount(index, minlength=len(self._bins))
+
+    def percentile(self, q: float) -> float:
+        """``np.percentile(all distances, q)`` (linear interpolation) within the tolerance above."""
+        if self.count == 0:
+            raise MappingError("map accuracy of an empty cloud")
+        rank = (self.count - 1) * q / 100.0
+        below = int(np.floor(rank))
+        cumulative = np.cumsum(self._bins)
+
+        def order_statistic(j: int) -> float:  # the j-th smallest (0-based), as its bin's centre
+            b = int(np.searchsorted(cumulative, j + 1))
+            if b == 0:
+                centre = 0.5 * self.MIN_M
+            elif b == len(self._bins) - 1:
+                centre = self._max
+            else:
+                centre = self.MIN_M * 2.0 ** ((b - 1 + 0.5) / self.BINS_PER_OCTAVE)
+            return min(max(centre, self._min), self._max)
+
+        low = order_statistic(below)
+        high = order_statistic(min(below + 1, self.count - 1))
+        return low + (rank - below) * (high - low)
+
+    def stats(self) -> dict[str, float]:
+        """The keys of :func:`distance_stats`."""
+        if self.count == 0:
+            raise MappingError("map accuracy of an empty cloud")
+        return {
+            "mean_m": self._sum / self.count,
+            "rms_m": float(np.sqrt(self._sum_sq / self.count)),
+            "p95_m": self.percentile(95.0),
+            "max_m": self._max,
+        }
+
+
 def map_accuracy(points_world_xyz: FloatArray, raycaster: SurfaceDistance) -> dict[str, float]:
     """Cloud-to-mesh distance statistics (m): ``mean_m``, ``rms_m``, ``p95_m``, ``max_m``, ``n_points``.
 
