@@ -112,10 +112,11 @@ def test_map_points_are_the_scans_placed_with_the_solved_poses(run_dir: tuple[Pa
         assert np.abs(e57[k].points_scanner_xyz - p).max() < 1e-5  # read back in single precision (~5 um at 80 m)
     points = np.vstack(world)
     assert len(laz.points_xyz) == len(points) == results["n_raw_points"]
-    # Voxel centroids on a grid anchored at the first point (numpy grouping, independent of the map's code).
+    # Voxel centroids on a grid with its voxel centres on the world multiples of the voxel size (numpy
+    # grouping, independent of the map's code).
     voxel = results["map_voxel_m"]
-    origin = np.floor(points[0] / voxel) * voxel
-    _, inverse = np.unique(np.floor((points - origin) / voxel).astype(np.int64), axis=0, return_inverse=True)
+    origin = np.round(points[0] / voxel) * voxel
+    _, inverse = np.unique(np.floor((points - origin) / voxel + 0.5).astype(np.int64), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     counts = np.bincount(inverse)
     centroids = np.column_stack([np.bincount(inverse, weights=points[:, i]) for i in range(3)]) / counts[:, None]
