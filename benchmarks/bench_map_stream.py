@@ -141,6 +141,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
         "voxels": len(result.voxel_map),
         "bytes": sizes,
         "stages": stages,
+        "stage_cpu": result.stage_cpu_seconds,
     }
 
 
@@ -208,6 +209,7 @@ def main() -> int:
     print(f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time (the work done, all threads)")
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
     print("              (laz and e57 in writer threads of their own, overlapping read/transform/voxelise)")
+    print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))
     print(f"voxel map     {mapped['voxels']} voxels of {args.voxel} m")
     print(
         f"peak memory   {peak_gib:.2f} GiB RSS (goal < {GOAL_PEAK_GIB:.0f} GB): "

@@ -30,7 +30,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -54,6 +54,9 @@ class StreamResult:
     n_points: int  # raw points streamed
     stage_seconds: dict[str, float]  # wall time per stage: read, transform, voxelise, laz, e57 (the last two
     # in writer threads of their own, overlapping the others), wait (the caller blocked on a full writer queue)
+    stage_cpu_seconds: dict[str, float] = field(default_factory=dict)  # CPU time of the stage's thread, per stage
+    # (time.thread_time: what the stage costs whatever else runs on the machine; lazrs' own worker threads
+    # for parallel compression are not counted)
 
 
 def stream_campaign_map(
@@ -94,23 +97,26 @@ def stream_campaign_map(
             logger.debug("streamed %s: %d points (%d so far)", station, len(scan), voxel_map.n_points)
             del scan, points_world, item
         voxels = clock.run("voxelise", voxel_map.result, True)  # release the tiles into the result
-    return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds)
+    return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds)
 
 
 class _StageClock:
-    """Accumulates wall time per named stage (thread-safe: the writer thread reports too)."""
+    """Accumulates wall and thread CPU time per named stage (thread-safe: the writer threads report too)."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def run(self, stage: str, function: Callable[..., T], *args: Any) -> T:
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         try:
             return function(*args)
         finally:
+            wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
             with self._lock:
-                self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+                self.seconds[stage] = self.seconds.get(stage, 0.0) + wall
+                self.cpu_seconds[stage] = self.cpu_seconds.get(stage, 0.0) + cpu
 
 
 Item = tuple[int, str, Any, Any, Any]  # scan id, station, Scan, world points, T_world_scanner

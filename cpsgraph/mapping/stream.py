@@ -98,16 +98,18 @@ class _Reduced:
         if len(parts) == 1:
             return parts[0]
         keys = np.concatenate([r.keys for r in parts])
-        order = np.argsort(keys, kind="stable")  # timsort: the parts are sorted runs; stable keeps the add order
-        keys = keys[order]
-        first = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+        # stable (mergesort): return_index is each voxel's first occurrence, i.e. its first part
+        keys, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        n = len(keys)
 
         def total(name: str) -> np.ndarray:
-            values = np.concatenate([getattr(r, name) for r in parts])[order]
-            return np.add.reduceat(values, first, axis=0).astype(values.dtype, copy=False)
+            values = np.concatenate([getattr(r, name) for r in parts])
+            if values.ndim == 2:
+                return np.column_stack([np.bincount(inverse, weights=c, minlength=n) for c in values.T])
+            return np.bincount(inverse, weights=values, minlength=n).astype(values.dtype)
 
-        scan = np.concatenate([r.scan for r in parts])[order][first]
-        return _Reduced(keys[first], total("sum"), total("count"), scan, total("isum"), total("icount"))
+        scan = np.concatenate([r.scan for r in parts])[first]
+        return _Reduced(keys, total("sum"), total("count"), scan, total("isum"), total("icount"))
 
 
 @dataclass
