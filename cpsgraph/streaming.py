@@ -1,19 +1,18 @@
 """Stream a campaign's scans into the world, scan by scan: voxel map + ``map.laz`` + ``map.e57`` in bounded memory.
 
 For each stop, in order: read its scan file (:func:`cpsgraph.campaign.scans.read_scan`), move the points
-to the world with ``T_world_body @ T_body_scanner``, add them to the
-:class:`~cpsgraph.mapping.stream.StreamingVoxelMap`, append them (world frame, scan id, intensity) to
-the LAZ and (scanner frame + pose ``T_world_scanner``) to the E57, then drop them.  The voxel map holds
-the rest; at most four scans' points are in memory at once (the one being read and voxelised, and up to
-two queued and one being written by the slower writer).
+to the world with ``T_world_body @ T_body_scanner``, hand them to three workers: the
+:class:`~cpsgraph.mapping.stream.StreamingVoxelMap`, the LAZ (world frame, scan id, intensity) and the
+E57 (scanner frame + pose ``T_world_scanner``), then drop them.  The voxel map holds the rest.  Each
+worker is a thread of its own fed through a queue of two scans, so at most four scans' points are in
+memory at once (the one being read, and up to two queued and one being processed by the slowest worker).
 
-The LAZ and the E57 writer each run in a background thread of their own (lazrs' compression and libE57's
-writes spend most of their time outside the Python interpreter, with the GIL released), so on a
-multi-core machine writing overlaps reading and voxelising, and the two writers overlap each other
-(measured on the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.19 us, LAZ
-0.31 us, E57 0.12 us: with one writer thread the LAZ and E57 writes were serialised behind each other).
-An error in a writer thread is raised in the caller at the next scan (or at the end); the output files
-then never appear (:mod:`cpsgraph.io.atomic`).
+Why threads: lazrs' compression, libE57's writes and numpy's sorts and bincounts spend most of their time
+with the GIL released, so on a multi-core machine they overlap each other and the reading (measured on
+the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.21 us, LAZ 0.31 us, E57
+0.13 us, transform 0.03 us; with one writer thread the LAZ and E57 writes were serialised behind each
+other, and the voxel map behind the reading).  An error in a worker is raised in the caller at the next
+scan (or at the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
 
 The scan id of a stop is its position in ``stops`` (0, 1, ...); ``StreamResult.scan_names[i]`` is
 the station of scan id ``i`` (stored as LAS ``point_source_id`` and E57 scan name).
@@ -82,20 +81,24 @@ def stream_campaign_map(
         if e57_path is not None:
             outputs.append(("e57", _e57_writer(stack.enter_context(open_e57_writer(e57_path)))))
         writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
-        for scan_id, (station, path) in enumerate(stops):
-            scan = clock.run("read", read_scan, path, rig)
-            T_world_scanner = as_pose_matrix(T_world_body[station]) @ T_body_scanner
-            points_world = clock.run(
-                "transform", transform_points, scan.points_scanner_xyz, T_world_scanner[:3, :3], T_world_scanner[:3, 3]
-            )
-            item = (scan_id, station, scan, points_world, T_world_scanner)
-            for writer in writers:  # first, so the writers work while this thread voxelises
-                clock.run("wait", writer.submit, item)
-            clock.run("voxelise", voxel_map.add, points_world, scan_id, scan.intensity)
-            if on_scan is not None:
-                clock.run("on_scan", on_scan, station, scan, points_world)
-            logger.debug("streamed %s: %d points (%d so far)", station, len(scan), voxel_map.n_points)
-            del scan, points_world, item
+        with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
+            for scan_id, (station, path) in enumerate(stops):
+                scan = clock.run("read", read_scan, path, rig)
+                T_world_scanner = as_pose_matrix(T_world_body[station]) @ T_body_scanner
+                points_world = clock.run(
+                    "transform",
+                    transform_points,
+                    scan.points_scanner_xyz,
+                    T_world_scanner[:3, :3],
+                    T_world_scanner[:3, 3],
+                )
+                item = (scan_id, station, scan, points_world, T_world_scanner)
+                for worker in (voxeliser, *writers):
+                    clock.run("wait", worker.submit, item)
+                if on_scan is not None:
+                    clock.run("on_scan", on_scan, station, scan, points_world)
+                logger.debug("streamed %s: %d points", station, len(scan))
+                del scan, points_world, item
         voxels = clock.run("voxelise", voxel_map.result, True)  # release the tiles into the result
     return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds)
 
@@ -128,6 +131,14 @@ def _laz_writer(laz: Any) -> Callable[[Item], None]:
         laz.append(points_world, scan_id, las_intensity(scan.intensity), scan.time_s)
 
     return write
+
+
+def _voxeliser(voxel_map: StreamingVoxelMap) -> Callable[[Item], None]:
+    def add(item: Item) -> None:
+        scan_id, _, scan, points_world, _ = item
+        voxel_map.add(points_world, scan_id, scan.intensity)
+
+    return add
 
 
 def _e57_writer(e57: Any) -> Callable[[Item], None]:
