@@ -12,7 +12,9 @@ Run: ``nice -n 10 python benchmarks/bench_map_stream.py [--stops 300] [--points 
    (the voxel map).  Its peak RSS is the memory figure (goal < 3 GB for 300 x 250 k points).
 4. The floor is run again after the end-to-end run; the ratio uses the faster floor (the harder test).
 
-Prints points/s of each, the ratio (goal: within 2x of the floor) and the peak memory.
+Prints points/s of each, the ratio (goal: within 2x of the floor), the CPU seconds of each (all threads,
+so lazrs' parallel (de)compression counts) and their ratio, per-stage wall and thread-CPU time, and the
+peak memory.
 """
 
 from __future__ import annotations
@@ -101,12 +103,18 @@ def warm_imports() -> None:
     import_open3d()
 
 
+def process_cpu_s() -> float:
+    """CPU seconds of this process so far, all threads (lazrs' worker threads included)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def phase_floor(workdir: Path, stops: int, fmt: str) -> dict:
     rig = RigConfig()
     warm_imports()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), process_cpu_s()
     n = sum(len(read_scan(path, rig)) for path in scan_paths(workdir, stops, fmt))
-    return {"points": n, "seconds": time.perf_counter() - t0}
+    return {"points": n, "seconds": time.perf_counter() - t0, "cpu_seconds": process_cpu_s() - cpu0}
 
 
 def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
@@ -119,7 +127,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
     out = workdir / "out"
     out.mkdir(exist_ok=True)
     warm_imports()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), process_cpu_s()
     result = stream_campaign_map(
         list(zip(stations, paths, strict=True)),
         {s: pose(i) for i, s in enumerate(stations)},
@@ -131,6 +139,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
     t_ply = time.perf_counter()
     write_ply(out / "map.ply", result.voxel_map.points_xyz)
     seconds = time.perf_counter() - t0
+    cpu_seconds = process_cpu_s() - cpu0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
     main_thread = ("read", "transform", "voxelise", "wait", "ply")  # laz and e57 run in writer threads
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
@@ -142,6 +151,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
         "bytes": sizes,
         "stages": stages,
         "stage_cpu": result.stage_cpu_seconds,
+        "cpu_seconds": cpu_seconds,
     }
 
 
@@ -168,9 +178,7 @@ def main() -> int:
             if args.phase == "floor"
             else phase_map(args.workdir, args.stops, args.format, args.voxel)
         )
-        usage = resource.getrusage(resource.RUSAGE_SELF)
-        result["peak_rss_bytes"] = usage.ru_maxrss * 1024
-        result["cpu_seconds"] = usage.ru_utime + usage.ru_stime  # all threads, imports included
+        result["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         print(json.dumps(result))
         return 0
 
@@ -206,7 +214,10 @@ def main() -> int:
         f"ratio         {ratio:.2f}x the read floor (goal <= {GOAL_RATIO:.1f}x): "
         f"{'met' if ratio <= GOAL_RATIO else 'NOT met'}"
     )
-    print(f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time (the work done, all threads)")
+    print(
+        f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time "
+        "(the work done, all threads, timed part only; on a loaded machine the steadier figure)"
+    )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
     print("              (laz and e57 in writer threads of their own, overlapping read/transform/voxelise)")
     print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))
