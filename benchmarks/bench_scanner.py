@@ -9,7 +9,11 @@ Side by side in one process, interleaved so that both see the same machine load:
   mixed pixels at edges, yaw-table axis offset and encoder error): ray generation, the cast, the
   effects, noise, gating, body mask.
 
-Goals: scan / raw <= 2 (issue 10; was 4.9x: 82 ms vs 16.8 ms) and >= 100x faster than the real scanner.
+Goals: scan / raw <= 2 (issue 10; was 4.9x: 82 ms vs 16.8 ms, then 2.40x) and >= 100x faster than the
+real scanner.  Where the time beyond the cast went (stage minima at full resolution, indoor hall): the
+body mask's rotated point-in-box test 8 + 4 ms (now a range interval per ray, cached: 2.5 ms), the ray
+table's strided column writes 4.5 ms (now one batched matmul into a reused buffer: 1 ms), range noise
+2.8 ms, mixed-pixel edge finder 2 ms, points 2 ms.
 """
 
 from __future__ import annotations

@@ -74,28 +74,136 @@ def test_encoder_error_has_its_stated_sigma() -> None:
     assert n > 40 and chi2.ppf(1e-4, n - 1) / (n - 1) < ratio < chi2.ppf(1 - 1e-4, n - 1) / (n - 1)
 
 
-def test_mixed_pixels_appear_at_edges_with_the_footprint_probability() -> None:
-    """A near wall (x = 5, y > 1) before a far one (x = 6): beams across the edge return in between."""
-    near = {"center_xyz_m": [5.01, 251.0, 0.0], "size_xyz_m": [0.02, 500.0, 1000.0]}  # a thin panel, edge at y = 1
-    raycaster = walls(near, wall(6.0))
-    config = bare()
-    plain = simulate_scan(raycaster, np.eye(4), config, np.random.default_rng(0))
-    between = lambda s: int(np.sum(raycaster.distance_to_surface(s.points_scanner_xyz) > 0.02))  # noqa: E731  (off every surface)
-    assert between(plain) == 0
-    effects = ScannerEffectsConfig(beam_divergence_mrad=4.4)
-    p = 4.4e-3 / np.deg2rad(1.0)  # footprint / beam spacing (the slit step)
-    grid = np.full(grid_shape(config)[0] * grid_shape(config)[1], np.inf)
-    grid[plain.ray_index] = plain.ranges_m
-    grid = grid.reshape(grid_shape(config))
+PANEL_X_M, WALL_X_M = 5.0, 6.0  # a thin panel's front face before a far wall; the panel's edge at 1 m
+
+
+def panel_scene(edge: str) -> SceneRaycaster:
+    """A 1 mm panel at x = 5 covering y > 1 (vertical edge) or z > 1 (horizontal edge), a wall at x = 6."""
+    centre, size = [PANEL_X_M + 0.0005, 0.0, 0.0], [0.001, 1000.0, 1000.0]
+    axis = 1 if edge == "vertical" else 2
+    centre[axis], size[axis] = 251.0, 500.0
+    return walls({"center_xyz_m": centre, "size_xyz_m": size}, wall(WALL_X_M))
+
+
+def analytic_ranges(config: LaserScannerConfig, edge: str) -> tuple[np.ndarray, np.ndarray]:
+    """(n_table, n_beams) true range of every ray from the scene's geometry alone (inf: a miss), and on-panel."""
+    d = config.directions_scanner()
+    lateral = d[:, 1] if edge == "vertical" else d[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        on_panel = (d[:, 0] > 0) & (PANEL_X_M * lateral / d[:, 0] >= 1.0)
+        r = np.where(on_panel, PANEL_X_M, WALL_X_M) / d[:, 0]
+        hit = (d[:, 0] > 0) & np.all(np.abs(r[:, None] * d[:, 1:]) < 499.0, axis=1)
+    shape = grid_shape(config)
+    return np.where(hit, r, np.inf).reshape(shape), on_panel.reshape(shape)
+
+
+def across_edge_pairs(
+    r: np.ndarray, on_panel: np.ndarray, effects: ScannerEffectsConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per grid axis (table, slit): the (first, second) beams of the pairs the stated model calls an edge.
+
+    One beam on the panel, one on the wall, a gap in the band, and (the model's test for a
+    discontinuity rather than a steep surface) a gap over 4x the steps of the pairs before and after
+    along the same axis, which exist and hit.  Written pair by pair from the geometry's ranges.
+    """
+    pairs = []
+    for axis in (0, 1):
+        first, second = [], []
+        step = (1, 0) if axis == 0 else (0, 1)
+        for i, j in zip(*np.nonzero(np.isfinite(r)), strict=True):
+            k = (i + step[0], j + step[1])
+            if k[0] >= r.shape[0] or k[1] >= r.shape[1] or on_panel[i, j] == on_panel[k]:
+                continue
+            gap = abs(r[i, j] - r[k])
+            if not (effects.mixed_pixel_min_gap_m < gap < effects.mixed_pixel_max_gap_m) or not np.isfinite(gap):
+                continue
+            before, after = (i - step[0], j - step[1]), (k[0] + step[0], k[1] + step[1])
+            if min(before) >= 0 and not abs(r[before] - r[i, j]) * 4 < gap:
+                continue
+            if after[0] < r.shape[0] and after[1] < r.shape[1] and not abs(r[after] - r[k]) * 4 < gap:
+                continue
+            first.append((i, j))
+            second.append(k)
+        pairs.append((np.array(first, int).reshape(-1, 2), np.array(second, int).reshape(-1, 2)))
+    return pairs
+
+
+@pytest.mark.parametrize("edge", ["vertical", "horizontal"])
+def test_edge_finder_finds_exactly_the_pairs_across_the_panel_edge(edge: str) -> None:
+    """On the geometry's own ranges the finder returns the across-edge pairs: none on the smooth wall."""
     from cpsgraph.sim.scan import _edges
 
-    pairs = len(_edges(grid[:, :-1], grid[:, 1:], 1, effects)) + len(_edges(grid[:-1, :], grid[1:, :], 0, effects))
-    # The edge finder is itself checked: every pair it finds straddles x = 5 | x = 6 near y = 0.
-    counts = [between(simulate_scan(raycaster, np.eye(4), config, np.random.default_rng(s), effects)) for s in range(5)]
-    expected = p * pairs
-    assert 100 < pairs < 2 * grid.shape[1] + 2 * grid.shape[0]  # one edge line per slit, not the floor
-    # Mixed values fall strictly between only when w is not ~0/1: nearly all (U(0,1) weights).
-    assert abs(np.mean(counts) - expected) < 5 * np.sqrt(expected * (1 - p) / len(counts)) + 0.05 * expected
+    config, effects = bare(), ScannerEffectsConfig(beam_divergence_mrad=4.4)
+    r64, on_panel = analytic_ranges(config, edge)
+    r = r64.astype(np.float32)
+    expected = across_edge_pairs(r64, on_panel, effects)
+    for axis, (a, b) in ((0, (r[:-1, :], r[1:, :])), (1, (r[:, :-1], r[:, 1:]))):
+        found = np.stack(np.unravel_index(_edges(a, b, axis, effects), a.shape), 1)
+        np.testing.assert_array_equal(found, expected[axis][0])
+    n0, n1 = len(expected[0][0]), len(expected[1][0])
+    assert (n0 > 100 and n1 == 0) if edge == "vertical" else (n1 > 50 and n0 > 5)
+
+
+@pytest.mark.parametrize("edge", ["vertical", "horizontal"])
+def test_mixed_pixels_follow_the_footprint_model(edge: str) -> None:
+    """Count, weight and side of the mixed returns against the stated model.
+
+    A pair across an edge mixes with probability divergence / (its axis's beam spacing), into
+    ``w r_a + (1 - w) r_b`` with ``w ~ U(0, 1)``, given to either beam with probability 1/2.
+    Expected pairs come from the scene's geometry (:func:`analytic_ranges`), not from the raycaster.
+    """
+    from scipy.stats import kstest
+
+    config, effects = bare(), ScannerEffectsConfig(beam_divergence_mrad=4.4)
+    raycaster = panel_scene(edge)
+    r, on_panel = analytic_ranges(config, edge)
+    pairs = across_edge_pairs(r, on_panel, effects)
+    p_axis = [4.4e-3 / np.deg2rad(config.table_step_deg), 4.4e-3 / np.deg2rad(config.slit_step_deg)]
+    expected = sum(p * len(a) for p, (a, _) in zip(p_axis, pairs, strict=True))
+    variance = sum(p * (1 - p) * len(a) for p, (a, _) in zip(p_axis, pairs, strict=True))
+    n_seeds, counts, weights, lower_side = 30, [], [], []
+    single = {}  # ray -> its pair, for rays in exactly one across-edge pair
+    for a, b in pairs:
+        for ra, rb in zip(map(tuple, a), map(tuple, b), strict=True):
+            for ray in (ra, rb):
+                single[ray] = None if ray in single else (ra, rb)
+    for seed in range(n_seeds):
+        scan = simulate_scan(raycaster, np.eye(4), config, np.random.default_rng(seed), effects)
+        truth = r.reshape(-1)[scan.ray_index]
+        mixed = np.flatnonzero(np.abs(scan.ranges_m - truth) > 1e-3)
+        counts.append(len(mixed))
+        for k in mixed:
+            ray = tuple(int(v) for v in np.unravel_index(scan.ray_index[k], r.shape))
+            pair = single.get(ray)
+            assert ray in single, f"mixed return at {ray} is not in an across-edge pair"
+            if pair is None:
+                continue
+            ra, rb = r[pair[0]], r[pair[1]]
+            weights.append((scan.ranges_m[k] - rb) / (ra - rb))
+            lower_side.append(ray == pair[0])
+    # Returns with w within 1e-3 / gap of 0 or 1 are not counted as mixed: < 0.2 % of them.
+    assert abs(np.mean(counts) - expected) < 4 * np.sqrt(variance / n_seeds) + 0.002 * expected
+    assert kstest(weights, "uniform").pvalue > 1e-3 and len(weights) > 200
+    n = len(lower_side)
+    assert abs(np.mean(lower_side) - 0.5) < 4 * np.sqrt(0.25 / n)
+
+
+def test_mixed_pixel_probability_uses_each_axis_spacing() -> None:
+    """The same edge seen with a coarser table step mixes proportionally less often across table positions."""
+    effects = ScannerEffectsConfig(beam_divergence_mrad=4.4)
+    raycaster = panel_scene("vertical")
+    rates = []
+    for step_deg in (1.0, 4.0):
+        config = bare(table_step_deg=step_deg)
+        r, on_panel = analytic_ranges(config, "vertical")
+        n_pairs = len(across_edge_pairs(r, on_panel, effects)[0][0])
+        mixed = 0
+        for seed in range(20):
+            scan = simulate_scan(raycaster, np.eye(4), config, np.random.default_rng(seed), effects)
+            mixed += int(np.sum(np.abs(scan.ranges_m - r.reshape(-1)[scan.ray_index]) > 1e-3))
+        rates.append(mixed / (20 * n_pairs))
+        p = 4.4e-3 / np.deg2rad(step_deg)
+        assert abs(rates[-1] - p) < 4 * np.sqrt(p * (1 - p) / (20 * n_pairs)) + 0.002 * p
 
 
 @pytest.mark.parametrize("decimation", [1, 4])

@@ -9,7 +9,8 @@ What the scan gets wrong, beyond the white range noise of the sensor config (``r
   "Characterization of a 2-D laser scanner for mobile robot obstacle negotiation", ICRA 2002: the
   LMS200's mixed pixels at edges).  With beams 0.5 deg apart (paper Table 2) a footprint of
   divergence ``delta`` straddles the edge between two neighbours with probability ``delta /
-  spacing``; such a beam returns ``w r_near + (1 - w) r_far``, ``w ~ U(0, 1)``, when the gap is
+  spacing`` (the spacing of the pair's axis: slit step along the slit, table step across table
+  positions); such a beam returns ``w r_near + (1 - w) r_far``, ``w ~ U(0, 1)``, when the gap is
   between ``mixed_pixel_min_gap_m`` and ``mixed_pixel_max_gap_m`` (beyond it the pulse separates
   the echoes).  4.4 mrad (0.25 deg) is *assumed*: SICK's later LMS1xx/5xx manuals give 4.6-15 mrad.
 * **Yaw table mechanics** (``axis_offset_m``, ``encoder_sigma_deg``): the LMS200's optical centre
@@ -26,6 +27,8 @@ nominal table angles), as the real instrument would report them.
 from __future__ import annotations
 
 import logging
+import threading
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,7 +36,7 @@ from pydantic import Field
 
 from cpsgraph.config import StrictModel
 from cpsgraph.geometry import FloatArray, as_pose_matrix
-from cpsgraph.sensors.laser_scanner import LaserScannerConfig, ScanPoints
+from cpsgraph.sensors.laser_scanner import BodyMaskConfig, LaserScannerConfig, ScanPoints
 
 logger = logging.getLogger(__name__)
 
@@ -105,11 +108,16 @@ def _table_rays(
     frame_origin_xyz: FloatArray,
     effects: ScannerEffectsConfig,
     rng: np.random.Generator,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N, 6) float32 rays of the turning table: true origins (raycaster frame) and unit world directions.
 
     The table really stands at ``psi + eps`` (encoder error) and the optical centre turns with it
-    ``axis_offset_m`` off the axis; both only change the 720 per-angle vectors.
+    ``axis_offset_m`` off the axis; both only change the 720 per-angle vectors.  Ray ``(k, j)`` is
+    ``(1, cos e_j, sin e_j) @ [[o_k, 0], [0, u_k], [0, z]]``: ONE batched float32 matmul writes the
+    contiguous (N, 6) table (measured: 0.4 ms against 3.3 ms for per-column strided writes, whose
+    origin fill alone took 1.2 ms); ``out`` reuses a buffer (a fresh 6 MB array costs ~1.5 ms of
+    page faults per scan).
     """
     _, cos_e, sin_e, psi = table
     n_table, n_beams = shape
@@ -118,21 +126,73 @@ def _table_rays(
         psi + np.deg2rad(effects.encoder_sigma_deg) * rng.standard_normal(n_table) if effects.encoder_sigma_deg else psi
     )
     c, s = np.cos(angle), np.sin(angle)
-    u_world = (np.column_stack([c, s, np.zeros(n_table)]) @ R_ws.T).astype(np.float32)  # (n_table, 3)
-    z_world = R_ws[:, 2].astype(np.float32)
-    rays = np.empty((n_table * n_beams, 6), dtype=np.float32)
-    view = rays.reshape(n_table, n_beams, 6)
-    for i in range(3):
-        out = view[..., 3 + i]
-        np.multiply(u_world[:, i, None], cos_e[None, :], out=out)
-        out += z_world[i] * sin_e[None, :]
+    blocks = np.zeros((n_table, 3, 6), dtype=np.float32)  # per table angle: rows (origin, u_k, z)
+    blocks[:, 1, 3:] = np.column_stack([c, s, np.zeros(n_table)]) @ R_ws.T
+    blocks[:, 2, 3:] = R_ws[:, 2]
     off = np.asarray(effects.axis_offset_m, float)
     if any(off):
         origin_scanner = np.column_stack([c * off[0] - s * off[1], s * off[0] + c * off[1], np.full(n_table, off[2])])
-        view[..., :3] = (origin_scanner @ R_ws.T + t_local)[:, None, :]
+        blocks[:, 0, :3] = origin_scanner @ R_ws.T + t_local
     else:
-        rays[:, :3] = t_local
-    return rays
+        blocks[:, 0, :3] = t_local
+    weights = np.column_stack([np.ones(n_beams, np.float32), cos_e, sin_e])  # (n_beams, 3)
+    if out is None or out.shape != (n_table * n_beams, 6) or out.dtype != np.float32:
+        out = np.empty((n_table * n_beams, 6), dtype=np.float32)
+    np.matmul(weights[None], blocks, out=out.reshape(n_table, n_beams, 6))
+    return out
+
+
+_BUFFERS = threading.local()  # per thread: the scan's ray table, rewritten by every scan
+
+
+def _ray_buffer(n_rays: int) -> np.ndarray | None:
+    buffer = getattr(_BUFFERS, "rays", None)
+    return buffer if buffer is not None and len(buffer) == n_rays else None
+
+
+@dataclass(frozen=True)
+class _MaskIntervals:
+    """The rays that can end inside the body box and the range interval in which they do.
+
+    In the nominal model a return is the point ``r d`` of the scanner frame, ``t + r R d`` of the
+    body: inside the box exactly for ``r`` in the slab interval ``[r_in, r_out]`` of its ray (a
+    ray meets a convex box in one interval), so the mask is two comparisons per candidate ray
+    instead of a rotated point and six per return (8 + 4 ms at full resolution, measured).
+    """
+
+    rays: np.ndarray  # sorted indices into the direction table
+    r_in_m: np.ndarray
+    r_out_m: np.ndarray
+
+
+_MASKS: dict[tuple, tuple[np.ndarray, _MaskIntervals]] = {}
+
+
+def _mask_intervals(d64: np.ndarray, T_body_scanner: FloatArray, lo: FloatArray, hi: FloatArray) -> _MaskIntervals:
+    key = (id(d64), T_body_scanner.tobytes(), lo.tobytes(), hi.tobytes())
+    cached = _MASKS.get(key)
+    if cached is not None and cached[0] is d64:
+        return cached[1]
+    R, t = T_body_scanner[:3, :3], T_body_scanner[:3, 3]
+    d_body = d64 @ R.T
+    r_in = np.full(len(d64), -np.inf)
+    r_out = np.full(len(d64), np.inf)
+    for axis in range(3):
+        v = d_body[:, axis]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (lo[axis] - t[axis]) / v, (hi[axis] - t[axis]) / v
+        parallel = v == 0.0
+        outside = parallel & ((t[axis] < lo[axis]) | (t[axis] > hi[axis]))
+        a = np.where(parallel, np.where(outside, np.inf, -np.inf), a)
+        b = np.where(parallel, np.where(outside, -np.inf, np.inf), b)
+        np.maximum(r_in, np.minimum(a, b), out=r_in)
+        np.minimum(r_out, np.maximum(a, b), out=r_out)
+    rays = np.flatnonzero((r_in <= r_out) & (r_out >= 0.0))  # a measured range is never negative
+    intervals = _MaskIntervals(rays, r_in[rays], r_out[rays])
+    if len(_MASKS) >= 16:  # a few mounts per process; never grow without bound
+        _MASKS.clear()
+    _MASKS[key] = (d64, intervals)
+    return intervals
 
 
 def _edges(a: np.ndarray, b: np.ndarray, axis: int, effects: ScannerEffectsConfig) -> np.ndarray:
@@ -164,13 +224,17 @@ def _mix_edges(
     ranges: np.ndarray,
     shape: tuple[int, int],
     effects: ScannerEffectsConfig,
-    spacing_rad: float,
+    spacing_rad: FloatArray,
     rng: np.random.Generator,
 ) -> None:
-    """Mixed pixels, in place: neighbours across a depth edge (along the slit and across table positions)."""
-    p = min(1.0, 1e-3 * effects.beam_divergence_mrad / spacing_rad)
+    """Mixed pixels, in place: neighbours across a depth edge (along the slit and across table positions).
+
+    ``spacing_rad``: (table step, slit step) after decimation; a footprint straddles the edge between
+    two neighbours with probability divergence / their spacing.
+    """
     grid = ranges.reshape(shape)
     for axis in (1, 0):
+        p = min(1.0, 1e-3 * effects.beam_divergence_mrad / float(spacing_rad[axis]))
         a = grid[:, :-1] if axis == 1 else grid[:-1, :]
         b = grid[:, 1:] if axis == 1 else grid[1:, :]
         edge = _edges(a, b, axis, effects)
@@ -201,12 +265,17 @@ def simulate_scan(
     shape = grid_shape(config)
     table = _ray_table(config, shape)
     d64 = table[0]
-    rays = _table_rays(table, shape, T_world_scanner, raycaster.frame_origin_xyz, effects, rng)
+    rays = _table_rays(
+        table, shape, T_world_scanner, raycaster.frame_origin_xyz, effects, rng, out=_ray_buffer(len(d64))
+    )
+    _BUFFERS.rays = rays  # the cast is done with it before the next scan of this thread rewrites it
     true_range_m = raycaster.cast_local_rays(rays)
     if effects.beam_divergence_mrad > 0:
-        _mix_edges(true_range_m, shape, effects, np.deg2rad(config.slit_step_deg * config.decimation), rng)
+        spacing_rad = np.deg2rad([config.table_step_deg, config.slit_step_deg]) * config.decimation
+        _mix_edges(true_range_m, shape, effects, spacing_rad, rng)
 
-    ray_index = np.flatnonzero((true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m))
+    returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
+    ray_index = np.flatnonzero(returned)
     ranges_f32 = np.take(true_range_m, ray_index)  # np.take: ~10x faster than fancy indexing
     if config.range_sigma_m > 0.0:
         noise = rng.standard_normal(len(ranges_f32), dtype=np.float32)
@@ -217,22 +286,10 @@ def simulate_scan(
     ranges_m = ranges_f32.astype(np.float64)  # float32 holds 80 m to 5 um, the cast's own precision
     if config.range_quantisation_m > 0.0:
         ranges_m = np.round(ranges_m / config.range_quantisation_m) * config.range_quantisation_m
+    if config.body_mask is not None:
+        ray_index, ranges_m = _drop_body_returns(returned, ray_index, ranges_m, d64, T_body_scanner, config.body_mask)
     points_scanner_xyz = np.take(d64, ray_index, axis=0)  # the nominal model: origin on the axis
     points_scanner_xyz *= ranges_m[:, None]
-
-    if config.body_mask is not None:
-        R, t = T_body_scanner[:3, :3], T_body_scanner[:3, 3]
-        lo, hi = np.asarray(config.body_mask.min_xyz_m), np.asarray(config.body_mask.max_xyz_m)
-        near = ranges_m <= np.linalg.norm(np.maximum(np.abs(lo - t), np.abs(hi - t)))  # only these can be inside
-        idx = np.flatnonzero(near)
-        points_body = points_scanner_xyz[idx] @ R.T + t
-        inside = idx[np.all((points_body >= lo) & (points_body <= hi), axis=1)]
-        if len(inside):
-            keep = np.ones(len(ranges_m), bool)
-            keep[inside] = False
-            keep_index = np.flatnonzero(keep)
-            points_scanner_xyz = np.take(points_scanner_xyz, keep_index, axis=0)
-            ranges_m, ray_index = np.take(ranges_m, keep_index), np.take(ray_index, keep_index)
 
     if len(points_scanner_xyz) == 0:
         logger.warning(
@@ -243,3 +300,30 @@ def simulate_scan(
         )
     logger.debug("scan: %d rays, %d points", len(d64), len(points_scanner_xyz))
     return ScanPoints(points_scanner_xyz, T_body_scanner, ranges_m, ray_index, len(d64))
+
+
+def _drop_body_returns(
+    returned: np.ndarray,
+    ray_index: np.ndarray,
+    ranges_m: np.ndarray,
+    d64: np.ndarray,
+    T_body_scanner: FloatArray,
+    box: BodyMaskConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The returns outside the body box (measured ranges in the nominal model, as the instrument would).
+
+    ``returned``: (n_rays,) bool, the rays ``ray_index`` lists (``ray_index == flatnonzero(returned)``).
+    """
+    mask = _mask_intervals(d64, T_body_scanner, np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float))
+    # Position of every ray among the returns: a cumulative count (0.8 ms; searchsorted took 4.6 ms).
+    position = np.cumsum(returned, dtype=np.int32)
+    position -= 1
+    at = np.take(position, mask.rays)
+    r = np.take(ranges_m, np.maximum(at, 0)) if len(ranges_m) else np.zeros(len(at))
+    inside = at[np.take(returned, mask.rays) & (r >= mask.r_in_m) & (r <= mask.r_out_m)]
+    if not len(inside):
+        return ray_index, ranges_m
+    keep = np.ones(len(ray_index), bool)
+    keep[inside] = False
+    keep_index = np.flatnonzero(keep)
+    return np.take(ray_index, keep_index), np.take(ranges_m, keep_index)
