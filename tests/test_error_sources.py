@@ -20,6 +20,7 @@ from cpsgraph.sim.error_sources import (
     CampaignErrors,
     ErrorSourcesConfig,
     PrismConfig,
+    install_landmark_prisms,
     prism_range_offset_m,
     prism_sighting_depth_m,
 )
@@ -118,6 +119,121 @@ def test_prism_tilt_shots_follow_the_closed_forms() -> None:
     np.testing.assert_allclose(
         np.abs(r[:, 1]) * ranges * np.cos(campaign.log.shots_rae[:, 2]), lateral, rtol=2e-2, atol=1e-7
     )
+
+
+# --------------------------------------------------------------------------- landmarks: fixed corner cubes
+
+
+def test_landmark_prism_draws_have_their_stated_distribution() -> None:
+    """Eccentricity (world vector), constant and aim error per landmark; the axis at the viewers' bisector."""
+    prism = PrismConfig(tilt_effects=True, aim_sigma_deg=2.0, eccentricity_sigma_m=0.001, constant_error_sigma_m=0.0015)
+    rng = np.random.default_rng(5)
+    marks = {f"L{i}": rng.uniform(-50, 50, 3) for i in range(600)}
+    viewers = {  # three stops per landmark, between 0 and 120 deg around it, 10-30 m away
+        name: [
+            p + np.r_[d * np.cos(a), d * np.sin(a), -1.0]
+            for a, d in zip(rng.uniform(0, 2.1, 3), rng.uniform(10, 30, 3), strict=True)
+        ]
+        for name, p in marks.items()
+    }
+    for aim in ("bisector", "first_shooter"):
+        installed = install_landmark_prisms(marks, viewers, prism.model_copy(update={"aim": aim}), rng)
+        ecc = np.array([installed[n].pivot_world - marks[n] for n in marks])
+        constants = np.array([lm.constant_error_m for lm in installed.values()])
+        aim_error = []
+        for name, lm in installed.items():
+            v = viewers[name] if aim == "bisector" else viewers[name][:1]
+            headings = np.array([np.arctan2(q[1] - lm.pivot_world[1], q[0] - lm.pivot_world[0]) for q in v])
+            expected = np.arctan2(np.mean(np.sin(headings)), np.mean(np.cos(headings)))  # the circular mean
+            aim_error.append(np.angle(np.exp(1j * (np.arctan2(lm.axis_world[1], lm.axis_world[0]) - expected))))
+            assert lm.axis_world[2] == 0.0 and np.linalg.norm(lm.axis_world) == pytest.approx(1.0)
+        for values, sigma in ((ecc.ravel(), 0.001), (constants, 0.0015), (np.array(aim_error), np.deg2rad(2.0))):
+            lo, hi = chi2_bounds(len(values))
+            assert lo < np.var(values) / sigma**2 < hi and abs(np.mean(values)) < 4 * sigma / np.sqrt(len(values))
+
+
+def landmark_loop(errors: dict, seed: int = 0, **instruments: object) -> ScenarioConfig:
+    """A 40 m square loop with fixed prisms outside it and one in its middle (seen from all sides)."""
+    landmarks = [
+        {"name": f"L{i}", "xy_m": xy, "height_m": 3.0}
+        for i, xy in enumerate([[20, -15], [55, 20], [20, 55], [-15, 20], [20, 20]])
+    ]
+    return scenario(
+        errors,
+        seed=seed,
+        route={"waypoints_xy_m": [[0, 0], [40, 0], [40, 40], [0, 40], [0, 0]], "step_m": 8.0},
+        formation={
+            "children": [
+                {"name": "child1", "forward_m": 0, "left_m": 8},
+                {"name": "child2", "forward_m": 0, "left_m": -8},
+            ]
+        },
+        landmarks=landmarks,
+        instruments=instruments,
+    )
+
+
+NOISE_FREE = {
+    "total_station": {
+        "sigma_range_constant_m": 0.0,
+        "sigma_range_ppm": 0.0,
+        "sigma_azimuth_arcsec": 0.0,
+        "sigma_elevation_arcsec": 0.0,
+    },
+    "attitude": {"sigma_tilt_arcsec": 0.0},
+}
+
+
+def test_landmark_shots_follow_the_corner_cube_closed_forms() -> None:
+    """Noise-free instrument: a landmark shot's range is |pivot - station| + dr(alpha) + its constant, with
+    alpha the angle between the installed axis and the sight line; no shot beyond the prism's 60 deg."""
+    errors = {
+        "prism": {
+            "tilt_effects": True,
+            "aim_sigma_deg": 2.0,
+            "eccentricity_sigma_m": 0.002,
+            "constant_error_sigma_m": 0.002,
+        }
+    }
+    sc = landmark_loop(errors, seed=4, **NOISE_FREE)
+    campaign = simulate(sc, line_of_sight=ALWAYS_VISIBLE)
+    installed = campaign.systematic_errors.landmarks
+    log, shots = campaign.log, []
+    for i, (s, target) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
+        if target not in installed:
+            continue
+        t, lm = campaign.T_world_station[s].translation(), installed[target]
+        u = (t - lm.pivot_world) / np.linalg.norm(t - lm.pivot_world)
+        alpha = np.arccos(np.clip(u @ lm.axis_world, -1, 1))
+        expected = (
+            np.linalg.norm(lm.pivot_world - t) + prism_range_offset_m(alpha, sc.errors.prism) + lm.constant_error_m
+        )
+        shots.append(
+            (log.shots_rae[i, 0] - expected, alpha, np.linalg.norm(lm.pivot_world - campaign.p_world_point[target]))
+        )
+    residual, alpha, ecc = np.array(shots).T
+    assert len(shots) > 40 and alpha.max() > np.deg2rad(30)  # really oblique
+    np.testing.assert_allclose(residual, 0.0, atol=1e-9)
+    assert alpha.max() <= np.deg2rad(sc.errors.prism.max_incidence_deg) and np.all(ecc > 0)
+    assert campaign.diagnostics["landmark_no_return"] > 5  # the middle prism is seen from behind by part of the loop
+    # Off, the landmarks are point targets again and every stop in range shoots them.
+    plain = simulate(landmark_loop({}, seed=4, **NOISE_FREE), line_of_sight=ALWAYS_VISIBLE)
+    assert plain.diagnostics["landmark_no_return"] == 0
+    assert plain.log.shot_target.count("L4") > log.shot_target.count("L4")
+
+
+def test_landmarks_move_no_other_draw() -> None:
+    """The landmarks' own stream: the children's systematic errors and every white draw stay as without them."""
+    errors = {"prism": {"eccentricity_sigma_m": 0.001, "constant_error_sigma_m": 0.001, "aim_sigma_deg": 2.0}}
+    with_lm = simulate(landmark_loop(errors, seed=2), line_of_sight=ALWAYS_VISIBLE)
+    data = landmark_loop(errors, seed=2).model_dump()
+    data["landmarks"] = []
+    without = simulate(ScenarioConfig.model_validate(data), line_of_sight=ALWAYS_VISIBLE)
+    for child, state in without.systematic_errors.prisms.items():
+        np.testing.assert_array_equal(
+            with_lm.systematic_errors.prisms[child].eccentricity_body_m, state.eccentricity_body_m
+        )
+    assert with_lm.systematic_errors.edm_constant_m == without.systematic_errors.edm_constant_m
 
 
 # --------------------------------------------------------------------------- EDM, pointing, inclinometer

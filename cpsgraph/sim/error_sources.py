@@ -31,6 +31,13 @@ Total station and prisms (the parent's TOPCON AP-L1 shooting the children's corn
   ``constant_error_sigma_m`` (one value per prism; manufacturers quote +-1 mm).  Glass: BK7,
   ``n = 1.517``; ``t = 47.5 mm``, ``e = 42 mm`` reproduce the -30 mm constant of TOPCON's standard
   prisms.
+  **Landmarks** (fixed prisms at known marks, back-projection) are the same corner cubes, installed
+  once for the campaign: each is aimed at the bisector of the route stops that can shoot it (in
+  range and sight; ``aim: first_shooter``: the first of them) with the same ``aim_sigma_deg`` (one
+  draw per landmark), its pivot off the surveyed mark by a world-frame eccentricity vector and its
+  dialled constant wrong by ``constant_error_sigma_m``.  A fixed prism is never turned: a stop that
+  sees it more than ``max_incidence_deg`` off its axis gets no return and does not shoot it.  Its
+  draws come from their own random stream, so adding landmarks moves no other draw.
 * **Pointing** (``pointing.sigma_at_target_m``): centring the crosshair (or the automatic pointing)
   on the prism is a *linear* error at the target (Leica's ATR datasheets quote ~1 mm base pointing
   accuracy), so its angle grows as ``c / r`` at short range: 1 mm at 4 m is 52", ten times the
@@ -190,6 +197,42 @@ class PrismState:
 
 
 @dataclass
+class LandmarkPrism:
+    """A fixed corner cube at a landmark, installed once (the truth a calibration would have to find)."""
+
+    pivot_world: FloatArray  # surveyed mark + eccentricity (world frame: the installation does not move)
+    axis_world: FloatArray  # unit, horizontal
+    constant_error_m: float
+    aim_error_rad: float
+
+
+def install_landmark_prisms(
+    marks_world: dict[str, FloatArray],
+    viewers_world: dict[str, list[FloatArray]],
+    prism: PrismConfig,
+    rng: np.random.Generator,
+    scale: float = 1.0,
+) -> dict[str, LandmarkPrism]:
+    """Eccentricity, constant error and aim of every landmark's prism (``scale`` 0: a noise-free world).
+
+    ``viewers_world``: per landmark, the instrument positions (route order) that can shoot it; the
+    prism is aimed at their bisector (or the first of them).  Every value is drawn whatever its
+    sigma, in the marks' order, so switching one source leaves the others' draws unchanged.
+    """
+    installed = {}
+    for name, mark in marks_world.items():
+        eccentricity = prism.eccentricity_sigma_m * rng.standard_normal(3)
+        constant = prism.constant_error_sigma_m * rng.standard_normal()
+        aim_error = np.deg2rad(prism.aim_sigma_deg) * rng.standard_normal()
+        pivot = np.asarray(mark, float) + scale * eccentricity
+        viewers = viewers_world.get(name) or [pivot + np.array([1.0, 0.0, 0.0])]  # never shot: any axis
+        aimed_at = viewers if prism.aim == "bisector" else viewers[:1]
+        axis = prism_axis_world(pivot, aimed_at, float(scale * aim_error))
+        installed[name] = LandmarkPrism(pivot, axis, float(scale * constant), float(scale * aim_error))
+    return installed
+
+
+@dataclass
 class CampaignErrors:
     """The systematic errors of one campaign, drawn once (what a calibration would have to find)."""
 
@@ -199,6 +242,7 @@ class CampaignErrors:
     tilt_offset_rad: FloatArray  # (roll, pitch) zero offset, current value (drifts per stop)
     prisms: dict[str, PrismState] = field(default_factory=dict)
     tilt_offset_history: dict[str, FloatArray] = field(default_factory=dict)  # parent stop -> offset used
+    landmarks: dict[str, LandmarkPrism] = field(default_factory=dict)  # landmark name -> its installed prism
 
     @classmethod
     def draw(cls, config: ErrorSourcesConfig, children: list[str], rng: np.random.Generator) -> CampaignErrors:

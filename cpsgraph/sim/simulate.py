@@ -26,6 +26,7 @@ from cpsgraph.sim.error_sources import (
     CampaignErrors,
     PrismConfig,
     apparent_target,
+    install_landmark_prisms,
     measurable,
     prism_axis_world,
     random_budget_variances,
@@ -165,6 +166,15 @@ class _Dance:
         }
         self.p_world_point.update(self.landmark_xyz)
         self.landmarks_done: set[str] = set()
+        self.landmark_no_return = 0
+        # Fixed prisms, installed once; their own stream (adding landmarks moves no other draw).
+        self.drawn.landmarks = install_landmark_prisms(
+            self.landmark_xyz,
+            {name: self.landmark_viewers(p) for name, p in self.landmark_xyz.items()},
+            self.errors.prism,
+            np.random.default_rng(np.random.SeedSequence([seed, 11])),
+            scale=self.noise_scale,
+        )
         self.parent_index = 0
         self.current = ""
 
@@ -259,6 +269,16 @@ class _Dance:
             _odometry_reading(T_a, T_b, self.scenario, self.rng, self.noise_scale, previous, self.current)
         )
 
+    def landmark_viewers(self, p: FloatArray) -> list[FloatArray]:
+        """Instrument positions of the route stops that can shoot a landmark at p (range and sight)."""
+        lo, hi = self.ts.min_range_m + self.range_margin_m, self.ts.max_range_m - self.range_margin_m
+        viewers = []
+        for k in range(self.n_route):
+            t = self.station_position(k)
+            if lo <= np.linalg.norm(p - t) <= hi and (self.line_of_sight is None or self.line_of_sight(t, p)):
+                viewers.append(t)
+        return viewers
+
     # ------------------------------------------------------------------ shots
 
     def shoot_landmarks(self, station: str, stop_number: int) -> None:
@@ -274,6 +294,9 @@ class _Dance:
             r = float(np.linalg.norm(p - t))
             in_range = self.ts.min_range_m + self.range_margin_m <= r <= self.ts.max_range_m - self.range_margin_m
             if in_range and (self.line_of_sight is None or self.line_of_sight(t, p)):
+                if np.degrees(self._apparent_target(t, name).incidence_rad) > self.errors.prism.max_incidence_deg:
+                    self.landmark_no_return += 1  # a fixed corner cube this far off its axis returns nothing
+                    continue
                 visible.append((r, name))
         visible.sort()
         if rule.mode == "budget":
@@ -284,8 +307,9 @@ class _Dance:
     def _apparent_target(self, t: FloatArray, target: str) -> ApparentTarget:
         """Where the instrument sights the target and its extra range (corner-cube effects, per prism)."""
         p = self.p_world_point[target]
-        if target not in self.prism_of:  # a landmark: a surveyed point target
-            return apparent_target(t, p, None, self.prism_physics, 0.0)
+        if target in self.drawn.landmarks:  # a fixed prism at a landmark, installed once
+            lm = self.drawn.landmarks[target]
+            return apparent_target(t, lm.pivot_world, lm.axis_world, self.prism_physics, lm.constant_error_m)
         child, yaw, axis = self.prism_of[target]
         prism = self.drawn.prisms[child]
         pivot = p + self.noise_scale * (rot_z(yaw) @ prism.eccentricity_body_m)
@@ -429,6 +453,7 @@ class _Dance:
         diagnostics = self.drop_weak_landmarks(control)
         diagnostics["max_prism_incidence_deg"] = float(np.degrees(max(self.incidence_rad, default=0.0)))
         diagnostics["prism_reaims"] = self.prism_reaims
+        diagnostics["landmark_no_return"] = self.landmark_no_return  # stops that saw a landmark too far off-axis
         diagnostics["prism_incidence_rad"] = list(self.incidence_rad)  # per logged shot
         shots_rae = np.array(self.shots).reshape(-1, 3)
         log = CampaignLog(
