@@ -12,6 +12,11 @@ and, for the ``practice`` formation (robots a few metres to tens of metres apart
 experiments), batch LM and iSAM2 marginals of the same campaign (they equal the lever-arm, per-shot
 reading: the estimator the graph implements).  Formations whose value lands within 10 % of the
 paper's are listed per reading, labelled as what one would have to FIT.
+
+Each reading is checked against a Monte Carlo of the chain itself (simulated shots, weighted
+resections, polar locations; shared Theta = one standard-normal 3-vector per resection scaled by
+each shot's sigmas, no lever arm = children placed with the stop's true heading): 20 000 trials
+agree to within 2 % for all four (tests/test_kilometre_readings.py).
 """
 
 from __future__ import annotations
