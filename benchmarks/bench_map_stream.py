@@ -141,7 +141,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float) -> dict:
     seconds = time.perf_counter() - t0
     cpu_seconds = process_cpu_s() - cpu0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
-    main_thread = ("read", "transform", "voxelise", "wait", "ply")  # laz and e57 run in writer threads
+    main_thread = ("read", "transform", "wait", "result", "ply")  # voxelise, laz and e57 run in worker threads
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
     return {
@@ -219,7 +219,7 @@ def main() -> int:
         "(the work done, all threads, timed part only; on a loaded machine the steadier figure)"
     )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
-    print("              (laz and e57 in writer threads of their own, overlapping read/transform/voxelise)")
+    print("              (voxelise, laz and e57 in worker threads of their own, overlapping the reading)")
     print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))
     print(f"voxel map     {mapped['voxels']} voxels of {args.voxel} m")
     print(

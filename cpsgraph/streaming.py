@@ -51,8 +51,9 @@ class StreamResult:
     voxel_map: VoxelMap
     scan_names: list[str]  # station of each scan id
     n_points: int  # raw points streamed
-    stage_seconds: dict[str, float]  # wall time per stage: read, transform, voxelise, laz, e57 (the last two
-    # in writer threads of their own, overlapping the others), wait (the caller blocked on a full writer queue)
+    stage_seconds: dict[str, float]  # wall time per stage: read, transform, wait (the caller blocked on a
+    # full worker queue), result (the voxel map's arrays) in the caller's thread; voxelise, laz, e57 in worker
+    # threads of their own, overlapping the others
     stage_cpu_seconds: dict[str, float] = field(default_factory=dict)  # CPU time of the stage's thread, per stage
     # (time.thread_time: what the stage costs whatever else runs on the machine; lazrs' own worker threads
     # for parallel compression are not counted)
@@ -99,7 +100,7 @@ def stream_campaign_map(
                     clock.run("on_scan", on_scan, station, scan, points_world)
                 logger.debug("streamed %s: %d points", station, len(scan))
                 del scan, points_world, item
-        voxels = clock.run("voxelise", voxel_map.result, True)  # release the tiles into the result
+        voxels = clock.run("result", voxel_map.result, True)  # release the tiles into the result
     return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds)
 
 
