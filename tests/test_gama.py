@@ -131,9 +131,9 @@ def test_the_held_height_of_504_changes_nothing(imported, solution) -> None:
             "not a d-m-s angle",
         ),
         (
-            "<gama-local><network><points-observations><obs from='A'><distance to='B' val='10'/></obs>"
+            "<gama-local><network><points-observations><obs from='A'><distance to='B' val='-10'/></obs>"
             "</points-observations></network></gama-local>",
-            "horizontal distances are not supported",
+            "val=-10.0 is not a positive distance",
         ),
         ("<gama-local><network><points-observations>", "not a readable gama-local XML file"),
     ],

@@ -137,7 +137,8 @@ def test_an_unpaired_reduced_component_is_refused(tmp_path) -> None:
     text = (
         "<gama-local><network><points-observations distance-stdev='5'>"
         "<point id='A' x='0' y='0' z='0' fix='xyz'/><point id='B' adj='xyz'/>"
-        "<obs from='A'><s-distance to='B' val='100' from_dh='1.5' to_dh='1.2'/></obs>"
+        "<obs from='A'><direction to='B' val='0' stdev='10'/>"
+        "<s-distance to='B' val='100' from_dh='1.5' to_dh='1.2'/></obs>"
         "</points-observations></network></gama-local>"
     )
     path = tmp_path / "unpaired.gkf"

@@ -9,7 +9,8 @@ What maps to what (units and conventions from Gama's input manual, folded into d
   the point ``from`` at its instrument height ``from_dh``) whose yaw is that unknown; its directions,
   slope distances and zenith angles to one target (same ``to_dh``) form one shot row;
 * direction ``d`` -> azimuth ``-d`` for clockwise (``angles="left-handed"``, the default) or ``+d``;
-  zenith angle ``z`` -> elevation ``90 deg - z``; slope distance -> range; ``to_dh`` -> target height;
+  zenith angle ``z`` -> elevation ``90 deg - z``; slope distance -> range; horizontal distance
+  (``<distance>``) -> the shot's fourth component ``hdist_m``; ``to_dh`` -> target height;
 * ``<angle bs fs>`` -> a setup of its own with two directions of sigma/sqrt(2) each (the same
   information: the free orientation takes one of the two equations);
 * angles in gon (sigmas in cc) or ``d-m-s`` strings (sigmas in arcseconds); distances in m, their
@@ -56,11 +57,11 @@ HEIGHT_MODELS = ("exact", "gama")
 class _Row:
     station: str
     target: str
-    rae: list[float]
+    rae: list[float]  # range, azimuth, elevation, horizontal distance (NaN: not measured)
     sigma: list[float]
     target_height_m: float | None
     element: str  # for messages: "z-angle 1003 -> 04-1125 (obs set 33)"
-    labels: list[str] = field(default_factory=lambda: ["", "", ""])
+    labels: list[str] = field(default_factory=lambda: ["", "", "", ""])
 
 
 @dataclass
@@ -70,7 +71,27 @@ class GamaImport:
     tol_abs_m: float
     _reader: _Reader
     _control: dict[str, ControlEntry]
-    labels: list[list[str]] = field(default_factory=list)  # per shot: the Gama element of range, azimuth, elevation
+    # per shot: the Gama element of range, azimuth, elevation, horizontal distance
+    labels: list[list[str]] = field(default_factory=list)
+
+    @property
+    def held_heights(self) -> dict[str, float]:
+        """Adjusted points whose height no observation determines -> the height they are held at."""
+        return dict(self._reader.held_heights)
+
+    def hold_heights(self, approximate_xyz_m: dict[str, np.ndarray]) -> GamaImport:
+        """The log with the height of every adjusted point that nothing determines (a 2-D network's
+        points) held, its x, y free under a weak prior centred on the approximate coordinates."""
+        if not self._reader.held_heights:
+            return self
+        control = dict(self._control)
+        for name, z in self._reader.held_heights.items():
+            e, n = np.asarray(approximate_xyz_m[name], float)[:2]
+            control[name] = ControlEntry(
+                name, np.array([e, n, z]), None, np.array([FREE_SIGMA_M, FREE_SIGMA_M, 0.0]), 0.0
+            )
+        log = _to_log(self._reader, control, self._reader.rows)
+        return GamaImport(log, self.notes, self.tol_abs_m, self._reader, control, self.labels)
 
     def leave_out(self, components: list[tuple[int, int, float]]) -> GamaImport:
         """The log without the given (shot, component, absolute term m), one note line each."""
@@ -79,7 +100,7 @@ class GamaImport:
             for r in self._reader.rows
         ]
         notes = list(self.notes)
-        for i, k, term in components:
+        for i, k, term in components:  # k: 0 range, 1 azimuth, 2 elevation, 3 horizontal distance
             rows[i].rae[k] = math.nan
             notes.append(
                 f"{rows[i].labels[k]}: left out, absolute term {term * 1e3:.0f} mm "
@@ -156,6 +177,7 @@ class _Reader:
         self.setups: dict[str, tuple[str, float | None]] = {}  # station -> (point, instrument height)
         self.set_count: dict[str, int] = {}
         self.points: dict[str, dict] = {}
+        self.held_heights: dict[str, float] = {}  # adjusted points whose height nothing determines
 
     # -- sigmas ------------------------------------------------------------------------------------
     def _angle_sigma(self, element: ET.Element, default_name: str, is_dms: bool, what: str) -> float:
@@ -217,7 +239,7 @@ class _Reader:
             if height is not None:
                 row.target_height_m = height
             return row
-        row = _Row(station, target, [math.nan] * 3, [math.nan] * 3, height, what)
+        row = _Row(station, target, [math.nan] * 4, [math.nan] * 4, height, what)
         self.rows.append(row)
         return row
 
@@ -240,8 +262,6 @@ class _Reader:
             target = element.get("to")
             source = element.get("from", origin)
             what = f"{kind} {source} -> {target} (obs set {index}, element {n + 1})"
-            if kind == "distance":
-                raise LogFormatError(f"{self.path}: {what}: horizontal distances are not supported yet (no log column)")
             if not target or not source:
                 raise LogFormatError(f"{self.path}: {what}: needs from and to")
             if source != origin:
@@ -251,7 +271,7 @@ class _Reader:
             dh = _float(self.path, element, "from_dh", what, set_dh)
             if station is None:
                 station = self._new_station(origin, None)
-            if kind != "direction":  # a horizontal direction does not depend on the instrument height
+            if kind not in ("direction", "distance"):  # horizontal: independent of the instrument height
                 height = self.setups[station][1]
                 if height is None:
                     self.setups[station] = (origin, dh or 0.0)
@@ -266,10 +286,13 @@ class _Reader:
         value = element.get("val")
         if value is None:
             raise LogFormatError(f"{self.path}: {what}: no val")
-        if kind == "s-distance":
+        if kind in ("s-distance", "distance"):
             r = _float(self.path, element, "val", what)
-            row = self._slot(station, target, 0, to_dh or 0.0, what, first_row)
-            row.rae[0], row.sigma[0] = r, self._distance_sigma(element, r, what)
+            if r <= 0:
+                raise LogFormatError(f"{self.path}: {what}: val={r} is not a positive distance")
+            k = 0 if kind == "s-distance" else 3
+            row = self._slot(station, target, k, (to_dh or 0.0) if k == 0 else None, what, first_row)
+            row.rae[k], row.sigma[k] = r, self._distance_sigma(element, r, what)
         elif kind == "direction":
             d, dms = _angle_rad(self.path, value, what)
             row = self._slot(station, target, 1, None, what, first_row)
@@ -281,7 +304,7 @@ class _Reader:
             z, dms = _angle_rad(self.path, value, what)
             row = self._slot(station, target, 2, to_dh or 0.0, what, first_row)
             row.rae[2], row.sigma[2] = math.pi / 2 - z, self._angle_sigma(element, "zenith-angle-stdev", dms, what)
-        row.labels[{"s-distance": 0, "direction": 1, "z-angle": 2}[kind]] = what
+        row.labels[{"s-distance": 0, "direction": 1, "z-angle": 2, "distance": 3}[kind]] = what
 
     def _read_angle(self, index: int, origin: str | None, set_dh: float | None, element: ET.Element) -> None:
         source = element.get("from", origin)
@@ -296,8 +319,8 @@ class _Reader:
             row = _Row(
                 station,
                 target,
-                [math.nan, float(wrap_angle(self.sense * direction)), math.nan],
-                [math.nan, sigma, math.nan],
+                [math.nan, float(wrap_angle(self.sense * direction)), math.nan, math.nan],
+                [math.nan, sigma, math.nan, math.nan],
                 None,
                 what,
             )
@@ -312,6 +335,55 @@ class _Reader:
             raise LogFormatError(f"{self.path}: <{others[0]}> is not supported by the importer")
         if not self.rows:
             raise LogFormatError(f"{self.path}: no observations")
+        self._merge_unoriented_setups()
+
+    def _merge_unoriented_setups(self) -> None:
+        """A set of distances and zenith angles without directions has no orientation unknown in
+        Gama, but a setup here has a yaw: its shots join another setup over the same point (one with
+        directions or angles, at the same instrument height), which orients them; none is refused."""
+        oriented = {r.station for r in self.rows if not math.isnan(r.rae[1])}
+        for station in [s for s in self.setups if s not in oriented]:
+            point, height = self.setups[station]
+            host = next(
+                (
+                    s
+                    for s in self.setups
+                    if s in oriented
+                    and self.setups[s][0] == point
+                    and (height is None or self.setups[s][1] in (None, height))
+                ),
+                None,
+            )
+            if host is None:
+                first = next(r for r in self.rows if r.station == station)
+                raise LogFormatError(
+                    f"{self.path}: {first.element}: no direction or angle at {point} (at this instrument "
+                    "height) orients it; sets of distances only are not supported"
+                )
+            if height is not None:
+                self.setups[host] = (point, height)
+            for row in [r for r in self.rows if r.station == station]:
+                row.station = host
+                self._fold_into_host_row(row)
+            del self.setups[station]
+
+    def _fold_into_host_row(self, row: _Row) -> None:
+        """Put a moved row's components into the host's row to the same target that lacks them (one
+        shot: the azimuth and the horizontal distance of a point together locate it at the start)."""
+        measured = [k for k in range(4) if not math.isnan(row.rae[k])]
+        for other in self.rows:
+            if other is row or other.station != row.station or other.target != row.target:
+                continue
+            if any(not math.isnan(other.rae[k]) for k in measured):
+                continue
+            if any(k in (0, 2) for k in measured) and other.target_height_m not in (None, row.target_height_m):
+                continue
+            for k in measured:
+                other.rae[k], other.sigma[k], other.labels[k] = row.rae[k], row.sigma[k], row.labels[k]
+            if other.target_height_m is None:
+                other.target_height_m = row.target_height_m
+            self.rows.remove(row)
+            return
 
 
 def _z_determined(reader: _Reader, point: str) -> bool:
@@ -333,9 +405,20 @@ def _control(reader: _Reader, notes: list[str]) -> dict[str, ControlEntry]:
         fix = p["fix"]
         fixed_xy, fixed_z = "xy" in fix, "z" in fix
         if not (fixed_xy or fixed_z):
+            if not _z_determined(reader, name):  # a point of a 2-D network: Gama adjusts its x, y only
+                reader.held_heights[name] = 0.0 if p["z"] is None else p["z"]
+                notes.append(
+                    f"point {name}: height determined by no observation (only directions or horizontal "
+                    f"distances reach it); held at z = {reader.held_heights[name]:g} m, as Gama leaves it out"
+                )
             continue
         if fixed_xy and (p["x"] is None or p["y"] is None):
             raise LogFormatError(f"{reader.path}: point {name}: fix={fix!r} without x and y")
+        if fixed_z and not fixed_xy:  # a fixed height under adjusted x, y: held like a 2-D point's
+            if p["z"] is None:
+                raise LogFormatError(f"{reader.path}: point {name}: fix={fix!r} without z")
+            reader.held_heights[name] = p["z"]
+            continue
         e, n = reader.enu(p["x"], p["y"]) if fixed_xy else (0.0, 0.0)
         z = p["z"]
         sigma = [0.0 if fixed_xy else FREE_SIGMA_M] * 2
@@ -353,7 +436,8 @@ def _control(reader: _Reader, notes: list[str]) -> dict[str, ControlEntry]:
             z = 0.0 if z is None else z
             sigma.append(0.0)
             notes.append(
-                f"point {name}: height determined by no observation (only directions reach it); "
+                f"point {name}: height determined by no observation (only directions or horizontal distances "
+                "reach it); "
                 f"held at z = {z:g} m, as Gama leaves it out"
             )
         control[name] = ControlEntry(name, np.array([e, n, z if z is not None else 0.0]), None, np.array(sigma), 0.0)
@@ -362,11 +446,13 @@ def _control(reader: _Reader, notes: list[str]) -> dict[str, ControlEntry]:
 
 def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row]) -> CampaignLog:
     stations = list(dict.fromkeys(r.station for r in rows))
+    rae = np.array([r.rae for r in rows], float).reshape(-1, 4)
+    sigma = np.array([r.sigma for r in rows], float).reshape(-1, 4)
     return CampaignLog(
         [r.station for r in rows],
         [r.target for r in rows],
-        np.array([r.rae for r in rows], float).reshape(-1, 3),
-        np.nan_to_num(np.array([r.sigma for r in rows], float).reshape(-1, 3), nan=1.0),
+        rae[:, :3],
+        np.nan_to_num(sigma[:, :3], nan=1.0),
         {s: (0.0, 0.0) for s in stations},
         {s: (TILT_SIGMA_RAD, TILT_SIGMA_RAD) for s in stations},
         control,
@@ -375,6 +461,8 @@ def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row])
         shot_target_height_m=np.array([r.target_height_m or 0.0 for r in rows], float),
         station_point={s: reader.setups[s][0] for s in stations},
         station_instrument_height_m={s: reader.setups[s][1] or 0.0 for s in stations},
+        shot_hdist_m=rae[:, 3],
+        shot_sigma_hdist_m=sigma[:, 3],
     )
 
 

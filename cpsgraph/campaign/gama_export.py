@@ -5,8 +5,9 @@ clockwise: a log azimuth is a Gama direction as it is), angles in gon with sigma
 in m with sigmas in mm.  Each stop becomes one ``<obs>`` set (its yaw is the set's orientation
 unknown) from the point it stands over (or from a point named after the stop); a shot's range,
 azimuth and elevation become ``s-distance``, ``direction`` and ``z-angle`` with ``from_dh``/``to_dh``.
-Control with sigma 0 is ``fix``ed; other sigmas (weighted control) and instrument-frame shots have no
-gama-local counterpart and are refused.
+A horizontal distance (``hdist_m``) becomes a ``distance``.  Control with sigma 0 is ``fix``ed, a
+coordinate under a prior of sigma >= 1 km (the importer's stand-in for "adjusted") is ``adj``usted;
+other sigmas (weighted control) and instrument-frame shots have no gama-local counterpart and are refused.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from cpsgraph.errors import LogFormatError
 
 RAD_TO_GON = 200.0 / math.pi
 RAD_TO_CC = 2e6 / math.pi
+FREE_SIGMA_M = 1e3  # a control sigma from this up stands for an adjusted coordinate
 
 
 def _check(log: CampaignLog) -> None:
@@ -30,7 +32,8 @@ def _check(log: CampaignLog) -> None:
     for entry in log.control.values():
         if entry.yaw_rad is not None:
             raise LogFormatError(f"{log.source}: control {entry.name} fixes a yaw; gama-local has no fixed orientation")
-        if np.any(np.asarray(entry.sigma_xyz_m) > 0):
+        sigma = np.asarray(entry.sigma_xyz_m)
+        if np.any((sigma > 0) & (sigma < FREE_SIGMA_M)):
             raise LogFormatError(
                 f"{log.source}: control {entry.name} is weighted (sigma > 0); gama-local fixes or adjusts"
             )
@@ -47,7 +50,10 @@ def _points(log: CampaignLog, network: ET.Element) -> None:
         entry = log.control.get(name)
         if entry is not None:
             attributes.update({c: repr(float(v)) for c, v in zip("xyz", entry.xyz_m, strict=True)})
-            attributes["fix"] = "xyz"
+            fixed = np.asarray(entry.sigma_xyz_m) == 0
+            fix = ("xy" if fixed[0] and fixed[1] else "") + ("z" if fixed[2] else "")
+            adj = ("" if fixed[0] and fixed[1] else "xy") + ("" if fixed[2] else "z")
+            attributes.update({k: v for k, v in (("fix", fix), ("adj", adj)) if v})
         else:
             attributes["adj"] = "xyz"
         ET.SubElement(network, "point", attributes)
@@ -68,6 +74,10 @@ def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: E
             ET.SubElement(
                 obs, "s-distance", {"to": target, "val": repr(float(r)), "stdev": repr(float(s_r * 1e3)), **heights}
             )
+        hd = float(log.shot_hdist_m[i])
+        if not math.isnan(hd):
+            stdev = repr(float(log.shot_sigma_hdist_m[i] * 1e3))
+            ET.SubElement(obs, "distance", {"to": target, "val": repr(hd), "stdev": stdev})
         if not math.isnan(el):
             zenith = float((math.pi / 2 - el) * RAD_TO_GON)
             ET.SubElement(

@@ -2,7 +2,7 @@
 
 * ``log.yaml``     (optional, format 2) settings: shot frame, instrument defaults, test settings
 * ``shots.csv``    station,target,range_m,azimuth_rad,elevation_rad[,sigma_range_m,sigma_azimuth_rad,
-  sigma_elevation_rad][,target_height_m]
+  sigma_elevation_rad][,target_height_m][,hdist_m[,sigma_hdist_m]]
 * ``stations.csv`` station,roll_rad,pitch_rad[,sigma_roll_rad,sigma_pitch_rad][,point,instrument_height_m]
 * ``control.csv``  name,x_m,y_m,z_m,yaw_rad[,sigma_x_m,sigma_y_m,sigma_z_m,sigma_yaw_rad]
 * ``odometry.csv`` (optional) from_station,to_station,forward_m,left_m,dyaw_rad
@@ -43,6 +43,8 @@ from cpsgraph.sensors.total_station import TotalStationConfig
 SHOT_COLUMNS = ["station", "target", "range_m", "azimuth_rad", "elevation_rad"]
 SHOT_SIGMA_COLUMNS = ["sigma_range_m", "sigma_azimuth_rad", "sigma_elevation_rad"]
 SHOT_HEIGHT_COLUMNS = ["target_height_m"]
+# Format 2: a fourth measured component, the horizontal distance (empty = not measured)
+SHOT_HDIST_COLUMNS = ["hdist_m", "sigma_hdist_m"]
 STATION_COLUMNS = ["station", "roll_rad", "pitch_rad"]
 STATION_SIGMA_COLUMNS = ["sigma_roll_rad", "sigma_pitch_rad"]
 STATION_SETUP_COLUMNS = ["point", "instrument_height_m"]
@@ -85,11 +87,19 @@ class CampaignLog:
     station_point: dict[str, str] = field(default_factory=dict)  # station -> point it is set up over
     station_instrument_height_m: dict[str, float] = field(default_factory=dict)
     shot_rows: list[int] | None = None  # shots.csv row of each shot (header = row 1)
+    shot_hdist_m: FloatArray | None = None  # (N,) horizontal distance; NaN = not measured
+    shot_sigma_hdist_m: FloatArray | None = None  # (N,)
 
     def __post_init__(self) -> None:
         n = len(self.shot_station)
         if self.shot_target_height_m is None:
             self.shot_target_height_m = np.zeros(n)
+        if self.shot_hdist_m is None:
+            self.shot_hdist_m = np.full(n, np.nan)
+        if self.shot_sigma_hdist_m is None:
+            self.shot_sigma_hdist_m = np.full(n, np.nan)
+        if len(self.shot_hdist_m) != n or len(self.shot_sigma_hdist_m) != n:
+            raise ValueError("per-shot fields of different lengths: slice shots with CampaignLog.with_shots")
         if self.shot_rows is None:
             self.shot_rows = list(range(2, n + 2))
         if len(self.shot_target_height_m) != n or len(self.shot_rows) != n:
@@ -133,6 +143,8 @@ class CampaignLog:
             shot_sigmas_rae=np.asarray(self.shot_sigmas_rae)[keep].reshape(-1, 3),
             shot_target_height_m=np.asarray(self.shot_target_height_m)[keep],
             shot_rows=[self.shot_rows[i] for i in keep],
+            shot_hdist_m=np.asarray(self.shot_hdist_m)[keep],
+            shot_sigma_hdist_m=np.asarray(self.shot_sigma_hdist_m)[keep],
             **changes,
         )
 
@@ -148,17 +160,42 @@ class _Shots:
     sigmas: FloatArray
     rows: list[int]
     target_height_m: FloatArray
+    hdist_m: FloatArray
+    sigma_hdist_m: FloatArray
 
 
-def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool) -> FloatArray:
+def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool, hdist: FloatArray) -> FloatArray:
     """(N, 3) range/azimuth/elevation; in format 2 empty cells are NaN (not measured)."""
     shots = np.column_stack([float_column(path, body, col[c], c, allow_empty=partial) for c in SHOT_COLUMNS[2:]])
     if partial:
-        empty = np.isnan(shots).all(axis=1)
+        empty = np.isnan(shots).all(axis=1) & np.isnan(hdist)
         first_bad(
-            path, [row for row, _ in body], empty, lambda i: "range_m, azimuth_rad and elevation_rad are all empty"
+            path,
+            [row for row, _ in body],
+            empty,
+            lambda i: (
+                "range_m, azimuth_rad and elevation_rad are all empty" + (" (and hdist_m)" if "hdist_m" in col else "")
+            ),
         )
     return shots
+
+
+def _shot_hdist(path: Path, body: list, col: dict[str, int], ts: TotalStationConfig) -> tuple[FloatArray, FloatArray]:
+    """(hdist_m, sigma_hdist_m) columns (format 2; NaN = not measured); the default sigma is the
+    instrument's range sigma at that distance."""
+    rows = [row for row, _ in body]
+    hdist = np.full(len(body), np.nan)
+    if "hdist_m" in col:
+        hdist = float_column(path, body, col["hdist_m"], "hdist_m", allow_empty=True)
+        with np.errstate(invalid="ignore"):
+            first_bad(path, rows, hdist <= 0, lambda i: f"hdist_m {hdist[i]} is not a positive distance")
+    sigma = np.where(np.isnan(hdist), np.nan, ts.sigma_range_m(np.nan_to_num(hdist)))
+    if "sigma_hdist_m" in col:
+        given = float_column(path, body, col["sigma_hdist_m"], "sigma_hdist_m", allow_empty=True)
+        with np.errstate(invalid="ignore"):
+            first_bad(path, rows, given <= 0, lambda i: f"sigma_hdist_m {given[i]} is not a positive sigma")
+        sigma = np.where(np.isnan(given) | np.isnan(hdist), sigma, given)
+    return hdist, sigma
 
 
 def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: TotalStationConfig) -> None:
@@ -203,7 +240,7 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
 
 
 def _read_shots(path: Path, settings: LogSettings) -> _Shots:
-    optional = SHOT_SIGMA_COLUMNS + (SHOT_HEIGHT_COLUMNS if settings.format_version >= 2 else [])
+    optional = SHOT_SIGMA_COLUMNS + (SHOT_HEIGHT_COLUMNS + SHOT_HDIST_COLUMNS if settings.format_version >= 2 else [])
     header, body = read_table(path, SHOT_COLUMNS, optional)
     if not body:
         raise fail(path, "no shots")
@@ -218,7 +255,8 @@ def _read_shots(path: Path, settings: LogSettings) -> _Shots:
                 raise fail(path, f"row {row}: {'station' if station == '' else 'target'} is empty")
             if station == target:
                 raise fail(path, f"row {row}: station {station} shoots itself")
-    shots = _shot_values(path, body, col, partial=settings.format_version >= 2)
+    hdist, sigma_hdist = _shot_hdist(path, body, col, settings.total_station)
+    shots = _shot_values(path, body, col, settings.format_version >= 2, hdist)
     _check_shot_values(path, row_numbers, shots, settings.total_station)
     sigmas = _shot_sigmas(path, body, col, shots, settings.total_station)
     heights = np.zeros(len(body))
@@ -229,7 +267,7 @@ def _read_shots(path: Path, settings: LogSettings) -> _Shots:
     both = set(stations) & set(targets)
     if both:
         raise fail(path, f"name(s) used both as station and as target: {', '.join(sorted(both))}")
-    return _Shots(stations, targets, shots, sigmas, row_numbers, heights)
+    return _Shots(stations, targets, shots, sigmas, row_numbers, heights, hdist, sigma_hdist)
 
 
 @dataclass
@@ -408,6 +446,8 @@ def read_log(
         station_point=stations.point,
         station_instrument_height_m=stations.instrument_height_m,
         shot_rows=shots.rows,
+        shot_hdist_m=shots.hdist_m,
+        shot_sigma_hdist_m=shots.sigma_hdist_m,
     )
 
 
@@ -425,6 +465,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     with_heights = bool(np.any(heights != 0))
     if with_heights:
         header = header + SHOT_HEIGHT_COLUMNS
+    with_hdist = _has_hdist(log)
+    if with_hdist:
+        header = header + SHOT_HDIST_COLUMNS
     rows = []
     columns = (log.shot_station, log.shot_target, log.shots_rae, log.shot_sigmas_rae)
     for i, (s, t, z, sig) in enumerate(zip(*columns, strict=True)):
@@ -436,6 +479,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
         ]
         if with_heights:
             row.append(_fmt(heights[i]))
+        if with_hdist:
+            measured = not math.isnan(log.shot_hdist_m[i])
+            row += [_fmt(log.shot_hdist_m[i]), _fmt(log.shot_sigma_hdist_m[i]) if measured else ""]
         rows.append(row)
     return header, rows
 
@@ -454,8 +500,17 @@ def _station_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     return header, rows
 
 
+def _has_hdist(log: CampaignLog) -> bool:
+    return bool(np.isfinite(np.asarray(log.shot_hdist_m, float)).any())
+
+
 def _needs_version_2(log: CampaignLog) -> bool:
-    return bool(log.station_point) or bool(np.any(log.shot_target_height_m != 0)) or bool(np.isnan(log.shots_rae).any())
+    return (
+        bool(log.station_point)
+        or bool(np.any(log.shot_target_height_m != 0))
+        or bool(np.isnan(log.shots_rae).any())
+        or _has_hdist(log)
+    )
 
 
 def write_log(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -59,6 +60,9 @@ class BuiltGraph:
     # factor index -> (tied variable, point it is tied to): a prism at a target height above its point,
     # or a setup's position above the point it stands on.  Exact constraints held by a tight sigma.
     ties: dict[int, tuple[int, int]] = field(default_factory=dict)
+    # shot -> index in graph of its horizontal-distance factor (the shot's own factor if it measured
+    # nothing else)
+    hdist_factor_index: dict[int, int] = field(default_factory=dict)
 
     def is_station(self, name: str) -> bool:
         return name in self.log.station_tilt
@@ -240,7 +244,8 @@ def build_graph(
         built.shots_of_station.setdefault(station, []).append(i)
         built.shots_of_target.setdefault(target, []).append(i)
     order = [i for run in guess.update_order for i in run.shot_indices]
-    shot_factors = _shot_factor_list(log, model, keys, shot_end, order)
+    has_rae = ~np.isnan(log.shots_rae).all(axis=1)  # else the shot measured a horizontal distance only
+    shot_factors = _shot_factor_list(log, model, keys, shot_end, [i for i in order if has_rae[i]])
     if not _add_common_case(built, shot_factors):
         _add_general(built, shot_factors)
     # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
@@ -252,7 +257,13 @@ def build_graph(
 def _is_common_case(built: BuiltGraph) -> bool:
     """C++ factors, complete shots, no prisms, no setups: the log most campaigns write (either frame)."""
     log = built.log
-    return built.model == "fast" and not built.prisms and not log.station_point and not np.isnan(log.shots_rae).any()
+    return (
+        built.model == "fast"
+        and not built.prisms
+        and not log.station_point
+        and not np.isnan(log.shots_rae).any()
+        and not np.isfinite(log.shot_hdist_m).any()
+    )
 
 
 def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> bool:
@@ -311,8 +322,19 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
             adder.add(shot_end[i], new_names, factor_ids)
             built.shot_factor_index[i] = graph.size()
             factor_ids.append(graph.size())
-            graph.add(shot_factors[i])
+            graph.add(shot_factors[i] if i in shot_factors else _hdist_factor(built, i))
+            if i in shot_factors and math.isfinite(built.log.shot_hdist_m[i]):
+                factor_ids.append(graph.size())
+                graph.add(_hdist_factor(built, i))
         built.updates.append((factor_ids, new_names))
+
+
+def _hdist_factor(built: BuiltGraph, i: int) -> gtsam.NonlinearFactor:
+    """Shot ``i``'s horizontal distance (the fourth component), recorded in ``hdist_factor_index``."""
+    log = built.log
+    built.hdist_factor_index[i] = built.graph.size()
+    station, end = built.keys[log.shot_station[i]], built.keys[built.shot_end[i]]
+    return factors.hdist_factor(station, end, float(log.shot_hdist_m[i]), float(log.shot_sigma_hdist_m[i]))
 
 
 def _add_extra_factors(built: BuiltGraph, extra_factors: list[ExtraFactor]) -> None:

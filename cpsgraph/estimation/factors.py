@@ -21,6 +21,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from cpsgraph.errors import GraphError
 from cpsgraph.geometry import (
     FloatArray,
     predict_shot,
@@ -301,3 +302,53 @@ def position_prior_factor(
 def point_prior_factor(point_key: int, xyz_m: FloatArray, sigmas_xyz_m: FloatArray) -> gtsam.PriorFactorPoint3:
     sig = np.maximum(np.asarray(sigmas_xyz_m, float), FIXED_SIGMA_M)
     return gtsam.PriorFactorPoint3(point_key, np.asarray(xyz_m, float), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+# -- horizontal distance (a fourth shot component, e.g. gama-local's <distance>) -------------------
+
+
+def hdist_error_and_jacobians(
+    T_world_station: gtsam.Pose3, p_world_target: FloatArray, measured_hdist_m: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Error h - z of a horizontal distance: the length of the world-horizontal part of the offset
+    station -> target (it depends on neither the orientation nor the heights, so levelled and
+    instrument-frame logs alike), with Jacobians wrt the Pose3 tangent (1x6) and the point (1x3)."""
+    t = T_world_station.translation()
+    d = np.asarray(p_world_target, float) - t
+    horizontal = float(np.hypot(d[0], d[1]))
+    if horizontal < 1e-9:
+        raise GraphError("horizontal distance between coincident points: no direction to linearise along")
+    H_point = np.array([[d[0] / horizontal, d[1] / horizontal, 0.0]])
+    H_pose = np.zeros((1, 6))
+    H_pose[:, 3:6] = -H_point @ T_world_station.rotation().matrix()  # translation tangent is body-frame
+    return np.array([horizontal - float(measured_hdist_m)]), H_pose, H_point
+
+
+def _hdist_callback(measured_m: float, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
+    keys = this.keys()
+    error, H_pose, H_point = hdist_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), measured_m)
+    if H is not None:
+        H[0] = np.ascontiguousarray(H_pose)
+        H[1] = np.ascontiguousarray(H_point)
+    return error
+
+
+def hdist_factor(
+    station_key: int, target_key: int, hdist_m: float, sigma_m: float, noise: gtsam.noiseModel.Base | None = None
+) -> gtsam.CustomFactor:
+    """A horizontal distance from a stop (Pose3: level or body pose) to a point (or its prism: the
+    target height does not change it); ``noise`` overrides the isotropic ``sigma_m`` (robust)."""
+    noise = noise or gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
+    return gtsam.CustomFactor(noise, [station_key, target_key], partial(_hdist_callback, float(hdist_m)))
+
+
+def void_factor(station_key: int, target_key: int) -> gtsam.CustomFactor:
+    """A row with no information on a shot's keys: keeps a removed observation's factor slot."""
+
+    def callback(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
+        if H is not None:
+            H[0] = np.zeros((1, 6))
+            H[1] = np.zeros((1, 3))
+        return np.zeros(1)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), [station_key, target_key], callback)

@@ -101,7 +101,7 @@ def level_offsets(log: CampaignLog) -> tuple[FloatArray, FloatArray]:
     """
     z = log.shots_rae
     if log.shot_frame == "levelled":
-        offsets = offset_from_shot(z)
+        offsets = _from_horizontal_distances(log, offset_from_shot(z))
         return offsets, z[:, 1].copy()
     filled = np.where(np.isnan(z), np.array([1.0, 0.0, 0.0]), z)
     body = offset_from_shot(filled)
@@ -110,9 +110,23 @@ def level_offsets(log: CampaignLog) -> tuple[FloatArray, FloatArray]:
     x, y, w = body[:, 0], body[:, 1], body[:, 2]
     y_r, w_r = cr * y - sr * w, sr * y + cr * w  # Rx(roll)
     level = np.column_stack([cp * x + sp * w_r, y_r, -sp * x + cp * w_r])  # Ry(pitch)
-    offsets = np.where(np.isnan(z).any(axis=1)[:, None], np.nan, level)
+    offsets = _from_horizontal_distances(log, np.where(np.isnan(z).any(axis=1)[:, None], np.nan, level))
     azimuth = np.where(np.isnan(z[:, 1]), np.nan, np.arctan2(level[:, 1], level[:, 0]))
     return offsets, azimuth
+
+
+def _from_horizontal_distances(log: CampaignLog, offsets: FloatArray) -> FloatArray:
+    """Offsets of the shots that measured an azimuth and a horizontal distance but no complete
+    (range, azimuth, elevation): horizontal part from them, height from the elevation if measured,
+    else 0 (a start; instrument-frame azimuths taken as level)."""
+    hd = np.asarray(log.shot_hdist_m, float)
+    az, el = log.shots_rae[:, 1], log.shots_rae[:, 2]
+    use = np.isnan(offsets[:, 0]) & np.isfinite(hd) & np.isfinite(az)
+    if use.any():
+        offsets = offsets.copy()
+        up = np.where(np.isnan(el), 0.0, hd * np.tan(np.nan_to_num(el)))
+        offsets[use] = np.column_stack([hd * np.cos(az), hd * np.sin(az), up])[use]
+    return offsets
 
 
 def prism_position(log: CampaignLog, i: int, point_xyz: dict[str, FloatArray]) -> FloatArray:

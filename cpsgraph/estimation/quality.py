@@ -37,10 +37,11 @@ from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import BuiltGraph
-from cpsgraph.estimation.factors import shot_error_and_jacobians
+from cpsgraph.estimation.factors import hdist_error_and_jacobians, shot_error_and_jacobians
 from cpsgraph.geometry import FloatArray, shot_jacobians, wrap_angle
 
-COMPONENTS = ("range", "azimuth", "elevation")
+COMPONENTS = ("range", "azimuth", "elevation", "hdistance")  # hdistance: the horizontal distance (format 2)
+HDISTANCE = 3
 POWER_BETA = 0.8  # Baarda's usual power of the w-test (the issue's β = 0.8)
 DEFAULT_ALPHA = 0.05  # global test
 DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
@@ -50,6 +51,9 @@ RANK_PIVOT = 1e-4
 # A non-shot row whose whitened coefficient exceeds this is a constraint (sigma below 1e-5 m or rad:
 # ties, level pins, fixed control at 1e-6 m / 1e-7 rad); shots are observations whatever their sigma.
 TIGHT_WHITENED = 1e5
+# A non-shot row whose whitened coefficients all stay below this is no equation: a prior of sigma
+# above 1 km stands for "free" (the Gama importer's weak prior on a coordinate Gama adjusts).
+VOID_WHITENED = 1e-3
 _RIDGE = 1e-12  # keeps LU defined on an exact null space (its pivot is then ~1e-12)
 _CHUNK = 256  # right-hand sides per triangular solve batch
 
@@ -340,7 +344,16 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[in
             indptr.append(len(data))
             e.append(float(error[c]) / s)
             tight.append(False)
-    shot_set = set(shot_ids)
+        hd = _hdist_row(built, i, keys, values, excluded)
+        if hd is not None:
+            components.append(hd[0])
+            for key, H in ((keys[0], hd[1]), (keys[1], hd[2])):
+                cols.extend(range(start[key], start[key] + H.shape[1]))
+                data.extend((H[0] / hd[0].sigma).tolist())
+            indptr.append(len(data))
+            e.append(hd[0].residual / hd[0].sigma)
+            tight.append(False)
+    shot_set = set(shot_ids) | set(getattr(built, "hdist_factor_index", {}).values())
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
         if f in shot_set or factor is None:
@@ -350,6 +363,8 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[in
         offsets = [start[k] for k in linear.keys()]
         widths = [width[k] for k in linear.keys()]
         for row in range(A_f.shape[0]):
+            if np.abs(A_f[row]).max() < VOID_WHITENED:
+                continue
             col = 0
             for o, w in zip(offsets, widths, strict=True):
                 cols.extend(range(o, o + w))
@@ -365,6 +380,23 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[in
     return _tied_first(
         _Design(A, np.asarray(e), components, names, dims, np.asarray(translation), np.asarray(tight, bool))
     )
+
+
+def _hdist_row(
+    built: BuiltGraph, i: int, keys: list[int], values: gtsam.Values, excluded: frozenset[tuple[int, int]]
+) -> tuple[Component, FloatArray, FloatArray] | None:
+    """The horizontal distance of shot ``i`` as one more component (its row's Jacobians), if measured."""
+    log = built.log
+    hdist = getattr(log, "shot_hdist_m", None)
+    if hdist is None or not math.isfinite(hdist[i]) or (i, HDISTANCE) in excluded:
+        return None
+    error, H_pose, H_point = hdist_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), hdist[i])
+    sigma = float(log.shot_sigma_hdist_m[i])
+    row = shot_rows(built)[i]
+    component = Component(
+        i, row, log.shot_station[i], log.shot_target[i], "hdistance", float(hdist[i]), sigma, float(error[0])
+    )
+    return component, H_pose, H_point
 
 
 class _Normal:

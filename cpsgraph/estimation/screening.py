@@ -15,9 +15,10 @@ from cpsgraph.geometry import wrap_angle
 
 
 def gross_absolute_terms(log: CampaignLog, tol_abs_m: float) -> list[tuple[int, int, float]]:
-    """(shot, component, deviation in m) of every measured component whose absolute term from the
-    initial values exceeds ``tol_abs_m``: distances as they are, angles as the transverse deviation
-    (angle times the horizontal distance for azimuths, the slope distance for elevations).
+    """(shot, component, deviation in m) of every measured component (3: the horizontal distance)
+    whose absolute term from the initial values exceeds ``tol_abs_m``: distances as they are, angles
+    as the transverse deviation (angle times the horizontal distance for azimuths, the slope distance
+    for elevations).
     Levelled shots only (what the Gama importer writes)."""
     guess = initialise(log)
     offsets = [
@@ -30,13 +31,14 @@ def gross_absolute_terms(log: CampaignLog, tol_abs_m: float) -> list[tuple[int, 
         d = offsets[i]
         r, horizontal = float(np.linalg.norm(d)), float(math.hypot(d[0], d[1]))
         computed = (r, math.atan2(d[1], d[0]) - yaw[station], math.atan2(d[2], horizontal))
-        z = log.shots_rae[i]
+        z = [*log.shots_rae[i], log.shot_hdist_m[i]]
         deviation = (
             abs(z[0] - computed[0]),
             abs(float(wrap_angle(z[1] - computed[1]))) * horizontal,
             abs(z[2] - computed[2]) * r,
+            abs(z[3] - horizontal),
         )
-        out += [(i, k, deviation[k]) for k in range(3) if not math.isnan(z[k]) and deviation[k] > tol_abs_m]
+        out += [(i, k, deviation[k]) for k in range(4) if not math.isnan(z[k]) and deviation[k] > tol_abs_m]
     return out
 
 
@@ -61,4 +63,6 @@ def screened_gama_import(path: str | Path, heights: str = "exact") -> GamaImport
     """A gama-local network as a log, without what Gama leaves out (notes say what, one line each);
     ``heights`` as in :func:`cpsgraph.campaign.gama.import_gama`."""
     imported = import_gama(path, heights)
+    if imported.held_heights:  # a 2-D network: its points' weak priors start from approximate x, y
+        imported = imported.hold_heights(initialise(imported.log).point_xyz)
     return imported.leave_out(gross_absolute_terms(imported.log, imported.tol_abs_m))

@@ -18,10 +18,12 @@ import numpy as np
 
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import BuiltGraph
+from cpsgraph.estimation.factors import hdist_factor, void_factor
 from cpsgraph.estimation.quality import (
     COMPONENTS,
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
+    HDISTANCE,
     SHOT_MODELS,
     Adjustment,
     ShotModel,
@@ -75,14 +77,19 @@ def component_factor(
     log = built.log
     keys = shot_keys(built, shot)
     sigmas = np.asarray(log.shot_sigmas_rae[shot], float)[list(keep)] if keep else np.ones(1)
-    noise: gtsam.noiseModel.Base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
-    if robust is not None:
-        estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust]
-        noise = gtsam.noiseModel.Robust.Create(estimator.Create(ROBUST_K[robust]), noise)
+    noise = _robust_noise(robust, sigmas)
     measured = np.nan_to_num(np.asarray(log.shots_rae[shot], float))
     model = SHOT_MODELS[shot_frame(built)]
     height = _height_to_add(built, shot, keys, target_heights(built))
     return gtsam.CustomFactor(noise, keys, partial(_components_callback, model, measured, height, tuple(keep)))
+
+
+def _robust_noise(robust: Robust | None, sigmas: FloatArray) -> gtsam.noiseModel.Base:
+    noise: gtsam.noiseModel.Base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float))
+    if robust is not None:
+        estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust]
+        noise = gtsam.noiseModel.Robust.Create(estimator.Create(ROBUST_K[robust]), noise)
+    return noise
 
 
 def _copy(built: BuiltGraph, values: gtsam.Values) -> BuiltGraph:
@@ -105,7 +112,20 @@ def without(built: BuiltGraph, excluded: set[tuple[int, int]], values: gtsam.Val
     for shot in sorted({s for s, _ in excluded}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
+    _without_hdist(built, out, excluded)
     return out
+
+
+def _without_hdist(built: BuiltGraph, out: BuiltGraph, excluded: set[tuple[int, int]]) -> None:
+    """Removed horizontal distances (component 3) leave a row with no information in their slot;
+    kept ones of touched hdist-only shots are put back (their slot is the shot's)."""
+    hdist_ids = getattr(built, "hdist_factor_index", {})
+    for shot in sorted({s for s, _ in excluded}):
+        f = hdist_ids.get(shot)
+        if f is None:
+            continue
+        keys = shot_keys(built, shot)
+        out.graph.replace(f, void_factor(*keys) if (shot, HDISTANCE) in excluded else built.graph.at(f))
 
 
 def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
@@ -121,6 +141,10 @@ def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
         for c in components[1:]:
             out.updates[update_of[f]][0].append(out.graph.size())
             out.graph.add(component_factor(built, shot, (c,), robust))
+    for shot, f in getattr(built, "hdist_factor_index", {}).items():
+        log = built.log
+        noise = _robust_noise(robust, np.array([log.shot_sigma_hdist_m[shot]]))
+        out.graph.replace(f, hdist_factor(*shot_keys(built, shot), float(log.shot_hdist_m[shot]), 1.0, noise))
     return out
 
 

@@ -170,7 +170,7 @@ def _format(x: float, unit_scale: float = 1.0, digits: int = 4) -> str:
 
 
 def _component_unit(c: Component) -> tuple[float, str]:
-    return (1000.0, "mm") if c.component == "range" else (1000.0, "mrad")
+    return (1000.0, "mm") if c.component in ("range", "hdistance") else (1000.0, "mrad")
 
 
 def _observation_table(components: list[Component]) -> str:
