@@ -245,3 +245,22 @@ def test_bad_hdist_cell_gives_one_line(tmp_path, imported, cell: str, message: s
     with pytest.raises(LogFormatError) as info:
         read_log(out)
     assert message in str(info.value) and "\n" not in str(info.value) and f"row {k + 1}" in str(info.value)
+
+
+def test_complete_shots_with_horizontal_distances_get_their_factors() -> None:
+    """A simulated levelled log (complete shots, no setups: the straight-line build path) with a
+    horizontal distance on every shot: every one becomes a factor and an 'hdistance' row."""
+    from dataclasses import replace
+
+    from cpsgraph.sim.simulate import simulate
+
+    from helpers import scenario
+
+    log = simulate(scenario(n_stops=3)).log
+    r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
+    with_hd = replace(log, shot_hdist_m=r * np.cos(el), shot_sigma_hdist_m=np.full(log.n_shots, 0.003))
+    solution = solve(with_hd)
+    assert len(solution.built.hdist_factor_index) == log.n_shots
+    a = adjust(solution.built, solution.values)
+    assert sum(c.component == "hdistance" for c in a.components) == log.n_shots
+    assert a.dof == adjust(solve(log).built, solve(log).values).dof + log.n_shots
