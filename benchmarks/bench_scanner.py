@@ -48,7 +48,7 @@ def main() -> int:
         default=REPO / "experiments" / "indoor_hall.yaml",
         help="scanner effects from its scenario.errors.scanner",
     )
-    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
 
     scene, terrain = load_scene(args.scene)
@@ -80,7 +80,11 @@ def main() -> int:
         scan = simulate_scan(raycaster, T_world_body, config, rng, effects)
         scan_s.append(time.perf_counter() - t0)
     raw, median = statistics.median(raw_s), statistics.median(scan_s)
-    ratio = median / raw
+    # Each scan is timed right after its raw cast: the ratio of a pair sees the same machine load, so
+    # the median of the paired ratios is the figure (the ratio of medians swings with the load of a
+    # shared machine: 1.4-2.3x at load 16-23 on 2 cores, 1.3-1.9x at load 3-4).
+    paired = sorted(s / r for r, s in zip(raw_s, scan_s, strict=True))
+    ratio = statistics.median(paired)
     speedup = REAL_SCAN_DURATION_S / median
     peak_rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
@@ -97,7 +101,8 @@ def main() -> int:
         f"max {max(scan_s) * 1e3:.1f})"
     )
     print(
-        f"scan / raw       {ratio:.2f}x "
+        f"scan / raw       {ratio:.2f}x median of {args.repeats} paired ratios (min {paired[0]:.2f}, max "
+        f"{paired[-1]:.2f}; ratio of medians {median / raw:.2f}x) "
         f"(goal <= {GOAL_RATIO_TO_RAW:g}x: {'met' if ratio <= GOAL_RATIO_TO_RAW else 'NOT met'})"
     )
     print(f"throughput       {scan.n_rays / median / 1e6:.1f} Mrays/s")
