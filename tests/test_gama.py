@@ -76,7 +76,7 @@ def test_adjusted_coordinates_and_sigmas_match_gama(solution) -> None:
         sigma = np.sqrt(np.diag(solution.covariance(name)))
         worst_sigma = max(worst_sigma, float(np.abs(sigma / gama["sigma_enu"][name] - 1).max()))
     # measured: 1.17 mm (east of 1013-1015), sigma 0.21 %: the exact height model, not Gama's reduction
-    # (--heights gama: 0.21 mm, tests/test_gama_heights.py; why, docs/campaign_log.md)
+    # (--heights gama: 6.5 um, tests/test_gama_heights.py; why, docs/campaign_log.md)
     assert worst_m < 1.2e-3
     assert worst_sigma < 0.02
 

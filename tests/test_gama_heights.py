@@ -24,6 +24,7 @@ from cpsgraph import LogFormatError, read_log, solve
 from cpsgraph.campaign.gama import import_gama
 from cpsgraph.estimation.quality import adjust
 from cpsgraph.estimation.screening import screened_gama_import
+from cpsgraph.estimation.solve import lm_params
 
 NS_IN = "{http://www.gnu.org/software/gama/gama-local}"
 
@@ -81,24 +82,29 @@ def test_reduced_network_gives_gamas_coordinates_sigmas_dof_and_sigma0(reduced, 
         float(np.abs(np.sqrt(np.diag(solution.covariance(n))) / gama["sigma_enu"][n] - 1).max()) for n in gama["names"]
     )
     a = adjust(solution.built, solution.values)
-    assert worst_m < 1e-3  # the issue's goal; measured 0.21 mm (exact heights: 1.17 mm, tests/test_gama.py)
+    assert worst_m < 1e-3  # the issue's goal; measured 6.5 um (exact heights: 1.17 mm, tests/test_gama.py)
     assert worst_sigma < 0.02  # measured 0.004 %
     assert a.dof == gama["dof"] == 153
     assert a.sigma0 == pytest.approx(gama["sigma0"], rel=0.01)  # measured 20.2949 against 20.2948
 
 
-def test_what_is_left_is_the_batch_solver_not_the_model(solution) -> None:
-    """The 0.21 mm are where Levenberg-Marquardt stops (its 100 iterations, creeping along a flat
-    valley); Gauss-Newton (QR) continued from there reaches Gama's coordinates to 0.01 mm."""
+def test_lm_at_its_cap_is_polished_by_gauss_newton(solution) -> None:
+    """Levenberg-Marquardt alone stops at its 100-iteration cap 0.21 mm from Gama's coordinates (creeping along
+    a flat valley of this sigma0-20 network); the solve continues with Gauss-Newton (QR) from there and reaches
+    them to 0.01 mm, with a lower graph error."""
     built = solution.built
-    params = gtsam.GaussNewtonParams()
-    params.setLinearSolverType("MULTIFRONTAL_QR")
-    params.setMaxIterations(10)
-    values = gtsam.GaussNewtonOptimizer(built.graph, solution.values, params).optimize()
+    lm = gtsam.LevenbergMarquardtOptimizer(built.graph, built.initial, lm_params())
+    lm_values = lm.optimize()
+    assert lm.iterations() == lm_params().getMaxIterations()
     gama = gama_results()
-    worst = max(float(np.abs(values.atPoint3(built.keys[n]) - gama["enu"][n]).max()) for n in gama["names"])
-    assert worst < 2e-5  # measured 6.5 um
-    assert built.graph.error(values) <= built.graph.error(solution.values)
+
+    def worst(values: gtsam.Values) -> float:
+        return max(float(np.abs(values.atPoint3(built.keys[n]) - gama["enu"][n]).max()) for n in gama["names"])
+
+    assert worst(lm_values) > 1e-4  # measured 0.21 mm: LM alone does not get there
+    assert worst(solution.values) < 2e-5  # measured 6.5 um
+    assert solution.iterations > lm.iterations()
+    assert built.graph.error(solution.values) < built.graph.error(lm_values)
 
 
 def test_reduced_w_of_distances_match_gama(reduced, solution) -> None:

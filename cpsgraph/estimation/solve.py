@@ -159,6 +159,8 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
         except RuntimeError as exc:
             raise GraphError(f"batch solve failed: {exc}") from None
         iterations = optimizer.iterations()
+        if iterations >= lm_params().getMaxIterations():
+            values, iterations = _polish_with_gauss_newton(built, values, iterations)
     elif method == "isam2":
         isam = gtsam.ISAM2(isam2_params())
         iterations = 0
@@ -178,6 +180,25 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
     return Solution(
         built, method, values, time.perf_counter() - start, iterations, isam=isam if method == "isam2" else None
     )
+
+
+def _polish_with_gauss_newton(built: BuiltGraph, values: gtsam.Values, iterations: int) -> tuple[gtsam.Values, int]:
+    """LM that stops at its iteration cap has not converged: on GNU Gama's zoltan network (sigma0 20) it creeps
+    along a flat valley and stops 0.21 mm from Gama's coordinates, where Gauss-Newton (QR) from there reaches
+    them to 6.5 um in a few steps.  Kept only if it lowers the graph's error."""
+    params = gtsam.GaussNewtonParams()
+    params.setLinearSolverType("MULTIFRONTAL_QR")
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    params.setMaxIterations(20)
+    optimizer = gtsam.GaussNewtonOptimizer(built.graph, values, params)
+    try:
+        polished = optimizer.optimize()
+    except RuntimeError:
+        return values, iterations
+    if built.graph.error(polished) < built.graph.error(values):
+        return polished, iterations + optimizer.iterations()
+    return values, iterations
 
 
 def _check_finite(built: BuiltGraph, values: gtsam.Values, method: str) -> None:
