@@ -11,8 +11,10 @@ the robots' current states: a parent stop is (x, y, z, theta), a child stop (a p
 * A parent located by resection from known children (Eqs. 7-16): with ``A`` the Jacobian of the
   shots wrt the new stop, ``K_1`` wrt the children and ``Sigma_L = K_1 Sigma K_1^T + Sigma_Theta``,
   ``Sigma_0 = (A^T Sigma_L^-1 A)^-1``, ``B = Sigma_0 A^T Sigma_L^-1`` and the cross covariances
-  ``B K_1 Sigma``.  Measurement errors are independent per shot (the paper's shared ``Theta`` is
-  read as shared variances).
+  ``B K_1 Sigma``.  By default (``theta="per_shot"``) measurement errors are independent per shot
+  (the paper's shared ``Theta`` read as shared variances); ``theta="shared"`` reads it as one error
+  vector common to all shots of a resection (tests/test_kilometre_readings.py checks both readings
+  against a Monte Carlo of the chain).
 
 The paper's recursion does not re-use a resection's shots to improve the children it shot: exact
 for the Fig. 1 dance (every child moves between resections), conservative when children stay for
