@@ -11,9 +11,14 @@ scan stops, then every method estimates the scan poses from the same data:
 * ``cps_icp`` / ``cps_bp_icp`` - plus one calibrated, robust ICP relative-pose factor per accepted
   registration of consecutive scans, initialised from the CPS poses.
 
+The CPS methods run the stages of ``cpsgraph map`` on the campaign in memory (solve with quality
+control, ``--refine icp``'s refinement, map accuracy): see :mod:`cpsgraph.studies.compare_methods`.
+Scans carry the scenario's scanner effects (``scenario.errors.scanner``), the ICP calibration's too.
+
 Metrics per method and trial: ``final_error_percent`` (last scan stop, of the distance travelled),
-``ate_rmse_m`` (scan stops), ``map_accuracy_rms_m`` (the map from the method's poses against the
-scene mesh), ``runtime_s`` (the method's own computing).  Trials run on a process pool (both cores).
+``ate_rmse_m`` (scan stops), ``map_accuracy_rms_m`` (raw scan points placed with the method's poses,
+against the scene mesh: the pipeline's ``MapAccuracy`` on ``map_accuracy_points`` points, the same
+for every method), ``runtime_s`` (the method's own computing).  Trials run on the studies' executor.
 """
 
 from __future__ import annotations
