@@ -86,10 +86,14 @@ def solve(
     ] = None,
     alpha_w: Annotated[float, typer.Option("--alpha-w", help="level of the per-component w-test")] = 0.001,
     snoop: Annotated[
-        bool, typer.Option("--snoop", help="remove the worst flagged component and re-adjust until the test passes")
+        bool,
+        typer.Option(
+            "--snoop",
+            help="DIA: remove the worst component or shot, or undo a target swap; repeat until the test passes",
+        ),
     ] = False,
     robust: Annotated[
-        str | None, typer.Option("--robust", help="huber | cauchy: down-weight shot components instead")
+        str | None, typer.Option("--robust", help="huber | cauchy | gnc: down-weight shot components instead")
     ] = None,
     overwrite: Overwrite = False,
 ) -> None:
@@ -107,7 +111,7 @@ def solve(
     if model not in ("fast", "reference"):
         raise CpsError(f"--model must be fast or reference, not {model!r}")
     if robust is not None and robust not in ROBUST_K:
-        raise CpsError(f"--robust must be huber or cauchy, not {robust!r}")
+        raise CpsError(f"--robust must be huber, cauchy or gnc, not {robust!r}")
     if snoop and robust:
         raise CpsError("--snoop and --robust are alternatives: give one")
     for name, value in (("--alpha", alpha), ("--alpha-w", alpha_w)):

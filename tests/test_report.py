@@ -85,7 +85,9 @@ def test_clean_log_passes_and_writes_the_contracts(logs: dict[str, Path]) -> Non
     assert {r["component"] for r in rows} == {"range", "azimuth", "elevation"}
     assert rows[0]["row"] == "2" and rows[-1]["row"] == str(n_shots + 1)
     adjustment = json.loads((out / "summary.json").read_text())["adjustment"]
-    assert set(adjustment) == {"dof", "sigma0", "global_test", "suspected", "removed"}
+    # the contract keys, and the DIA's adapted hypotheses beside them (empty without --snoop)
+    assert set(adjustment) == {"dof", "sigma0", "global_test", "suspected", "removed", "hypotheses"}
+    assert adjustment["hypotheses"] == []
     assert set(adjustment["global_test"]) == {"statistic", "lower", "upper", "alpha", "passed"}
     assert adjustment["global_test"]["passed"] is True and adjustment["removed"] == []
     # vᵀPv from the file's own columns (shot rows; the other rows are tight priors and pins, ~0).

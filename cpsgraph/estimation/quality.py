@@ -171,6 +171,22 @@ class Component:
 
 
 @dataclass
+class ShotTest:
+    """The whole-shot hypothesis of one shot: all its measured components biased (a moved child, a
+    wrong target); ``components`` index :attr:`Adjustment.components`."""
+
+    shot: int
+    components: list[int]
+    q: int
+    statistic: float  # T_q, χ²(q) when the shot is as stated
+    critical: float  # B-method critical value (power β for λ0, as the w-test)
+
+    @property
+    def ratio(self) -> float:
+        return self.statistic / self.critical
+
+
+@dataclass
 class GlobalTest:
     statistic: float
     lower: float
@@ -192,6 +208,8 @@ class Adjustment:
     n_unknowns: int
     removed: list[dict[str, object]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    shots: list[ShotTest] = field(default_factory=list)
+    hypotheses: list[dict[str, object]] = field(default_factory=list)  # identified and adapted (DIA)
 
     @property
     def suspected(self) -> list[Component]:
@@ -213,6 +231,7 @@ class Adjustment:
             },
             "suspected": [c.identity() for c in self.suspected],
             "removed": list(self.removed),
+            "hypotheses": list(self.hypotheses),
         }
 
 
@@ -493,8 +512,8 @@ def adjust(
     lambda0 = (critical + float(stats.norm.ppf(POWER_BETA))) ** 2
     n_comp = len(D.components)
     A_shot = D.A[:n_comp].toarray() if n_comp else np.zeros((0, n))
-    for lo in range(0, n_comp, _CHUNK):
-        hi = min(n_comp, lo + _CHUNK)
+    shots: list[ShotTest] = []
+    for lo, hi in _shot_aligned_chunks(D.components):
         X = normal.solve(A_shot[lo:hi].T)  # n x chunk: N⁻¹ a_iᵀ
         h = np.einsum("in,ni->i", A_shot[lo:hi], X)
         for j, c in enumerate(D.components[lo:hi]):
@@ -506,7 +525,55 @@ def adjust(
                 shift = X[:, j] * (c.mdb / c.sigma)
                 c.external_m = _largest_position_shift(shift, D)
                 c.flagged = abs(c.w) > critical
-    return Adjustment(dof, vtpv, sigma0, global_test(vtpv, dof, alpha), D.components, critical, alpha_w, m, n)
+        shots.extend(_shot_tests(D.components, A_shot, X, lo, hi, alpha_w))
+    return Adjustment(
+        dof, vtpv, sigma0, global_test(vtpv, dof, alpha), D.components, critical, alpha_w, m, n, shots=shots
+    )
+
+
+def _shot_aligned_chunks(components: list[Component]) -> list[tuple[int, int]]:
+    """Ranges of about :data:`_CHUNK` components that never split a shot."""
+    out: list[tuple[int, int]] = []
+    lo = 0
+    for k in range(1, len(components) + 1):
+        end = k == len(components) or components[k].shot != components[k - 1].shot
+        if end and (k - lo >= _CHUNK or k == len(components)):
+            out.append((lo, k))
+            lo = k
+    return out
+
+
+def b_method_critical(q: int, alpha_w: float = DEFAULT_ALPHA_W, beta: float = POWER_BETA) -> float:
+    """Baarda's B-method: the critical value of a q-dimensional test with the same power β for the
+    same non-centrality λ0 as the one-dimensional w-test at α_w (q = 1 gives z²_{1-α_w/2})."""
+    lambda0 = (float(stats.norm.ppf(1 - alpha_w / 2)) + float(stats.norm.ppf(beta))) ** 2
+    return float(stats.ncx2.ppf(1.0 - beta, q, lambda0))
+
+
+def _shot_tests(
+    components: list[Component], A_shot: FloatArray, X: FloatArray, lo: int, hi: int, alpha_w: float
+) -> list[ShotTest]:
+    """The whole-shot test of every shot in components[lo:hi]: T_q = e_sᵀ (Q_v)_ss⁻¹ e_s over its q
+    measured components (whitened; (Q_v)_ss = I - A_s N⁻¹ A_sᵀ), q = rank of (Q_v)_ss."""
+    out: list[ShotTest] = []
+    k = lo
+    while k < hi:
+        end = k
+        while end < hi and components[end].shot == components[k].shot:
+            end += 1
+        rows = list(range(k, end))
+        R = np.eye(len(rows)) - A_shot[rows] @ X[:, [r - lo for r in rows]]
+        e = np.array([components[r].residual / components[r].sigma for r in rows])
+        eigenvalues, vectors = np.linalg.eigh(0.5 * (R + R.T))
+        keep = eigenvalues > 1e-9
+        q = int(keep.sum())
+        if q:
+            projected = vectors[:, keep].T @ e
+            T = float(projected @ (projected / eigenvalues[keep]))
+            critical = b_method_critical(q, alpha_w)
+            out.append(ShotTest(components[k].shot, rows, q, T, critical))
+        k = end
+    return out
 
 
 def w_correlations(

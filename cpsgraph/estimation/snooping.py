@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
+import time
 from functools import partial
 from typing import Literal
 
 import gtsam
 import numpy as np
+from scipy import stats
 
-from cpsgraph.errors import GraphError
-from cpsgraph.estimation.build import BuiltGraph
+from cpsgraph.errors import CpsError, GraphError
+from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.factors import hdist_factor, void_factor
 from cpsgraph.estimation.quality import (
     COMPONENTS,
@@ -26,23 +29,35 @@ from cpsgraph.estimation.quality import (
     HDISTANCE,
     SHOT_MODELS,
     Adjustment,
+    Component,
     ShotModel,
     _height_to_add,
     adjust,
+    b_method_critical,
     shot_factor_ids,
     shot_frame,
     shot_keys,
+    shot_rows,
     target_heights,
 )
-from cpsgraph.estimation.solve import Solution, solve_built
+from cpsgraph.estimation.solve import Solution, lm_params, solve_built
 from cpsgraph.geometry import FloatArray
 
 logger = logging.getLogger(__name__)
 
-Robust = Literal["huber", "cauchy"]
+Robust = Literal["huber", "cauchy", "gnc"]
 # Tuning constants on the whitened residual for 95 % efficiency under Gaussian noise
-# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.
-ROBUST_K = {"huber": 1.345, "cauchy": 2.3849}
+# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": GTSAM's graduated
+# non-convexity with the truncated-least-squares loss (Yang et al. 2020), whole shots as factors,
+# inlier threshold the χ²(dim) quantile at GNC_INLIER_PROBABILITY.
+ROBUST_K = {"huber": 1.345, "cauchy": 2.3849, "gnc": float("nan")}
+GNC_INLIER_PROBABILITY = 0.99
+# Measured (docs/quality_control.md): a Huber solve from a blunder-corrupted start needs 100-500 LM
+# iterations (IRLS converges linearly); the least-squares default of 100 stopped it half-way.
+ROBUST_MAX_ITERATIONS = 2000
+Hypotheses = tuple[str, ...]
+ALL_HYPOTHESES: Hypotheses = ("component", "shot", "swap")
+MAX_TRIED = 5  # hypotheses tried, best first, when adapting the better ones leaves a rank-deficient network
 
 
 def _components_callback(
@@ -157,6 +172,174 @@ class QualityControlled:
     robust: Robust | None = None
 
 
+def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> Solution:
+    """The robust solution, started from the least-squares one: the sequential initial values carry
+    a blunder unaveraged down the chain (measured: Cauchy from them stays 38-74 σ off, from the
+    least-squares solution 0.2-1 σ)."""
+    start = time.perf_counter()
+    if robust == "gnc":
+        return _gnc_solve(built, least_squares.values, start)
+    solving = robustified(built, robust)
+    params = lm_params()
+    params.setMaxIterations(ROBUST_MAX_ITERATIONS)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(solving.graph, least_squares.values, params)
+    try:
+        values = optimizer.optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"robust ({robust}) solve failed: {exc}") from None
+    return Solution(solving, "batch", values, time.perf_counter() - start, optimizer.iterations())
+
+
+def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
+    shots = set(shot_factor_ids(built))
+    params = gtsam.GncLMParams(lm_params())
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setKnownInliers([f for f in range(built.graph.size()) if f not in shots])
+    try:
+        optimizer = gtsam.GncLMOptimizer(built.graph, initial, params)
+        optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
+        values = optimizer.optimize()
+    except RuntimeError as exc:  # GNC clones every factor; Python CustomFactors cannot be cloned
+        raise GraphError(
+            f"--robust gnc failed ({str(exc).strip().splitlines()[0]}); it needs the fast model's C++ factors"
+        ) from None
+    weights = np.asarray(optimizer.getWeights())
+    logger.info("GNC: %d of %d shots rejected (weight < 0.5)", int((weights[list(shots)] < 0.5).sum()), len(shots))
+    return Solution(built, "batch", values, time.perf_counter() - start, 0)
+
+
+@dataclasses.dataclass
+class _State:
+    """Where the DIA stands: the log as adapted (swaps applied), its graph, the removed components."""
+
+    built: BuiltGraph
+    excluded: set[tuple[int, int]]
+    solution: Solution
+    adjustment: Adjustment
+
+
+def _adapt(
+    state: _State,
+    built: BuiltGraph,
+    excluded: set[tuple[int, int]],
+    start: gtsam.Values | None,
+    method: str,
+    alpha: float,
+    alpha_w: float,
+) -> _State:
+    graph = (
+        without(built, excluded, start if start is not None else built.initial)
+        if excluded
+        else (built if start is None else dataclasses.replace(built, initial=start))
+    )
+    solution = solve_built(graph, method)  # type: ignore[arg-type]
+    adjustment = adjust(built, solution.values, alpha=alpha, alpha_w=alpha_w, excluded=frozenset(excluded))
+    return _State(built, excluded, solution, adjustment)
+
+
+def _linear_candidates(adjustment: Adjustment, hypotheses: Hypotheses) -> list[tuple[str, list[int], float, float]]:
+    """Linear hypotheses whose test statistic exceeds its B-method critical value, largest ratio
+    first: one component (w², q = 1) and whole shots (T_q, q = measured components, q > 1)."""
+    out: list[tuple[str, list[int], float, float]] = []
+    if "component" in hypotheses:
+        for k, c in enumerate(adjustment.components):
+            if c.flagged:
+                out.append(("component", [k], c.w * c.w, (c.w / adjustment.critical_w) ** 2))
+    if "shot" in hypotheses:
+        out.extend(
+            ("shot", list(t.components), t.statistic, t.ratio) for t in adjustment.shots if t.q > 1 and t.ratio > 1
+        )
+    return sorted(out, key=lambda h: -h[3])
+
+
+def _first_adaptable(
+    state: _State, candidates: list[tuple[str, list[int], float, float]], method: str, alpha: float, alpha_w: float
+) -> tuple[str, list[Component], float, _State] | None:
+    """Adapt the best candidate whose removal leaves the network determined (up to MAX_TRIED)."""
+    for kind, indices, statistic, _ in candidates[:MAX_TRIED]:
+        components = [state.adjustment.components[k] for k in indices]
+        trial = state.excluded | {(c.shot, COMPONENTS.index(c.component)) for c in components}
+        try:
+            return (
+                kind,
+                components,
+                statistic,
+                _adapt(state, state.built, trial, state.solution.values, method, alpha, alpha_w),
+            )
+        except GraphError as exc:  # the next hypothesis, as a surveyor would
+            logger.info("DIA: removing %s leaves %s", components[0].identity(), exc)
+            state.adjustment.notes.append(
+                f"not removed (the network would be rank-deficient): row {components[0].row} "
+                + ", ".join(c.component for c in components)
+            )
+    return None
+
+
+def _swapped(built: BuiltGraph, i: int, j: int) -> BuiltGraph:
+    log = built.log
+    targets = list(log.shot_target)
+    targets[i], targets[j] = targets[j], targets[i]
+    return build_graph(dataclasses.replace(log, shot_target=targets), built.model)
+
+
+def _vtpv(graph: BuiltGraph, method: str) -> tuple[float, Solution]:
+    solution = solve_built(graph, method)  # type: ignore[arg-type]
+    return 2.0 * graph.graph.error(solution.values), solution
+
+
+def _best_swap(state: _State, shot: int, method: str) -> tuple[float, int, int] | None:
+    """Exchange the target names of every pair of shots of the stations that shoot the suspected
+    shot's target (its whole-shot test cannot tell it from the target's other shots), re-adjust from
+    the sequential start of the exchanged log; the pair of least vᵀPv."""
+    log = state.built.log
+    target = log.shot_target[shot]
+    stations = {log.shot_station[k] for k in range(log.n_shots) if log.shot_target[k] == target}
+    best: tuple[float, int, int] | None = None
+    for station in sorted(stations):
+        shots = [k for k in range(log.n_shots) if log.shot_station[k] == station]
+        for a, i in enumerate(shots):
+            for j in shots[a + 1 :]:
+                if log.shot_target[i] == log.shot_target[j]:
+                    continue
+                try:
+                    swapped = _swapped(state.built, i, j)
+                    graph = without(swapped, state.excluded, swapped.initial) if state.excluded else swapped
+                    vtpv, _ = _vtpv(graph, method)
+                except CpsError:
+                    continue
+                if math.isfinite(vtpv) and (best is None or vtpv < best[0]):
+                    best = (vtpv, i, j)
+    return best
+
+
+def _describe(
+    state: _State, kind: str, shots: list[int], statistic: float, q: int, critical: float
+) -> dict[str, object]:
+    log = state.built.log
+    rows = shot_rows(state.built)
+    out: dict[str, object] = {
+        "kind": kind,
+        "rows": [rows[s] for s in shots],
+        "station": log.shot_station[shots[0]],
+        "targets": [log.shot_target[s] for s in shots],
+        "statistic": float(statistic),
+        "q": int(q),
+        "critical": float(critical),
+    }
+    if kind == "shot":  # the other shots of the same target: exactly the same test when shot twice
+        target = log.shot_target[shots[0]]
+        tests = {t.shot: t.statistic for t in state.adjustment.shots}
+        out["inseparable_rows"] = [
+            rows[k]
+            for k in range(log.n_shots)
+            if k != shots[0]
+            and log.shot_target[k] == target
+            and k in tests
+            and abs(tests[k] - statistic) <= 1e-6 * max(1.0, statistic)
+        ]
+    return out
+
+
 def solve_with_quality_control(
     built: BuiltGraph,
     method: str = "batch",
@@ -166,32 +349,70 @@ def solve_with_quality_control(
     snoop: bool = False,
     robust: Robust | None = None,
     max_removals: int | None = None,
+    hypotheses: Hypotheses = ALL_HYPOTHESES,
 ) -> QualityControlled:
-    """Solve, adjust; with ``snoop`` remove the component of largest |w| above the critical value
-    and re-adjust until the global test passes or nothing is flagged (each removal recorded)."""
-    solving = robustified(built, robust) if robust else built
-    solution = solve_built(solving, method)  # type: ignore[arg-type]
+    """Solve, adjust; with ``snoop`` run the DIA procedure (Teunissen, "Testing theory"): while the
+    global test fails (detection), identify the hypothesis of largest test statistic over its
+    B-method critical value -- one component (w², q = 1), a whole shot (T_q, q = its measured
+    components), or, when adapting the best of those does not pass the global test, two shots of
+    one station whose target names were exchanged -- and adapt (remove the components, or exchange
+    the names back), re-adjust, repeat.  Each removed component is in ``removed``, each adapted
+    hypothesis in ``hypotheses``.  ``hypotheses=("component",)`` is Baarda's one-at-a-time snooping."""
+    least_squares = solve_built(built, method)  # type: ignore[arg-type]
+    solution = robust_solve(built, robust, least_squares) if robust else least_squares
     adjustment = adjust(built, solution.values, alpha=alpha, alpha_w=alpha_w)
-    excluded: set[tuple[int, int]] = set()
+    state = _State(built, set(), solution, adjustment)
     removed: list[dict[str, object]] = []
-    while snoop and not adjustment.global_test.passed and adjustment.suspected:
-        if max_removals is not None and len(removed) >= max_removals:
+    adapted: list[dict[str, object]] = []
+    while snoop and not state.adjustment.global_test.passed:
+        if max_removals is not None and len(adapted) >= max_removals:
             break
-        worst = adjustment.suspected[0]
-        trial = excluded | {(worst.shot, COMPONENTS.index(worst.component))}
-        try:
-            candidate = solve_built(without(solving, trial, solution.values), method)  # type: ignore[arg-type]
-            candidate_adjustment = adjust(
-                built, candidate.values, alpha=alpha, alpha_w=alpha_w, excluded=frozenset(trial)
-            )
-        except GraphError as exc:
-            logger.warning("snooping stops: removing %s leaves %s", worst.identity(), exc)
-            adjustment.notes.append(
-                f"not removed (the network would be rank-deficient): row {worst.row} {worst.component}"
-            )
+        tried = _first_adaptable(state, _linear_candidates(state.adjustment, hypotheses), method, alpha, alpha_w)
+        if tried is None:
             break
-        removed.append(worst.identity())
-        logger.info("snooping removed row %d %s (w = %.2f)", worst.row, worst.component, worst.w)
-        excluded, solution, adjustment = trial, candidate, candidate_adjustment
-    adjustment.removed = removed
-    return QualityControlled(solution, adjustment, robust)
+        kind, components, statistic, linear = tried
+        shot = components[0].shot
+        q = len(components)
+        critical = state.adjustment.critical_w**2 if kind == "component" else b_method_critical(q, alpha_w)
+        described = _describe(state, kind, [shot], statistic, q, critical)
+        if kind == "component":
+            described["component"] = components[0].component
+        swap = None
+        if "swap" in hypotheses and not linear.adjustment.global_test.passed:
+            swap = _accepted_swap(state, shot, linear, method, alpha, alpha_w)
+        if swap is not None:
+            next_state, described = swap
+        else:
+            removed.extend(c.identity() for c in components)
+            next_state = linear
+        adapted.append(described)
+        logger.info("DIA adapted %s", described)
+        state = next_state
+    state.adjustment.removed = removed
+    state.adjustment.hypotheses = adapted
+    return QualityControlled(state.solution, state.adjustment, robust)
+
+
+def _accepted_swap(
+    state: _State, shot: int, linear: _State, method: str, alpha: float, alpha_w: float
+) -> tuple[_State, dict[str, object]] | None:
+    """The best swap, if it fits better than the linear adaptation and its exchanged values are
+    consistent with the data: vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j)."""
+    best = _best_swap(state, shot, method)
+    if best is None or best[0] >= linear.adjustment.vtpv:
+        return None
+    vtpv, i, j = best
+    both = state.excluded | {(k, c) for k in (i, j) for c in measured_components(state.built, k)}
+    q = len(both) - len(state.excluded)
+    try:
+        free, _ = _vtpv(without(state.built, both, state.solution.values), method)
+        swapped = _swapped(state.built, i, j)
+        adapted = _adapt(state, swapped, set(state.excluded), None, method, alpha, alpha_w)
+    except CpsError:
+        return None
+    limit = float(stats.chi2.ppf(1.0 - alpha, q))
+    if vtpv - free > limit:
+        return None
+    described = _describe(state, "swap", [i, j], state.adjustment.vtpv - vtpv, q, limit)
+    described["vtpv_after"] = float(vtpv)
+    return adapted, described

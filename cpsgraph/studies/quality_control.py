@@ -20,8 +20,8 @@ from scipy import stats
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import COMPONENTS, DEFAULT_ALPHA, adjust, w_correlations
-from cpsgraph.estimation.snooping import solve_with_quality_control
-from cpsgraph.estimation.solve import solve_built
+from cpsgraph.estimation.snooping import robust_solve, solve_with_quality_control
+from cpsgraph.estimation.solve import Solution, solve_built
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
@@ -30,10 +30,12 @@ from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 # children (2 a cycle) the test detects blunders but the w of four components are equal to 0.1 %
 # (one condition ties them), so no test can tell which of them is wrong (see the note).
 THREE_CHILDREN = ((6.0, 12.0), (6.0, -12.0), (15.0, 0.0))
+TWO_CHILDREN = ((6.0, 12.0), (6.0, -12.0))
 BLUNDER_KINDS = ("range", "azimuth", "swap", "moved")
 RANGE_BLUNDER_M = 0.5
 AZIMUTH_BLUNDER_RAD = 0.01
 CHILD_MOVE_M = 0.3
+ROBUST_CHOICES = ("huber", "cauchy", "gnc")
 SEPARABLE_RHO = 0.99  # |correlation| of two w above which no test tells the two components apart
 
 
@@ -148,112 +150,200 @@ def false_alarm_study(
     }
 
 
-def blunder_trial(seed: int, kind: str, n_stops: int = 12) -> dict[str, object]:
-    """One campaign, one blunder: test verdict, whether the blunder has the largest |w|, whether
-    snooping removed it first, and how far the snooped last stop is from the clean solution (in σ)."""
+def _sigmas_from(clean: Solution, solution: Solution) -> float:
+    """Distance of the last stop from the clean solution, in the clean solution's σ (Mahalanobis)."""
+    last = clean.stations[-1]
+    d = solution.position(last) - clean.position(last)
+    return float(math.sqrt(d @ np.linalg.solve(clean.covariance(last)[:3, :3], d)))
+
+
+def _located(injected: Injected, kind: str, hypothesis: dict[str, object] | None) -> tuple[bool, bool]:
+    """(strict, or an inseparable partner): the first adapted hypothesis names the wrong shot(s);
+    for a moved child also the other shot of its target (the whole-shot tests of a target shot
+    twice are identical, so "the target moved between these two stops" is all the data can say)."""
+    if hypothesis is None:
+        return False, False
+    log = injected.log
+    wrong_rows = {log.shot_rows[s] for s in injected.shots}
+    rows = set(hypothesis["rows"])  # type: ignore[arg-type]
+    if kind == "swap":
+        strict = hypothesis["kind"] == "swap" and rows == wrong_rows
+        return strict, strict
+    strict = bool(rows & wrong_rows)
+    targets = {log.shot_target[s] for s in injected.shots}
+    partner = strict or (kind == "moved" and bool(set(hypothesis["targets"]) & targets))  # type: ignore[arg-type]
+    return strict, partner
+
+
+def blunder_trial(seed: int, kind: str, n_stops: int = 12, robust: bool = False) -> dict[str, object]:
+    """One campaign, one blunder: test verdict, whether the blunder has the largest |w|, what the
+    DIA (--snoop) identifies first, whether the solution recovers (global test passes and the last
+    stop is within 3σ of the clean solution); the same for one-component snooping, and with
+    ``robust`` the last stop's distance (σ) for least squares and every --robust choice."""
     campaign = simulate(qc_scenario(seed, n_stops))
     rng = np.random.default_rng(seed)
     clean = solve_built(build_graph(campaign.log))
     injected = inject(campaign, kind, rng)
     built = build_graph(injected.log)
-    first = adjust(built, solve_built(built).values)
+    least_squares = solve_built(built)
+    first = adjust(built, least_squares.values)
     wrong = {(s, c) for s in injected.shots for c in injected.components}
     worst = first.suspected[0] if first.suspected else None
     largest = worst is not None and (worst.shot, COMPONENTS.index(worst.component)) in wrong
     snooped = solve_with_quality_control(built, snoop=True)
-    removed_first = bool(snooped.adjustment.removed) and any(
-        r["row"] == injected.log.shot_rows[s] if getattr(injected.log, "shot_rows", None) else r["row"] == s + 2
-        for s in injected.shots
-        for r in snooped.adjustment.removed[:1]
-    )
-    last = clean.stations[-1]
-    C = clean.covariance(last)[:3, :3]
-    d = snooped.solution.position(last) - clean.position(last)
-    distance_sigma = float(math.sqrt(d @ np.linalg.solve(C, d)))
-    return {
+    hypotheses = snooped.adjustment.hypotheses
+    located, located_or_partner = _located(injected, kind, hypotheses[0] if hypotheses else None)
+    one_at_a_time = solve_with_quality_control(built, snoop=True, hypotheses=("component",))
+    removed = one_at_a_time.adjustment.removed
+    removed_first = bool(removed) and removed[0]["row"] in {injected.log.shot_rows[s] for s in injected.shots}
+    distance = _sigmas_from(clean, snooped.solution)
+    out: dict[str, object] = {
         "seed": seed,
         "kind": kind,
         "test_failed": not first.global_test.passed,
         "largest_w": largest,
         "removed_first": removed_first,
-        "n_removed": len(snooped.adjustment.removed),
+        "first_hypothesis": hypotheses[0]["kind"] if hypotheses else "none",
+        "located": located,
+        "located_or_partner": located_or_partner,
+        "n_hypotheses": len(hypotheses),
         "passed_after": snooped.adjustment.global_test.passed,
-        "last_stop_sigmas_from_clean": distance_sigma,
+        "last_stop_sigmas_from_clean": distance,
+        "recovered": snooped.adjustment.global_test.passed and distance < 3.0,
+        "one_at_a_time_recovered": one_at_a_time.adjustment.global_test.passed
+        and _sigmas_from(clean, one_at_a_time.solution) < 3.0,
     }
+    if robust:
+        out["sigmas_least_squares"] = _sigmas_from(clean, least_squares)
+        for method in ROBUST_CHOICES:
+            out[f"sigmas_{method}"] = _sigmas_from(clean, robust_solve(built, method, least_squares))  # type: ignore[arg-type]
+    return out
 
 
 def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, object]:
-    """A bias of ``size_in_mdb`` times its own MDB on one random component (of redundancy > 0.05):
-    found = the global test fails and snooping removes that component first."""
+    """A bias of ``size_in_mdb`` times its own MDB on one random component (of redundancy > 0.05).
+    detected: the global test fails; found: the DIA's first adapted hypothesis is that component
+    (a one-component hypothesis); in_hypothesis: or a whole-shot hypothesis containing it;
+    found_or_inseparable: or a component whose w the tests cannot tell from it (|ρ| >= 0.99)."""
     campaign = simulate(qc_scenario(seed, n_stops))
     rng = np.random.default_rng(seed + 7)
     built = build_graph(campaign.log)
-    clean = adjust(built, solve_built(built).values)
+    values = solve_built(built).values
+    clean = adjust(built, values)
     eligible = [c for c in clean.components if c.redundancy > 0.05]
     target = eligible[int(rng.integers(len(eligible)))]
     c_index = COMPONENTS.index(target.component)
     log = copy.deepcopy(campaign.log)
     log.shots_rae[target.shot, c_index] += float(rng.choice([-1.0, 1.0])) * size_in_mdb * target.mdb
-    snooped = solve_with_quality_control(build_graph(log), snoop=True)
-    removed = snooped.adjustment.removed
-    found = bool(removed) and removed[0]["row"] == target.row and removed[0]["component"] == target.component
-    partner = found
-    if removed and not found:
-        # Removed a component whose w cannot be told from the blunder's (|ρ| >= SEPARABLE_RHO)?
-        rho = w_correlations(built, solve_built(built).values, clean.components.index(target))
+    biased = build_graph(log)
+    first = adjust(biased, solve_built(biased).values)
+    snooped = solve_with_quality_control(biased, snoop=True)
+    hypotheses = snooped.adjustment.hypotheses
+    h = hypotheses[0] if hypotheses else None
+    on_row = h is not None and target.row in h["rows"]  # type: ignore[operator]
+    found = on_row and h["kind"] == "component" and h["component"] == target.component  # type: ignore[index]
+    in_hypothesis = found or (on_row and h["kind"] == "shot")  # type: ignore[index]
+    partner = in_hypothesis
+    if h is not None and h["kind"] == "component" and not in_hypothesis:
+        rho = w_correlations(built, values, clean.components.index(target))
         j = next(
             k
             for k, c in enumerate(clean.components)
-            if c.row == removed[0]["row"] and c.component == removed[0]["component"]
+            if c.row == h["rows"][0] and c.component == h["component"]  # type: ignore[index]
         )
         partner = bool(abs(rho[j]) >= SEPARABLE_RHO)
     return {
         "seed": seed,
         "component": target.component,
         "redundancy": target.redundancy,
+        "detected": not first.global_test.passed,
         "found": found,
+        "in_hypothesis": in_hypothesis,
         "found_or_inseparable": partner,
-        "detected": not clean.global_test.passed or bool(removed),
-        "n_removed": len(removed),
+        "n_hypotheses": len(hypotheses),
     }
 
 
-def blunder_study(trials: int, first_seed: int = 2000, n_stops: int = 12) -> dict[str, dict[str, float]]:
+def blunder_study(
+    trials: int, first_seed: int = 2000, n_stops: int = 12, robust: bool = True
+) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for kind in BLUNDER_KINDS:
-        results = [blunder_trial(first_seed + k, kind, n_stops) for k in range(trials)]
-        out[kind] = {
-            key: float(np.mean([r[key] for r in results]))
-            for key in ("test_failed", "largest_w", "removed_first", "passed_after")
-        }
+        results = [blunder_trial(first_seed + k, kind, n_stops, robust) for k in range(trials)]
+        shares = (
+            "test_failed",
+            "largest_w",
+            "removed_first",
+            "located",
+            "located_or_partner",
+            "passed_after",
+            "recovered",
+            "one_at_a_time_recovered",
+        )
+        out[kind] = {key: float(np.mean([r[key] for r in results])) for key in shares}
         out[kind]["within_3_sigma"] = float(np.mean([r["last_stop_sigmas_from_clean"] < 3.0 for r in results]))
+        for first in ("component", "shot", "swap", "none"):
+            out[kind][f"first_is_{first}"] = float(np.mean([r["first_hypothesis"] == first for r in results]))
+        if robust:
+            for method in ("least_squares", *ROBUST_CHOICES):
+                d = np.array([r[f"sigmas_{method}"] for r in results])
+                out[kind][f"median_sigmas_{method}"] = float(np.median(d))
+                out[kind][f"within_3_sigma_{method}"] = float(np.mean(d < 3.0))
         out[kind]["trials"] = trials
     return out
 
 
 def mdb_study(
-    trials: int, sizes: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0), first_seed: int = 3000
+    trials: int, sizes: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0), first_seed: int = 3000
 ) -> dict[str, dict[str, float]]:
     out = {}
     for size in sizes:
         results = [mdb_trial(first_seed + k, size) for k in range(trials)]
-        out[f"{size:g}_mdb"] = {
-            key: float(np.mean([r[key] for r in results])) for key in ("found", "found_or_inseparable", "n_removed")
-        }
+        keys = ("detected", "found", "in_hypothesis", "found_or_inseparable", "n_hypotheses")
+        out[f"{size:g}_mdb"] = {key: float(np.mean([r[key] for r in results])) for key in keys}
         out[f"{size:g}_mdb"]["trials"] = trials
     return out
+
+
+def two_children_correlation(seed: int = 1, n_stops: int = 12) -> dict[str, float]:
+    """The paper's two children: the largest |ρ| between the w of a random shot component and the
+    other components (the condition that ties them makes blunders inseparable), and the share of
+    components with a partner above SEPARABLE_RHO."""
+    campaign = simulate(qc_scenario(seed, n_stops, children=TWO_CHILDREN))
+    built = build_graph(campaign.log)
+    values = solve_built(built).values
+    a = adjust(built, values)
+    partnered, largest = 0, []
+    for k, c in enumerate(a.components):
+        if c.redundancy <= 1e-6:
+            continue
+        rho = np.abs(w_correlations(built, values, k))
+        rho[k] = 0.0
+        largest.append(float(np.nanmax(rho)))
+        partnered += largest[-1] >= SEPARABLE_RHO
+    return {
+        "dof_per_stop": a.dof / n_stops,
+        "components_with_redundancy": len(largest),
+        "median_largest_abs_rho": float(np.median(largest)),
+        "min_largest_abs_rho": float(np.min(largest)),
+        "share_with_inseparable_partner": partnered / len(largest),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--trials", type=int, default=400)
+    parser.add_argument("--part", choices=("all", "false_alarm", "blunders", "mdb", "two_children"), default="all")
+    parser.add_argument("--no-robust", action="store_true", help="skip the --robust comparison (Huber is slow)")
     args = parser.parse_args()
-    results = {
-        "false_alarm": false_alarm_study(args.trials),
-        "blunders": blunder_study(args.trials // 2),
-        "mdb": mdb_study(args.trials // 2),
+    parts = {
+        "false_alarm": lambda: false_alarm_study(args.trials),
+        "blunders": lambda: blunder_study(args.trials // 2, robust=not args.no_robust),
+        "mdb": lambda: mdb_study(args.trials // 2),
+        "two_children": two_children_correlation,
     }
-    print(json.dumps(results, indent=2))
+    chosen = parts if args.part == "all" else {args.part: parts[args.part]}
+    print(json.dumps({name: run() for name, run in chosen.items()}, indent=2))
 
 
 if __name__ == "__main__":
