@@ -51,7 +51,7 @@ Robust = Literal["huber", "cauchy", "gnc"]
 # non-convexity with the truncated-least-squares loss (Yang et al. 2020), whole shots as factors,
 # inlier threshold the χ²(dim) quantile at GNC_INLIER_PROBABILITY.
 ROBUST_K = {"huber": 1.345, "cauchy": 2.3849, "gnc": float("nan")}
-GNC_INLIER_PROBABILITY = 0.99
+GNC_INLIER_PROBABILITY = 0.999  # measured on 20 range/azimuth blunders: 0.9 and 0.99 reject more good shots
 # Measured (docs/quality_control.md): a Huber solve from a blunder-corrupted start needs 100-500 LM
 # iterations (IRLS converges linearly); the least-squares default of 100 stopped it half-way.
 ROBUST_MAX_ITERATIONS = 2000

@@ -20,7 +20,7 @@ from scipy import stats
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import COMPONENTS, DEFAULT_ALPHA, adjust, w_correlations
-from cpsgraph.estimation.snooping import robust_solve, solve_with_quality_control
+from cpsgraph.estimation.snooping import robust_solve, robustified, solve_with_quality_control
 from cpsgraph.estimation.solve import Solution, solve_built
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.sim.scenario import ScenarioConfig
@@ -175,7 +175,9 @@ def _located(injected: Injected, kind: str, hypothesis: dict[str, object] | None
     return strict, partner
 
 
-def blunder_trial(seed: int, kind: str, n_stops: int = 12, robust: bool = False) -> dict[str, object]:
+def blunder_trial(
+    seed: int, kind: str, n_stops: int = 12, robust: bool = False, robust_as_before: bool = False
+) -> dict[str, object]:
     """One campaign, one blunder: test verdict, whether the blunder has the largest |w|, what the
     DIA (--snoop) identifies first, whether the solution recovers (global test passes and the last
     stop is within 3σ of the clean solution); the same for one-component snooping, and with
@@ -217,6 +219,9 @@ def blunder_trial(seed: int, kind: str, n_stops: int = 12, robust: bool = False)
         out["sigmas_least_squares"] = _sigmas_from(clean, least_squares)
         for method in ROBUST_CHOICES:
             out[f"sigmas_{method}"] = _sigmas_from(clean, robust_solve(built, method, least_squares))  # type: ignore[arg-type]
+    if robust_as_before:  # the first --robust: from the sequential start, LM's 100 iterations
+        for method in ("huber", "cauchy"):
+            out[f"sigmas_{method}_as_before"] = _sigmas_from(clean, solve_built(robustified(built, method)))  # type: ignore[arg-type]
     return out
 
 
@@ -264,12 +269,23 @@ def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, obj
     }
 
 
+# Swapped names: every robust solve stays tens of km off, and Huber takes 500+ LM iterations (30 s) on
+# them; the comparison is measured on the first ROBUST_SWAP_TRIALS of those trials only.
+ROBUST_SWAP_TRIALS = 20
+AS_BEFORE_TRIALS = 40  # trials of each kind (not swaps) that also run the first --robust, for the diagnosis
+
+
 def blunder_study(
     trials: int, first_seed: int = 2000, n_stops: int = 12, robust: bool = True
 ) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for kind in BLUNDER_KINDS:
-        results = [blunder_trial(first_seed + k, kind, n_stops, robust) for k in range(trials)]
+        robust_trials = min(trials, ROBUST_SWAP_TRIALS) if kind == "swap" else trials
+        before = 0 if kind == "swap" or not robust else min(trials, AS_BEFORE_TRIALS)
+        results = [
+            blunder_trial(first_seed + k, kind, n_stops, robust and k < robust_trials, k < before)
+            for k in range(trials)
+        ]
         shares = (
             "test_failed",
             "largest_w",
@@ -285,10 +301,19 @@ def blunder_study(
         for first in ("component", "shot", "swap", "none"):
             out[kind][f"first_is_{first}"] = float(np.mean([r["first_hypothesis"] == first for r in results]))
         if robust:
+            out[kind]["robust_trials"] = robust_trials
             for method in ("least_squares", *ROBUST_CHOICES):
-                d = np.array([r[f"sigmas_{method}"] for r in results])
+                d = np.array([r[f"sigmas_{method}"] for r in results[:robust_trials]])
                 out[kind][f"median_sigmas_{method}"] = float(np.median(d))
                 out[kind][f"within_3_sigma_{method}"] = float(np.mean(d < 3.0))
+        for method in ("huber", "cauchy") if before else ():
+            d = np.array([r[f"sigmas_{method}_as_before"] for r in results[:before]])
+            out[kind][f"median_sigmas_{method}_as_before"] = float(np.median(d))
+            out[kind][f"within_3_sigma_{method}_as_before"] = float(np.mean(d < 3.0))
+        if before:
+            d = np.array([r["sigmas_least_squares"] for r in results[:before]])
+            out[kind]["median_sigmas_least_squares_first_trials"] = float(np.median(d))
+            out[kind]["as_before_trials"] = before
         out[kind]["trials"] = trials
     return out
 
