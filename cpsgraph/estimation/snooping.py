@@ -57,6 +57,9 @@ GNC_INLIER_PROBABILITY = 0.999  # measured on 20 range/azimuth blunders: 0.9 and
 ROBUST_MAX_ITERATIONS = 2000
 Hypotheses = tuple[str, ...]
 ALL_HYPOTHESES: Hypotheses = ("component", "shot", "swap")
+# Two hypotheses whose statistics agree to this (relative) are the same one: equal in the linear
+# theory, they differ by the solver's convergence (measured 5e-6 at LM's relative tolerance 1e-10).
+INSEPARABLE_REL = 1e-4
 MAX_TRIED = 5  # hypotheses tried, best first, when adapting the better ones leaves a rank-deficient network
 
 
@@ -287,14 +290,16 @@ def _vtpv(graph: BuiltGraph, method: str) -> tuple[float, Solution]:
     return 2.0 * graph.graph.error(solution.values), solution
 
 
-def _best_swap(state: _State, shot: int, method: str) -> tuple[float, int, int] | None:
+def _best_swaps(state: _State, shot: int, method: str) -> list[tuple[float, int, int]]:
     """Exchange the target names of every pair of shots of the stations that shoot the suspected
     shot's target (its whole-shot test cannot tell it from the target's other shots), re-adjust from
-    the sequential start of the exchanged log; the pair of least vᵀPv."""
+    the sequential start of the exchanged log; the pair of least vᵀPv first, then those that fit
+    as well (the same two names exchanged at the other stop that shoots both: the same network up
+    to the two points' labels)."""
     log = state.built.log
     target = log.shot_target[shot]
     stations = {log.shot_station[k] for k in range(log.n_shots) if log.shot_target[k] == target}
-    best: tuple[float, int, int] | None = None
+    found: list[tuple[float, int, int]] = []
     for station in sorted(stations):
         shots = [k for k in range(log.n_shots) if log.shot_station[k] == station]
         for a, i in enumerate(shots):
@@ -307,9 +312,10 @@ def _best_swap(state: _State, shot: int, method: str) -> tuple[float, int, int] 
                     vtpv, _ = _vtpv(graph, method)
                 except CpsError:
                     continue
-                if math.isfinite(vtpv) and (best is None or vtpv < best[0]):
-                    best = (vtpv, i, j)
-    return best
+                if math.isfinite(vtpv):
+                    found.append((vtpv, i, j))
+    found.sort()
+    return [f for f in found if found and f[0] <= found[0][0] * (1 + INSEPARABLE_REL) + INSEPARABLE_REL]
 
 
 def _describe(
@@ -335,7 +341,7 @@ def _describe(
             if k != shots[0]
             and log.shot_target[k] == target
             and k in tests
-            and abs(tests[k] - statistic) <= 1e-6 * max(1.0, statistic)
+            and abs(tests[k] - statistic) <= INSEPARABLE_REL * max(1.0, statistic)
         ]
     return out
 
@@ -398,10 +404,10 @@ def _accepted_swap(
 ) -> tuple[_State, dict[str, object]] | None:
     """The best swap, if it fits better than the linear adaptation and its exchanged values are
     consistent with the data: vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j)."""
-    best = _best_swap(state, shot, method)
-    if best is None or best[0] >= linear.adjustment.vtpv:
+    swaps = _best_swaps(state, shot, method)
+    if not swaps or swaps[0][0] >= linear.adjustment.vtpv:
         return None
-    vtpv, i, j = best
+    vtpv, i, j = swaps[0]
     both = state.excluded | {(k, c) for k in (i, j) for c in measured_components(state.built, k)}
     q = len(both) - len(state.excluded)
     try:
@@ -415,4 +421,6 @@ def _accepted_swap(
         return None
     described = _describe(state, "swap", [i, j], state.adjustment.vtpv - vtpv, q, limit)
     described["vtpv_after"] = float(vtpv)
+    rows = shot_rows(state.built)
+    described["inseparable_rows"] = [[rows[a], rows[b]] for _, a, b in swaps[1:]]
     return adapted, described

@@ -166,9 +166,10 @@ def _located(injected: Injected, kind: str, hypothesis: dict[str, object] | None
     log = injected.log
     wrong_rows = {log.shot_rows[s] for s in injected.shots}
     rows = set(hypothesis["rows"])  # type: ignore[arg-type]
-    if kind == "swap":
+    if kind == "swap":  # the same two names exchanged at the other stop that shoots both fits exactly as well
         strict = hypothesis["kind"] == "swap" and rows == wrong_rows
-        return strict, strict
+        partners = [set(pair) for pair in hypothesis.get("inseparable_rows", [])]  # type: ignore[union-attr]
+        return strict, strict or (hypothesis["kind"] == "swap" and wrong_rows in partners)
     strict = bool(rows & wrong_rows)
     targets = {log.shot_target[s] for s in injected.shots}
     partner = strict or (kind == "moved" and bool(set(hypothesis["targets"]) & targets))  # type: ignore[arg-type]
