@@ -113,6 +113,15 @@ def test_blunder_fails_with_exit_3_and_snoop_removes_it(logs: dict[str, Path]) -
     assert result.returncode == 0, result.stderr
     adjustment = json.loads((snooped / "summary.json").read_text())["adjustment"]
     assert [(r["row"], r["component"]) for r in adjustment["removed"]] == [(9, "range")]
+    (hypothesis,) = adjustment["hypotheses"]
+    assert (hypothesis["kind"], hypothesis["rows"], hypothesis["component"], hypothesis["q"]) == (
+        "component",
+        [9],
+        "range",
+        1,
+    )
+    assert hypothesis["statistic"] == pytest.approx(worst["w"] ** 2, rel=1e-6)
+    assert "one component wrong" in (snooped / "report.html").read_text()
     rows = read_observations(snooped / "observations.csv")
     assert not any(r["row"] == "9" and r["component"] == "range" for r in rows)
     clean = (
@@ -132,6 +141,10 @@ def test_robust_option_puts_every_shot_component_under_an_m_estimator(logs: dict
     result = run("solve", str(logs["blunder"]), "--out", str(out), "--robust", "huber")
     assert result.returncode in (0, 3), result.stderr
     assert json.loads((out / "summary.json").read_text())["robust"] == "huber"
+    gnc = logs["root"] / "out_gnc"
+    result = run("solve", str(logs["blunder"]), "--out", str(gnc), "--robust", "gnc")
+    assert result.returncode in (0, 3), result.stderr
+    assert json.loads((gnc / "summary.json").read_text())["robust"] == "gnc"
     from cpsgraph.campaign.log import read_log
     from cpsgraph.estimation.build import build_graph
     from cpsgraph.estimation.snooping import robustified

@@ -259,6 +259,7 @@ def report_html(solution: Solution, adjustment: Adjustment, source: str, setting
         else "<p>None.</p>"
     )
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in adjustment.notes)
+    hypotheses = _hypotheses_list(adjustment.hypotheses)
     listed = adjustment.components[:MAX_REPORT_ROWS]
     more = (
         f"<p>First {MAX_REPORT_ROWS} of {len(adjustment.components)}; all are in observations.csv.</p>"
@@ -274,6 +275,8 @@ def report_html(solution: Solution, adjustment: Adjustment, source: str, setting
 {summary}
 <h2>Flagged observations (|w| above {adjustment.critical_w:.2f}), largest first</h2>
 {flagged}
+<h2>Identified and adapted (DIA: detection, identification, adaptation)</h2>
+{hypotheses}
 <h2>Removed by data snooping</h2>
 {removed}{notes}
 <h2>Network plan</h2>
@@ -288,6 +291,32 @@ detectable bias (power 0.8); MDB effect = largest coordinate shift an undetected
 {_observation_table(listed)}{more}
 </body></html>
 """
+
+
+_HYPOTHESIS_WORDS = {
+    "component": "one component wrong",
+    "shot": "the whole shot wrong (a moved or wrong target)",
+    "swap": "target names of two shots exchanged (adapted: exchanged back)",
+}
+
+
+def _hypotheses_list(hypotheses: list[dict[str, object]]) -> str:
+    """The DIA's adapted hypotheses in order, with their test statistic and critical value."""
+    if not hypotheses:
+        return "<p>None (no --snoop, or the global test passed).</p>"
+    items = []
+    for h in hypotheses:
+        what = _HYPOTHESIS_WORDS.get(str(h["kind"]), str(h["kind"]))
+        rows = ", ".join(str(r) for r in h["rows"])  # type: ignore[attr-defined]
+        component = f" {h['component']}" if "component" in h else ""
+        targets = " / ".join(html.escape(str(t)) for t in h["targets"])  # type: ignore[attr-defined]
+        partners = h.get("inseparable_rows") or []
+        alike = f"; the data fit equally well rows {html.escape(str(partners))}" if partners else ""
+        items.append(
+            f"<li>rows {rows}{component} ({html.escape(str(h['station']))} &rarr; {targets}): {what}; "
+            f"statistic {float(h['statistic']):.2f}, q = {h['q']}, critical {float(h['critical']):.2f}{alike}</li>"  # type: ignore[arg-type]
+        )
+    return "<ul>" + "".join(items) + "</ul>"
 
 
 def write_report(

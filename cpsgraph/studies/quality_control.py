@@ -273,20 +273,24 @@ def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, obj
 # Swapped names: every robust solve stays tens of km off, and Huber takes 500+ LM iterations (30 s) on
 # them; the comparison is measured on the first ROBUST_SWAP_TRIALS of those trials only.
 ROBUST_SWAP_TRIALS = 20
+ROBUST_TRIALS = 100  # trials of each kind with the --robust comparison
 AS_BEFORE_TRIALS = 40  # trials of each kind (not swaps) that also run the first --robust, for the diagnosis
 
 
 def blunder_study(
-    trials: int, first_seed: int = 2000, n_stops: int = 12, robust: bool = True
+    trials: int,
+    first_seed: int = 2000,
+    n_stops: int = 12,
+    robust_trials: int = ROBUST_TRIALS,
+    kinds: tuple[str, ...] = BLUNDER_KINDS,
 ) -> dict[str, dict[str, float]]:
+    """Every kind of blunder on the same seeds; the --robust comparison on the first
+    ``robust_trials`` of them (Huber on Python factors is the slow part)."""
     out: dict[str, dict[str, float]] = {}
-    for kind in BLUNDER_KINDS:
-        robust_trials = min(trials, ROBUST_SWAP_TRIALS) if kind == "swap" else trials
-        before = 0 if kind == "swap" or not robust else min(trials, AS_BEFORE_TRIALS)
-        results = [
-            blunder_trial(first_seed + k, kind, n_stops, robust and k < robust_trials, k < before)
-            for k in range(trials)
-        ]
+    for kind in kinds:
+        n_robust = min(trials, robust_trials, ROBUST_SWAP_TRIALS if kind == "swap" else trials)
+        before = 0 if kind == "swap" else min(n_robust, AS_BEFORE_TRIALS)
+        results = [blunder_trial(first_seed + k, kind, n_stops, k < n_robust, k < before) for k in range(trials)]
         shares = (
             "test_failed",
             "largest_w",
@@ -301,10 +305,10 @@ def blunder_study(
         out[kind]["within_3_sigma"] = float(np.mean([r["last_stop_sigmas_from_clean"] < 3.0 for r in results]))
         for first in ("component", "shot", "swap", "none"):
             out[kind][f"first_is_{first}"] = float(np.mean([r["first_hypothesis"] == first for r in results]))
-        if robust:
-            out[kind]["robust_trials"] = robust_trials
+        if n_robust:
+            out[kind]["robust_trials"] = n_robust
             for method in ("least_squares", *ROBUST_CHOICES):
-                d = np.array([r[f"sigmas_{method}"] for r in results[:robust_trials]])
+                d = np.array([r[f"sigmas_{method}"] for r in results[:n_robust]])
                 out[kind][f"median_sigmas_{method}"] = float(np.median(d))
                 out[kind][f"within_3_sigma_{method}"] = float(np.mean(d < 3.0))
         for method in ("huber", "cauchy") if before else ():
@@ -360,11 +364,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--trials", type=int, default=400)
     parser.add_argument("--part", choices=("all", "false_alarm", "blunders", "mdb", "two_children"), default="all")
-    parser.add_argument("--no-robust", action="store_true", help="skip the --robust comparison (Huber is slow)")
+    parser.add_argument("--robust-trials", type=int, default=ROBUST_TRIALS, help="blunder trials with --robust runs")
+    parser.add_argument("--kinds", default=",".join(BLUNDER_KINDS), help="blunder kinds, comma-separated")
     args = parser.parse_args()
     parts = {
         "false_alarm": lambda: false_alarm_study(args.trials),
-        "blunders": lambda: blunder_study(args.trials // 2, robust=not args.no_robust),
+        "blunders": lambda: blunder_study(
+            args.trials // 2, robust_trials=args.robust_trials, kinds=tuple(args.kinds.split(","))
+        ),
         "mdb": lambda: mdb_study(args.trials // 2),
         "two_children": two_children_correlation,
     }
