@@ -138,9 +138,10 @@ def test_blunder_fails_with_exit_3_and_snoop_removes_it(logs: dict[str, Path]) -
 
 def test_robust_option_puts_every_shot_component_under_an_m_estimator(logs: dict[str, Path]) -> None:
     out = logs["root"] / "out_robust"
-    result = run("solve", str(logs["blunder"]), "--out", str(out), "--robust", "huber")
+    # Cauchy through the CLI (Huber takes the same path but ~400 LM iterations here: test_dia runs it)
+    result = run("solve", str(logs["blunder"]), "--out", str(out), "--robust", "cauchy")
     assert result.returncode in (0, 3), result.stderr
-    assert json.loads((out / "summary.json").read_text())["robust"] == "huber"
+    assert json.loads((out / "summary.json").read_text())["robust"] == "cauchy"
     gnc = logs["root"] / "out_gnc"
     result = run("solve", str(logs["blunder"]), "--out", str(gnc), "--robust", "gnc")
     assert result.returncode in (0, 3), result.stderr
