@@ -66,7 +66,9 @@ def offset_from_shot(shot_rae: FloatArray) -> FloatArray:
     return np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=-1)
 
 
-def predict_shot(position_world_station: FloatArray, yaw_station_rad: float, p_world_target: FloatArray) -> FloatArray:
+def predict_shot(
+    position_world_station: FloatArray, yaw_station_rad: float, p_world_target: FloatArray
+) -> FloatArray:
     """h: the shot (r, az, el) the station at (position, yaw) would measure to a target."""
     d_world = np.asarray(p_world_target, float) - np.asarray(position_world_station, float)
     return shot_from_offset(level_from_world(yaw_station_rad, d_world))

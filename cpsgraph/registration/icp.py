@@ -53,8 +53,7 @@ class IcpConfig(StrictModel):
 
     backend: IcpBackend = "open3d_gicp"
     voxel_size_m: float | None = Field(
-        None,
-        gt=0.0,
+        None, gt=0.0,
         description="downsampling voxel; None = 0.1 m for Open3D, 0.3 m for KISS-ICP (its map voxel: its "
         "correspondence search only looks at neighbouring voxels, so small voxels stall on sparse scans)",
     )
@@ -76,17 +75,13 @@ class IcpConfig(StrictModel):
     converged_rotation_rad: float = Field(2e-4, gt=0.0)
     # acceptance
     min_fitness: float = Field(
-        0.6,
-        ge=0.0,
-        le=1.0,
+        0.6, ge=0.0, le=1.0,
         description="inlier fraction of the source (overlap). Indoor-hall pairs 3-8 m apart: 0.74-0.91; a 2 m "
         "slide along the hall that KISS-ICP does not undo: ~0.53; outdoors (mostly ground): 0.4-0.9",
     )
     max_inlier_rmse_m: float | None = Field(
-        None,
-        gt=0.0,
-        description="reject above this inlier RMSE; None = off (point-to-point RMSE mostly "
-        "measures the scan's sampling density, ~0.1-0.2 m here)",
+        None, gt=0.0, description="reject above this inlier RMSE; None = off (point-to-point RMSE mostly "
+        "measures the scan's sampling density, ~0.1-0.2 m here)"
     )
     min_points: int = Field(100, ge=6)
     max_correction_translation_m: float = Field(0.3, gt=0.0, description="reject if ICP moves further from the prior")
@@ -176,27 +171,21 @@ def _o3d_criteria(o3d: Any, config: IcpConfig, max_iterations: int) -> Any:
     )
 
 
-def _o3d_register(source: Any, target: Any, T_init: FloatArray, config: IcpConfig, max_iterations: int) -> FloatArray:
+def _o3d_register(
+    source: Any, target: Any, T_init: FloatArray, config: IcpConfig, max_iterations: int
+) -> FloatArray:
     o3d = import_open3d()
     reg = o3d.pipelines.registration
     criteria = _o3d_criteria(o3d, config, max_iterations)
     if config.backend == "open3d_gicp":
         result = reg.registration_generalized_icp(
-            source,
-            target,
-            config.max_correspondence_distance_m,
-            T_init,
-            reg.TransformationEstimationForGeneralizedICP(config.gicp_epsilon),
-            criteria,
+            source, target, config.max_correspondence_distance_m, T_init,
+            reg.TransformationEstimationForGeneralizedICP(config.gicp_epsilon), criteria,
         )
     else:
         result = reg.registration_icp(
-            source,
-            target,
-            config.max_correspondence_distance_m,
-            T_init,
-            reg.TransformationEstimationPointToPlane(),
-            criteria,
+            source, target, config.max_correspondence_distance_m, T_init,
+            reg.TransformationEstimationPointToPlane(), criteria,
         )
     return np.asarray(result.transformation, dtype=np.float64)
 
@@ -244,15 +233,8 @@ def _kiss_frames(points: FloatArray, config: IcpConfig) -> tuple[FloatArray, Flo
 
 
 def _decide(
-    config: IcpConfig,
-    converged: bool,
-    fitness: float,
-    rmse_m: float,
-    corr_t_m: float,
-    corr_r_rad: float,
-    information: FloatArray,
-    n_source: int,
-    n_target: int,
+    config: IcpConfig, converged: bool, fitness: float, rmse_m: float, corr_t_m: float, corr_r_rad: float,
+    information: FloatArray, n_source: int, n_target: int,
 ) -> str:
     reasons = []
     if n_source < config.min_points or n_target < config.min_points:
@@ -306,9 +288,8 @@ def register(
     if n_source < 6 or n_target < 6:
         info = np.zeros((6, 6))
         reason = _decide(config, False, 0.0, 0.0, 0.0, 0.0, info, n_source, n_target)
-        return Registration(
-            T_init, False, False, reason, 0.0, 0.0, info, time.perf_counter() - t0, T_init, 0.0, 0.0, n_source, n_target
-        )
+        return Registration(T_init, False, False, reason, 0.0, 0.0, info, time.perf_counter() - t0, T_init,
+                            0.0, 0.0, n_source, n_target)
 
     source_cloud, target_cloud = _cloud(o3d, source), _cloud(o3d, target)
     if config.backend == "kiss_icp":

@@ -228,13 +228,7 @@ def calibrate_from_trials(
     logger.info(
         "ICP noise calibration: mode %s, inflation %.3g, NEES train %.2f test %.2f (%.0f %% < chi2 95 %%), "
         "raw Open3D NEES test mean %.3g; %s; %d rejected",
-        mode,
-        k,
-        calibration.train_nees_mean,
-        calibration.test_nees_mean,
-        100 * calibration.test_nees_chi2_p95_fraction,
-        calibration.raw_test_nees_mean,
-        alternative,
-        n_rejected,
+        mode, k, calibration.train_nees_mean, calibration.test_nees_mean,
+        100 * calibration.test_nees_chi2_p95_fraction, calibration.raw_test_nees_mean, alternative, n_rejected,
     )
     return calibration

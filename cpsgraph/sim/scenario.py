@@ -56,8 +56,7 @@ class RouteConfig(StrictModel):
     step_m: float = Field(10.0, gt=0.0)
     n_stops: int | None = Field(None, ge=2, description="cap on the number of parent stops, the start included")
     stops_xy_m: list[tuple[float, float]] | None = Field(
-        None,
-        min_length=2,
+        None, min_length=2,
         description="a plan's explicit parent stops (the start first); replaces waypoints/step_m/n_stops",
     )
 

@@ -70,10 +70,8 @@ class CompareConfig(StrictModel):
     calibration_train_pairs: int = Field(30, ge=4)
     calibration_test_pairs: int = Field(20, ge=4)
     calibration_pairs: Literal["route", "scene"] = Field(
-        "route",
-        description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
-        "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)",
-    )
+        "route", description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
+        "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)")
     trials: int = Field(20, ge=1)
     workers: int = Field(2, ge=1)
     seed: int = 1000

@@ -125,9 +125,7 @@ class MappingExperimentConfig(StrictModel):
     method: Literal["batch", "isam2"] = "batch"
     paper: PaperFigures | None = None
     seed: int | None = Field(None, description="overrides scenario.seed (campaign noise and scan noise)")
-    recording_max_points_per_scan: int = Field(
-        30_000, ge=1, description="scans are strided to this many points in recording.rrd"
-    )
+    recording_max_points_per_scan: int = Field(30_000, ge=1, description="scans are strided to this many points in recording.rrd")
     recording_max_map_points: int = Field(400_000, ge=1)
     icp_refine: IcpRefineConfig | None = Field(None, description="refine the CPS poses with calibrated ICP factors")
 
@@ -155,9 +153,7 @@ def deep_update(data: dict, overrides: dict) -> dict:
     return out
 
 
-def load_mapping_experiment(
-    data: dict, config_path: Path | None
-) -> tuple[MappingExperimentConfig, SceneConfig, TerrainConfig]:
+def load_mapping_experiment(data: dict, config_path: Path | None) -> tuple[MappingExperimentConfig, SceneConfig, TerrainConfig]:
     """Validate a ``kind: mapping`` config and its scene; the scenario takes the scene's terrain."""
     source = str(config_path) if config_path is not None else "<config>"
     config = validate_config(data, MappingExperimentConfig, source)
@@ -165,28 +161,20 @@ def load_mapping_experiment(
     raw_scenario = data.get("scenario") if isinstance(data, dict) else None
     if isinstance(raw_scenario, dict) and "terrain" in raw_scenario:
         if config.scenario.terrain != terrain:
-            raise ConfigError(
-                f"{source}: scenario.terrain: differs from the terrain of {config.scene_file}; omit it (the scene's is used)"
-            )
+            raise ConfigError(f"{source}: scenario.terrain: differs from the terrain of {config.scene_file}; omit it (the scene's is used)")
     else:
         scenario = config.scenario.model_dump()
         scenario["terrain"] = terrain.model_dump()
-        config = config.model_copy(
-            update={"scenario": validate_config(scenario, ScenarioConfig, f"{source}: scenario")}
-        )
+        config = config.model_copy(update={"scenario": validate_config(scenario, ScenarioConfig, f"{source}: scenario")})
     return config, scene, terrain
 
 
 # --------------------------------------------------------------------------- stages
 
 
-def position_campaign(
-    config: MappingExperimentConfig, raycaster: SceneRaycaster, seed: int | None = None
-) -> tuple[SimulatedCampaign, Solution]:
+def position_campaign(config: MappingExperimentConfig, raycaster: SceneRaycaster, seed: int | None = None) -> tuple[SimulatedCampaign, Solution]:
     """Simulate the dance with line of sight and solve it (no scans): the positioning part."""
-    campaign = simulate(
-        config.scenario, line_of_sight=raycaster.line_of_sight, seed=config.effective_seed if seed is None else seed
-    )
+    campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=config.effective_seed if seed is None else seed)
     solution = solve(campaign.log, method=config.method)
     return campaign, solution
 
@@ -201,16 +189,9 @@ def positioning_metrics(campaign: SimulatedCampaign, solution: Solution) -> dict
 # --------------------------------------------------------------------------- the run
 
 
-def simulate_campaign_folder(
-    config: MappingExperimentConfig,
-    scene: SceneConfig,
-    terrain: TerrainConfig,
-    mesh: Any,
-    raycaster: SceneRaycaster,
-    seed: int,
-    root: Path,
-    advance: Any = None,
-) -> tuple[SimulatedCampaign, int, float]:
+def simulate_campaign_folder(config: MappingExperimentConfig, scene: SceneConfig, terrain: TerrainConfig, mesh: Any,
+                             raycaster: SceneRaycaster, seed: int, root: Path,
+                             advance: Any = None) -> tuple[SimulatedCampaign, int, float]:
     """Simulate the campaign and write it as a campaign folder into ``root``: what a real campaign
     holds (log, one scan per scanning stop in the scanner frame, rig, campaign.yaml) plus ``truth/``.
 
@@ -221,21 +202,12 @@ def simulate_campaign_folder(
     campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=seed)
     writer = CampaignWriter(root)
     landmarks = campaign.landmark_names
-    writer.write_info(
-        CampaignInfo(
-            name=config.name,
-            description=f"simulated: {config.description}".strip(),
-            landmarks=landmarks,
-            map=MapDefaults(
-                method=config.method,
-                landmarks=bool(landmarks),
-                voxel_m=config.map_voxel_m,
-                refine="icp" if config.icp_refine is not None else "none",
-                recording_max_points_per_scan=config.recording_max_points_per_scan,
-                recording_max_map_points=config.recording_max_map_points,
-            ),
-        )
-    )
+    writer.write_info(CampaignInfo(name=config.name, description=f"simulated: {config.description}".strip(),
+                                   landmarks=landmarks,
+                                   map=MapDefaults(method=config.method, landmarks=bool(landmarks), voxel_m=config.map_voxel_m,
+                                                   refine="icp" if config.icp_refine is not None else "none",
+                                                   recording_max_points_per_scan=config.recording_max_points_per_scan,
+                                                   recording_max_map_points=config.recording_max_map_points)))
     writer.write_log(campaign.log)
     writer.write_rig(RigConfig(scanner=config.scanner))
     writer.write_truth(campaign.T_world_station, campaign.p_world_point, mesh)
@@ -256,40 +228,26 @@ def simulate_campaign_folder(
     return campaign, n_rays, coverage.fraction
 
 
-def calibrate_icp_for(
-    config: MappingExperimentConfig, scene: SceneConfig, terrain: TerrainConfig, raycaster: SceneRaycaster, seed: int
-) -> dict[str, Any]:
+def calibrate_icp_for(config: MappingExperimentConfig, scene: SceneConfig, terrain: TerrainConfig,
+                      raycaster: SceneRaycaster, seed: int) -> dict[str, Any]:
     """``icp.yaml`` for this experiment: the ICP noise model FITTED on simulated pairs in its scene."""
     from cpsgraph.registration.calibration_file import calibration_file
     from cpsgraph.sim.icp_trials import calibrate_icp_noise
 
     refine = config.icp_refine
     assert refine is not None
-    calibration = calibrate_icp_noise(
-        scene,
-        terrain,
-        config.scanner,
-        refine.icp,
-        refine.calibration_train_pairs,
-        refine.calibration_test_pairs,
-        np.random.default_rng([seed, 0x1C9]),
-        raycaster=raycaster,
-    )
-    note = (
-        f"fitted in simulation: {calibration.n_train} + {calibration.n_test} registrations of random stop pairs in "
-        f"{config.scene_file}; held-out NEES mean {calibration.test_nees_mean:.2f} (6 = consistent)"
-    )
+    calibration = calibrate_icp_noise(scene, terrain, config.scanner, refine.icp, refine.calibration_train_pairs,
+                                      refine.calibration_test_pairs, np.random.default_rng([seed, 0x1C9]),
+                                      raycaster=raycaster)
+    note = (f"fitted in simulation: {calibration.n_train} + {calibration.n_test} registrations of random stop pairs in "
+            f"{config.scene_file}; held-out NEES mean {calibration.test_nees_mean:.2f} (6 = consistent)")
     return calibration_file(refine.icp, calibration, note).model_dump(mode="json")
 
 
-def experiment_results(
-    config: MappingExperimentConfig, seed: int, summary: dict[str, Any], n_rays: int
-) -> dict[str, Any]:
+def experiment_results(config: MappingExperimentConfig, seed: int, summary: dict[str, Any], n_rays: int) -> dict[str, Any]:
     """results.json: the map's summary plus what only the simulation knows (config, error sources, paper)."""
     if "map_accuracy_rms_m" not in summary:
-        raise MappingError(
-            f"{config.name}: the scans returned no points (scanner range {config.scanner.max_range_m:g} m)"
-        )
+        raise MappingError(f"{config.name}: the scans returned no points (scanner range {config.scanner.max_range_m:g} m)")
     skip = {"name", "campaign", "timings", "runtime_s", "last_stop", "last_position_m", "last_sigma_xy_m"}
     return {
         "name": config.name,
@@ -308,9 +266,7 @@ def experiment_results(
     }
 
 
-def run_mapping(
-    data: dict, config_path: Path, out_dir: Path, progress: bool | None = None, overwrite: bool = False
-) -> dict:
+def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | None = None, overwrite: bool = False) -> dict:
     """Run one mapping experiment and write its folder (whole, or not at all); returns results.json.
 
     The folder is a campaign folder (``docs/campaign.md``) mapped by exactly the code of
@@ -328,17 +284,10 @@ def run_mapping(
         raycaster = SceneRaycaster(mesh)
         with progress_bar(progress) as bar:
             task = bar.add_task(f"{config.name}: simulate + scan", total=None)
-            campaign, n_rays, coverage = simulate_campaign_folder(
-                config, scene, terrain, mesh, raycaster, seed, scratch, advance=lambda: bar.advance(task)
-            )
+            campaign, n_rays, coverage = simulate_campaign_folder(config, scene, terrain, mesh, raycaster, seed, scratch, advance=lambda: bar.advance(task))
         simulate_s = time.perf_counter() - t
-        logger.info(
-            "%s: %d stops, %d shots, %d scans",
-            config.name,
-            len(campaign.parent_stops),
-            campaign.log.n_shots,
-            len(campaign.scan_stations),
-        )
+        logger.info("%s: %d stops, %d shots, %d scans", config.name, len(campaign.parent_stops), campaign.log.n_shots,
+                    len(campaign.scan_stations))
         folder = read_campaign(scratch)
         summary = map_into(folder, scratch, map_options(folder), progress)
         results = experiment_results(config, seed, summary, n_rays)
