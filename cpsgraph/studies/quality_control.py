@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import logging
 import math
 from dataclasses import dataclass
 
@@ -25,6 +26,8 @@ from cpsgraph.estimation.solve import Solution, solve_built
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
+
+logger = logging.getLogger(__name__)
 
 # Three children: 5 degrees of freedom a cycle, enough to *locate* a blunder.  With the paper's two
 # children (2 a cycle) the test detects blunders but the w of four components are equal to 0.1 %
@@ -177,7 +180,12 @@ def _located(injected: Injected, kind: str, hypothesis: dict[str, object] | None
 
 
 def blunder_trial(
-    seed: int, kind: str, n_stops: int = 12, robust: bool = False, robust_as_before: bool = False
+    seed: int,
+    kind: str,
+    n_stops: int = 12,
+    robust: bool = False,
+    robust_as_before: bool = False,
+    baseline: bool = True,
 ) -> dict[str, object]:
     """One campaign, one blunder: test verdict, whether the blunder has the largest |w|, what the
     DIA (--snoop) identifies first, whether the solution recovers (global test passes and the last
@@ -196,8 +204,8 @@ def blunder_trial(
     snooped = solve_with_quality_control(built, snoop=True)
     hypotheses = snooped.adjustment.hypotheses
     located, located_or_partner = _located(injected, kind, hypotheses[0] if hypotheses else None)
-    one_at_a_time = solve_with_quality_control(built, snoop=True, hypotheses=("component",))
-    removed = one_at_a_time.adjustment.removed
+    one_at_a_time = solve_with_quality_control(built, snoop=True, hypotheses=("component",)) if baseline else None
+    removed = one_at_a_time.adjustment.removed if one_at_a_time else []
     removed_first = bool(removed) and removed[0]["row"] in {injected.log.shot_rows[s] for s in injected.shots}
     distance = _sigmas_from(clean, snooped.solution)
     out: dict[str, object] = {
@@ -213,9 +221,12 @@ def blunder_trial(
         "passed_after": snooped.adjustment.global_test.passed,
         "last_stop_sigmas_from_clean": distance,
         "recovered": snooped.adjustment.global_test.passed and distance < 3.0,
-        "one_at_a_time_recovered": one_at_a_time.adjustment.global_test.passed
-        and _sigmas_from(clean, one_at_a_time.solution) < 3.0,
     }
+    if one_at_a_time is not None:
+        out["one_at_a_time_recovered"] = (
+            one_at_a_time.adjustment.global_test.passed and _sigmas_from(clean, one_at_a_time.solution) < 3.0
+        )
+    logger.info("trial %s", json.dumps(out))
     if robust:
         out["sigmas_least_squares"] = _sigmas_from(clean, least_squares)
         for method in ROBUST_CHOICES:
@@ -223,6 +234,8 @@ def blunder_trial(
     if robust_as_before:  # the first --robust: from the sequential start, LM's 100 iterations
         for method in ("huber", "cauchy"):
             out[f"sigmas_{method}_as_before"] = _sigmas_from(clean, solve_built(robustified(built, method)))  # type: ignore[arg-type]
+    if robust:
+        logger.info("robust %s", json.dumps(out))
     return out
 
 
@@ -258,8 +271,9 @@ def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, obj
             if c.row == h["rows"][0] and c.component == h["component"]  # type: ignore[index]
         )
         partner = bool(abs(rho[j]) >= SEPARABLE_RHO)
-    return {
+    result = {
         "seed": seed,
+        "size_in_mdb": size_in_mdb,
         "component": target.component,
         "redundancy": target.redundancy,
         "detected": not first.global_test.passed,
@@ -268,6 +282,8 @@ def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, obj
         "found_or_inseparable": partner,
         "n_hypotheses": len(hypotheses),
     }
+    logger.info("mdb %s", json.dumps(result))
+    return result
 
 
 # Swapped names: every robust solve stays tens of km off, and Huber takes 500+ LM iterations (30 s) on
@@ -283,6 +299,7 @@ def blunder_study(
     n_stops: int = 12,
     robust_trials: int = ROBUST_TRIALS,
     kinds: tuple[str, ...] = BLUNDER_KINDS,
+    baseline: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Every kind of blunder on the same seeds; the --robust comparison on the first
     ``robust_trials`` of them (Huber on Python factors is the slow part)."""
@@ -290,17 +307,17 @@ def blunder_study(
     for kind in kinds:
         n_robust = min(trials, robust_trials, ROBUST_SWAP_TRIALS if kind == "swap" else trials)
         before = 0 if kind == "swap" else min(n_robust, AS_BEFORE_TRIALS)
-        results = [blunder_trial(first_seed + k, kind, n_stops, k < n_robust, k < before) for k in range(trials)]
+        results = [
+            blunder_trial(first_seed + k, kind, n_stops, k < n_robust, k < before, baseline) for k in range(trials)
+        ]
         shares = (
             "test_failed",
             "largest_w",
-            "removed_first",
             "located",
             "located_or_partner",
             "passed_after",
             "recovered",
-            "one_at_a_time_recovered",
-        )
+        ) + (("removed_first", "one_at_a_time_recovered") if baseline else ())
         out[kind] = {key: float(np.mean([r[key] for r in results])) for key in shares}
         out[kind]["within_3_sigma"] = float(np.mean([r["last_stop_sigmas_from_clean"] < 3.0 for r in results]))
         for first in ("component", "shot", "swap", "none"):
@@ -366,13 +383,21 @@ def main() -> None:
     parser.add_argument("--part", choices=("all", "false_alarm", "blunders", "mdb", "two_children"), default="all")
     parser.add_argument("--robust-trials", type=int, default=ROBUST_TRIALS, help="blunder trials with --robust runs")
     parser.add_argument("--kinds", default=",".join(BLUNDER_KINDS), help="blunder kinds, comma-separated")
+    parser.add_argument("--sizes", default="1,1.5,2,3,4,5", help="biases in MDB for the mdb part, comma-separated")
+    parser.add_argument("--no-baseline", action="store_true", help="skip one-component-at-a-time snooping")
     args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # one JSON line per trial on stderr
+    for noisy in ("cpsgraph.estimation", "cpsgraph.sim"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     parts = {
         "false_alarm": lambda: false_alarm_study(args.trials),
         "blunders": lambda: blunder_study(
-            args.trials // 2, robust_trials=args.robust_trials, kinds=tuple(args.kinds.split(","))
+            args.trials // 2,
+            robust_trials=args.robust_trials,
+            kinds=tuple(args.kinds.split(",")),
+            baseline=not args.no_baseline,
         ),
-        "mdb": lambda: mdb_study(args.trials // 2),
+        "mdb": lambda: mdb_study(args.trials // 2, sizes=tuple(float(x) for x in args.sizes.split(","))),
         "two_children": two_children_correlation,
     }
     chosen = parts if args.part == "all" else {args.part: parts[args.part]}
