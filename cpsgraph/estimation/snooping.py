@@ -176,21 +176,30 @@ class QualityControlled:
 
 
 def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> Solution:
-    """The robust solution, started from the least-squares one: the sequential initial values carry
-    a blunder unaveraged down the chain (measured: Cauchy from them stays 38-74 σ off, from the
-    least-squares solution 0.2-1 σ)."""
+    """The robust solution: Huber/Cauchy from the least-squares solution and from the sequential
+    start (which carries a blunder unaveraged down the chain), the lower robust cost kept; GNC from
+    the least-squares solution."""
     start = time.perf_counter()
     if robust == "gnc":
         return _gnc_solve(built, least_squares.values, start)
     solving = robustified(built, robust)
     params = lm_params()
     params.setMaxIterations(ROBUST_MAX_ITERATIONS)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(solving.graph, least_squares.values, params)
-    try:
-        values = optimizer.optimize()
-    except RuntimeError as exc:
-        raise GraphError(f"robust ({robust}) solve failed: {exc}") from None
-    return Solution(solving, "batch", values, time.perf_counter() - start, optimizer.iterations())
+    # Both starts, the lower robust cost kept: the start picks a non-convex loss's basin (measured:
+    # Cauchy better from least squares for range blunders, from the sequential start for azimuths),
+    # and LM can stall at the least-squares optimum (a Gama network: 0 iterations, cost 380 vs 151).
+    best: tuple[float, gtsam.Values, int] | None = None
+    for initial in (least_squares.values, solving.initial):
+        optimizer = gtsam.LevenbergMarquardtOptimizer(solving.graph, initial, params)
+        try:
+            values = optimizer.optimize()
+        except RuntimeError as exc:
+            raise GraphError(f"robust ({robust}) solve failed: {exc}") from None
+        cost = solving.graph.error(values)
+        if best is None or cost < best[0]:
+            best = (cost, values, optimizer.iterations())
+    assert best is not None
+    return Solution(solving, "batch", best[1], time.perf_counter() - start, best[2])
 
 
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
