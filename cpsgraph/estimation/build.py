@@ -255,7 +255,9 @@ def build_graph(
 
 
 def _is_common_case(built: BuiltGraph) -> bool:
-    """C++ factors, complete shots, no prisms, no setups: the log most campaigns write (either frame)."""
+    """C++ factors, complete shots, no prisms, no setups: the log most campaigns write (either frame).
+    The straight-line path adds one factor per shot: a log with any other per-shot observation (a new
+    shot component) must be excluded here, or it would lose it."""
     log = built.log
     return (
         built.model == "fast"
@@ -269,7 +271,7 @@ def _is_common_case(built: BuiltGraph) -> bool:
 def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> bool:
     """The variables and factors of the common log, straight-line in update order: the same graph,
     values and updates as :func:`_add_general` (tests/test_fast_path.py), without its per-variable
-    method calls and branches.  Measured: build_graph 56 -> 40 ms CPU at 1000 cycles.  False if the log
+    method calls and branches.  Measured: build_graph (guess given) 57 -> 53 ms CPU at 1000 cycles.  False if the log
     needs the general adder."""
     if not _is_common_case(built):
         return False

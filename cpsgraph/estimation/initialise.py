@@ -252,7 +252,7 @@ def _common_case_initialise(log: CampaignLog, offsets: FloatArray, azimuth: Floa
     """The sequential procedure for the common log (every shot complete, no setups, no target
     heights) in plain floats; None whenever the general procedure is needed (intersections, an
     untied stop and its error).  Same operations as the general one, so the same values to the bit
-    (tests/test_fast_path.py).  Measured 32 -> 12 ms CPU at 1000 cycles: the general procedure pays
+    (tests/test_fast_path.py).  Measured 32 -> 13 ms CPU at 1000 cycles: the general procedure pays
     numpy calls on 3-vectors per shot."""
     if log.station_point or np.any(log.shot_target_height_m) or np.isnan(offsets).any():
         return None
