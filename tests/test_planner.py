@@ -59,7 +59,10 @@ def test_plan_writes_its_outputs_with_the_contract_keys(planned):
     for name in ("plan.yaml", "plan.json", "plan.png", "plan.rrd"):
         assert (out / name).is_file(), name
     data = json.loads((out / "plan.json").read_text())
-    assert tuple(data) == PLAN_JSON_KEYS
+    assert tuple(data)[: len(PLAN_JSON_KEYS)] == PLAN_JSON_KEYS  # the contract, then the consider analysis
+    assert data["predicted_final_sigma_xy_consider_m"] >= data["predicted_final_sigma_xy_m"]
+    budget = data["consider_budget_m"]
+    assert np.hypot.reduce(list(budget.values())) == pytest.approx(data["predicted_final_sigma_xy_consider_m"])
     assert data["n_scans"] >= 2 and data["n_stops"] >= data["n_scans"]
     assert 0.0 < data["coverage_fraction"] <= 1.0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -101,7 +102,10 @@ def explicit_stops(stops_xy_m: list[tuple[float, float]]) -> tuple[FloatArray, F
 
 
 def simulate(
-    scenario: ScenarioConfig, line_of_sight: LineOfSight | None = None, seed: int | None = None
+    scenario: ScenarioConfig,
+    line_of_sight: LineOfSight | None = None,
+    seed: int | None = None,
+    generators: tuple[Any, Any] | None = None,
 ) -> SimulatedCampaign:
     """Carry out the dance on the terrain and record what the instruments would see.
 
@@ -110,8 +114,12 @@ def simulate(
     every parent stop that will shoot it sees it, and each parent move must be drivable.
     Nothing the instrument cannot measure is logged: a blocked shot or a measured range outside the
     total station's 4-400 m raises :class:`SimulationError` instead.
+
+    ``generators`` (white noise, systematic errors) replace the two seeded random streams: objects
+    with numpy's ``normal``, ``standard_normal`` and ``uniform`` (the planner's consider analysis
+    scripts every draw to propagate each systematic error through the solver).
     """
-    dance = _Dance(scenario, line_of_sight, scenario.seed if seed is None else seed)
+    dance = _Dance(scenario, line_of_sight, scenario.seed if seed is None else seed, generators)
     dance.run()
     return dance.campaign()
 
@@ -119,12 +127,20 @@ def simulate(
 class _Dance:
     """The state of one simulated campaign, advanced by the dance's named steps."""
 
-    def __init__(self, scenario: ScenarioConfig, line_of_sight: LineOfSight | None, seed: int) -> None:
+    def __init__(
+        self,
+        scenario: ScenarioConfig,
+        line_of_sight: LineOfSight | None,
+        seed: int,
+        generators: tuple[Any, Any] | None = None,
+    ) -> None:
         self.scenario, self.line_of_sight, self.seed = scenario, line_of_sight, seed
         self.rng = np.random.default_rng(seed)  # white noise: the same draws whatever the error sources
         # Systematic errors draw from their own stream, so switching a source on or off leaves every
         # white-noise draw (and the pure-noise campaign) unchanged.
         self.error_rng = np.random.default_rng(np.random.SeedSequence([seed, 10]))
+        if generators is not None:
+            self.rng, self.error_rng = generators
         self.noise_scale = 1.0 if scenario.noise else 0.0
         # noise: False keeps the error model (logged sigmas, range margins) but draws nothing and
         # switches the deterministic corner-cube geometry off: a noise-free log of the true geometry.

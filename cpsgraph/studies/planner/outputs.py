@@ -30,7 +30,14 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
         (scratch / "plan.yaml").write_text(
             header + yaml.safe_dump(plan.experiment, sort_keys=False, width=200, default_flow_style=None)
         )
-        atomic_write_json(scratch / "plan.json", {k: plan.summary[k] for k in PLAN_JSON_KEYS})
+        atomic_write_json(
+            scratch / "plan.json",
+            {k: plan.summary[k] for k in PLAN_JSON_KEYS}
+            | {
+                "predicted_final_sigma_xy_consider_m": plan.consider.sigma_xy_m,
+                "consider_budget_m": plan.consider.budget_m(),
+            },
+        )
         details = {
             "scene": str(plan.site.source),
             "stations_xy_m": plan.stations.xy_m.round(3).tolist(),
@@ -87,7 +94,8 @@ def plot_plan(plan: Plan, path: Path) -> None:
     summary = plan.summary
     ax.set_title(
         f"{plan.config.name}: coverage {summary['coverage_fraction']:.1%}, "
-        f"predicted σxy {summary['predicted_final_sigma_xy_m'] * 100:.1f} cm, "
+        f"predicted σxy {summary['predicted_final_sigma_xy_m'] * 100:.1f} cm "
+        f"(with the systematic errors {summary['predicted_final_sigma_xy_consider_m'] * 100:.1f} cm), "
         f"{summary['campaign_duration_s'] / 60:.1f} min",
         fontsize=10,
     )

@@ -2,8 +2,10 @@
 
 The plan is then checked the way ``cpsgraph run`` will execute it: the simulator walks the planned
 dance noise-free on the mesh (every shot's sight and range checked again), the exact sequential
-information covariance of that log gives the predicted final sigma_xy, and noise-free scans at the
-planned stations give the coverage with the same function a run uses.
+information covariance of that log gives the predicted final sigma_xy (the white-noise marginal
+the solver will report), the consider analysis (``consider.py``) adds what the simulator's
+systematic error sources do to it, and noise-free scans at the planned stations give the coverage
+with the same function a run uses.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from cpsgraph.sim.scan import simulate_scan
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 from cpsgraph.studies.mapping_run import deep_update, load_mapping_experiment
 from cpsgraph.studies.planner.config import PlanConfig
+from cpsgraph.studies.planner.consider import ConsiderBudget, consider_budget
 from cpsgraph.studies.planner.dance import experiment_config
 from cpsgraph.studies.planner.duration import campaign_duration_s
 from cpsgraph.studies.planner.formation import FormationPlan, plan_children
@@ -50,6 +53,7 @@ class Plan:
     campaign: SimulatedCampaign
     coverage: CoverageAccumulator
     summary: dict[str, float | int]
+    consider: ConsiderBudget
 
 
 def load_plan_config(path: Path | None) -> PlanConfig:
@@ -115,14 +119,18 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path) -> Plan:
     scan_stops = set(station_stop)
     scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
     experiment = experiment_config(config, scene_file, stops_xy, formation.children_xy, scan_stops)
-    campaign, coverage, summary = evaluate(dict(experiment, scene_file=str(Path(scene_path).resolve())), site, config)
-    return Plan(config, site, stations, stops_xy, scan_stops, formation, experiment, campaign, coverage, summary)
+    campaign, coverage, summary, consider = evaluate(
+        dict(experiment, scene_file=str(Path(scene_path).resolve())), site, config
+    )
+    return Plan(
+        config, site, stations, stops_xy, scan_stops, formation, experiment, campaign, coverage, summary, consider
+    )
 
 
 def evaluate(
     experiment: dict[str, Any], site: Site, config: PlanConfig
-) -> tuple[SimulatedCampaign, CoverageAccumulator, dict[str, float | int]]:
-    """Replay the plan noise-free as ``cpsgraph run`` would: predicted sigma, coverage, duration."""
+) -> tuple[SimulatedCampaign, CoverageAccumulator, dict[str, float | int], ConsiderBudget]:
+    """Replay the plan noise-free as ``cpsgraph run`` would: predicted sigma, coverage, duration; consider sigma."""
     if site.scene is not None:
         mapping, _, _ = load_mapping_experiment(experiment, None)
         scenario, scanner = mapping.scenario, mapping.scanner
@@ -160,4 +168,6 @@ def evaluate(
         "travel_m": campaign.distance_traveled_m,
         "campaign_duration_s": campaign_duration_s(campaign, config.robots.speed_m_s, scanner.scan_duration_s),
     }
-    return campaign, coverage, summary
+    consider = consider_budget(scenario, site.raycaster.line_of_sight, config.method)
+    summary["predicted_final_sigma_xy_consider_m"] = consider.sigma_xy_m
+    return campaign, coverage, summary, consider
