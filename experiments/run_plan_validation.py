@@ -3,8 +3,10 @@
 For each scene: the hand-made layout (experiments/<name>.yaml) and the plan (runs/plan_<name>/plan.yaml,
 made by ``cpsgraph plan``), each run once in full (``cpsgraph run``: coverage, sigma_xy, duration, stops,
 scans) and as a Monte Carlo of the positioning (simulate with line of sight + batch solve, seeds
-0..N-1, through the studies' executor): the RMS horizontal error of the last stop against the
-predicted sigma_xy (plan.json) and the run's marginal.
+0..N-1, through the studies' executor): the RMS horizontal error of the last stop (with its standard
+error) against the predicted sigma_xy (plan.json), the run's marginal and the consider sigma
+(white marginal + every systematic error source propagated through simulator and solver,
+``cpsgraph.studies.planner.consider``), computed here for both layouts.
 
     .venv/bin/python experiments/run_plan_validation.py [--seeds 50] [--executor local|ray] [--runs runs]
 """
@@ -47,12 +49,26 @@ def positioning_trial(job: tuple[str, int]) -> dict:
 
 def monte_carlo(path: Path, seeds: int, executor: str) -> dict:
     trials = run_trials(positioning_trial, [(str(path), s) for s in range(seeds)], executor, workers=2)
-    errors = np.array([t["error_xy_m"] for t in trials])
+    e2 = np.array([t["error_xy_m"] for t in trials]) ** 2
+    rms = float(np.sqrt(e2.mean()))
     return {
-        "rms_error_xy_m": float(np.sqrt(np.mean(errors**2))),
-        "median_error_xy_m": float(np.median(errors)),
+        "rms_error_xy_m": rms,
+        # delta method: the standard error of an RMS of n draws
+        "rms_standard_error_m": float(rms * e2.std(ddof=1) / (2 * e2.mean() * np.sqrt(len(e2)))),
+        "median_error_xy_m": float(np.median(np.sqrt(e2))),
         "n": seeds,
     }
+
+
+def consider(path: Path) -> dict:
+    """The consider sigma of the campaign config and its per-source budget."""
+    from cpsgraph.sim.scene import SceneRaycaster
+    from cpsgraph.studies.planner.consider import consider_budget
+
+    config, scene, terrain = load_mapping_experiment(read_yaml(path), path)
+    raycaster = SceneRaycaster.from_scene(scene, terrain)
+    budget = consider_budget(config.scenario, raycaster.line_of_sight, config.method)
+    return {"consider_sigma_xy_m": budget.sigma_xy_m, "consider_budget_m": budget.budget_m()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             }
             row["final_position_error_m"] = run["final_position_error_m"]
             row.update(monte_carlo(path, args.seeds, args.executor))
+            row.update(consider(path))
+            row["consider_over_mc"] = row["consider_sigma_xy_m"] / row["rms_error_xy_m"]
             if kind == "planned":
                 row["plan"] = json.loads((path.parent / "plan.json").read_text())
             table[f"{name}/{kind}"] = row

@@ -12,7 +12,13 @@ The YAML layout read by :func:`load_scene` is::
       boxes: [{center_xyz_m: [..], size_xyz_m: [..], yaw_rad: 0.0, name: pillar_1}, ...]
       cylinders: [{center_xy_m: [..], radius_m: 0.3, height_m: 6, base_z_m: 0}, ...]
       ground: {min_xy_m: [-50, -50], max_xy_m: [50, 50], step_m: 2}
+      mesh: {file: site.ply, ground_max_slope: 0.15}   # a surveyed/modelled site (PLY/OBJ, world frame)
     terrain: {...}            # cpsgraph.sim.terrain.TerrainConfig, optional (flat z = 0 by default)
+
+``mesh.file`` is relative to the scene file's folder (the configs' convention); Open3D reads it.
+Its ground (what the robots stand on, not a target surface) is recognised geometrically: an
+up-facing triangle no steeper than ``ground_max_slope`` with nothing below it.  The terrain of a
+mesh scene is the plane the robots stand on (``cpsgraph plan`` fits it to the mesh's ground).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import AfterValidator, Field, model_validator
+from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from cpsgraph._open3d import import_open3d
 from cpsgraph.config import StrictModel, read_yaml, validate_config
@@ -109,6 +115,25 @@ class HallConfig(StrictModel):
     base_z_m: float = 0.0
 
 
+MESH_SUFFIXES = (".ply", ".obj")
+
+
+class MeshFileConfig(StrictModel):
+    """A triangle mesh file (PLY/OBJ, world frame, metres) as part of the scene."""
+
+    file: str = Field(description="PLY or OBJ, relative to the scene file's folder")
+    ground_max_slope: float = Field(
+        0.15, gt=0.0, description="an up-facing triangle this flat (dz/dxy) with nothing below it is ground"
+    )
+
+    @field_validator("file")
+    @classmethod
+    def _mesh_suffix(cls, file: str) -> str:
+        if Path(file).suffix.lower() not in MESH_SUFFIXES:
+            raise ValueError(f"{file!r}: a mesh file is .ply or .obj")
+        return file
+
+
 class SceneConfig(StrictModel):
     """The primitives of one scene; at least one must be present."""
 
@@ -117,11 +142,12 @@ class SceneConfig(StrictModel):
     boxes: list[BoxConfig] = Field(default_factory=list)
     cylinders: list[CylinderConfig] = Field(default_factory=list)
     ground: GroundConfig | None = None
+    mesh: MeshFileConfig | None = None
 
     @model_validator(mode="after")
     def _not_empty(self) -> SceneConfig:
-        if self.hall is None and self.ground is None and not self.boxes and not self.cylinders:
-            raise ValueError("scene has no geometry (give at least one of hall, boxes, cylinders, ground)")
+        if self.hall is None and self.ground is None and self.mesh is None and not self.boxes and not self.cylinders:
+            raise ValueError("scene has no geometry (give at least one of hall, boxes, cylinders, ground, mesh)")
         return self
 
 
@@ -189,12 +215,50 @@ def scene_vertices_triangles(scene: SceneConfig, terrain: TerrainConfig) -> tupl
         parts.append(ground_vertices_triangles(scene.ground, terrain))
     parts.extend(box_vertices_triangles(b) for b in scene.boxes)
     parts.extend(cylinder_vertices_triangles(c) for c in scene.cylinders)
+    if scene.mesh is not None:
+        parts.append(read_mesh_file(Path(scene.mesh.file)))
     vertices, triangles, offset = [], [], 0
     for v, t in parts:
         vertices.append(v)
         triangles.append(t + offset)
         offset += len(v)
     return np.vstack(vertices), np.vstack(triangles)
+
+
+def read_mesh_file(path: Path) -> tuple[FloatArray, np.ndarray]:
+    """Vertices (V, 3) and triangles (F, 3) of a PLY/OBJ file (Open3D); ConfigError naming the file otherwise."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: mesh file not found")
+    mesh = import_open3d().io.read_triangle_mesh(str(path))
+    vertices, triangles = np.asarray(mesh.vertices, float), np.asarray(mesh.triangles, np.int64)
+    if len(triangles) == 0:
+        raise ConfigError(f"{path}: the mesh has no triangles (not a readable PLY/OBJ triangle mesh?)")
+    if not np.isfinite(vertices).all():
+        raise ConfigError(f"{path}: the mesh has non-finite vertex coordinates")
+    return vertices, triangles
+
+
+def mesh_ground_mask(corners_xyz: FloatArray, raycaster: SceneRaycaster, max_slope: float) -> np.ndarray:
+    """(F,) bool: up-facing (slope <= max_slope) triangles with nothing below them."""
+    n = np.cross(corners_xyz[:, 1] - corners_xyz[:, 0], corners_xyz[:, 2] - corners_xyz[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    up = np.abs(n[:, 2]) >= 1.0 / np.sqrt(1.0 + max_slope**2)
+    centroid = corners_xyz.mean(axis=1)
+    below = np.full(len(corners_xyz), np.inf)
+    idx = np.flatnonzero(up)
+    if len(idx):
+        below[idx] = raycaster.cast(centroid[idx] - [0.0, 0.0, 0.01], np.tile([0.0, 0.0, -1.0], (len(idx), 1)))
+    return up & ~np.isfinite(below)
+
+
+def mesh_target_corners(scene: SceneConfig, terrain: TerrainConfig) -> FloatArray:
+    """Corners (F, 3, 3) of the mesh file's triangles that are not ground (see :func:`mesh_ground_mask`)."""
+    if scene.mesh is None:
+        return np.zeros((0, 3, 3))
+    vertices, triangles = read_mesh_file(Path(scene.mesh.file))
+    corners = vertices[triangles]
+    raycaster = SceneRaycaster(build_scene_mesh(scene, terrain))
+    return corners[~mesh_ground_mask(corners, raycaster, scene.mesh.ground_max_slope)]
 
 
 def build_scene_mesh(scene: SceneConfig, terrain: TerrainConfig) -> Any:
@@ -328,5 +392,11 @@ def parse_scene(data: Any, source: str = "<scene>") -> tuple[SceneConfig, Terrai
 
 
 def load_scene(path: str | Path) -> tuple[SceneConfig, TerrainConfig]:
-    """Read a scene YAML (top-level ``scene:`` and optional ``terrain:``)."""
-    return parse_scene(read_yaml(path), str(path))
+    """Read a scene YAML (top-level ``scene:`` and optional ``terrain:``); a mesh file is resolved from its folder."""
+    scene, terrain = parse_scene(read_yaml(path), str(path))
+    if scene.mesh is not None:
+        mesh_path = (Path(path).parent / scene.mesh.file).resolve()
+        if not mesh_path.is_file():
+            raise ConfigError(f"{path}: scene.mesh.file: {scene.mesh.file} not found (relative to {Path(path).parent})")
+        scene = scene.model_copy(update={"mesh": scene.mesh.model_copy(update={"file": str(mesh_path)})})
+    return scene, terrain

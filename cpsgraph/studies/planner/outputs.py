@@ -1,14 +1,19 @@
-"""What ``cpsgraph plan`` writes: plan.yaml, plan.json, plan_details.json, plan.png, plan.rrd (one atomic folder)."""
+"""What ``cpsgraph plan`` writes: plan.yaml, plan.json, plan_details.json, plan.png, plan.rrd (one atomic folder).
+
+A plan of a bare mesh (PLY/OBJ) also writes ``scene.yaml``: a scene of kind mesh (the mesh file,
+relative to it, and the terrain plane fitted to the mesh's ground), the ``scene_file`` of plan.yaml.
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from cpsgraph.io.atomic import atomic_output_dir, atomic_write_json
-from cpsgraph.studies.planner.plan import Plan
+from cpsgraph.studies.planner.plan import SCENE_YAML, Plan
 
 PLOT_MAX_HEIGHT_M = 2.5
 PLAN_JSON_KEYS = (
@@ -27,6 +32,8 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
             f"# Planned by `cpsgraph plan` for {plan.site.source.name}: run with\n"
             f"#   cpsgraph run {Path(out_dir) / 'plan.yaml'} --out runs/{plan.config.name}\n"
         )
+        if plan.site.scene is None:
+            (scratch / SCENE_YAML).write_text(yaml.safe_dump(mesh_scene_file(plan, Path(out_dir)), sort_keys=False))
         (scratch / "plan.yaml").write_text(
             header + yaml.safe_dump(plan.experiment, sort_keys=False, width=200, default_flow_style=None)
         )
@@ -56,6 +63,18 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
         atomic_write_json(scratch / "plan_details.json", details)
         plot_plan(plan, scratch / "plan.png")
         write_plan_recording(plan, scratch / "plan.rrd")
+
+
+def mesh_scene_file(plan: Plan, out_dir: Path) -> dict:
+    """The scene file of a bare mesh's plan: kind mesh, the file relative to ``out_dir``, the fitted terrain."""
+    mesh_file = os.path.relpath(plan.site.source.resolve(), Path(out_dir).resolve())
+    return {
+        "scene": {
+            "description": f"the mesh {plan.site.source.name} (cpsgraph plan)",
+            "mesh": {"file": mesh_file, "ground_max_slope": plan.config.robots.max_slope},
+        },
+        "terrain": plan.site.terrain.model_dump(mode="json"),
+    }
 
 
 def plot_plan(plan: Plan, path: Path) -> None:

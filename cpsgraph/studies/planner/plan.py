@@ -39,6 +39,7 @@ from cpsgraph.studies.planner.surfaces import scene_target_samples
 logger = logging.getLogger(__name__)
 
 CHILD_GRID_M = 2.0  # child stops are chosen among drivable cells this far apart
+SCENE_YAML = "scene.yaml"  # the scene file a plan of a bare mesh writes (its mesh file relative to it)
 
 
 @dataclass
@@ -117,7 +118,10 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path) -> Plan:
         config.objective,
     )
     scan_stops = set(station_stop)
-    scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
+    if site.scene is None:  # a bare mesh: a scene file of kind mesh is written beside plan.yaml (outputs.py)
+        scene_file = SCENE_YAML
+    else:
+        scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
     experiment = experiment_config(config, scene_file, stops_xy, formation.children_xy, scan_stops)
     campaign, coverage, summary, consider = evaluate(
         dict(experiment, scene_file=str(Path(scene_path).resolve())), site, config

@@ -1,7 +1,8 @@
 """The target surfaces of a scene (what a campaign must capture): every primitive but the ground.
 
 For a scene parameter file the primitives are known: the terrain ground mesh and the hall's floor
-are ground; boxes, cylinders and the hall's walls and ceiling are targets (or only the ones named).
+are ground; boxes, cylinders and the hall's walls and ceiling are targets (or only the ones named);
+of a scene's mesh file, every triangle that is not ground (``sim.scene.mesh_ground_mask``).
 Parts of a target below the terrain (buildings are sunk 0.5 m into the slope) are not surfaces
 anyone can scan and are left out.  For a bare mesh (PLY/OBJ) ground is recognised geometrically:
 an up-facing triangle (slope within the robots' limit) with nothing below it.
@@ -16,15 +17,17 @@ from cpsgraph.geometry import FloatArray
 from cpsgraph.mapping.coverage import sample_surfaces
 from cpsgraph.sim.scene import (
     SceneConfig,
-    SceneRaycaster,
     box_vertices_triangles,
     cylinder_vertices_triangles,
     ground_vertices_triangles,
     hall_vertices_triangles,
+    mesh_ground_mask,
+    mesh_target_corners,
 )
 from cpsgraph.sim.terrain import TerrainConfig
 
 HALL = "hall"  # the name that selects the hall's walls and ceiling
+MESH = "mesh"  # ... and a mesh file's triangles that are not ground
 BURIED_MARGIN_M = 0.05  # a sample this close above the terrain still counts as buried (mesh facets)
 SAMPLE_SPACING_M = 0.1  # coverage integration grid: 1 sample per 0.01 m^2 (area error << 1 %)
 
@@ -42,6 +45,8 @@ def scene_target_corners(scene: SceneConfig, terrain: TerrainConfig, names: list
         parts[box.name or f"box_{i}"] = _corners(*box_vertices_triangles(box))
     for i, cyl in enumerate(scene.cylinders):
         parts[cyl.name or f"cylinder_{i}"] = _corners(*cylinder_vertices_triangles(cyl))
+    if scene.mesh is not None:
+        parts[MESH] = mesh_target_corners(scene, terrain)
     if names is not None:
         unknown = sorted(set(names) - set(parts))
         if unknown:
@@ -70,14 +75,4 @@ def scene_target_samples(
     return points[above], weights[above]
 
 
-def mesh_ground_mask(corners_xyz: FloatArray, raycaster: SceneRaycaster, max_slope: float) -> np.ndarray:
-    """(F,) bool: up-facing (slope <= max_slope) triangles with nothing below them."""
-    n = np.cross(corners_xyz[:, 1] - corners_xyz[:, 0], corners_xyz[:, 2] - corners_xyz[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    up = np.abs(n[:, 2]) >= 1.0 / np.sqrt(1.0 + max_slope**2)
-    centroid = corners_xyz.mean(axis=1)
-    below = np.full(len(corners_xyz), np.inf)
-    idx = np.flatnonzero(up)
-    if len(idx):
-        below[idx] = raycaster.cast(centroid[idx] - [0.0, 0.0, 0.01], np.tile([0.0, 0.0, -1.0], (len(idx), 1)))
-    return up & ~np.isfinite(below)
+__all__ = ["HALL", "MESH", "mesh_ground_mask", "scene_ground_corners", "scene_target_corners", "scene_target_samples"]
