@@ -65,6 +65,15 @@ def test_plan_writes_its_outputs_with_the_contract_keys(planned):
     assert np.hypot.reduce(list(budget.values())) == pytest.approx(data["predicted_final_sigma_xy_consider_m"])
     assert data["n_scans"] >= 2 and data["n_stops"] >= data["n_scans"]
     assert 0.0 < data["coverage_fraction"] <= 1.0
+    # the formation was chosen by the consider sigma among >= 2 candidates; the plan's is the chosen one's
+    ranking = json.loads((out / "plan_details.json").read_text())["formation_ranking"]
+    assert len(ranking) >= 2
+    chosen = [r for r in ranking if r["chosen"]]
+    assert len(chosen) == 1
+    assert chosen[0]["consider_sigma_xy_m"] == pytest.approx(data["predicted_final_sigma_xy_consider_m"], rel=1e-9)
+    assert chosen[0]["white_sigma_xy_m"] == pytest.approx(data["predicted_final_sigma_xy_m"], rel=1e-6)
+    score = [r["consider_sigma_xy_m"] ** 2 * r["move_factor"] for r in ranking]
+    assert min(score) == chosen[0]["consider_sigma_xy_m"] ** 2 * chosen[0]["move_factor"]
 
 
 def test_the_plan_runs_as_it_is_and_the_run_agrees(planned, run_of_plan):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from cpsgraph.config import StrictModel
@@ -62,6 +64,14 @@ class ObjectiveConfig(StrictModel):
         0.01,
         ge=0.0,
         description="relative variance a child may give up per metre it saves (1 m shorter is worth 1 %)",
+    )
+    select_by: Literal["white", "consider"] = Field(
+        "consider",
+        description="choose the children's formation by the white-noise marginal alone, or by the consider sigma "
+        "(white + the simulator's systematic error sources, one solve per systematic draw and candidate)",
+    )
+    consider_candidates: int = Field(
+        3, ge=1, description="constant formations (besides the per-cycle plan) ranked by the consider sigma"
     )
     heading_weight: float = Field(
         1.0,

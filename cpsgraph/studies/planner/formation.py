@@ -59,6 +59,24 @@ def plan_children(
 
     ``candidates_xy`` None: open ground (no scene) - polar candidates around each move, formations unsnapped.
     """
+    return candidate_formations(
+        stops_xy, candidates_xy, ground_z, visible, robots, instruments, errors, objective, n_constant=1
+    )[0]
+
+
+def candidate_formations(
+    stops_xy: FloatArray,
+    candidates_xy: FloatArray | None,
+    ground_z: GroundZ,
+    visible: Visible | None,
+    robots: RobotsConfig,
+    instruments: InstrumentsConfig,
+    errors: ErrorSourcesConfig,
+    objective: ObjectiveConfig,
+    n_constant: int = 1,
+) -> list[FormationPlan]:
+    """The per-cycle plan and the ``n_constant`` best constant formations (distinct lateral offsets),
+    best first by the white-noise final score (:func:`final_score`)."""
     stops_xy = np.asarray(stops_xy, float)
     stops_xyz = np.column_stack([stops_xy, ground_z(stops_xy) + robots.parent_instrument_height_m])
     cycles = [
@@ -67,21 +85,25 @@ def plan_children(
         )
         for k in range(len(stops_xy) - 1)
     ]
-    plans = [
-        _per_cycle(stops_xy, stops_xyz, cycles, robots, instruments, errors, objective),
-        _constant(stops_xy, stops_xyz, cycles, candidates_xy is None, ground_z, robots, instruments, errors, objective),
-    ]
-    plans = [p for p in plans if p is not None]
-    return min(plans, key=lambda p: _final_score(p, stops_xy, objective))
+    plans = [_per_cycle(stops_xy, stops_xyz, cycles, robots, instruments, errors, objective)]
+    plans += _constant(
+        stops_xy, stops_xyz, cycles, candidates_xy is None, ground_z, robots, instruments, errors, objective, n_constant
+    )
+    return sorted(plans, key=lambda p: final_score(p, stops_xy, objective))
 
 
-def _final_score(plan: FormationPlan, stops_xy: FloatArray, objective: ObjectiveConfig) -> float:
-    C = plan.stop_covariances[-1]
+def move_factor(plan: FormationPlan, stops_xy: FloatArray, objective: ObjectiveConfig) -> float:
+    """1 + the child-move weight x the mean (over cycles) of the longest child move of a cycle."""
     previous = np.vstack([np.repeat(stops_xy[:1], len(plan.children_xy[0]), axis=0)] + plan.children_xy[:-1])
     moves = (
         np.linalg.norm(np.vstack(plan.children_xy) - previous, axis=1).reshape(len(plan.children_xy), -1).max(axis=1)
     )
-    return float((C[0, 0] + C[1, 1]) * (1.0 + objective.child_move_weight_per_m * moves.mean()))
+    return float(1.0 + objective.child_move_weight_per_m * moves.mean())
+
+
+def final_score(plan: FormationPlan, stops_xy: FloatArray, objective: ObjectiveConfig) -> float:
+    C = plan.stop_covariances[-1]
+    return float((C[0, 0] + C[1, 1]) * move_factor(plan, stops_xy, objective))
 
 
 def _cycle_candidates(
@@ -199,7 +221,9 @@ def _constant(
     instruments: InstrumentsConfig,
     errors: ErrorSourcesConfig,
     objective: ObjectiveConfig,
-) -> FormationPlan | None:
+    n_best: int = 1,
+) -> list[FormationPlan]:
+    """The refined best constant formation, then the next ``n_best - 1`` grid formations of other laterals."""
     f, lat = np.meshgrid(FORWARD_GRID_M, LATERAL_GRID_M, indexing="ij")
     grid = np.column_stack([f.ravel(), lat.ravel()])
 
@@ -221,9 +245,32 @@ def _constant(
     f0, l0 = grid[int(np.argmin(best))]
     fine = np.array([(f0 + df, l0 * s) for df in (-2.5, -1.0, 0.0, 1.0, 2.5) for s in (0.85, 0.92, 1.0, 1.08, 1.17)])
     fine_scores = score(fine)
-    f0, l0 = fine[int(np.argmin(fine_scores))]
     if not np.isfinite(fine_scores.min()):
-        return None
+        return []
+    chosen = [fine[int(np.argmin(fine_scores))]]
+    for i in np.argsort(best):  # the runners-up: the best formation of each other lateral offset
+        if len(chosen) >= n_best or not np.isfinite(best[i]):
+            break
+        if all(abs(grid[i][1] - c[1]) > 0.2 * c[1] for c in chosen):
+            chosen.append(grid[i])
+    return [
+        _constant_plan(p, stops_xy, stops_xyz, cycles, open_ground, ground_z, robots, instruments, errors)
+        for p in chosen
+    ]
+
+
+def _constant_plan(
+    params: FloatArray,
+    stops_xy: FloatArray,
+    stops_xyz: FloatArray,
+    cycles: list[tuple[FloatArray, FloatArray]],
+    open_ground: bool,
+    ground_z: GroundZ,
+    robots: RobotsConfig,
+    instruments: InstrumentsConfig,
+    errors: ErrorSourcesConfig,
+) -> FormationPlan:
+    f0, l0 = params
     points = _formation_points(np.array([[f0, l0]]), stops_xy, robots.n_children)[:, 0]  # (cycles, n, 2)
     Sigma, covariances, children = np.zeros((4, 4)), [np.zeros((4, 4))], []
     for k, (xy, _) in enumerate(cycles):

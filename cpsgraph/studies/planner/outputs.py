@@ -56,6 +56,7 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
             "predicted_sigma_yaw_per_stop_deg": [
                 float(np.degrees(np.sqrt(max(C[3, 3], 0.0)))) for C in plan.formation.stop_covariances
             ],
+            "formation_ranking": plan.formation_ranking,
             "n_shots": plan.campaign.log.n_shots,
             "shot_range_min_m": float(plan.campaign.log.shots_rae[:, 0].min()),
             "config": plan.config.model_dump(mode="json"),

@@ -30,7 +30,7 @@ from cpsgraph.studies.planner.config import PlanConfig
 from cpsgraph.studies.planner.consider import ConsiderBudget, consider_budget
 from cpsgraph.studies.planner.dance import experiment_config
 from cpsgraph.studies.planner.duration import campaign_duration_s
-from cpsgraph.studies.planner.formation import FormationPlan, plan_children
+from cpsgraph.studies.planner.formation import FormationPlan, candidate_formations, move_factor
 from cpsgraph.studies.planner.route import nearest_free_cell, plan_route
 from cpsgraph.studies.planner.site import Site, load_site
 from cpsgraph.studies.planner.stations import StationChoice, choose_stations
@@ -55,6 +55,7 @@ class Plan:
     coverage: CoverageAccumulator
     summary: dict[str, float | int]
     consider: ConsiderBudget
+    formation_ranking: list[dict[str, float]]  # candidates by consider sigma (empty: chosen by the white score)
 
 
 def load_plan_config(path: Path | None) -> PlanConfig:
@@ -107,7 +108,41 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path) -> Plan:
             f"{config.objective.narrow_clearance_m:g} m clearance and children in sight at "
             f">= {config.objective.min_child_range_m:g} m); lower objective.narrow_clearance_m / min_child_range_m"
         )
-    formation = plan_children(
+    scan_stops = set(station_stop)
+    if site.scene is None:  # a bare mesh: a scene file of kind mesh is written beside plan.yaml (outputs.py)
+        scene_file = SCENE_YAML
+    else:
+        scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
+    formation, ranking = choose_formation(site, config, stops_xy, scan_stops, Path(scene_path))
+    experiment = experiment_config(config, scene_file, stops_xy, formation.children_xy, scan_stops)
+    campaign, coverage, summary, consider = evaluate(
+        dict(experiment, scene_file=str(Path(scene_path).resolve())), site, config
+    )
+    return Plan(
+        config,
+        site,
+        stations,
+        stops_xy,
+        scan_stops,
+        formation,
+        experiment,
+        campaign,
+        coverage,
+        summary,
+        consider,
+        ranking,
+    )
+
+
+def choose_formation(
+    site: Site, config: PlanConfig, stops_xy: FloatArray, scan_stops: set[int], scene_path: Path
+) -> tuple[FormationPlan, list[dict[str, float]]]:
+    """The children's stops: the best by the white-noise score, or (``objective.select_by: consider``)
+    the candidate with the lowest consider sigma (x the same child-move factor) among the per-cycle
+    plan and the ``objective.consider_candidates`` best constant formations."""
+    objective = config.objective
+    n_constant = objective.consider_candidates if objective.select_by == "consider" else 1
+    candidates = candidate_formations(
         stops_xy,
         child_candidates(site),
         site.ground_z,
@@ -115,38 +150,49 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path) -> Plan:
         config.robots,
         config.instruments,
         config.errors,
-        config.objective,
+        objective,
+        n_constant=n_constant,
     )
-    scan_stops = set(station_stop)
-    if site.scene is None:  # a bare mesh: a scene file of kind mesh is written beside plan.yaml (outputs.py)
-        scene_file = SCENE_YAML
-    else:
-        scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
-    experiment = experiment_config(config, scene_file, stops_xy, formation.children_xy, scan_stops)
-    campaign, coverage, summary, consider = evaluate(
-        dict(experiment, scene_file=str(Path(scene_path).resolve())), site, config
-    )
-    return Plan(
-        config, site, stations, stops_xy, scan_stops, formation, experiment, campaign, coverage, summary, consider
-    )
+    if objective.select_by == "white" or len(candidates) == 1 or not config.errors.any_enabled():
+        return candidates[0], []
+    ranking = []
+    for f in candidates:
+        experiment = experiment_config(config, str(scene_path.resolve()), stops_xy, f.children_xy, scan_stops)
+        scenario, _ = scenario_and_scanner(experiment, site)
+        consider = consider_budget(scenario, site.raycaster.line_of_sight, config.method).sigma_xy_m
+        C = f.stop_covariances[-1]
+        factor = move_factor(f, stops_xy, objective)
+        ranking.append(
+            {
+                "white_sigma_xy_m": float(np.sqrt(C[0, 0] + C[1, 1])),
+                "consider_sigma_xy_m": consider,
+                "move_factor": factor,
+            }
+        )
+    best = int(np.argmin([r["consider_sigma_xy_m"] ** 2 * r["move_factor"] for r in ranking]))
+    for i, r in enumerate(ranking):
+        r["chosen"] = i == best
+    logger.info("formation by consider sigma: candidate %d of %d (%s)", best, len(ranking), ranking)
+    return candidates[best], ranking
+
+
+def scenario_and_scanner(experiment: dict[str, Any], site: Site) -> tuple[Any, Any]:
+    """The validated scenario and scanner of a planned experiment (a bare mesh: on the fitted terrain)."""
+    if site.scene is not None:
+        mapping, _, _ = load_mapping_experiment(experiment, None)
+        return mapping.scenario, mapping.scanner
+    from cpsgraph.sensors.laser_scanner import LaserScannerConfig
+    from cpsgraph.sim.scenario import ScenarioConfig
+
+    data = dict(experiment["scenario"], terrain=site.terrain.model_dump())
+    return ScenarioConfig.model_validate(data), LaserScannerConfig.model_validate(experiment["scanner"])
 
 
 def evaluate(
     experiment: dict[str, Any], site: Site, config: PlanConfig
 ) -> tuple[SimulatedCampaign, CoverageAccumulator, dict[str, float | int], ConsiderBudget]:
     """Replay the plan noise-free as ``cpsgraph run`` would: predicted sigma, coverage, duration; consider sigma."""
-    if site.scene is not None:
-        mapping, _, _ = load_mapping_experiment(experiment, None)
-        scenario, scanner = mapping.scenario, mapping.scanner
-    else:  # a bare mesh: the scenario stands on the fitted terrain
-        from cpsgraph.sensors.laser_scanner import LaserScannerConfig
-        from cpsgraph.sim.scenario import ScenarioConfig
-
-        data = dict(experiment["scenario"], terrain=site.terrain.model_dump())
-        scenario, scanner = (
-            ScenarioConfig.model_validate(data),
-            LaserScannerConfig.model_validate(experiment["scanner"]),
-        )
+    scenario, scanner = scenario_and_scanner(experiment, site)
     campaign = simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
     positions, yaws = campaign.truth_geometry()
     last = campaign.parent_stops[-1]
