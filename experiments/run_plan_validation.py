@@ -8,7 +8,8 @@ error) against the predicted sigma_xy (plan.json), the run's marginal and the co
 (white marginal + every systematic error source propagated through simulator and solver,
 ``cpsgraph.studies.planner.consider``), computed here for both layouts.
 
-    .venv/bin/python experiments/run_plan_validation.py [--seeds 50] [--executor local|ray] [--runs runs]
+    .venv/bin/python experiments/run_plan_validation.py [--seeds 50] [--first-seed 0] [--executor local|ray]
+        [--runs runs] [--experiments NAME ...] [--out plan_validation.json]
 """
 
 from __future__ import annotations
@@ -47,8 +48,9 @@ def positioning_trial(job: tuple[str, int]) -> dict:
     return {"seed": seed, "error_xy_m": float(np.linalg.norm(error)), "sigma_xy_m": solution.sigma_xy_m(last)}
 
 
-def monte_carlo(path: Path, seeds: int, executor: str) -> dict:
-    trials = run_trials(positioning_trial, [(str(path), s) for s in range(seeds)], executor, workers=2)
+def monte_carlo(path: Path, seeds: int, executor: str, first_seed: int = 0) -> dict:
+    jobs = [(str(path), s) for s in range(first_seed, first_seed + seeds)]
+    trials = run_trials(positioning_trial, jobs, executor, workers=2)
     e2 = np.array([t["error_xy_m"] for t in trials]) ** 2
     rms = float(np.sqrt(e2.mean()))
     return {
@@ -74,6 +76,7 @@ def consider(path: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=50)
+    parser.add_argument("--first-seed", type=int, default=0, help="Monte Carlo seeds first..first+seeds-1")
     parser.add_argument("--executor", default="local")
     parser.add_argument("--runs", type=Path, default=HERE.parent / "runs")
     parser.add_argument("--out", type=Path, default=HERE / "plan_validation.json")
@@ -89,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                 for k in ("coverage_fraction", "final_sigma_xy_m", "campaign_duration_s", "n_stops", "n_scans")
             }
             row["final_position_error_m"] = run["final_position_error_m"]
-            row.update(monte_carlo(path, args.seeds, args.executor))
+            row.update(monte_carlo(path, args.seeds, args.executor, args.first_seed))
+            row["first_seed"] = args.first_seed
             row.update(consider(path))
             row["consider_over_mc"] = row["consider_sigma_xy_m"] / row["rms_error_xy_m"]
             if kind == "planned":
