@@ -86,9 +86,8 @@ def candidate_formations(
         for k in range(len(stops_xy) - 1)
     ]
     plans = [_per_cycle(stops_xy, stops_xyz, cycles, robots, instruments, errors, objective)]
-    plans += _constant(
-        stops_xy, stops_xyz, cycles, candidates_xy is None, ground_z, robots, instruments, errors, objective, n_constant
-    )
+    route = _Route(stops_xy, stops_xyz, cycles, candidates_xy is None, ground_z, robots, instruments, errors)
+    plans += _constant(route, objective, n_constant)
     return sorted(plans, key=lambda p: final_score(p, stops_xy, objective))
 
 
@@ -211,35 +210,28 @@ LATERAL_GRID_M = (
 )
 
 
-def _constant(
-    stops_xy: FloatArray,
-    stops_xyz: FloatArray,
-    cycles: list[tuple[FloatArray, FloatArray]],
-    open_ground: bool,
-    ground_z: GroundZ,
-    robots: RobotsConfig,
-    instruments: InstrumentsConfig,
-    errors: ErrorSourcesConfig,
-    objective: ObjectiveConfig,
-    n_best: int = 1,
-) -> list[FormationPlan]:
+@dataclass(frozen=True)
+class _Route:
+    """What every constant formation is scored and replayed on: the stops, each cycle's candidates, the
+    ground and the robots and instruments (one object instead of the same eight arguments twice)."""
+
+    stops_xy: FloatArray
+    stops_xyz: FloatArray
+    cycles: list[tuple[FloatArray, FloatArray]]
+    open_ground: bool
+    ground_z: GroundZ
+    robots: RobotsConfig
+    instruments: InstrumentsConfig
+    errors: ErrorSourcesConfig
+
+
+def _constant(route: _Route, objective: ObjectiveConfig, n_best: int = 1) -> list[FormationPlan]:
     """The refined best constant formation, then the next ``n_best - 1`` grid formations of other laterals."""
     f, lat = np.meshgrid(FORWARD_GRID_M, LATERAL_GRID_M, indexing="ij")
     grid = np.column_stack([f.ravel(), lat.ravel()])
 
     def score(offsets: np.ndarray) -> np.ndarray:
-        return _score_constant(
-            offsets,
-            stops_xy,
-            stops_xyz,
-            cycles,
-            open_ground,
-            ground_z,
-            robots,
-            instruments,
-            errors,
-            objective.child_max_move_m,
-        )
+        return _score_constant(offsets, route, objective.child_max_move_m)
 
     best = score(grid)
     f0, l0 = grid[int(np.argmin(best))]
@@ -253,23 +245,12 @@ def _constant(
             break
         if all(abs(grid[i][1] - c[1]) > 0.2 * c[1] for c in chosen):
             chosen.append(grid[i])
-    return [
-        _constant_plan(p, stops_xy, stops_xyz, cycles, open_ground, ground_z, robots, instruments, errors)
-        for p in chosen
-    ]
+    return [_constant_plan(p, route) for p in chosen]
 
 
-def _constant_plan(
-    params: FloatArray,
-    stops_xy: FloatArray,
-    stops_xyz: FloatArray,
-    cycles: list[tuple[FloatArray, FloatArray]],
-    open_ground: bool,
-    ground_z: GroundZ,
-    robots: RobotsConfig,
-    instruments: InstrumentsConfig,
-    errors: ErrorSourcesConfig,
-) -> FormationPlan:
+def _constant_plan(params: FloatArray, route: _Route) -> FormationPlan:
+    stops_xy, stops_xyz, cycles, open_ground = route.stops_xy, route.stops_xyz, route.cycles, route.open_ground
+    ground_z, robots, instruments, errors = route.ground_z, route.robots, route.instruments, route.errors
     f0, l0 = params
     points = _formation_points(np.array([[f0, l0]]), stops_xy, robots.n_children)[:, 0]  # (cycles, n, 2)
     Sigma, covariances, children = np.zeros((4, 4)), [np.zeros((4, 4))], []
@@ -299,20 +280,11 @@ def _snap(xy: FloatArray, p: FloatArray) -> int:
     return int(np.argmin(np.linalg.norm(xy - p, axis=1)))
 
 
-def _score_constant(
-    params: FloatArray,
-    stops_xy: FloatArray,
-    stops_xyz: FloatArray,
-    cycles: list[tuple[FloatArray, FloatArray]],
-    open_ground: bool,
-    ground_z: GroundZ,
-    robots: RobotsConfig,
-    instruments: InstrumentsConfig,
-    errors: ErrorSourcesConfig,
-    max_move_m: float = np.inf,
-) -> FloatArray:
+def _score_constant(params: FloatArray, route: _Route, max_move_m: float = np.inf) -> FloatArray:
     """Final sigma_x^2 + sigma_y^2 of every formation (inf where one is out of range or moves a child
     farther than ``max_move_m`` in a cycle after the first), batched."""
+    stops_xy, stops_xyz, cycles, open_ground = route.stops_xy, route.stops_xyz, route.cycles, route.open_ground
+    ground_z, robots, instruments, errors = route.ground_z, route.robots, route.instruments, route.errors
     points = _formation_points(params, stops_xy, robots.n_children)
     N = len(params)
     Sigma = np.zeros((N, 4, 4))
