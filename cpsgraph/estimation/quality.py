@@ -372,7 +372,7 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[in
             indptr.append(len(data))
             e.append(hd[0].residual / hd[0].sigma)
             tight.append(False)
-    shot_set = set(shot_ids) | set(getattr(built, "hdist_factor_index", {}).values())
+    shot_set = set(shot_ids) | set(built.hdist_factor_index.values())
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
         if f in shot_set or factor is None:
@@ -406,8 +406,8 @@ def _hdist_row(
 ) -> tuple[Component, FloatArray, FloatArray] | None:
     """The horizontal distance of shot ``i`` as one more component (its row's Jacobians), if measured."""
     log = built.log
-    hdist = getattr(log, "shot_hdist_m", None)
-    if hdist is None or not math.isfinite(hdist[i]) or (i, HDISTANCE) in excluded:
+    hdist = log.shot_hdist_m  # never None: the log fills it with NaN (not measured)
+    if not math.isfinite(hdist[i]) or (i, HDISTANCE) in excluded:
         return None
     error, H_pose, H_point = hdist_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), hdist[i])
     sigma = float(log.shot_sigma_hdist_m[i])

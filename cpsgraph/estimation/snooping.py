@@ -137,7 +137,7 @@ def without(built: BuiltGraph, excluded: set[tuple[int, int]], values: gtsam.Val
 def _without_hdist(built: BuiltGraph, out: BuiltGraph, excluded: set[tuple[int, int]]) -> None:
     """Removed horizontal distances (component 3) leave a row with no information in their slot;
     kept ones of touched hdist-only shots are put back (their slot is the shot's)."""
-    hdist_ids = getattr(built, "hdist_factor_index", {})
+    hdist_ids = built.hdist_factor_index
     for shot in sorted({s for s, _ in excluded}):
         f = hdist_ids.get(shot)
         if f is None:
@@ -159,7 +159,7 @@ def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
         for c in components[1:]:
             out.updates[update_of[f]][0].append(out.graph.size())
             out.graph.add(component_factor(built, shot, (c,), robust))
-    for shot, f in getattr(built, "hdist_factor_index", {}).items():
+    for shot, f in built.hdist_factor_index.items():
         log = built.log
         noise = _robust_noise(robust, np.array([log.shot_sigma_hdist_m[shot]]))
         out.graph.replace(f, hdist_factor(*shot_keys(built, shot), float(log.shot_hdist_m[shot]), 1.0, noise))
