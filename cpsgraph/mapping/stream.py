@@ -5,7 +5,7 @@ coordinates, i.e. the voxel *centres* lie on the world multiples of the voxel si
 boundaries half-way between them.  Why not boundaries at the multiples (``floor(p / v)``, PCL's and
 Open3D's rule): surfaces at round coordinates (the floor at z = 0 of a world frame set on the floor,
 walls of a building laid out in round metres) would then lie exactly on a boundary, and their range noise
-would split them into two layers of half-filled voxels: measured on the demo building, 16 % more voxels
+would split them into two layers of half-filled voxels: measured on the demo building, 26 % more voxels
 for the same points (docs/scale.md).  Any fixed grid splits some surfaces; this one does not split the
 ones a world frame is usually anchored on.  The grid is world-anchored (not anchored at a scan), so maps
 of different runs or of different tiles share their voxel boundaries.
