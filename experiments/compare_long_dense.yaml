@@ -4,12 +4,12 @@ name: long_dense
 experiment: long_distance.yaml
 overrides:
   scanner: {decimation: 4}
-landmarks:                   # prisms beside the route every ~80 m
-  - {name: LM_000, xy_m: [2.0, 25.0], height_m: 2.0}
-  - {name: LM_080, xy_m: [80.0, -25.0], height_m: 2.0}
-  - {name: LM_160, xy_m: [160.0, 25.0], height_m: 2.0}
-  - {name: LM_240, xy_m: [240.0, -25.0], height_m: 2.0}
-  - {name: LM_320, xy_m: [322.0, 25.0], height_m: 2.0}
+landmarks:                   # 360-degree prisms (GRZ122 class; why not corner cubes: experiments/landmark_reflectors.md)
+  - {name: LM_000, xy_m: [2.0, 25.0], height_m: 2.0, reflector: prism_360}
+  - {name: LM_080, xy_m: [80.0, -25.0], height_m: 2.0, reflector: prism_360}
+  - {name: LM_160, xy_m: [160.0, 25.0], height_m: 2.0, reflector: prism_360}
+  - {name: LM_240, xy_m: [240.0, -25.0], height_m: 2.0, reflector: prism_360}
+  - {name: LM_320, xy_m: [322.0, 25.0], height_m: 2.0, reflector: prism_360}
 trials: 20
 workers: 2
 icp:

@@ -39,6 +39,7 @@ scenario:
   errors:
     edm: {additive_constant_sigma_m: 0.002, cyclic_amplitude_m: 0.002, cyclic_period_m: 10.0}
     prism: {tilt_effects: true, aim_sigma_deg: 2.0, eccentricity_sigma_m: 0.001, constant_error_sigma_m: 0.001}
+    prism_360: {centring_m: 0.002}   # landmarks (compare_*.yaml): Leica GRZ122 centring accuracy 2.0 mm
     pointing: {sigma_at_target_m: 0.001}
     inclinometer: {levels_shots: true, offset_sigma_arcsec: 30.0, drift_arcsec_per_stop: 2.0}
     # LMS200 (cpsgraph/sim/scan.py): 15 mm systematic range error (datasheet typ.), mixed pixels of a

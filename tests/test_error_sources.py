@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.optimize import brentq
-from scipy.stats import chi2
+from scipy.stats import chi2, kstest
 
 from cpsgraph.campaign.log import read_log, write_log
 from cpsgraph.errors import SimulationError
@@ -19,7 +19,9 @@ from cpsgraph.geometry import ARCSEC_TO_RAD, predict_shot, yaw_of
 from cpsgraph.sim.error_sources import (
     CampaignErrors,
     ErrorSourcesConfig,
+    Prism360Config,
     PrismConfig,
+    apparent_target_360,
     install_landmark_prisms,
     prism_range_offset_m,
     prism_sighting_depth_m,
@@ -234,6 +236,95 @@ def test_landmarks_move_no_other_draw() -> None:
             with_lm.systematic_errors.prisms[child].eccentricity_body_m, state.eccentricity_body_m
         )
     assert with_lm.systematic_errors.edm_constant_m == without.systematic_errors.edm_constant_m
+
+
+# --------------------------------------------------------------------------- landmarks: 360-degree prisms
+
+
+def test_prism_360_deviation_has_its_stated_distribution() -> None:
+    """Seen from uniform directions, the ring's deviation is centring_m (cos, sin)(6 (theta - phi)):
+    range and across-track parts each of variance a^2 / 2 and mean 0, nothing along the sight line or
+    vertical in the sighted point, the same every 60 deg."""
+    config = Prism360Config(centring_m=0.002)
+    rng = np.random.default_rng(3)
+    centre, phase, constant = np.array([5.0, -3.0, 2.0]), 0.7, 0.0004
+    theta = rng.uniform(0.0, 2 * np.pi, 20000)
+    d = rng.uniform(5.0, 300.0, theta.size)
+    along, across, vertical = [], [], []
+    for th, dist in zip(theta, d, strict=True):
+        station = centre + np.array([dist * np.cos(th), dist * np.sin(th), -1.5])
+        seen = apparent_target_360(station, centre, phase, config, constant)
+        u = np.array([np.cos(th), np.sin(th), 0.0])
+        offset = seen.sight_point_world - centre
+        along.append(seen.range_offset_m - constant)
+        across.append(offset @ np.array([-u[1], u[0], 0.0]))
+        vertical.append(abs(offset[2]) + abs(offset @ u))
+        assert seen.incidence_rad == 0.0 and np.array_equal(seen.pivot_world, centre)
+    along, across = np.array(along), np.array(across)
+    a2 = config.centring_m**2
+    for values in (along, across):
+        assert abs(np.mean(values)) < 5 * np.sqrt(a2 / 2 / values.size)
+        assert np.var(values) / (a2 / 2) == pytest.approx(1.0, abs=5 * np.sqrt(2 / values.size))
+    np.testing.assert_allclose(np.hypot(along, across), config.centring_m, rtol=1e-9)
+    assert max(vertical) < 1e-15
+    station = centre + np.array([40.0, 0.0, 0.0])
+    turned = centre + 40.0 * np.array([np.cos(np.pi / 3), np.sin(np.pi / 3), 0.0])
+    a, b = (apparent_target_360(s, centre, phase, config, 0.0).range_offset_m for s in (station, turned))
+    assert a == pytest.approx(b, abs=1e-15)  # six facets: the pattern repeats every 60 deg
+
+
+def test_ring_landmarks_draw_a_uniform_phase_and_leave_the_corner_cubes_draws_alone() -> None:
+    prism = PrismConfig(tilt_effects=True, aim_sigma_deg=2.0, eccentricity_sigma_m=0.001, constant_error_sigma_m=0.001)
+    rng = np.random.default_rng(8)
+    marks = {f"L{i}": rng.uniform(-50, 50, 3) for i in range(600)}
+    viewers = {name: [p + np.array([20.0, 5.0, -1.0])] for name, p in marks.items()}
+    ring = {name for i, name in enumerate(marks) if i % 2}
+    plain = install_landmark_prisms(marks, viewers, prism, np.random.default_rng(1))
+    mixed = install_landmark_prisms(marks, viewers, prism, np.random.default_rng(1), ring=ring)
+    phases = np.array([mixed[n].ring_phase_rad for n in ring])
+    assert kstest(phases / (2 * np.pi), "uniform").pvalue > 1e-3
+    for name in marks:
+        np.testing.assert_array_equal(mixed[name].pivot_world, plain[name].pivot_world)
+        assert mixed[name].constant_error_m == plain[name].constant_error_m
+        if name in ring:
+            assert mixed[name].axis_world is None
+        else:
+            np.testing.assert_array_equal(mixed[name].axis_world, plain[name].axis_world)
+
+
+def test_ring_landmark_shots_follow_the_stated_model_from_every_direction() -> None:
+    """Noise-free instrument, 360-degree prisms: every stop in range and sight shoots every landmark
+    (no acceptance cut), the range is |centre - station| + a cos(6 (theta - phi)) + constant and the
+    angles point at the deviated point."""
+    errors = {
+        "prism": {"tilt_effects": True, "eccentricity_sigma_m": 0.002, "constant_error_sigma_m": 0.002},
+        "prism_360": {"centring_m": 0.002},
+    }
+    data = landmark_loop(errors, seed=4, **NOISE_FREE).model_dump()
+    for landmark in data["landmarks"]:
+        landmark["reflector"] = "prism_360"
+    campaign = simulate(ScenarioConfig.model_validate(data), line_of_sight=ALWAYS_VISIBLE)
+    point_targets = simulate(landmark_loop({}, seed=4, **NOISE_FREE), line_of_sight=ALWAYS_VISIBLE)
+    installed, log = campaign.systematic_errors.landmarks, campaign.log
+    assert campaign.diagnostics["landmark_no_return"] == 0
+    for name in installed:
+        assert log.shot_target.count(name) == point_targets.log.shot_target.count(name) > 0
+    residuals = []
+    for i, (s, target) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
+        if target not in installed:
+            continue
+        T, lm = campaign.T_world_station[s], installed[target]
+        t = T.translation()
+        theta = np.arctan2(*(t - lm.pivot_world)[1::-1])
+        facet = 6 * (theta - lm.ring_phase_rad)
+        expected_r = np.linalg.norm(lm.pivot_world - t) + 0.002 * np.cos(facet) + lm.constant_error_m
+        sight = lm.pivot_world + 0.002 * np.sin(facet) * np.array([-np.sin(theta), np.cos(theta), 0.0])
+        _, az, el = predict_shot(t, yaw_of(T.rotation().matrix()), sight)
+        d = log.shots_rae[i] - np.array([expected_r, az, el])
+        d[1] = (d[1] + np.pi) % (2 * np.pi) - np.pi
+        residuals.append(d)
+    assert len(residuals) > 40
+    np.testing.assert_allclose(np.array(residuals), 0.0, atol=1e-9)
 
 
 # --------------------------------------------------------------------------- EDM, pointing, inclinometer

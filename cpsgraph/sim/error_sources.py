@@ -38,6 +38,16 @@ Total station and prisms (the parent's TOPCON AP-L1 shooting the children's corn
   dialled constant wrong by ``constant_error_sigma_m``.  A fixed prism is never turned: a stop that
   sees it more than ``max_incidence_deg`` off its axis gets no return and does not shoot it.  Its
   draws come from their own random stream, so adding landmarks moves no other draw.
+* **360-degree prism at a landmark** (``LandmarkConfig.reflector: prism_360``, ``prism_360``): a ring
+  of corner cubes (Leica GRZ122 class) that returns from every horizontal direction, so a landmark
+  beside a route serves the stops before and after it (a single corner cube, 60 deg either side of
+  its axis, cannot).  The point it returns is off the ring's centre by up to the maker's *centring
+  accuracy* (Leica's user manuals list GRZ122 2.0 mm, GRZ4 5.0 mm, GPR1 circular prism 1.0 mm), and
+  that deviation repeats with the facet facing the instrument: modelled as a horizontal vector of
+  length ``centring_m`` that turns once per facet (``facets`` = 6, period 60 deg of the viewing
+  direction), ``centring_m cos(6 (theta - phi))`` along the sight line (range) and ``centring_m
+  sin(6 (theta - phi))`` across it, with the ring's orientation ``phi`` uniform per landmark.  Its
+  eccentricity and constant error are the corner cube's (``prism``).
 * **Pointing** (``pointing.sigma_at_target_m``): centring the crosshair (or the automatic pointing)
   on the prism is a *linear* error at the target (Leica's ATR datasheets quote ~1 mm base pointing
   accuracy), so its angle grows as ``c / r`` at short range: 1 mm at 4 m is 52", ten times the
@@ -97,6 +107,15 @@ class PrismConfig(StrictModel):
     )
 
 
+class Prism360Config(StrictModel):
+    """A 360-degree prism (a ring of corner cubes) at a landmark: returns from every horizontal direction."""
+
+    centring_m: float = Field(
+        0.0, ge=0.0, description="deviation of the returned point from the ring's centre (Leica GRZ122: 2.0 mm)"
+    )
+    facets: int = Field(6, ge=1, description="corner cubes in the ring: the deviation repeats every 360/facets deg")
+
+
 class PointingConfig(StrictModel):
     sigma_at_target_m: float = Field(0.0, ge=0.0, description="linear pointing error at the prism: angle sigma c / r")
 
@@ -118,6 +137,9 @@ class ErrorSourcesConfig(StrictModel):
 
     edm: EdmConfig = Field(default_factory=EdmConfig)
     prism: PrismConfig = Field(default_factory=PrismConfig)
+    prism_360: Prism360Config = Field(
+        default_factory=Prism360Config, description="landmarks with reflector: prism_360 (children keep corner cubes)"
+    )
     pointing: PointingConfig = Field(default_factory=PointingConfig)
     inclinometer: InclinometerConfig = Field(default_factory=InclinometerConfig)
     scanner: ScannerEffectsConfig = Field(
@@ -142,6 +164,7 @@ class ErrorSourcesConfig(StrictModel):
             or self.prism.tilt_effects
             or self.prism.eccentricity_sigma_m
             or self.prism.constant_error_sigma_m
+            or self.prism_360.centring_m
             or self.pointing.sigma_at_target_m
             or self.inclinometer.levels_shots
         )
@@ -198,12 +221,13 @@ class PrismState:
 
 @dataclass
 class LandmarkPrism:
-    """A fixed corner cube at a landmark, installed once (the truth a calibration would have to find)."""
+    """A fixed prism at a landmark, installed once (the truth a calibration would have to find)."""
 
     pivot_world: FloatArray  # surveyed mark + eccentricity (world frame: the installation does not move)
-    axis_world: FloatArray  # unit, horizontal
+    axis_world: FloatArray | None  # corner cube: unit, horizontal; a 360-degree prism: None
     constant_error_m: float
     aim_error_rad: float
+    ring_phase_rad: float = 0.0  # a 360-degree prism: the ring's orientation phi
 
 
 def install_landmark_prisms(
@@ -212,11 +236,14 @@ def install_landmark_prisms(
     prism: PrismConfig,
     rng: np.random.Generator,
     scale: float = 1.0,
+    ring: set[str] | frozenset[str] = frozenset(),
 ) -> dict[str, LandmarkPrism]:
     """Eccentricity, constant error and aim of every landmark's prism (``scale`` 0: a noise-free world).
 
-    ``viewers_world``: per landmark, the instrument positions (route order) that can shoot it; the
-    prism is aimed at their bisector (or the first of them).  Every value is drawn whatever its
+    ``viewers_world``: per landmark, the instrument positions (route order) that can shoot it; a
+    corner cube is aimed at their bisector (or the first of them).  ``ring``: the landmarks that
+    carry a 360-degree prism instead (no axis; a ring orientation, drawn after all the other values
+    so that the corner cubes' draws stay those of before).  Every value is drawn whatever its
     sigma, in the marks' order, so switching one source leaves the others' draws unchanged.
     """
     installed = {}
@@ -229,6 +256,10 @@ def install_landmark_prisms(
         aimed_at = viewers if prism.aim == "bisector" else viewers[:1]
         axis = prism_axis_world(pivot, aimed_at, float(scale * aim_error))
         installed[name] = LandmarkPrism(pivot, axis, float(scale * constant), float(scale * aim_error))
+    for name, phase in zip(marks_world, rng.uniform(0.0, 2 * np.pi, len(marks_world)), strict=True):
+        if name in ring:
+            lm = installed[name]
+            installed[name] = LandmarkPrism(lm.pivot_world, None, lm.constant_error_m, 0.0, float(phase))
     return installed
 
 
@@ -310,6 +341,29 @@ def apparent_target(
     front = pivot_world + prism.pivot_depth_m * axis_world
     sight = front - prism_sighting_depth_m(alpha, prism) * axis_world
     return ApparentTarget(sight, float(prism_range_offset_m(alpha, prism)) + constant_error_m, alpha, pivot_world)
+
+
+def apparent_target_360(
+    station_world: FloatArray,
+    centre_world: FloatArray,
+    ring_phase_rad: float,
+    config: Prism360Config,
+    constant_error_m: float,
+) -> ApparentTarget:
+    """What the instrument sees of a 360-degree prism: its centre moved by the facet's deviation.
+
+    The deviation (length ``centring_m``) turns ``facets`` times per turn of the horizontal viewing
+    direction theta: ``centring_m cos(k (theta - phi))`` is added to the range, ``centring_m sin(k
+    (theta - phi))`` moves the sighted point across the sight line (horizontally).  Incidence 0: a
+    ring returns from every horizontal direction.
+    """
+    centre = np.asarray(centre_world, float)
+    to_station = np.asarray(station_world, float) - centre
+    theta = float(np.arctan2(to_station[1], to_station[0]))
+    facet = config.facets * (theta - ring_phase_rad)
+    across = np.array([-np.sin(theta), np.cos(theta), 0.0])  # horizontal, perpendicular to the sight line
+    sight = centre + config.centring_m * np.sin(facet) * across
+    return ApparentTarget(sight, float(config.centring_m * np.cos(facet) + constant_error_m), 0.0, centre)
 
 
 def random_budget_variances(shots_rae: FloatArray, errors: ErrorSourcesConfig, sigma_tilt_rad: float) -> FloatArray:

@@ -103,6 +103,11 @@ class LandmarkConfig(StrictModel):
     height_m: float = Field(1.0, description="above the terrain")
     surveyed: bool = Field(False, description="True: its position goes into control.csv")
     sigma_xyz_m: float = Field(0.0, ge=0.0, description="control sigma when surveyed (0 = fixed)")
+    reflector: Literal["corner_cube", "prism_360"] = Field(
+        "corner_cube",
+        description="a fixed corner cube (aimed once, no return beyond its acceptance angle) or a 360-degree "
+        "prism that every stop in sight can shoot (errors: scenario.errors.prism / prism_360)",
+    )
 
 
 class LandmarkRuleConfig(StrictModel):

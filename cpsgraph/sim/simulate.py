@@ -25,8 +25,10 @@ from cpsgraph.geometry import (
 from cpsgraph.sim.error_sources import (
     ApparentTarget,
     CampaignErrors,
+    Prism360Config,
     PrismConfig,
     apparent_target,
+    apparent_target_360,
     install_landmark_prisms,
     measurable,
     prism_axis_world,
@@ -146,6 +148,7 @@ class _Dance:
         # switches the deterministic corner-cube geometry off: a noise-free log of the true geometry.
         self.errors = scenario.errors
         self.prism_physics = scenario.errors.prism if scenario.noise else PrismConfig()
+        self.ring_physics = scenario.errors.prism_360 if scenario.noise else Prism360Config()
         self.ts = scenario.instruments.total_station
         self.terrain = scenario.terrain
         route = scenario.route
@@ -190,6 +193,7 @@ class _Dance:
             self.errors.prism,
             np.random.default_rng(np.random.SeedSequence([seed, 11])),
             scale=self.noise_scale,
+            ring={lm.name for lm in scenario.landmarks if lm.reflector == "prism_360"},
         )
         self.parent_index = 0
         self.current = ""
@@ -325,6 +329,8 @@ class _Dance:
         p = self.p_world_point[target]
         if target in self.drawn.landmarks:  # a fixed prism at a landmark, installed once
             lm = self.drawn.landmarks[target]
+            if lm.axis_world is None:  # a 360-degree prism
+                return apparent_target_360(t, lm.pivot_world, lm.ring_phase_rad, self.ring_physics, lm.constant_error_m)
             return apparent_target(t, lm.pivot_world, lm.axis_world, self.prism_physics, lm.constant_error_m)
         child, yaw, axis = self.prism_of[target]
         prism = self.drawn.prisms[child]
