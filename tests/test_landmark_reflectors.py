@@ -23,11 +23,12 @@ def long_dense():
 
 
 def test_the_compare_configs_carry_360_degree_landmark_prisms() -> None:
-    for path in sorted(EXPERIMENTS.glob("compare_*.yaml")):
+    for path in sorted([*EXPERIMENTS.glob("compare_*.yaml"), *EXPERIMENTS.glob("diagnose_*.yaml")]):
         loaded = load_compare(path)
         assert loaded.mapping.scenario.landmarks, path
         assert {lm.reflector for lm in loaded.mapping.scenario.landmarks} == {"prism_360"}, path
-        assert loaded.mapping.scenario.errors.prism_360.centring_m == pytest.approx(0.002), path
+        if path.name.startswith("compare_"):  # diagnose_*.yaml may switch the error sources off
+            assert loaded.mapping.scenario.errors.prism_360.centring_m == pytest.approx(0.002), path
 
 
 def test_back_projection_with_360_degree_prisms_beats_cps_on_the_long_route(long_dense) -> None:
