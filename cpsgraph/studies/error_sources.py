@@ -13,7 +13,6 @@ figure: the scale that would be needed, not a plausible value).
 
 from __future__ import annotations
 
-import argparse
 import copy
 import time
 from collections.abc import Callable
@@ -26,12 +25,12 @@ from cpsgraph.config import read_yaml
 from cpsgraph.errors import SimulationError
 from cpsgraph.estimation.calibration import solve_with_calibration
 from cpsgraph.geometry import ARCSEC_TO_RAD
-from cpsgraph.io.atomic import atomic_write_json, atomic_write_text
 from cpsgraph.sim.error_sources import ErrorSourcesConfig
 from cpsgraph.sim.scene import SceneConfig, SceneRaycaster
 from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.executor import run_trials
 from cpsgraph.studies.mapping_run import MappingExperimentConfig, load_mapping_experiment, position_campaign
+from cpsgraph.studies.seed_study import seed_study_parser, write_study
 
 EXPERIMENTS = ("indoor_hall", "outdoor_building", "long_distance")
 OFF = ErrorSourcesConfig().model_dump()
@@ -314,14 +313,9 @@ def markdown_table(results: dict, papers: dict[str, float | None], seeds: int, r
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=40)
-    parser.add_argument("--experiments-dir", type=Path, default=Path("experiments"))
-    parser.add_argument("--out", type=Path, default=Path("experiments/error_sources.md"))
-    parser.add_argument("--json", type=Path, default=None, help="also write the raw statistics here")
+    parser = seed_study_parser(__doc__, 40, Path("experiments/error_sources.md"))
     parser.add_argument("--experiments", nargs="*", default=list(EXPERIMENTS))
     parser.add_argument("--executor", choices=["local", "ray"], default="local")
-    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     start = time.perf_counter()
     seeds = list(range(args.seeds))
@@ -334,11 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
     )
     papers = {n: paper_percent(n, args.experiments_dir) for n in args.experiments}
-    text = markdown_table(results, papers, args.seeds, time.perf_counter() - start)
-    atomic_write_text(args.out, text)
-    if args.json:
-        atomic_write_json(args.json, results)
-    print(text)
+    write_study(args, markdown_table(results, papers, args.seeds, time.perf_counter() - start), results)
     return 0
 
 

@@ -16,14 +16,12 @@ Positioning only: no scans.  The reflector kinds:
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from cpsgraph.io.atomic import atomic_write_json, atomic_write_text
 from cpsgraph.pipeline import MapOptions, solve_log
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.scene import SceneConfig
@@ -32,6 +30,7 @@ from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.compare import load_compare
 from cpsgraph.studies.compare_methods import _raycaster
 from cpsgraph.studies.executor import run_trials
+from cpsgraph.studies.seed_study import seed_study_parser, write_study
 
 SETTINGS = ("compare_indoor_dense", "compare_outdoor_dense", "compare_long_dense")
 # (label, reflector, centring_m)
@@ -133,23 +132,14 @@ def markdown_table(results: dict, seeds: int, runtime_s: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--experiments-dir", type=Path, default=Path("experiments"))
-    parser.add_argument("--out", type=Path, default=Path("experiments/landmark_reflectors.md"))
-    parser.add_argument("--json", type=Path, default=None, help="also write the raw statistics here")
+    parser = seed_study_parser(__doc__, 20, Path("experiments/landmark_reflectors.md"))
     parser.add_argument("--settings", nargs="*", default=list(SETTINGS))
-    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     start = time.perf_counter()
     results = run_study(
         args.experiments_dir, tuple(args.settings), args.seeds, args.workers, lambda line: print(line, flush=True)
     )
-    text = markdown_table(results, args.seeds, time.perf_counter() - start)
-    atomic_write_text(args.out, text)
-    if args.json:
-        atomic_write_json(args.json, results)
-    print(text)
+    write_study(args, markdown_table(results, args.seeds, time.perf_counter() - start), results)
     return 0
 
 
