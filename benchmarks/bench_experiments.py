@@ -41,7 +41,10 @@ def main() -> int:
         f"{results['n_map_points'] / 1e6:.2f} M map points"
     )
     for stage, seconds in results["timings"].items():
-        print(f"  {stage:20s} {seconds:7.2f} s")
+        if isinstance(seconds, dict):  # a stage's own breakdown (scans to world: threads overlap, so no sum)
+            print(f"  {stage:20s} " + ", ".join(f"{k} {v:.2f} s" for k, v in seconds.items()))
+        else:
+            print(f"  {stage:20s} {seconds:7.2f} s")
     print(
         f"wall time {wall_s:.1f} s (goal < {GOAL_S:.0f} s: {'OK' if wall_s < GOAL_S else 'MISSED'}); peak RSS "
         f"{peak_mib:.0f} MiB"
