@@ -200,24 +200,34 @@ def _edges(a: np.ndarray, b: np.ndarray, axis: int, effects: ScannerEffectsConfi
 
     A jump of min-max gap that is also 4x the neighbouring steps on both sides: a continuous surface
     seen at grazing incidence has large but smooth steps and is not an edge.  A pair next to a miss
-    (inf - inf = nan) is not an edge either.  In-place float32 passes: this runs on every ray.
+    (inf - inf = nan) is not an edge either.  The neighbour test runs first, on every pair, in float32
+    passes over a gap array padded with a -1 step at both ends of ``axis`` (a border pair has one
+    neighbour: ``gap > 4 max(-1, other)``); the gap band then only on its few candidates (~500 along
+    the slit in the hall, where the band alone passes 76 k pairs of the grazing floor: 0.5 against
+    1.1 ms, measured).  Same pairs as the band test first, bit for bit.
     """
     mid = 0.5 * (effects.mixed_pixel_min_gap_m + effects.mixed_pixel_max_gap_m)
     half = 0.5 * (effects.mixed_pixel_max_gap_m - effects.mixed_pixel_min_gap_m)
+    rows, cols = a.shape
+    if axis == 1:
+        gap = np.empty((rows, cols + 2), dtype=np.float32)
+        gap[:, 0] = gap[:, -1] = -1.0
+        inner, before, after = gap[:, 1:-1], gap[:, :-2], gap[:, 2:]
+    else:
+        gap = np.empty((rows + 2, cols), dtype=np.float32)
+        gap[0, :] = gap[-1, :] = -1.0
+        inner, before, after = gap[1:-1, :], gap[:-2, :], gap[2:, :]
     with np.errstate(invalid="ignore"):
-        gap = np.subtract(a, b)
-        np.abs(gap, out=gap)
-        neighbour = gap * 4.0
-        band = gap - mid
+        np.subtract(a, b, out=inner)
+        np.abs(inner, out=inner)
+        neighbour = np.maximum(before, after)
+        neighbour *= 4.0
+        candidate = np.flatnonzero(inner > neighbour)
+        if not len(candidate):
+            return candidate
+        band = inner[np.divmod(candidate, cols)] - mid
         np.abs(band, out=band)
-        edge = band < half
-        if axis == 1:
-            edge[:, 1:] &= gap[:, 1:] > neighbour[:, :-1]
-            edge[:, :-1] &= gap[:, :-1] > neighbour[:, 1:]
-        else:
-            edge[1:, :] &= gap[1:, :] > neighbour[:-1, :]
-            edge[:-1, :] &= gap[:-1, :] > neighbour[1:, :]
-    return np.flatnonzero(edge)
+        return candidate[band < half]
 
 
 def _mix_edges(
