@@ -19,6 +19,7 @@ table's strided column writes 4.5 ms (now one batched matmul into a reused buffe
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import sys
@@ -32,7 +33,7 @@ import numpy as np  # noqa: E402
 
 from cpsgraph.config import read_yaml  # noqa: E402
 from cpsgraph.sensors.laser_scanner import REAL_SCAN_DURATION_S, LaserScannerConfig  # noqa: E402
-from cpsgraph.sim.scan import ScannerEffectsConfig, _ray_table, _table_rays, grid_shape, simulate_scan  # noqa: E402
+from cpsgraph.sim.scan import _BUFFERS, ScannerEffectsConfig, simulate_scan  # noqa: E402
 from cpsgraph.sim.scene import SceneRaycaster, load_scene  # noqa: E402
 
 GOAL_SPEEDUP = 100.0
@@ -60,29 +61,32 @@ def main() -> int:
     rng = np.random.default_rng(0)
     T_world_body = np.eye(4)
     T_world_body[:3, 3] = [10.0, 5.0, float(terrain.height(10.0, 5.0))]
-    T_world_scanner = T_world_body @ config.T_body_scanner
-    shape = grid_shape(config)
-    rays = _table_rays(
-        _ray_table(config, shape), shape, T_world_scanner, raycaster.frame_origin_xyz, ScannerEffectsConfig(), rng
-    )
-    tensor = raycaster._o3c.Tensor(rays)
+    load_before = os.getloadavg()
 
     t0 = time.perf_counter()
     scan = simulate_scan(raycaster, T_world_body, config, rng, effects)  # warm-up (ray table cache, BVH)
     first_s = time.perf_counter() - t0
+    # The raw cast gets the very rays the scan cast (its reused ray buffer: table effects included).
+    tensor = raycaster._o3c.Tensor(_BUFFERS.rays.copy())
     raycaster._scene.cast_rays(tensor)
     raw_s, scan_s = [], []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        raycaster._scene.cast_rays(tensor)
-        raw_s.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        scan = simulate_scan(raycaster, T_world_body, config, rng, effects)
-        scan_s.append(time.perf_counter() - t0)
+    for i in range(args.repeats):
+        # Each pair back to back, in alternating order (neither always finds the other's caches warm).
+        for job in ("raw", "scan") if i % 2 == 0 else ("scan", "raw"):
+            t0 = time.perf_counter()
+            if job == "raw":
+                raycaster._scene.cast_rays(tensor)
+                raw_s.append(time.perf_counter() - t0)
+            else:
+                scan = simulate_scan(raycaster, T_world_body, config, rng, effects)
+                scan_s.append(time.perf_counter() - t0)
+    load_after = os.getloadavg()
     raw, median = statistics.median(raw_s), statistics.median(scan_s)
-    # Each scan is timed right after its raw cast: the ratio of a pair sees the same machine load, so
+    # Each scan is timed next to its raw cast: the ratio of a pair sees the same machine load, so
     # the median of the paired ratios is the figure (the ratio of medians swings with the load of a
-    # shared machine: 1.4-2.3x at load 16-23 on 2 cores, 1.3-1.9x at load 3-4).
+    # shared machine: 1.4-2.3x at load 16-23 on 2 cores, 1.3-1.9x at load 3-4).  The load matters
+    # even so: on an idle machine Open3D casts on every core while the rest of the scan runs on one,
+    # so the ratio is HIGHER idle (2.06x before this change) than loaded (1.5-1.7x).
     paired = sorted(s / r for r, s in zip(raw_s, scan_s, strict=True))
     ratio = statistics.median(paired)
     speedup = REAL_SCAN_DURATION_S / median
@@ -109,6 +113,10 @@ def main() -> int:
     print(
         f"vs real scanner  {speedup:.0f}x faster than {REAL_SCAN_DURATION_S} s (goal >= {GOAL_SPEEDUP:.0f}x: "
         f"{'met' if speedup >= GOAL_SPEEDUP else 'NOT met'})"
+    )
+    print(
+        f"machine load     {load_before[0]:.2f} / {load_before[1]:.2f} / {load_before[2]:.2f} (1 / 5 / 15 min) before, "
+        f"{load_after[0]:.2f} after, on {os.cpu_count()} cores (idle: below 1; the cast uses every core)"
     )
     print(f"peak memory      {peak_rss_mib:.0f} MiB RSS (whole process, incl. Open3D import)")
     return 0 if speedup >= GOAL_SPEEDUP and ratio <= GOAL_RATIO_TO_RAW else 1

@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import chi2
 
 from cpsgraph.sensors.laser_scanner import LaserScannerConfig
-from cpsgraph.sim.scan import ScannerEffectsConfig, grid_shape, simulate_scan
+from cpsgraph.sim.scan import ScannerEffectsConfig, _edges, grid_shape, simulate_scan
 from cpsgraph.sim.scene import SceneConfig, SceneRaycaster
 from cpsgraph.sim.terrain import TerrainConfig
 
@@ -131,8 +131,6 @@ def across_edge_pairs(
 @pytest.mark.parametrize("edge", ["vertical", "horizontal"])
 def test_edge_finder_finds_exactly_the_pairs_across_the_panel_edge(edge: str) -> None:
     """On the geometry's own ranges the finder returns the across-edge pairs: none on the smooth wall."""
-    from cpsgraph.sim.scan import _edges
-
     config, effects = bare(), ScannerEffectsConfig(beam_divergence_mrad=4.4)
     r64, on_panel = analytic_ranges(config, edge)
     r = r64.astype(np.float32)
@@ -142,6 +140,34 @@ def test_edge_finder_finds_exactly_the_pairs_across_the_panel_edge(edge: str) ->
         np.testing.assert_array_equal(found, expected[axis][0])
     n0, n1 = len(expected[0][0]), len(expected[1][0])
     assert (n0 > 100 and n1 == 0) if edge == "vertical" else (n1 > 50 and n0 > 5)
+
+
+def edges_by_the_rule(a: np.ndarray, b: np.ndarray, axis: int, effects: ScannerEffectsConfig) -> np.ndarray:
+    """The edge rule written out on whole float32 arrays (band test, then each neighbour; misses are nan)."""
+    mid = 0.5 * (effects.mixed_pixel_min_gap_m + effects.mixed_pixel_max_gap_m)
+    half = 0.5 * (effects.mixed_pixel_max_gap_m - effects.mixed_pixel_min_gap_m)
+    with np.errstate(invalid="ignore"):
+        gap = np.abs(a - b)
+        edge = np.abs(gap - mid) < half
+        lead, rest = (np.s_[:, 1:], np.s_[:, :-1]) if axis == 1 else (np.s_[1:, :], np.s_[:-1, :])
+        edge[lead] &= gap[lead] > gap[rest] * 4.0  # the step before
+        edge[rest] &= gap[rest] > gap[lead] * 4.0  # the step after
+    return np.flatnonzero(edge)
+
+
+@pytest.mark.parametrize("shape", [(40, 30), (1, 7), (7, 1), (2, 2)])
+def test_edge_finder_is_the_rule_on_rough_ranges_with_misses(shape: tuple[int, int]) -> None:
+    """Random depth jumps, ties, misses (inf) and gaps on the band's limits: the same pairs as the rule."""
+    rng = np.random.default_rng(11)
+    effects = ScannerEffectsConfig(beam_divergence_mrad=4.4, mixed_pixel_min_gap_m=0.05, mixed_pixel_max_gap_m=2.0)
+    for _ in range(20):
+        r = 5.0 + rng.choice([0.0, 0.01, 0.05, 0.3, 1.0, 2.0, 3.0], size=shape) * rng.choice([-1, 1], size=shape)
+        r = r.astype(np.float32)
+        r[rng.random(shape) < 0.1] = np.inf
+        for axis, (a, b) in ((0, (r[:-1, :], r[1:, :])), (1, (r[:, :-1], r[:, 1:]))):
+            expected = edges_by_the_rule(a, b, axis, effects)
+            np.testing.assert_array_equal(_edges(a, b, axis, effects), expected)
+    assert shape != (40, 30) or len(expected) > 0  # the comparison is not vacuous
 
 
 @pytest.mark.parametrize("edge", ["vertical", "horizontal"])

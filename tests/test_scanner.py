@@ -133,12 +133,18 @@ def test_body_mask_drops_points_inside_the_body_box() -> None:
     assert len(masked) == len(unmasked) - inside(unmasked.points_scanner_xyz).sum()
 
 
+@pytest.mark.parametrize("min_range_m", [0.3, 0.9])  # every ray returns in the hall / the floor nearby is gated
 @pytest.mark.parametrize("mount_z_m", [0.6, 0.85])  # scanner inside / above the body box
-def test_body_mask_of_a_tilted_mount_is_the_point_in_box_test(mount_z_m: float) -> None:
+def test_body_mask_of_a_tilted_mount_is_the_point_in_box_test(mount_z_m: float, min_range_m: float) -> None:
     """The mask works on range intervals per ray: it drops exactly the noisy points a body-frame box test drops."""
     scene = SceneConfig.model_validate({"hall": {"center_xy_m": [0.0, 0.0], "size_xyz_m": [20.0, 20.0, 5.0]}})
     raycaster = SceneRaycaster.from_scene(scene, TerrainConfig())
-    mount = dict(mount_xyz_m=(0.15, -0.05, mount_z_m), mount_rpy_rad=(0.2, -0.3, 0.7), range_sigma_m=0.02)
+    mount = dict(
+        mount_xyz_m=(0.15, -0.05, mount_z_m),
+        mount_rpy_rad=(0.2, -0.3, 0.7),
+        range_sigma_m=0.02,
+        min_range_m=min_range_m,
+    )
     lo, hi = np.array([-0.6, -0.45, -0.2]), np.array([0.6, 0.45, 0.7])
     unmasked = simulate_scan(raycaster, np.eye(4), bare_config(**mount), np.random.default_rng(3))
     config = bare_config(**mount, body_mask={"min_xyz_m": tuple(lo), "max_xyz_m": tuple(hi)})
@@ -147,6 +153,7 @@ def test_body_mask_of_a_tilted_mount_is_the_point_in_box_test(mount_z_m: float) 
     p_body = unmasked.points_scanner_xyz @ T[:3, :3].T + T[:3, 3]
     inside = np.all((p_body >= lo) & (p_body <= hi), axis=1)
     assert 100 < inside.sum() < len(unmasked) // 2
+    assert (len(unmasked) < unmasked.n_rays) == (min_range_m > 0.3)  # both paths of the mask are tested
     np.testing.assert_array_equal(masked.ray_index, unmasked.ray_index[~inside])
     np.testing.assert_array_equal(masked.ranges_m, unmasked.ranges_m[~inside])
 

@@ -27,8 +27,10 @@ nominal table angles), as the real instrument would report them.
 from __future__ import annotations
 
 import logging
+import os
 import threading
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
 from typing import Any, Protocol
 
 import numpy as np
@@ -163,6 +165,18 @@ class _MaskIntervals:
     rays: np.ndarray  # sorted indices into the direction table
     r_in_m: np.ndarray
     r_out_m: np.ndarray
+    r_in_f32: np.ndarray  # the least float32 >= r_in_m: for a float32 r, r >= r_in_m exactly when r >= r_in_f32
+    r_out_f32: np.ndarray  # the greatest float32 <= r_out_m
+
+
+def _float32_bounds(r_in_m: np.ndarray, r_out_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 bounds that keep the float64 interval test of float32 ranges exact (no conversion per scan)."""
+    with np.errstate(over="ignore"):  # a near-parallel face: |r| > 3.4e38 m becomes +-inf, then the largest float32
+        r_in, r_out = r_in_m.astype(np.float32), r_out_m.astype(np.float32)
+    up, down = r_in < r_in_m, r_out > r_out_m
+    r_in[up] = np.nextafter(r_in[up], np.float32(np.inf))
+    r_out[down] = np.nextafter(r_out[down], np.float32(-np.inf))
+    return r_in, r_out
 
 
 _MASKS: dict[tuple, tuple[np.ndarray, _MaskIntervals]] = {}
@@ -188,7 +202,7 @@ def _mask_intervals(d64: np.ndarray, T_body_scanner: FloatArray, lo: FloatArray,
         np.maximum(r_in, np.minimum(a, b), out=r_in)
         np.minimum(r_out, np.maximum(a, b), out=r_out)
     rays = np.flatnonzero((r_in <= r_out) & (r_out >= 0.0))  # a measured range is never negative
-    intervals = _MaskIntervals(rays, r_in[rays], r_out[rays])
+    intervals = _MaskIntervals(rays, r_in[rays], r_out[rays], *_float32_bounds(r_in[rays], r_out[rays]))
     if len(_MASKS) >= 16:  # a few mounts per process; never grow without bound
         _MASKS.clear()
     _MASKS[key] = (d64, intervals)
@@ -260,6 +274,25 @@ def _mix_edges(
         grid[ja[~first], jb[~first]] = mixed[~first]
 
 
+_WORKERS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _worker() -> ThreadPoolExecutor:
+    """This process's helper thread (numpy releases the GIL in a random fill, a gather, a product)."""
+    pid = os.getpid()
+    pool = _WORKERS.get(pid)
+    if pool is None:
+        _WORKERS.clear()  # a forked child's copy of its parent's pool has no thread behind it
+        pool = _WORKERS[pid] = ThreadPoolExecutor(1, thread_name_prefix="cpsgraph-scan")
+    return pool
+
+
+def _range_noise(rng: np.random.Generator, n: int, sigma_m: float) -> np.ndarray:
+    noise = rng.standard_normal(n, dtype=np.float32)
+    noise *= sigma_m
+    return noise
+
+
 def simulate_scan(
     raycaster: RayCaster,
     T_world_body: Any,
@@ -267,7 +300,11 @@ def simulate_scan(
     rng: np.random.Generator,
     effects: ScannerEffectsConfig | None = None,
 ) -> ScanPoints:
-    """Simulate one full yaw-table scan from a static body pose (one batched float32 ray cast)."""
+    """Simulate one full yaw-table scan from a static body pose (one batched float32 ray cast).
+
+    The draws, in this order: encoder errors, mixed pixels (per axis: which pairs, weights, sides),
+    range noise (one float32 normal per return).
+    """
     effects = effects or ScannerEffectsConfig()
     T_world_body = as_pose_matrix(T_world_body)
     T_body_scanner = config.T_body_scanner
@@ -285,21 +322,31 @@ def simulate_scan(
         _mix_edges(true_range_m, shape, effects, spacing_rad, rng)
 
     returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
-    ray_index = np.flatnonzero(returned)
-    ranges_f32 = np.take(true_range_m, ray_index)  # np.take: ~10x faster than fancy indexing
-    if config.range_sigma_m > 0.0:
-        noise = rng.standard_normal(len(ranges_f32), dtype=np.float32)
-        noise *= config.range_sigma_m
-        ranges_f32 += noise
+    n_returned = int(np.count_nonzero(returned))
+    every = n_returned == len(returned)  # a closed room: a return's position is its ray
+    # The range noise (2.9 ms for 260 k returns) is drawn on the helper thread while this one gathers
+    # the returns and prepares the body mask; nothing else draws meanwhile.
+    sigma_m = config.range_sigma_m
+    noise = _worker().submit(_range_noise, rng, n_returned, sigma_m) if _THREADS >= 2 and sigma_m > 0.0 else None
+    ray_index = None if every else np.flatnonzero(returned)
+    ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x fancy indexing
+    box = config.body_mask
+    body = None if box is None else _BodyReturns.of(returned, every, d64, T_body_scanner, box)
+    if noise is not None:
+        ranges_f32 += noise.result()
+    elif sigma_m > 0.0:
+        ranges_f32 += _range_noise(rng, n_returned, sigma_m)
     if effects.range_bias_m:
         ranges_f32 += effects.range_bias_m
-    ranges_m = ranges_f32.astype(np.float64)  # float32 holds 80 m to 5 um, the cast's own precision
-    if config.range_quantisation_m > 0.0:
-        ranges_m = np.round(ranges_m / config.range_quantisation_m) * config.range_quantisation_m
-    if config.body_mask is not None:
-        ray_index, ranges_m = _drop_body_returns(returned, ray_index, ranges_m, d64, T_body_scanner, config.body_mask)
-    points_scanner_xyz = np.take(d64, ray_index, axis=0)  # the nominal model: origin on the axis
-    points_scanner_xyz *= ranges_m[:, None]
+    quantum_m = config.range_quantisation_m
+    kept = None if body is None else body.kept(ranges_f32, quantum_m)
+    if kept is None:
+        ray_index = np.arange(n_returned) if ray_index is None else ray_index
+    else:
+        ray_index = kept if ray_index is None else np.take(ray_index, kept)
+        ranges_f32 = np.take(ranges_f32, kept)
+    ranges_m = _metres(ranges_f32, quantum_m)
+    points_scanner_xyz = _points(d64, ray_index, ranges_m)
 
     if len(points_scanner_xyz) == 0:
         logger.warning(
@@ -312,28 +359,78 @@ def simulate_scan(
     return ScanPoints(points_scanner_xyz, T_body_scanner, ranges_m, ray_index, len(d64))
 
 
-def _drop_body_returns(
-    returned: np.ndarray,
-    ray_index: np.ndarray,
-    ranges_m: np.ndarray,
-    d64: np.ndarray,
-    T_body_scanner: FloatArray,
-    box: BodyMaskConfig,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The returns outside the body box (measured ranges in the nominal model, as the instrument would).
+_THREADS = 2
 
-    ``returned``: (n_rays,) bool, the rays ``ray_index`` lists (``ray_index == flatnonzero(returned)``).
+
+def _metres(ranges_f32: np.ndarray, quantum_m: float) -> np.ndarray:
+    """Float64 ranges (float32 holds 80 m to 5 um, the cast's own precision), rounded to ``quantum_m`` if > 0."""
+    ranges_m = ranges_f32.astype(np.float64)
+    if quantum_m > 0.0:
+        ranges_m = np.round(ranges_m / quantum_m) * quantum_m
+    return ranges_m
+
+
+def _points_into(d64: np.ndarray, ray_index: np.ndarray, ranges_m: np.ndarray, out: np.ndarray) -> None:
+    np.take(d64, ray_index, axis=0, out=out, mode="clip")  # indices are valid; "raise" would buffer out
+    np.multiply(out, ranges_m[:, None], out=out)
+
+
+def _points(d64: np.ndarray, ray_index: np.ndarray, ranges_m: np.ndarray) -> np.ndarray:
+    """The nominal model's points ``r d`` (origin on the axis), half of them on the helper thread."""
+    points = np.empty((len(ray_index), 3))
+    half = len(ray_index) // 2 if _THREADS else 0
+    job = _worker().submit(_points_into, d64, ray_index[half:], ranges_m[half:], points[half:]) if half else None
+    _points_into(
+        d64,
+        ray_index[:half] if half else ray_index,
+        ranges_m[:half] if half else ranges_m,
+        points[:half] if half else points,
+    )
+    if job is not None:
+        job.result()
+    return points
+
+
+@dataclass(frozen=True)
+class _BodyReturns:
+    """The returns that may lie inside the body box: their positions among the returns and range intervals.
+
+    Prepared from the gating alone (no range needed), while the range noise is drawn; :meth:`kept`
+    then compares the measured ranges (in the nominal model, as the instrument would) at these
+    positions only.
     """
-    mask = _mask_intervals(d64, T_body_scanner, np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float))
-    # Position of every ray among the returns: a cumulative count (0.8 ms; searchsorted took 4.6 ms).
-    position = np.cumsum(returned, dtype=np.int32)
-    position -= 1
-    at = np.take(position, mask.rays)
-    r = np.take(ranges_m, np.maximum(at, 0)) if len(ranges_m) else np.zeros(len(at))
-    inside = at[np.take(returned, mask.rays) & (r >= mask.r_in_m) & (r <= mask.r_out_m)]
-    if not len(inside):
-        return ray_index, ranges_m
-    keep = np.ones(len(ray_index), bool)
-    keep[inside] = False
-    keep_index = np.flatnonzero(keep)
-    return np.take(ray_index, keep_index), np.take(ranges_m, keep_index)
+
+    at: np.ndarray  # positions among the returns
+    intervals: _MaskIntervals  # of the rays at those positions
+    n_returned: int
+
+    @classmethod
+    def of(
+        cls, returned: np.ndarray, every: bool, d64: np.ndarray, T_body_scanner: FloatArray, box: BodyMaskConfig
+    ) -> _BodyReturns:
+        """``returned``: (n_rays,) bool, the gating; ``every``: all of it True."""
+        mask = _mask_intervals(d64, T_body_scanner, np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float))
+        if every:
+            return cls(mask.rays, mask, len(returned))
+        # Position of every ray among the returns: a cumulative count (0.8 ms; searchsorted took 4.6 ms).
+        position = np.cumsum(returned, dtype=np.int32)
+        n_returned = int(position[-1]) if len(position) else 0
+        position -= 1
+        hit = np.take(returned, mask.rays)
+        at = np.take(position, mask.rays[hit])
+        return cls(at, _MaskIntervals(*(getattr(mask, f.name)[hit] for f in fields(mask))), n_returned)
+
+    def kept(self, ranges_f32: np.ndarray, quantum_m: float) -> np.ndarray | None:
+        """Positions of the returns outside the box, in order; None when none is inside."""
+        box = self.intervals
+        if quantum_m > 0.0:
+            r = _metres(np.take(ranges_f32, self.at), quantum_m)
+            inside = self.at[(r >= box.r_in_m) & (r <= box.r_out_m)]
+        else:  # the float64 test on float32 ranges, exactly
+            r32 = np.take(ranges_f32, self.at)
+            inside = self.at[(r32 >= box.r_in_f32) & (r32 <= box.r_out_f32)]
+        if not len(inside):
+            return None
+        keep = np.ones(self.n_returned, bool)
+        keep[inside] = False
+        return np.flatnonzero(keep)
