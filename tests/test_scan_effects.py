@@ -135,8 +135,8 @@ def test_edge_finder_finds_exactly_the_pairs_across_the_panel_edge(edge: str) ->
     r64, on_panel = analytic_ranges(config, edge)
     r = r64.astype(np.float32)
     expected = across_edge_pairs(r64, on_panel, effects)
-    for axis, (a, b) in ((0, (r[:-1, :], r[1:, :])), (1, (r[:, :-1], r[:, 1:]))):
-        found = np.stack(np.unravel_index(_edges(a, b, axis, effects), a.shape), 1)
+    for axis, pairs in ((0, r[:-1, :]), (1, r[:, :-1])):
+        found = np.stack(np.unravel_index(_edges(r, axis, effects), pairs.shape), 1)
         np.testing.assert_array_equal(found, expected[axis][0])
     n0, n1 = len(expected[0][0]), len(expected[1][0])
     assert (n0 > 100 and n1 == 0) if edge == "vertical" else (n1 > 50 and n0 > 5)
@@ -166,7 +166,7 @@ def test_edge_finder_is_the_rule_on_rough_ranges_with_misses(shape: tuple[int, i
         r[rng.random(shape) < 0.1] = np.inf
         for axis, (a, b) in ((0, (r[:-1, :], r[1:, :])), (1, (r[:, :-1], r[:, 1:]))):
             expected = edges_by_the_rule(a, b, axis, effects)
-            np.testing.assert_array_equal(_edges(a, b, axis, effects), expected)
+            np.testing.assert_array_equal(_edges(r, axis, effects), expected)
     assert shape != (40, 30) or len(expected) > 0  # the comparison is not vacuous
 
 

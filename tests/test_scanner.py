@@ -254,3 +254,31 @@ def test_distance_to_surface_is_exact_on_long_thin_faces() -> None:
     off[:, 2] = 7.4 + 0.3 + 0.25  # 0.25 m above the top face
     off[:, 0] = np.clip(off[:, 0], 0.0, 39.0)
     np.testing.assert_allclose(raycaster.distance_to_surface(off), 0.25, atol=1e-6)
+
+
+@pytest.mark.parametrize("min_range_m", [0.3, 0.9])  # every ray returns / the floor nearby is gated
+def test_scan_in_chunks_is_the_scan_in_one_piece(monkeypatch: pytest.MonkeyPatch, min_range_m: float) -> None:
+    """The range pipeline (noise drawn chunk by chunk on a helper thread) changes no draw and no point."""
+    import cpsgraph.sim.scan as scan_module
+    from cpsgraph.sim.scan import ScannerEffectsConfig
+
+    scene = SceneConfig.model_validate({"hall": {"center_xy_m": [0.0, 0.0], "size_xyz_m": [20.0, 20.0, 5.0]}})
+    raycaster = SceneRaycaster.from_scene(scene, TerrainConfig())
+    config = bare_config(
+        mount_xyz_m=(0.1, 0.0, 0.8), min_range_m=min_range_m, range_sigma_m=0.02, range_quantisation_m=0.001,
+        body_mask={"min_xyz_m": (-0.6, -0.45, -0.2), "max_xyz_m": (0.6, 0.45, 0.7)},
+    )  # fmt: skip
+    effects = ScannerEffectsConfig(range_bias_m=0.01, beam_divergence_mrad=4.4, encoder_sigma_deg=0.01)
+    scans, states = [], []
+    for chunk in (10**9, 1000):  # one piece; 33 chunks of 1000 returns
+        monkeypatch.setattr(scan_module, "CHUNK_RETURNS", chunk)
+        rng = np.random.default_rng(5)
+        scans.append([simulate_scan(raycaster, np.eye(4), config, rng, effects) for _ in range(2)])
+        states.append(rng.bit_generator.state)
+    assert states[0] == states[1]
+    for a, b in zip(*scans, strict=True):
+        assert 0 < len(a) < a.n_rays  # the body mask dropped some returns
+        np.testing.assert_array_equal(a.ray_index, b.ray_index)
+        np.testing.assert_array_equal(a.ranges_m, b.ranges_m)
+        np.testing.assert_array_equal(a.points_scanner_xyz, b.points_scanner_xyz)
+        assert b.points_scanner_xyz.flags.c_contiguous and b.ray_index.dtype == a.ray_index.dtype

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
@@ -209,39 +210,43 @@ def _mask_intervals(d64: np.ndarray, T_body_scanner: FloatArray, lo: FloatArray,
     return intervals
 
 
-def _edges(a: np.ndarray, b: np.ndarray, axis: int, effects: ScannerEffectsConfig) -> np.ndarray:
-    """Flat indices (into ``a``) of neighbour pairs across a depth DISCONTINUITY.
+def _edges(grid: np.ndarray, axis: int, effects: ScannerEffectsConfig) -> np.ndarray:
+    """Flat indices of the neighbour pairs along ``axis`` of ``grid`` that cross a depth DISCONTINUITY.
 
-    A jump of min-max gap that is also 4x the neighbouring steps on both sides: a continuous surface
-    seen at grazing incidence has large but smooth steps and is not an edge.  A pair next to a miss
-    (inf - inf = nan) is not an edge either.  The neighbour test runs first, on every pair, in float32
-    passes over a gap array padded with a -1 step at both ends of ``axis`` (a border pair has one
-    neighbour: ``gap > 4 max(-1, other)``); the gap band then only on its few candidates (~500 along
-    the slit in the hall, where the band alone passes 76 k pairs of the grazing floor: 0.5 against
-    1.1 ms, measured).  Same pairs as the band test first, bit for bit.
+    Indices into the pairs' own array: ``grid[:, :-1]`` for axis 1 (along the slit), ``grid[:-1, :]``
+    for axis 0 (across table positions).  A jump of min-max gap that is also 4x the neighbouring steps
+    on both sides: a continuous surface seen at grazing incidence has large but smooth steps and is
+    not an edge.  A pair next to a miss (inf - inf = nan) is not an edge either.
+
+    The neighbour test runs first, on every pair, in contiguous float32 passes over the flat grid:
+    pair ``p`` is ``(p, p + step)``, its gap sits between -1 pads (a border pair has one neighbour:
+    ``gap > 4 max(-1, other)``; along the slit the row-crossing pairs are pads too).  The gap band
+    then only on its few candidates (~500 along the slit in the hall, where the band alone passes
+    76 k pairs of the grazing floor).  Measured at full resolution: 0.5 + 0.3 ms against 1.1 + 0.6 ms
+    for the band first on strided views; the same pairs, bit for bit.
     """
     mid = 0.5 * (effects.mixed_pixel_min_gap_m + effects.mixed_pixel_max_gap_m)
     half = 0.5 * (effects.mixed_pixel_max_gap_m - effects.mixed_pixel_min_gap_m)
-    rows, cols = a.shape
-    if axis == 1:
-        gap = np.empty((rows, cols + 2), dtype=np.float32)
-        gap[:, 0] = gap[:, -1] = -1.0
-        inner, before, after = gap[:, 1:-1], gap[:, :-2], gap[:, 2:]
-    else:
-        gap = np.empty((rows + 2, cols), dtype=np.float32)
-        gap[0, :] = gap[-1, :] = -1.0
-        inner, before, after = gap[1:-1, :], gap[:-2, :], gap[2:, :]
+    rows, cols = grid.shape
+    if (cols if axis == 1 else rows) < 2:
+        return np.zeros(0, dtype=np.intp)
+    flat = np.ascontiguousarray(grid, dtype=np.float32).reshape(-1)
+    n, step = len(flat), 1 if axis == 1 else cols
+    padded = np.empty(n + step, dtype=np.float32)  # step pads, the n - step pairs, step pads
+    padded[:step] = padded[n:] = -1.0
+    gap = padded[step:n]
     with np.errstate(invalid="ignore"):
-        np.subtract(a, b, out=inner)
-        np.abs(inner, out=inner)
-        neighbour = np.maximum(before, after)
+        np.subtract(flat[:-step], flat[step:], out=gap)
+        np.abs(gap, out=gap)
+        if axis == 1:
+            gap[cols - 1 :: cols] = -1.0  # (k, last beam) - (k + 1, first beam): not a pair
+        neighbour = np.maximum(padded[: n - step], padded[2 * step :])
         neighbour *= 4.0
-        candidate = np.flatnonzero(inner > neighbour)
-        if not len(candidate):
-            return candidate
-        band = inner[np.divmod(candidate, cols)] - mid
+        candidate = np.flatnonzero(gap > neighbour)
+        band = np.take(gap, candidate) - mid
         np.abs(band, out=band)
-        return candidate[band < half]
+        edge = candidate[band < half]  # a row-crossing pad: |-1 - mid| >= half
+    return edge - edge // cols if axis == 1 else edge  # (k, j) of the flat grid -> k (cols - 1) + j
 
 
 def _mix_edges(
@@ -259,9 +264,8 @@ def _mix_edges(
     grid = ranges.reshape(shape)
     for axis in (1, 0):
         p = min(1.0, 1e-3 * effects.beam_divergence_mrad / float(spacing_rad[axis]))
-        a = grid[:, :-1] if axis == 1 else grid[:-1, :]
-        b = grid[:, 1:] if axis == 1 else grid[1:, :]
-        edge = _edges(a, b, axis, effects)
+        a = grid[:, :-1] if axis == 1 else grid[:-1, :]  # the pairs' first beams
+        edge = _edges(grid, axis, effects)
         edge = edge[rng.random(len(edge)) < p]
         if not len(edge):
             continue
@@ -278,7 +282,7 @@ _WORKERS: dict[int, ThreadPoolExecutor] = {}
 
 
 def _worker() -> ThreadPoolExecutor:
-    """This process's helper thread (numpy releases the GIL in a random fill, a gather, a product)."""
+    """This process's helper thread (numpy releases the GIL in its random fills)."""
     pid = os.getpid()
     pool = _WORKERS.get(pid)
     if pool is None:
@@ -293,6 +297,18 @@ def _range_noise(rng: np.random.Generator, n: int, sigma_m: float) -> np.ndarray
     return noise
 
 
+def _noise_chunks(rng: np.random.Generator, sizes: list[int], sigma_m: float, out: queue.SimpleQueue) -> None:
+    """The range noise of consecutive chunks, in order (the same draws as one call for all of them)."""
+    try:
+        for n in sizes:
+            out.put(_range_noise(rng, n, sigma_m))
+    except BaseException as error:  # noqa: BLE001 - handed to the consumer, which raises it
+        out.put(error)
+
+
+CHUNK_RETURNS = 32768  # returns per chunk of the range pipeline (~0.8 MB of points: the core's L2)
+
+
 def simulate_scan(
     raycaster: RayCaster,
     T_world_body: Any,
@@ -303,7 +319,7 @@ def simulate_scan(
     """Simulate one full yaw-table scan from a static body pose (one batched float32 ray cast).
 
     The draws, in this order: encoder errors, mixed pixels (per axis: which pairs, weights, sides),
-    range noise (one float32 normal per return).
+    range noise (one float32 normal per return, in ray order).
     """
     effects = effects or ScannerEffectsConfig()
     T_world_body = as_pose_matrix(T_world_body)
@@ -324,29 +340,38 @@ def simulate_scan(
     returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
     n_returned = int(np.count_nonzero(returned))
     every = n_returned == len(returned)  # a closed room: a return's position is its ray
-    # The range noise (2.9 ms for 260 k returns) is drawn on the helper thread while this one gathers
-    # the returns and prepares the body mask; nothing else draws meanwhile.
-    sigma_m = config.range_sigma_m
-    noise = _worker().submit(_range_noise, rng, n_returned, sigma_m) if _THREADS >= 2 and sigma_m > 0.0 else None
-    ray_index = None if every else np.flatnonzero(returned)
-    ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x fancy indexing
-    box = config.body_mask
-    body = None if box is None else _BodyReturns.of(returned, every, d64, T_body_scanner, box)
-    if noise is not None:
-        ranges_f32 += noise.result()
-    elif sigma_m > 0.0:
-        ranges_f32 += _range_noise(rng, n_returned, sigma_m)
-    if effects.range_bias_m:
-        ranges_f32 += effects.range_bias_m
-    quantum_m = config.range_quantisation_m
-    kept = None if body is None else body.kept(ranges_f32, quantum_m)
-    if kept is None:
-        ray_index = np.arange(n_returned) if ray_index is None else ray_index
-    else:
-        ray_index = kept if ray_index is None else np.take(ray_index, kept)
-        ranges_f32 = np.take(ranges_f32, kept)
-    ranges_m = _metres(ranges_f32, quantum_m)
-    points_scanner_xyz = _points(d64, ray_index, ranges_m)
+    bounds = list(range(0, n_returned, CHUNK_RETURNS)) + [n_returned]
+    chunks = list(zip(bounds[:-1], bounds[1:], strict=True))
+    noise: queue.SimpleQueue | None = None
+    job = None
+    if config.range_sigma_m > 0.0 and len(chunks) > 1:
+        # Pipeline: the helper thread draws the noise of chunk after chunk (compute-bound, 2.6 ms for
+        # 260 k returns) while this one gates, masks and forms the points of the chunks already drawn
+        # (memory-bound, ~4 ms); nothing else draws meanwhile.
+        noise = queue.SimpleQueue()
+        job = _worker().submit(_noise_chunks, rng, [hi - lo for lo, hi in chunks], config.range_sigma_m, noise)
+    try:
+        ray_index = None if every else np.flatnonzero(returned)
+        ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x fancy indexing
+        box = config.body_mask
+        body = None if box is None else _BodyReturns.of(returned, every, d64, T_body_scanner, box)
+        out = _Returns(n_returned, d64, ray_index, config.range_quantisation_m)
+        for lo, hi in chunks:
+            chunk = ranges_f32[lo:hi]
+            if noise is not None:
+                drawn = noise.get()
+                if isinstance(drawn, BaseException):
+                    raise drawn
+                chunk += drawn
+            elif config.range_sigma_m > 0.0:
+                chunk += _range_noise(rng, hi - lo, config.range_sigma_m)
+            if effects.range_bias_m:
+                chunk += effects.range_bias_m
+            out.add(lo, hi, ranges_f32, None if body is None else body.kept(ranges_f32, lo, hi, out.quantum_m))
+    finally:
+        if job is not None:
+            job.result()  # the generator is the caller's again only once every chunk is drawn
+    ray_index, ranges_m, points_scanner_xyz = out.arrays()
 
     if len(points_scanner_xyz) == 0:
         logger.warning(
@@ -359,9 +384,6 @@ def simulate_scan(
     return ScanPoints(points_scanner_xyz, T_body_scanner, ranges_m, ray_index, len(d64))
 
 
-_THREADS = 2
-
-
 def _metres(ranges_f32: np.ndarray, quantum_m: float) -> np.ndarray:
     """Float64 ranges (float32 holds 80 m to 5 um, the cast's own precision), rounded to ``quantum_m`` if > 0."""
     ranges_m = ranges_f32.astype(np.float64)
@@ -370,37 +392,56 @@ def _metres(ranges_f32: np.ndarray, quantum_m: float) -> np.ndarray:
     return ranges_m
 
 
-def _points_into(d64: np.ndarray, ray_index: np.ndarray, ranges_m: np.ndarray, out: np.ndarray) -> None:
-    np.take(d64, ray_index, axis=0, out=out, mode="clip")  # indices are valid; "raise" would buffer out
-    np.multiply(out, ranges_m[:, None], out=out)
+class _Returns:
+    """The scan's outputs, written chunk by chunk: ray indices, float64 ranges and the nominal points ``r d``.
 
+    Allocated for every return and shrunk in place at the end (the body mask drops ~20 % at full
+    resolution): one pass over each output, while its chunk is still in cache.
+    """
 
-def _points(d64: np.ndarray, ray_index: np.ndarray, ranges_m: np.ndarray) -> np.ndarray:
-    """The nominal model's points ``r d`` (origin on the axis), half of them on the helper thread."""
-    points = np.empty((len(ray_index), 3))
-    half = len(ray_index) // 2 if _THREADS else 0
-    job = _worker().submit(_points_into, d64, ray_index[half:], ranges_m[half:], points[half:]) if half else None
-    _points_into(
-        d64,
-        ray_index[:half] if half else ray_index,
-        ranges_m[:half] if half else ranges_m,
-        points[:half] if half else points,
-    )
-    if job is not None:
-        job.result()
-    return points
+    def __init__(self, n_returned: int, d64: np.ndarray, ray_index: np.ndarray | None, quantum_m: float) -> None:
+        self.d64, self.ray_index, self.quantum_m = d64, ray_index, quantum_m
+        self._rays = np.empty(n_returned, dtype=np.intp)
+        self._ranges_m = np.empty(n_returned)
+        self._points = np.empty((n_returned, 3))
+        self._n = 0
+
+    def add(self, lo: int, hi: int, ranges_f32: np.ndarray, kept: np.ndarray | None) -> None:
+        """The returns ``lo:hi`` (positions), or only those ``kept`` (sorted positions within them)."""
+        n, m = self._n, hi - lo if kept is None else len(kept)
+        rays, ranges_m, points = self._rays[n : n + m], self._ranges_m[n : n + m], self._points[n : n + m]
+        if kept is None:
+            rays[:] = np.arange(lo, hi) if self.ray_index is None else self.ray_index[lo:hi]
+            ranges_m[:] = ranges_f32[lo:hi]  # float32 -> float64, exact
+        else:
+            rays[:] = kept if self.ray_index is None else np.take(self.ray_index, kept)
+            ranges_m[:] = np.take(ranges_f32, kept)
+        if self.quantum_m > 0.0:
+            np.divide(ranges_m, self.quantum_m, out=ranges_m)
+            np.round(ranges_m, out=ranges_m)
+            np.multiply(ranges_m, self.quantum_m, out=ranges_m)
+        np.take(self.d64, rays, axis=0, out=points, mode="clip")  # the nominal model: origin on the axis
+        np.multiply(points.T, ranges_m, out=points.T, order="C")  # ("clip": valid indices; "raise" buffers out)
+        self._n = n + m
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._n < len(self._rays):  # no view of them is alive: realloc shrinks them where they are
+            self._rays.resize(self._n, refcheck=False)
+            self._ranges_m.resize(self._n, refcheck=False)
+            self._points.resize((self._n, 3), refcheck=False)
+        return self._rays, self._ranges_m, self._points
 
 
 @dataclass(frozen=True)
 class _BodyReturns:
     """The returns that may lie inside the body box: their positions among the returns and range intervals.
 
-    Prepared from the gating alone (no range needed), while the range noise is drawn; :meth:`kept`
+    Prepared from the gating alone (no range needed) while the first noise is drawn; :meth:`kept`
     then compares the measured ranges (in the nominal model, as the instrument would) at these
     positions only.
     """
 
-    at: np.ndarray  # positions among the returns
+    at: np.ndarray  # positions among the returns, sorted
     intervals: _MaskIntervals  # of the rays at those positions
     n_returned: int
 
@@ -420,17 +461,20 @@ class _BodyReturns:
         at = np.take(position, mask.rays[hit])
         return cls(at, _MaskIntervals(*(getattr(mask, f.name)[hit] for f in fields(mask))), n_returned)
 
-    def kept(self, ranges_f32: np.ndarray, quantum_m: float) -> np.ndarray | None:
-        """Positions of the returns outside the box, in order; None when none is inside."""
-        box = self.intervals
+    def kept(self, ranges_f32: np.ndarray, lo: int, hi: int, quantum_m: float) -> np.ndarray | None:
+        """Positions in ``lo:hi`` of the returns outside the box, sorted; None when none of them is inside."""
+        a, b = np.searchsorted(self.at, (lo, hi))
+        at, box = self.at[a:b], self.intervals
+        r = np.take(ranges_f32, at)
         if quantum_m > 0.0:
-            r = _metres(np.take(ranges_f32, self.at), quantum_m)
-            inside = self.at[(r >= box.r_in_m) & (r <= box.r_out_m)]
+            r = _metres(r, quantum_m)
+            inside = at[(r >= box.r_in_m[a:b]) & (r <= box.r_out_m[a:b])]
         else:  # the float64 test on float32 ranges, exactly
-            r32 = np.take(ranges_f32, self.at)
-            inside = self.at[(r32 >= box.r_in_f32) & (r32 <= box.r_out_f32)]
+            inside = at[(r >= box.r_in_f32[a:b]) & (r <= box.r_out_f32[a:b])]
         if not len(inside):
             return None
-        keep = np.ones(self.n_returned, bool)
-        keep[inside] = False
-        return np.flatnonzero(keep)
+        keep = np.ones(hi - lo, bool)
+        keep[inside - lo] = False
+        kept = np.flatnonzero(keep)
+        kept += lo
+        return kept
