@@ -9,11 +9,19 @@ Side by side in one process, interleaved so that both see the same machine load:
   mixed pixels at edges, yaw-table axis offset and encoder error): ray generation, the cast, the
   effects, noise, gating, body mask.
 
-Goals: scan / raw <= 2 (issue 10; was 4.9x: 82 ms vs 16.8 ms, then 2.40x) and >= 100x faster than the
-real scanner.  Where the time beyond the cast went (stage minima at full resolution, indoor hall): the
-body mask's rotated point-in-box test 8 + 4 ms (now a range interval per ray, cached: 2.5 ms), the ray
-table's strided column writes 4.5 ms (now one batched matmul into a reused buffer: 1 ms), range noise
-2.8 ms, mixed-pixel edge finder 2 ms, points 2 ms.
+Goals: scan / raw <= 2 (issue 10; was 4.9x: 82 ms vs 16.8 ms, then 2.40x, then 2.06-2.34x on an idle
+machine) and >= 100x faster than the real scanner.  The idle machine is the hard case: Open3D casts on
+both cores, the rest of the scan runs on one or two, so the ratio is higher idle than loaded.  The
+load average is printed with the figures; compare runs at similar loads.
+
+Where the time beyond the cast goes (full resolution, indoor hall, 2 cores at load ~1; medians of 28
+scans side by side with the serial code it replaced): 9.1 ms against 15.2 ms.  Ray table 1.2-1.4 ms (one
+batched float32 matmul into a reused buffer), mixed pixels 1.2 ms (was 2.0: the edge finder's neighbour
+test first, contiguous passes), then 6.2 ms (was 11.6) for the range pipeline: the range noise (2.6 ms
+of float32 normals, one generator stream) drawn chunk by chunk on a helper thread while the main thread
+tests the body box (float32 bounds per candidate ray) and writes the ray indices, ranges and points.
+Earlier: the body mask's rotated point-in-box test 8 + 4 ms (then a range
+interval per ray, cached: 2.5 ms), the ray table's strided column writes 4.5 ms.
 """
 
 from __future__ import annotations

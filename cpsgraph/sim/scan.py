@@ -22,6 +22,18 @@ What the scan gets wrong, beyond the white range noise of the sensor config (``r
 The scan is cast once, in float32 (Open3D's precision), with the table effects applied to the rays'
 origins and directions; the points are reported through the NOMINAL model (origin on the axis,
 nominal table angles), as the real instrument would report them.
+
+Speed (issue 10: a scan within 2x of Open3D's raw ``cast_rays`` on the same rays, measured by
+``benchmarks/bench_scanner.py``).  On 2 idle cores the cast (~12 ms for 361 x 720 rays) uses both,
+the rest one or two, so the idle machine is the hard case.  Beyond the cast, full resolution, indoor
+hall (medians of 28 scans, measured side by side with the serial code it replaces): the ray table
+1.2-1.4 ms (one batched float32 matmul into a reused buffer), mixed pixels 1.2 ms (the edge finder's
+neighbour test first, in contiguous passes; was 2.0), then 6.2 ms (was 11.6) for a pipeline over chunks
+of returns: a helper thread draws the range noise (2.6 ms of float32 normals, the largest stage; one
+generator stream, so one thread) while this thread tests the body box (float32 bounds per candidate
+ray, cached per mount) and writes ray indices, float64 ranges and points once each.  Same draws, in
+the same order, as one serial pass: points, ranges, ray indices and the generator state after a scan
+are bit for bit those of the serial code (tests/test_scanner.py compares chunked and whole).
 """
 
 from __future__ import annotations
@@ -297,16 +309,52 @@ def _range_noise(rng: np.random.Generator, n: int, sigma_m: float) -> np.ndarray
     return noise
 
 
-def _noise_chunks(rng: np.random.Generator, sizes: list[int], sigma_m: float, out: queue.SimpleQueue) -> None:
-    """The range noise of consecutive chunks, in order (the same draws as one call for all of them)."""
+def _measure(chunk: np.ndarray, rng: np.random.Generator, sigma_m: float, bias_m: float) -> None:
+    """True ranges to measured ones, in place: range noise (one float32 normal per return), then the bias."""
+    if sigma_m > 0.0:
+        chunk += _range_noise(rng, len(chunk), sigma_m)
+    if bias_m:
+        chunk += bias_m
+
+
+def _measure_chunks(
+    true_range_m: np.ndarray,
+    ray_index: np.ndarray | None,
+    chunks: list[tuple[int, int]],
+    rng: np.random.Generator,
+    sigma_m: float,
+    bias_m: float,
+    done: queue.SimpleQueue,
+) -> None:
+    """The helper thread's part of the range pipeline: the returns' ranges, then chunk after chunk measured.
+
+    Puts the ranges array, then the end of each chunk once it is measured (the draws of one call
+    for all chunks: the fill is sequential), or the error that stopped it.
+    """
     try:
-        for n in sizes:
-            out.put(_range_noise(rng, n, sigma_m))
+        ranges_f32 = true_range_m.copy() if ray_index is None else np.take(true_range_m, ray_index)
+        done.put(ranges_f32)
+        for lo, hi in chunks:
+            _measure(ranges_f32[lo:hi], rng, sigma_m, bias_m)
+            done.put(hi)
     except BaseException as error:  # noqa: BLE001 - handed to the consumer, which raises it
-        out.put(error)
+        done.put(error)
 
 
-CHUNK_RETURNS = 32768  # returns per chunk of the range pipeline (~0.8 MB of points: the core's L2)
+def _next(done: queue.SimpleQueue) -> Any:
+    item = done.get()
+    if isinstance(item, BaseException):
+        raise item
+    return item
+
+
+CHUNK_RETURNS = 32768  # returns per chunk of the range pipeline (~0.8 MB of points, in the core's L2)
+
+
+def _chunks(n_returned: int) -> list[tuple[int, int]]:
+    """Consecutive (lo, hi) positions of the returns: half a chunk first (less to wait for), then full ones."""
+    bounds = [0, *range(min(CHUNK_RETURNS // 2, n_returned), n_returned, CHUNK_RETURNS), n_returned]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
 def simulate_scan(
@@ -340,33 +388,29 @@ def simulate_scan(
     returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
     n_returned = int(np.count_nonzero(returned))
     every = n_returned == len(returned)  # a closed room: a return's position is its ray
-    bounds = list(range(0, n_returned, CHUNK_RETURNS)) + [n_returned]
-    chunks = list(zip(bounds[:-1], bounds[1:], strict=True))
-    noise: queue.SimpleQueue | None = None
-    job = None
-    if config.range_sigma_m > 0.0 and len(chunks) > 1:
-        # Pipeline: the helper thread draws the noise of chunk after chunk (compute-bound, 2.6 ms for
-        # 260 k returns) while this one gates, masks and forms the points of the chunks already drawn
-        # (memory-bound, ~4 ms); nothing else draws meanwhile.
-        noise = queue.SimpleQueue()
-        job = _worker().submit(_noise_chunks, rng, [hi - lo for lo, hi in chunks], config.range_sigma_m, noise)
+    ray_index = None if every else np.flatnonzero(returned)
+    chunks = _chunks(n_returned)
+    sigma_m, bias_m = config.range_sigma_m, effects.range_bias_m
+    # The range pipeline: the helper thread draws the noise chunk after chunk (compute-bound: 2.6 ms
+    # for 260 k returns) while this thread masks and forms the points of the chunks measured
+    # (memory-bound, ~3 ms); nothing else draws meanwhile.  Measured ranges and points: the same.
+    done = queue.SimpleQueue() if sigma_m > 0.0 and len(chunks) > 1 else None
+    job = None if done is None else _worker().submit(
+        _measure_chunks, true_range_m, ray_index, chunks, rng, sigma_m, bias_m, done
+    )  # fmt: skip
     try:
-        ray_index = None if every else np.flatnonzero(returned)
-        ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x fancy indexing
         box = config.body_mask
         body = None if box is None else _BodyReturns.of(returned, every, d64, T_body_scanner, box)
         out = _Returns(n_returned, d64, ray_index, config.range_quantisation_m)
+        if done is None:
+            ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x [index]
+        else:
+            ranges_f32 = _next(done)
         for lo, hi in chunks:
-            chunk = ranges_f32[lo:hi]
-            if noise is not None:
-                drawn = noise.get()
-                if isinstance(drawn, BaseException):
-                    raise drawn
-                chunk += drawn
-            elif config.range_sigma_m > 0.0:
-                chunk += _range_noise(rng, hi - lo, config.range_sigma_m)
-            if effects.range_bias_m:
-                chunk += effects.range_bias_m
+            if done is None:
+                _measure(ranges_f32[lo:hi], rng, sigma_m, bias_m)
+            else:
+                _next(done)
             out.add(lo, hi, ranges_f32, None if body is None else body.kept(ranges_f32, lo, hi, out.quantum_m))
     finally:
         if job is not None:
