@@ -43,7 +43,7 @@ import os
 import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -400,7 +400,8 @@ def simulate_scan(
     )  # fmt: skip
     try:
         box = config.body_mask
-        body = None if box is None else _BodyReturns.of(returned, every, d64, T_body_scanner, box)
+        quantised = config.range_quantisation_m > 0.0
+        body = None if box is None else _BodyReturns.of(returned, ray_index, d64, T_body_scanner, box, quantised)
         out = _Returns(n_returned, d64, ray_index, config.range_quantisation_m)
         if done is None:
             ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x [index]
@@ -482,39 +483,45 @@ class _BodyReturns:
 
     Prepared from the gating alone (no range needed) while the first noise is drawn; :meth:`kept`
     then compares the measured ranges (in the nominal model, as the instrument would) at these
-    positions only.
+    positions only: against the float64 interval of each ray when the ranges are quantised (a float64
+    step), else against its float32 bounds (the same test on float32 ranges, without a conversion).
     """
 
     at: np.ndarray  # positions among the returns, sorted
-    intervals: _MaskIntervals  # of the rays at those positions
+    r_in: np.ndarray  # the interval of the ray at each position
+    r_out: np.ndarray
     n_returned: int
 
     @classmethod
     def of(
-        cls, returned: np.ndarray, every: bool, d64: np.ndarray, T_body_scanner: FloatArray, box: BodyMaskConfig
+        cls,
+        returned: np.ndarray,
+        ray_index: np.ndarray | None,
+        d64: np.ndarray,
+        T_body_scanner: FloatArray,
+        box: BodyMaskConfig,
+        quantised: bool,
     ) -> _BodyReturns:
-        """``returned``: (n_rays,) bool, the gating; ``every``: all of it True."""
+        """``returned``: (n_rays,) bool, the gating; ``ray_index``: its rays, None when all of them."""
         mask = _mask_intervals(d64, T_body_scanner, np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float))
-        if every:
-            return cls(mask.rays, mask, len(returned))
-        # Position of every ray among the returns: a cumulative count (0.8 ms; searchsorted took 4.6 ms).
-        position = np.cumsum(returned, dtype=np.int32)
-        n_returned = int(position[-1]) if len(position) else 0
-        position -= 1
-        hit = np.take(returned, mask.rays)
-        at = np.take(position, mask.rays[hit])
-        return cls(at, _MaskIntervals(*(getattr(mask, f.name)[hit] for f in fields(mask))), n_returned)
+        r_in, r_out = (mask.r_in_m, mask.r_out_m) if quantised else (mask.r_in_f32, mask.r_out_f32)
+        if ray_index is None:
+            return cls(mask.rays, r_in, r_out, len(returned))
+        hit = np.flatnonzero(np.take(returned, mask.rays))  # the candidates that returned
+        rays = np.take(mask.rays, hit)
+        # Position of every return among the returns, scattered (0.6 ms; a cumulative count 1.5 ms).
+        position = np.empty(len(returned), dtype=np.intp)
+        position[ray_index] = np.arange(len(ray_index))
+        return cls(np.take(position, rays), np.take(r_in, hit), np.take(r_out, hit), len(ray_index))
 
     def kept(self, ranges_f32: np.ndarray, lo: int, hi: int, quantum_m: float) -> np.ndarray | None:
         """Positions in ``lo:hi`` of the returns outside the box, sorted; None when none of them is inside."""
         a, b = np.searchsorted(self.at, (lo, hi))
-        at, box = self.at[a:b], self.intervals
+        at = self.at[a:b]
         r = np.take(ranges_f32, at)
         if quantum_m > 0.0:
             r = _metres(r, quantum_m)
-            inside = at[(r >= box.r_in_m[a:b]) & (r <= box.r_out_m[a:b])]
-        else:  # the float64 test on float32 ranges, exactly
-            inside = at[(r >= box.r_in_f32[a:b]) & (r <= box.r_out_f32[a:b])]
+        inside = at[(r >= self.r_in[a:b]) & (r <= self.r_out[a:b])]
         if not len(inside):
             return None
         keep = np.ones(hi - lo, bool)
