@@ -166,20 +166,35 @@ def _ray_buffer(n_rays: int) -> np.ndarray | None:
 
 
 @dataclass(frozen=True)
-class _MaskIntervals:
-    """The rays that can end inside the body box and the range interval in which they do.
+class _BodyBox:
+    """Per ray of the direction table, the range interval in which its return lies inside the body box.
 
     In the nominal model a return is the point ``r d`` of the scanner frame, ``t + r R d`` of the
     body: inside the box exactly for ``r`` in the slab interval ``[r_in, r_out]`` of its ray (a
-    ray meets a convex box in one interval), so the mask is two comparisons per candidate ray
-    instead of a rotated point and six per return (8 + 4 ms at full resolution, measured).
+    ray meets a convex box in one interval; empty: ``+inf, -inf``), so the mask is two comparisons
+    per return instead of a rotated point and six (8 + 4 ms at full resolution, measured).  Dense
+    over the table: a chunk of returns reads its rays' bounds as a slice when every ray returned.
     """
 
-    rays: np.ndarray  # sorted indices into the direction table
     r_in_m: np.ndarray
     r_out_m: np.ndarray
     r_in_f32: np.ndarray  # the least float32 >= r_in_m: for a float32 r, r >= r_in_m exactly when r >= r_in_f32
     r_out_f32: np.ndarray  # the greatest float32 <= r_out_m
+
+    def kept(self, ranges: np.ndarray, rays: slice | np.ndarray, quantum_m: float) -> np.ndarray | None:
+        """Indices into ``ranges`` (measured, float32, of the rays ``rays``) outside the box; None: all of them."""
+        if quantum_m > 0.0:  # the instrument's rounded ranges against the float64 intervals
+            r, r_in, r_out = _metres(ranges, quantum_m), self.r_in_m, self.r_out_m
+        else:  # the float64 test on float32 ranges, exactly
+            r, r_in, r_out = ranges, self.r_in_f32, self.r_out_f32
+        if isinstance(rays, slice):
+            r_in, r_out = r_in[rays], r_out[rays]
+        else:
+            r_in, r_out = np.take(r_in, rays), np.take(r_out, rays)
+        keep = np.less(r, r_in)  # not in [r_in, r_out]: ranges and bounds are never nan
+        keep |= np.greater(r, r_out)
+        kept = np.flatnonzero(keep)
+        return None if len(kept) == len(keep) else kept
 
 
 def _float32_bounds(r_in_m: np.ndarray, r_out_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -192,10 +207,11 @@ def _float32_bounds(r_in_m: np.ndarray, r_out_m: np.ndarray) -> tuple[np.ndarray
     return r_in, r_out
 
 
-_MASKS: dict[tuple, tuple[np.ndarray, _MaskIntervals]] = {}
+_MASKS: dict[tuple, tuple[np.ndarray, _BodyBox]] = {}
 
 
-def _mask_intervals(d64: np.ndarray, T_body_scanner: FloatArray, lo: FloatArray, hi: FloatArray) -> _MaskIntervals:
+def _body_box(d64: np.ndarray, T_body_scanner: FloatArray, box: BodyMaskConfig) -> _BodyBox:
+    lo, hi = np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float)
     key = (id(d64), T_body_scanner.tobytes(), lo.tobytes(), hi.tobytes())
     cached = _MASKS.get(key)
     if cached is not None and cached[0] is d64:
@@ -214,12 +230,13 @@ def _mask_intervals(d64: np.ndarray, T_body_scanner: FloatArray, lo: FloatArray,
         b = np.where(parallel, np.where(outside, -np.inf, np.inf), b)
         np.maximum(r_in, np.minimum(a, b), out=r_in)
         np.minimum(r_out, np.maximum(a, b), out=r_out)
-    rays = np.flatnonzero((r_in <= r_out) & (r_out >= 0.0))  # a measured range is never negative
-    intervals = _MaskIntervals(rays, r_in[rays], r_out[rays], *_float32_bounds(r_in[rays], r_out[rays]))
-    if len(_MASKS) >= 16:  # a few mounts per process; never grow without bound
+    missed = ~((r_in <= r_out) & (r_out >= 0.0))  # a measured range is never negative
+    r_in[missed], r_out[missed] = np.inf, -np.inf
+    body_box = _BodyBox(r_in, r_out, *_float32_bounds(r_in, r_out))
+    if len(_MASKS) >= 4:  # a few mounts per process (6 bytes x 4 per ray each); never grow without bound
         _MASKS.clear()
-    _MASKS[key] = (d64, intervals)
-    return intervals
+    _MASKS[key] = (d64, body_box)
+    return body_box
 
 
 def _edges(grid: np.ndarray, axis: int, effects: ScannerEffectsConfig) -> np.ndarray:
@@ -400,8 +417,7 @@ def simulate_scan(
     )  # fmt: skip
     try:
         box = config.body_mask
-        quantised = config.range_quantisation_m > 0.0
-        body = None if box is None else _BodyReturns.of(returned, ray_index, d64, T_body_scanner, box, quantised)
+        body = None if box is None else _body_box(d64, T_body_scanner, box)
         out = _Returns(n_returned, d64, ray_index, config.range_quantisation_m)
         if done is None:
             ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x [index]
@@ -412,7 +428,9 @@ def simulate_scan(
                 _measure(ranges_f32[lo:hi], rng, sigma_m, bias_m)
             else:
                 _next(done)
-            out.add(lo, hi, ranges_f32, None if body is None else body.kept(ranges_f32, lo, hi, out.quantum_m))
+            rays = slice(lo, hi) if ray_index is None else ray_index[lo:hi]
+            kept = None if body is None else body.kept(ranges_f32[lo:hi], rays, out.quantum_m)
+            out.add(lo, hi, ranges_f32, kept)
     finally:
         if job is not None:
             job.result()  # the generator is the caller's again only once every chunk is drawn
@@ -452,15 +470,18 @@ class _Returns:
         self._n = 0
 
     def add(self, lo: int, hi: int, ranges_f32: np.ndarray, kept: np.ndarray | None) -> None:
-        """The returns ``lo:hi`` (positions), or only those ``kept`` (sorted positions within them)."""
+        """The returns at positions ``lo:hi``, or only those ``kept`` (sorted indices into the chunk)."""
         n, m = self._n, hi - lo if kept is None else len(kept)
         rays, ranges_m, points = self._rays[n : n + m], self._ranges_m[n : n + m], self._points[n : n + m]
         if kept is None:
             rays[:] = np.arange(lo, hi) if self.ray_index is None else self.ray_index[lo:hi]
             ranges_m[:] = ranges_f32[lo:hi]  # float32 -> float64, exact
         else:
-            rays[:] = kept if self.ray_index is None else np.take(self.ray_index, kept)
-            ranges_m[:] = np.take(ranges_f32, kept)
+            if self.ray_index is None:
+                np.add(kept, lo, out=rays)
+            else:
+                np.take(self.ray_index[lo:hi], kept, out=rays, mode="clip")
+            ranges_m[:] = np.take(ranges_f32[lo:hi], kept)
         if self.quantum_m > 0.0:
             np.divide(ranges_m, self.quantum_m, out=ranges_m)
             np.round(ranges_m, out=ranges_m)
@@ -475,57 +496,3 @@ class _Returns:
             self._ranges_m.resize(self._n, refcheck=False)
             self._points.resize((self._n, 3), refcheck=False)
         return self._rays, self._ranges_m, self._points
-
-
-@dataclass(frozen=True)
-class _BodyReturns:
-    """The returns that may lie inside the body box: their positions among the returns and range intervals.
-
-    Prepared from the gating alone (no range needed) while the first noise is drawn; :meth:`kept`
-    then compares the measured ranges (in the nominal model, as the instrument would) at these
-    positions only: against the float64 interval of each ray when the ranges are quantised (a float64
-    step), else against its float32 bounds (the same test on float32 ranges, without a conversion).
-    """
-
-    at: np.ndarray  # positions among the returns, sorted
-    r_in: np.ndarray  # the interval of the ray at each position
-    r_out: np.ndarray
-    n_returned: int
-
-    @classmethod
-    def of(
-        cls,
-        returned: np.ndarray,
-        ray_index: np.ndarray | None,
-        d64: np.ndarray,
-        T_body_scanner: FloatArray,
-        box: BodyMaskConfig,
-        quantised: bool,
-    ) -> _BodyReturns:
-        """``returned``: (n_rays,) bool, the gating; ``ray_index``: its rays, None when all of them."""
-        mask = _mask_intervals(d64, T_body_scanner, np.asarray(box.min_xyz_m, float), np.asarray(box.max_xyz_m, float))
-        r_in, r_out = (mask.r_in_m, mask.r_out_m) if quantised else (mask.r_in_f32, mask.r_out_f32)
-        if ray_index is None:
-            return cls(mask.rays, r_in, r_out, len(returned))
-        hit = np.flatnonzero(np.take(returned, mask.rays))  # the candidates that returned
-        rays = np.take(mask.rays, hit)
-        # Position of every return among the returns, scattered (0.6 ms; a cumulative count 1.5 ms).
-        position = np.empty(len(returned), dtype=np.intp)
-        position[ray_index] = np.arange(len(ray_index))
-        return cls(np.take(position, rays), np.take(r_in, hit), np.take(r_out, hit), len(ray_index))
-
-    def kept(self, ranges_f32: np.ndarray, lo: int, hi: int, quantum_m: float) -> np.ndarray | None:
-        """Positions in ``lo:hi`` of the returns outside the box, sorted; None when none of them is inside."""
-        a, b = np.searchsorted(self.at, (lo, hi))
-        at = self.at[a:b]
-        r = np.take(ranges_f32, at)
-        if quantum_m > 0.0:
-            r = _metres(r, quantum_m)
-        inside = at[(r >= self.r_in[a:b]) & (r <= self.r_out[a:b])]
-        if not len(inside):
-            return None
-        keep = np.ones(hi - lo, bool)
-        keep[inside - lo] = False
-        kept = np.flatnonzero(keep)
-        kept += lo
-        return kept
