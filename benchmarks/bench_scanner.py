@@ -14,12 +14,12 @@ machine) and >= 100x faster than the real scanner.  The idle machine is the hard
 both cores, the rest of the scan runs on one or two, so the ratio is higher idle than loaded.  The
 load average is printed with the figures; compare runs at similar loads.
 
-Where the time beyond the cast goes (full resolution, indoor hall, 2 cores at load ~1; medians of 28
-scans side by side with the serial code it replaced): 9.1 ms against 15.2 ms.  Ray table 1.2-1.4 ms (one
-batched float32 matmul into a reused buffer), mixed pixels 1.2 ms (was 2.0: the edge finder's neighbour
-test first, contiguous passes), then 6.2 ms (was 11.6) for the range pipeline: the range noise (2.6 ms
-of float32 normals, one generator stream) drawn chunk by chunk on a helper thread while the main thread
-tests the body box (float32 bounds per candidate ray) and writes the ray indices, ranges and points.
+Where the time beyond the cast goes (full resolution, indoor hall, load < 0.5; medians of 28 scans side
+by side with the serial code it replaced): 7.8 ms against 13.8.  Ray table 1.2-1.4 ms (one batched
+float32 matmul into a reused buffer), mixed pixels 1.2 ms (was 1.9: the edge finder's neighbour test
+first, contiguous passes), then 5.0 ms (was 10.5) for the range pipeline: the range noise (2.6 ms of
+float32 normals, one generator stream) drawn chunk by chunk on a helper thread while the main thread
+tests the body box (two float32 comparisons per return) and writes the ray indices, ranges and points.
 Earlier: the body mask's rotated point-in-box test 8 + 4 ms (then a range
 interval per ray, cached: 2.5 ms), the ray table's strided column writes 4.5 ms.
 """

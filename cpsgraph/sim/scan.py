@@ -26,14 +26,15 @@ nominal table angles), as the real instrument would report them.
 Speed (issue 10: a scan within 2x of Open3D's raw ``cast_rays`` on the same rays, measured by
 ``benchmarks/bench_scanner.py``).  On 2 idle cores the cast (~12 ms for 361 x 720 rays) uses both,
 the rest one or two, so the idle machine is the hard case.  Beyond the cast, full resolution, indoor
-hall (medians of 28 scans, measured side by side with the serial code it replaces): the ray table
-1.2-1.4 ms (one batched float32 matmul into a reused buffer), mixed pixels 1.2 ms (the edge finder's
-neighbour test first, in contiguous passes; was 2.0), then 6.2 ms (was 11.6) for a pipeline over chunks
-of returns: a helper thread draws the range noise (2.6 ms of float32 normals, the largest stage; one
-generator stream, so one thread) while this thread tests the body box (float32 bounds per candidate
-ray, cached per mount) and writes ray indices, float64 ranges and points once each.  Same draws, in
-the same order, as one serial pass: points, ranges, ray indices and the generator state after a scan
-are bit for bit those of the serial code (tests/test_scanner.py compares chunked and whole).
+hall (medians of 28 scans, side by side with the serial code it replaced, load < 0.5): 7.8 ms against
+13.8.  The ray table 1.2-1.4 ms (one batched float32 matmul into a reused buffer), mixed pixels 1.2 ms
+(was 1.9: the edge finder's neighbour test first, in contiguous passes), then 5.0 ms (was 10.5) for a
+pipeline over chunks of returns: a helper thread draws the range noise (2.6 ms of float32 normals, the
+largest stage; one generator stream, so one thread) while this thread tests the body box (two float32
+comparisons per return against per-ray bounds cached per mount) and writes ray indices, float64 ranges
+and points once each.  Same draws, in the same order, as one serial pass: points, ranges, ray indices
+and the generator state after a scan are bit for bit those of the serial code (tests/test_scanner.py
+compares chunked and whole).
 """
 
 from __future__ import annotations
