@@ -429,8 +429,8 @@ def simulate_scan(
                 _measure(ranges_f32[lo:hi], rng, sigma_m, bias_m)
             else:
                 _next(done)
-            rays = slice(lo, hi) if ray_index is None else ray_index[lo:hi]
-            kept = None if body is None else body.kept(ranges_f32[lo:hi], rays, out.quantum_m)
+            chunk_rays = slice(lo, hi) if ray_index is None else ray_index[lo:hi]
+            kept = None if body is None else body.kept(ranges_f32[lo:hi], chunk_rays, out.quantum_m)
             out.add(lo, hi, ranges_f32, kept)
     finally:
         if job is not None:
