@@ -40,7 +40,8 @@ def setting(tmp_path_factory: pytest.TempPathFactory) -> dict:
     calibration = _calibration()
     job = TrialJob(
         loaded.mapping, loaded.scene, loaded.terrain, SEED, loaded.config.icp, calibration,
-        ("cps", "cps_icp", "dead_reckoning"), None,  # None: map accuracy on every raw point, as `cpsgraph map`
+        ("cps", "cps_bp", "cps_icp", "dead_reckoning"),
+        None,  # None: map accuracy on every raw point, as `cpsgraph map`
     )
     result = run_trial(job)
     # the same campaign (same seed: same log and scans) written as a campaign folder
@@ -76,6 +77,17 @@ def test_compare_cps_is_the_pipeline_solve_stage_on_the_folder(setting: dict) ->
     solution, _, figures = solve_stage(folder, MapOptions(landmarks=False))
     assert figures["landmark_shots_dropped"] > 0
     np.testing.assert_array_equal(result["methods"]["cps"]["errors_m"], _errors_m(solution, folder, setting["truth"]))
+
+
+def test_compare_back_projection_is_the_solve_stage_of_the_folder_with_its_landmarks(setting: dict) -> None:
+    """The log with its 360-degree landmark prisms, written and read back, re-solves to the trial's cps_bp."""
+    folder, result = setting["folder"], setting["result"]
+    solution, _, figures = solve_stage(folder, MapOptions(landmarks=True))
+    assert figures["landmark_shots_used"] > 0 and figures["landmark_shots_dropped"] == 0
+    np.testing.assert_array_equal(
+        result["methods"]["cps_bp"]["errors_m"], _errors_m(solution, folder, setting["truth"])
+    )
+    assert np.max(result["methods"]["cps_bp"]["errors_m"]) < np.max(result["methods"]["cps"]["errors_m"])
 
 
 def test_compare_cps_icp_is_the_pipeline_refine_stage_on_the_folder(setting: dict) -> None:
