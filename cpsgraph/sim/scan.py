@@ -350,6 +350,7 @@ def _measure_chunks(
     for all chunks: the fill is sequential), or the error that stopped it.
     """
     try:
+        # np.take: ~10x faster than fancy indexing here
         ranges_f32 = true_range_m.copy() if ray_index is None else np.take(true_range_m, ray_index)
         done.put(ranges_f32)
         for lo, hi in chunks:
@@ -405,30 +406,26 @@ def simulate_scan(
 
     returned = (true_range_m >= config.min_range_m) & (true_range_m <= config.max_range_m)
     n_returned = int(np.count_nonzero(returned))
-    every = n_returned == len(returned)  # a closed room: a return's position is its ray
-    ray_index = None if every else np.flatnonzero(returned)
+    # a closed room: a return's position is its ray
+    ray_index = None if n_returned == len(returned) else np.flatnonzero(returned)
     chunks = _chunks(n_returned)
     sigma_m, bias_m = config.range_sigma_m, effects.range_bias_m
     # The range pipeline: the helper thread draws the noise chunk after chunk (compute-bound: 2.6 ms
     # for 260 k returns) while this thread masks and forms the points of the chunks measured
     # (memory-bound, ~3 ms); nothing else draws meanwhile.  Measured ranges and points: the same.
-    done = queue.SimpleQueue() if sigma_m > 0.0 and len(chunks) > 1 else None
-    job = None if done is None else _worker().submit(
-        _measure_chunks, true_range_m, ray_index, chunks, rng, sigma_m, bias_m, done
-    )  # fmt: skip
+    # A single chunk or no noise: the same producer runs first, in this thread.
+    done: queue.SimpleQueue = queue.SimpleQueue()
+    args = (true_range_m, ray_index, chunks, rng, sigma_m, bias_m, done)
+    job = _worker().submit(_measure_chunks, *args) if sigma_m > 0.0 and len(chunks) > 1 else None
+    if job is None:
+        _measure_chunks(*args)
     try:
         box = config.body_mask
         body = None if box is None else _body_box(d64, T_body_scanner, box)
         out = _Returns(n_returned, d64, ray_index, config.range_quantisation_m)
-        if done is None:
-            ranges_f32 = true_range_m.copy() if every else np.take(true_range_m, ray_index)  # take: ~10x [index]
-        else:
-            ranges_f32 = _next(done)
+        ranges_f32 = _next(done)
         for lo, hi in chunks:
-            if done is None:
-                _measure(ranges_f32[lo:hi], rng, sigma_m, bias_m)
-            else:
-                _next(done)
+            _next(done)  # this chunk is measured
             chunk_rays = slice(lo, hi) if ray_index is None else ray_index[lo:hi]
             kept = None if body is None else body.kept(ranges_f32[lo:hi], chunk_rays, out.quantum_m)
             out.add(lo, hi, ranges_f32, kept)
