@@ -49,7 +49,7 @@ def heading_sigmas(name: str, trials: list[int]) -> np.ndarray:
             registration = register(scan_b, scan_a, T_a_b, loaded.config.icp)
             if not registration.accepted:
                 continue
-            J = marginals.jointMarginalCovariance([solution._key(a), solution._key(b)]).fullMatrix()
+            J = marginals.jointMarginalCovariance([solution.built.keys[a], solution.built.keys[b]]).fullMatrix()
             cps_var = J[2, 2] + J[8, 8] - 2 * J[2, 8]  # tangent [rot; trans]: yaw of b minus yaw of a (level poses)
             rows.append((np.sqrt(cps_var), np.sqrt(calibration.covariance_for(registration)[2, 2])))
     return np.array(rows)

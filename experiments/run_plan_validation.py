@@ -31,7 +31,6 @@ from cpsgraph.studies.executor import run_trials  # noqa: E402
 from cpsgraph.studies.mapping_run import load_mapping_experiment, position_campaign, run_mapping  # noqa: E402
 
 EXPERIMENTS = ["indoor_hall", "outdoor_building", "long_distance"]
-_RAYCASTERS: dict[str, object] = {}
 
 
 def positioning_trial(job: tuple[str, int]) -> dict:
@@ -40,9 +39,7 @@ def positioning_trial(job: tuple[str, int]) -> dict:
 
     path, seed = job
     config, scene, terrain = load_mapping_experiment(read_yaml(path), Path(path))
-    if path not in _RAYCASTERS:
-        _RAYCASTERS[path] = SceneRaycaster.from_scene(scene, terrain)
-    campaign, solution = position_campaign(config, _RAYCASTERS[path], seed)
+    campaign, solution = position_campaign(config, SceneRaycaster.shared(scene, terrain), seed)
     last = campaign.parent_stops[-1]
     error = solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2]
     return {"seed": seed, "error_xy_m": float(np.linalg.norm(error)), "sigma_xy_m": solution.sigma_xy_m(last)}

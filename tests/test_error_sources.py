@@ -154,12 +154,10 @@ def test_landmark_prism_draws_have_their_stated_distribution() -> None:
             assert lo < np.var(values) / sigma**2 < hi and abs(np.mean(values)) < 4 * sigma / np.sqrt(len(values))
 
 
-def landmark_loop(errors: dict, seed: int = 0, **instruments: object) -> ScenarioConfig:
-    """A 40 m square loop with fixed prisms outside it and one in its middle (seen from all sides)."""
-    landmarks = [
-        {"name": f"L{i}", "xy_m": xy, "height_m": 3.0}
-        for i, xy in enumerate([[20, -15], [55, 20], [20, 55], [-15, 20], [20, 20]])
-    ]
+def landmark_loop(errors: dict, seed: int = 0, middle: bool = True, **instruments: object) -> ScenarioConfig:
+    """A 40 m square loop with fixed prisms outside it and (``middle``) one in its middle (seen from all sides)."""
+    marks = [[20, -15], [55, 20], [20, 55], [-15, 20]] + ([[20, 20]] if middle else [])
+    landmarks = [{"name": f"L{i}", "xy_m": xy, "height_m": 3.0} for i, xy in enumerate(marks)]
     return scenario(
         errors,
         seed=seed,
@@ -290,6 +288,7 @@ def test_ring_landmarks_draw_a_uniform_phase_and_leave_the_corner_cubes_draws_al
             assert mixed[name].axis_world is None
         else:
             np.testing.assert_array_equal(mixed[name].axis_world, plain[name].axis_world)
+            assert mixed[name].ring_phase_rad is None
 
 
 def test_ring_landmark_shots_follow_the_stated_model_from_every_direction() -> None:
@@ -436,22 +435,7 @@ def loop_with_landmarks(seed: int) -> ScenarioConfig:
         "edm": {"additive_constant_sigma_m": 0.005},
         "inclinometer": {"levels_shots": True, "offset_sigma_arcsec": 60.0},
     }
-    landmarks = [
-        {"name": f"L{i}", "xy_m": xy, "height_m": 3.0}
-        for i, xy in enumerate([[20, -15], [55, 20], [20, 55], [-15, 20]])
-    ]
-    return scenario(
-        errors,
-        seed=seed,
-        route={"waypoints_xy_m": [[0, 0], [40, 0], [40, 40], [0, 40], [0, 0]], "step_m": 8.0},
-        formation={
-            "children": [
-                {"name": "child1", "forward_m": 0, "left_m": 8},
-                {"name": "child2", "forward_m": 0, "left_m": -8},
-            ]
-        },
-        landmarks=landmarks,
-    )
+    return landmark_loop(errors, seed=seed, middle=False)
 
 
 def test_calibration_states_are_recovered_where_observable() -> None:

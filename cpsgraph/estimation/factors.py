@@ -16,7 +16,9 @@ Two exactly equivalent models of a total-station shot (see geometry.py for the c
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -68,11 +70,16 @@ def shot_error_and_jacobians(
     return error, H_pose, H_point
 
 
-def _shot_callback(
-    measured_rae: FloatArray, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None
+def _pose_point_callback(
+    error_and_jacobians: Callable[[gtsam.Pose3, FloatArray, Any], tuple[FloatArray, FloatArray, FloatArray]],
+    measured: Any,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list | None,
 ) -> FloatArray:
+    """A CustomFactor on (Pose3, Point3): ``error_and_jacobians(pose, point, measured)``."""
     keys = this.keys()
-    error, H_pose, H_point = shot_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), measured_rae)
+    error, H_pose, H_point = error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), measured)
     if H is not None:
         # Must be fresh 2-D arrays of exact shape (docs/design-notes.md: anything else segfaults later).
         H[0] = np.ascontiguousarray(H_pose)
@@ -89,7 +96,8 @@ def shot_factor(
 ) -> gtsam.CustomFactor:
     """Reference model: CustomFactor on (body Pose3, Point3)."""
     measured = np.array(measured_rae, dtype=float)
-    return gtsam.CustomFactor(shot_noise(sigmas_rae), [station_key, target_key], partial(_shot_callback, measured))
+    callback = partial(_pose_point_callback, shot_error_and_jacobians, measured)
+    return gtsam.CustomFactor(shot_noise(sigmas_rae), [station_key, target_key], callback)
 
 
 def bearing_unit(azimuth_rad: float, elevation_rad: float) -> FloatArray:
@@ -324,22 +332,14 @@ def hdist_error_and_jacobians(
     return np.array([horizontal - float(measured_hdist_m)]), H_pose, H_point
 
 
-def _hdist_callback(measured_m: float, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
-    keys = this.keys()
-    error, H_pose, H_point = hdist_error_and_jacobians(values.atPose3(keys[0]), values.atPoint3(keys[1]), measured_m)
-    if H is not None:
-        H[0] = np.ascontiguousarray(H_pose)
-        H[1] = np.ascontiguousarray(H_point)
-    return error
-
-
 def hdist_factor(
     station_key: int, target_key: int, hdist_m: float, sigma_m: float, noise: gtsam.noiseModel.Base | None = None
 ) -> gtsam.CustomFactor:
     """A horizontal distance from a stop (Pose3: level or body pose) to a point (or its prism: the
     target height does not change it); ``noise`` overrides the isotropic ``sigma_m`` (robust)."""
     noise = noise or gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
-    return gtsam.CustomFactor(noise, [station_key, target_key], partial(_hdist_callback, float(hdist_m)))
+    callback = partial(_pose_point_callback, hdist_error_and_jacobians, float(hdist_m))
+    return gtsam.CustomFactor(noise, [station_key, target_key], callback)
 
 
 def void_factor(station_key: int, target_key: int) -> gtsam.CustomFactor:

@@ -227,7 +227,7 @@ class LandmarkPrism:
     axis_world: FloatArray | None  # corner cube: unit, horizontal; a 360-degree prism: None
     constant_error_m: float
     aim_error_rad: float
-    ring_phase_rad: float = 0.0  # a 360-degree prism: the ring's orientation phi
+    ring_phase_rad: float | None = None  # a 360-degree prism: the ring's orientation phi; None: a corner cube
 
 
 def install_landmark_prisms(

@@ -277,6 +277,9 @@ def build_scene_mesh(scene: SceneConfig, terrain: TerrainConfig) -> Any:
 # --------------------------------------------------------------------------- raycasting
 
 
+_SHARED: dict[str, SceneRaycaster] = {}  # SceneRaycaster.shared: per process
+
+
 class SceneRaycaster:
     """Ray casts, line-of-sight tests and point-to-surface distances against a scene mesh.
 
@@ -305,6 +308,17 @@ class SceneRaycaster:
     @classmethod
     def from_scene(cls, scene: SceneConfig, terrain: TerrainConfig) -> SceneRaycaster:
         return cls(build_scene_mesh(scene, terrain))
+
+    @classmethod
+    def shared(cls, scene: SceneConfig, terrain: TerrainConfig) -> SceneRaycaster:
+        """This process's raycaster of the scene, built once (Open3D objects do not pickle: every worker
+        process of a study builds its own, once per scene, not once per trial)."""
+        key = scene.model_dump_json() + terrain.model_dump_json()
+        if key not in _SHARED:
+            if len(_SHARED) >= 8:  # a few scenes per study; never grow without bound
+                _SHARED.clear()
+            _SHARED[key] = cls.from_scene(scene, terrain)
+        return _SHARED[key]
 
     def cast(self, origins_xyz: FloatArray, directions_xyz: FloatArray) -> FloatArray:
         """Distance (m) along each ray to the first surface, ``inf`` on a miss; shape (N,).

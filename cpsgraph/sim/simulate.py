@@ -329,7 +329,7 @@ class _Dance:
         p = self.p_world_point[target]
         if target in self.drawn.landmarks:  # a fixed prism at a landmark, installed once
             lm = self.drawn.landmarks[target]
-            if lm.axis_world is None:  # a 360-degree prism
+            if lm.ring_phase_rad is not None:  # a 360-degree prism
                 return apparent_target_360(t, lm.pivot_world, lm.ring_phase_rad, self.ring_physics, lm.constant_error_m)
             return apparent_target(t, lm.pivot_world, lm.axis_world, self.prism_physics, lm.constant_error_m)
         child, yaw, axis = self.prism_of[target]

@@ -55,17 +55,6 @@ class TrialJob:
     map_accuracy_points: int | None  # None: every raw point (as `cpsgraph map`)
 
 
-_RAYCASTERS: dict[str, SceneRaycaster] = {}
-
-
-def _raycaster(scene: SceneConfig, terrain: TerrainConfig) -> SceneRaycaster:
-    # Open3D objects do not pickle: each worker process builds its own, once per scene.
-    key = scene.model_dump_json() + terrain.model_dump_json()
-    if key not in _RAYCASTERS:
-        _RAYCASTERS[key] = SceneRaycaster.from_scene(scene, terrain)
-    return _RAYCASTERS[key]
-
-
 def _pose_matrix(T: gtsam.Pose3) -> np.ndarray:
     return np.asarray(T.matrix(), float)
 
@@ -98,7 +87,7 @@ class Trial:
 
     @classmethod
     def simulate(cls, job: TrialJob) -> Trial:
-        raycaster = _raycaster(job.scene, job.terrain)
+        raycaster = SceneRaycaster.shared(job.scene, job.terrain)
         rng = np.random.default_rng(job.seed)
         campaign = simulate(job.mapping.scenario, line_of_sight=raycaster.line_of_sight, seed=job.seed)
         effects = job.mapping.scenario.errors.scanner

@@ -123,7 +123,6 @@ CALIBRATED_LABEL = "all on, solver also estimates a prism constant + inclinomete
 class SeedJob:
     """One seed of one setting, handed to a worker validated (no YAML is read there)."""
 
-    scene_key: str
     config: MappingExperimentConfig
     scene: SceneConfig
     terrain: TerrainConfig
@@ -133,7 +132,7 @@ class SeedJob:
 
 def seed_trial(job: SeedJob) -> dict | None:
     """The last stop's error and marginal for one seed (None: the dance cannot be measured)."""
-    raycaster = _raycaster(job.scene_key, job.scene, job.terrain)
+    raycaster = SceneRaycaster.shared(job.scene, job.terrain)
     try:
         campaign, solution = position_campaign(job.config, raycaster, job.seed)
     except SimulationError:  # e.g. no child stop keeps every measured range above 4 m
@@ -196,16 +195,7 @@ def seed_jobs(
     data = read_yaml(path)
     data.setdefault("scenario", {})["errors"] = errors  # replace, do not merge
     config, scene, terrain = load_mapping_experiment(data, path)
-    return [SeedJob(str(path), config, scene, terrain, calibrate, seed) for seed in seeds]
-
-
-_RAYCASTERS: dict[str, SceneRaycaster] = {}  # per worker process: one raycaster per scene
-
-
-def _raycaster(key: str, scene: SceneConfig, terrain: TerrainConfig) -> SceneRaycaster:
-    if key not in _RAYCASTERS:
-        _RAYCASTERS[key] = SceneRaycaster.from_scene(scene, terrain)
-    return _RAYCASTERS[key]
+    return [SeedJob(config, scene, terrain, calibrate, seed) for seed in seeds]
 
 
 def config_errors(name: str, experiments_dir: Path) -> dict:

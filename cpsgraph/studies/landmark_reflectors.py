@@ -24,11 +24,10 @@ import numpy as np
 
 from cpsgraph.pipeline import MapOptions, solve_log
 from cpsgraph.sim.scenario import ScenarioConfig
-from cpsgraph.sim.scene import SceneConfig
+from cpsgraph.sim.scene import SceneConfig, SceneRaycaster
 from cpsgraph.sim.simulate import simulate
 from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.compare import load_compare
-from cpsgraph.studies.compare_methods import _raycaster
 from cpsgraph.studies.executor import run_trials
 from cpsgraph.studies.seed_study import seed_study_parser, write_study
 
@@ -61,7 +60,7 @@ def with_reflector(scenario: ScenarioConfig, reflector: str, centring_m: float) 
 
 def reflector_trial(job: ReflectorJob) -> dict:
     """Final-stop error with and without the landmark shots, and how many landmark shots were taken."""
-    raycaster = _raycaster(job.scene, job.terrain)
+    raycaster = SceneRaycaster.shared(job.scene, job.terrain)
     campaign = simulate(job.scenario, line_of_sight=raycaster.line_of_sight, seed=job.seed)
     last = campaign.parent_stops[-1]
     truth = campaign.T_world_station[last].translation()
