@@ -28,15 +28,24 @@ return, comma-separated with this header (``intensity`` and ``time_s`` may be le
 the rig's ``[min_range_m, max_range_m]`` (no echo: the LMS200 reports 0 or its overflow code) and points
 inside the rig's body mask (the robot itself) are dropped.
 
-Every failure raises :class:`~cpsgraph.errors.MappingError` with one line naming the file.
+Every scan is read completely or refused: :class:`~cpsgraph.errors.MappingError`, one line naming the
+file.  Refused by name: anything but a regular file (a folder, a device such as ``/dev/zero``, a fifo), a
+dangling symlink (a drive not mounted) and a symlink loop; a PLY or PCD whose header declares more (or
+fewer) points than the file holds (Open3D fills a truncated binary PLY's missing points from
+uninitialised memory and reads it without complaint, so the header is checked against the file size
+first: :func:`check_point_cloud_header`); a LAS/LAZ file whose points stop before its header's count.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -45,6 +54,9 @@ from cpsgraph.campaign.rig import RigConfig
 from cpsgraph.errors import MappingError
 from cpsgraph.geometry import FloatArray, transform_points
 from cpsgraph.sensors.laser_scanner import LaserScannerConfig
+
+if TYPE_CHECKING:
+    import laspy
 
 logger = logging.getLogger(__name__)
 
@@ -79,8 +91,9 @@ def find_scans(scans_dir: str | Path) -> dict[str, Path]:
     found: dict[str, Path] = {}
     for path in sorted(folder.iterdir()):
         suffix = scan_suffix(path)
-        if suffix is None or not path.is_file():
+        if suffix is None:
             continue
+        regular_file_size(path)  # a folder, a device or a broken link named like a scan is refused, not skipped
         station = path.name[: -len(suffix)]
         if station in found:
             raise MappingError(f"{folder}: two scans for station {station!r} ({found[station].name}, {path.name})")
@@ -94,16 +107,15 @@ def read_scan(path: str | Path, rig: RigConfig | None = None) -> Scan:
     suffix = scan_suffix(path)
     if suffix is None:
         raise MappingError(f"{path}: unknown scan format (expected one of {', '.join(SCAN_SUFFIXES)})")
-    if not path.is_file():
-        raise MappingError(f"{path}: no such file")
+    size_bytes = regular_file_size(path)
     if suffix == SLIT_SUFFIX:
         if rig is None:
             raise MappingError(f"{path}: a raw slit scan needs the rig's yaw-table calibration (rig.yaml)")
         scan = read_slit_scan(path, rig)
     elif suffix in (".ply", ".pcd"):
-        scan = _read_open3d(path)
+        scan = _read_open3d(path, size_bytes)
     elif suffix in (".las", ".laz"):
-        scan = _read_las(path)
+        scan = _read_las(path, size_bytes)
     else:
         scan = _read_e57(path)
     if not np.all(np.isfinite(scan.points_scanner_xyz)):
@@ -112,11 +124,39 @@ def read_scan(path: str | Path, rig: RigConfig | None = None) -> Scan:
     return scan
 
 
+_FILE_KINDS = {
+    stat.S_IFDIR: "a folder",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFIFO: "a fifo",
+    stat.S_IFSOCK: "a socket",
+}
+
+
+def regular_file_size(path: Path) -> int:
+    """Size in bytes of the regular file ``path`` (a symlink followed); anything else refused by name."""
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        if path.is_symlink():
+            raise MappingError(f"{path}: dangling symlink to {os.readlink(path)} (a drive not mounted?)") from None
+        raise MappingError(f"{path}: no such file") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise MappingError(f"{path}: symlink loop") from None
+        raise MappingError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = _FILE_KINDS.get(stat.S_IFMT(info.st_mode), "not a file")
+        raise MappingError(f"{path}: is {kind}, not a scan file")
+    return info.st_size
+
+
 def _column(values: np.ndarray | None, n: int, dtype: type) -> np.ndarray | None:
     return None if values is None else np.ascontiguousarray(np.asarray(values).reshape(n), dtype=dtype)
 
 
-def _read_open3d(path: Path) -> Scan:
+def _read_open3d(path: Path, size_bytes: int) -> Scan:
+    n_declared = check_point_cloud_header(path, size_bytes)
     o3d = import_open3d()
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.t.io.read_point_cloud(str(path))
@@ -125,17 +165,175 @@ def _read_open3d(path: Path) -> Scan:
         raise MappingError(f"{path}: no points (empty or not a point cloud Open3D can read)")
     points = np.asarray(attributes["positions"], dtype=np.float64).reshape(-1, 3)
     n = len(points)
+    if n != n_declared:
+        raise MappingError(f"{path}: Open3D read {n} points but the header declares {n_declared}")
     time = attributes.get("time", attributes.get("timestamp"))
     return Scan(points, _column(attributes.get("intensity"), n, np.float32), _column(time, n, np.float64))
 
 
-def _read_las(path: Path) -> Scan:
+# ----------------------------------------------------------------------------- PLY / PCD headers
+
+_HEADER_MAX_BYTES = 65536  # a PLY or PCD header is a few hundred bytes
+_PLY_TYPE_BYTES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "float", "int32", "uint32", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+@dataclass(frozen=True)
+class _Element:
+    """One PLY element (or a PCD's points): its count, the bytes of a binary row, and whether rows vary."""
+
+    name: str
+    count: int
+    row_bytes: int  # fixed part of a binary row (a list property counts its length field only)
+    has_list: bool = False
+
+
+def check_point_cloud_header(path: Path, size_bytes: int) -> int:
+    """The number of points a PLY or PCD header declares, checked against what the file holds.
+
+    Refused (one line): a header that is not PLY/PCD, no points declared, a body shorter (truncated) or
+    longer than the header's elements.  ASCII bodies are checked by their count of non-empty lines.
+    """
+    with path.open("rb") as handle:
+        head = handle.read(min(size_bytes, _HEADER_MAX_BYTES))
+    is_ply = path.name.lower().endswith(".ply")
+    header_bytes, kind, elements = (_ply_header if is_ply else _pcd_header)(path, head)
+    noun = "vertices" if is_ply else "points"
+    points = next((e for e in elements if e.name in ("vertex", "points")), None)
+    if points is None or points.count == 0:
+        raise MappingError(f"{path}: no points (the header declares no {noun})")
+    expected, held, holds = _body_sizes(path, size_bytes, header_bytes, kind, elements, points)
+    if held < expected:
+        raise MappingError(f"{path}: truncated: header says {points.count} {noun}, the file holds {holds}")
+    if held > expected and not any(e.has_list for e in elements):
+        unit = "lines" if kind == "ascii" else "bytes"
+        raise MappingError(
+            f"{path}: {held - expected} {unit} after the header's {points.count} {noun}: "
+            "not the file its header describes"
+        )
+    return points.count
+
+
+def _body_sizes(
+    path: Path, size_bytes: int, header_bytes: int, kind: str, elements: list[_Element], points: _Element
+) -> tuple[int, int, str]:
+    """(body size the header declares, body size the file holds, what it holds) in lines (ASCII) or bytes."""
+    if kind == "ascii":
+        held = _count_data_lines(path, header_bytes)
+        before = sum(e.count for e in elements[: elements.index(points)])
+        return sum(e.count for e in elements), held, str(min(points.count, max(0, held - before)))
+    held = size_bytes - header_bytes
+    if kind == "binary_compressed":  # PCD: two uint32 sizes, then the compressed points
+        compressed, uncompressed = _compressed_sizes(path, header_bytes)
+        if uncompressed != points.count * points.row_bytes:
+            raise MappingError(
+                f"{path}: header says {points.count} points of {points.row_bytes} bytes, "
+                f"the compressed data {uncompressed} bytes"
+            )
+        declared = 8 + compressed
+        return declared, held, f"{max(0, held - 8)} of its {compressed} compressed bytes"
+    before = sum(e.count * e.row_bytes for e in elements[: elements.index(points)])
+    holds = min(points.count, max(0, held - before) // points.row_bytes)
+    return sum(e.count * e.row_bytes for e in elements), held, str(holds)
+
+
+def _header_lines(path: Path, head: bytes, last: bytes) -> tuple[int, list[list[str]]]:
+    """(header length in bytes, its lines as words) up to and including the line starting with ``last``."""
+    lines: list[list[str]] = []
+    offset = 0
+    while True:
+        end = head.find(b"\n", offset)
+        if end < 0:
+            raise MappingError(f"{path}: no points (not a point cloud file: no {last.decode()} line in its header)")
+        line = head[offset:end]
+        offset = end + 1
+        try:
+            words = line.decode("ascii").split()
+        except UnicodeDecodeError:
+            raise MappingError(f"{path}: no points (not a point cloud file: binary data in its header)") from None
+        lines.append(words)
+        if line.strip().split(b" ")[0] == last:
+            return offset, lines
+
+
+def _ply_header(path: Path, head: bytes) -> tuple[int, str, list[_Element]]:
+    if not head.startswith(b"ply"):
+        raise MappingError(f"{path}: no points (not a PLY file: it does not start with 'ply')")
+    header_bytes, lines = _header_lines(path, head, b"end_header")
+    kind, elements = "", []
+    for words in lines[1:-1]:
+        try:
+            if words and words[0] == "format":
+                kind = words[1]
+            elif words and words[0] == "element":
+                elements.append(_Element(words[1], int(words[2]), 0))
+            elif words and words[0] == "property":
+                e = elements[-1]
+                if words[1] == "list":
+                    elements[-1] = _Element(e.name, e.count, e.row_bytes + _PLY_TYPE_BYTES[words[2]], True)
+                else:
+                    elements[-1] = _Element(e.name, e.count, e.row_bytes + _PLY_TYPE_BYTES[words[1]], e.has_list)
+        except (IndexError, KeyError, ValueError):
+            raise MappingError(f"{path}: no points (not a PLY header: {' '.join(words)!r})") from None
+    if kind not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise MappingError(f"{path}: no points (not a PLY header: format {kind or 'missing'!r})")
+    return header_bytes, "ascii" if kind == "ascii" else "binary", elements
+
+
+def _pcd_header(path: Path, head: bytes) -> tuple[int, str, list[_Element]]:
+    header_bytes, lines = _header_lines(path, head, b"DATA")
+    fields = {words[0]: words[1:] for words in lines if words and not words[0].startswith("#")}
+    try:
+        sizes, counts = fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))
+        row_bytes = sum(int(size) * int(count) for size, count in zip(sizes, counts, strict=True))
+        n_points = (
+            int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        )
+        kind = fields["DATA"][0]
+    except (KeyError, IndexError, ValueError):
+        raise MappingError(f"{path}: no points (not a PCD header: SIZE, COUNT, POINTS or DATA malformed)") from None
+    if kind not in ("ascii", "binary", "binary_compressed"):
+        raise MappingError(f"{path}: no points (not a PCD header: DATA {kind!r})")
+    return header_bytes, kind, [_Element("points", n_points, row_bytes)]
+
+
+def _compressed_sizes(path: Path, header_bytes: int) -> tuple[int, int]:
+    """A binary_compressed PCD body's (compressed, uncompressed) sizes in bytes (0, 0 when missing)."""
+    with path.open("rb") as handle:
+        handle.seek(header_bytes)
+        sizes = handle.read(8)
+    if len(sizes) < 8:
+        return 0, 0
+    compressed, uncompressed = np.frombuffer(sizes, dtype="<u4")
+    return int(compressed), int(uncompressed)
+
+
+def _count_data_lines(path: Path, header_bytes: int) -> int:
+    with path.open("rb") as handle:
+        handle.seek(header_bytes)
+        return sum(1 for line in handle if line.strip())
+
+
+def _read_las(path: Path, size_bytes: int) -> Scan:
     import laspy
 
     try:
+        with laspy.open(str(path)) as reader:
+            header = reader.header
+        _check_las_size(path, size_bytes, header)
         las = laspy.read(str(path))
     except (OSError, ValueError, laspy.errors.LaspyException) as exc:
         raise MappingError(f"{path}: cannot read LAS/LAZ ({exc})") from None
+    except RuntimeError as exc:  # lazrs.LazrsError: "IoError: failed to fill whole buffer" on a truncated LAZ
+        raise MappingError(f"{path}: cannot read LAZ: truncated or corrupt compressed points ({exc})") from None
+    if len(las.points) != las.header.point_count:  # laspy reads a LAS cut at a record boundary silently
+        raise MappingError(
+            f"{path}: truncated: header says {las.header.point_count} points, the file holds {len(las.points)}"
+        )
     points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
     if len(points) == 0:
         raise MappingError(f"{path}: no points")
@@ -144,6 +342,18 @@ def _read_las(path: Path) -> Scan:
     return Scan(
         points, _column(np.asarray(las.intensity), len(points), np.float32), _column(time, len(points), np.float64)
     )
+
+
+def _check_las_size(path: Path, size_bytes: int, header: laspy.LasHeader) -> None:
+    """An uncompressed LAS cut short: its point records end before the header's count (laspy would read
+    the whole records it finds, or fail on a partial one with "buffer size must be a multiple ...")."""
+    if header.are_points_compressed:
+        return
+    record_bytes = header.point_format.size
+    start, count = header.offset_to_point_data, header.point_count
+    if size_bytes < start + count * record_bytes:
+        holds = max(0, size_bytes - start) // record_bytes
+        raise MappingError(f"{path}: truncated: header says {count} points, the file holds {holds}")
 
 
 def _read_e57(path: Path) -> Scan:
@@ -159,7 +369,7 @@ def _read_e57(path: Path) -> Scan:
         if e57.scan_count != 1:
             raise MappingError(f"{path}: holds {e57.scan_count} scans; a campaign scan file holds exactly one")
         data = e57.read_scan_raw(0, ignore_unsupported_fields=True)
-    except (pye57.libe57.E57Exception, ValueError) as exc:
+    except (pye57.libe57.E57Exception, ValueError, RuntimeError) as exc:
         raise MappingError(f"{path}: cannot read E57 scan 0 ({exc})") from None
     finally:
         e57.close()
