@@ -1,6 +1,10 @@
 """The adjustment's outputs: observations.csv, the summary.json block, and report.html (a
 self-contained adjustment report: tables, a plan plot with 95 % error ellipses and a histogram of
-the standardized residuals, images embedded as base64 PNG)."""
+the standardized residuals, images embedded as base64 PNG).
+
+The report scales: the plan is drawn as two matplotlib collections (one for the sight lines, one for
+the ellipses), decimated beyond :data:`MAX_PLOT_ELLIPSES` / :data:`MAX_PLOT_SHOTS`, and a long table
+lists its worst rows first, the full table one click away (the CSV beside the report)."""
 
 from __future__ import annotations
 
@@ -8,12 +12,14 @@ import base64
 import html
 import io
 import math
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from cpsgraph.estimation.quality import Adjustment, Component, error_ellipse
+from cpsgraph.estimation.quality import Adjustment, Component
 from cpsgraph.estimation.solve import Solution
+from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path, atomic_write_rows
 
 OBSERVATION_COLUMNS = [
@@ -29,7 +35,15 @@ OBSERVATION_COLUMNS = [
     "mdb",
     "flagged",
 ]
-MAX_REPORT_ROWS = 2000  # observations listed in the HTML (all of them are in observations.csv)
+# Above these sizes the HTML and the plan are summarised (a 20 000-stop chain: 60 000 stops and points,
+# 240 000 components; listed whole it was an HTML page a browser takes minutes to open).
+MAX_REPORT_ROWS = 2000  # observations listed in each HTML table (all of them are in observations.csv)
+MAX_COORDINATE_ROWS = 1000  # stops and points listed in the HTML (all of them are in estimates.csv)
+MAX_PLOT_ELLIPSES = 2000  # error ellipses drawn in the plan; beyond, every k-th and the ones that matter
+MAX_PLOT_SHOTS = 8000  # sight lines drawn in the plan; beyond, every k-th and the flagged ones
+LINKABLE = ("observations.csv", "estimates.csv")  # full tables the report links to when beside it
+
+Ellipse = tuple[float, float, float]  # semi-major a (m), semi-minor b (m), direction (rad from east)
 
 
 def _number(x: float) -> str:
@@ -60,9 +74,29 @@ def write_observations(adjustment: Adjustment, path: Path) -> None:
     atomic_write_rows(path, OBSERVATION_COLUMNS, observation_rows(adjustment))
 
 
-def ellipses(solution: Solution) -> dict[str, tuple[float, float, float]]:
+def error_ellipses(covariances_xy: FloatArray, probability: float = 0.95) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`cpsgraph.estimation.quality.error_ellipse` of a stack of (n, 2, 2) covariances at once:
+    one χ² quantile and one batched eigen-decomposition (the quantile per call cost 0.23 ms, 14 s for
+    the 60 000 stops and points of a 20 000-stop chain)."""
+    from scipy import stats
+
+    C = np.asarray(covariances_xy, float).reshape(-1, 2, 2)
+    eigenvalues, vectors = np.linalg.eigh(C)
+    k = float(stats.chi2.ppf(probability, 2))
+    a = np.sqrt(np.maximum(eigenvalues[:, 1], 0.0) * k)
+    b = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0) * k)
+    angle = np.arctan2(vectors[:, 1, 1], vectors[:, 0, 1])
+    angle = np.where(angle <= -math.pi / 2, angle + math.pi, np.where(angle > math.pi / 2, angle - math.pi, angle))
+    return a, b, angle
+
+
+def ellipses(solution: Solution) -> dict[str, Ellipse]:
     """95 % horizontal error ellipse (a, b, direction) of every stop and point (a-priori σ)."""
-    return {name: error_ellipse(solution.covariance(name)[:2, :2]) for name in solution.stations + solution.points}
+    names = solution.stations + solution.points
+    if not names:
+        return {}
+    a, b, angle = error_ellipses(np.array([solution.covariance(name)[:2, :2] for name in names]))
+    return {name: (float(a[i]), float(b[i]), float(angle[i])) for i, name in enumerate(names)}
 
 
 def _png(figure) -> str:
@@ -71,52 +105,122 @@ def _png(figure) -> str:
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
-def plan_plot(solution: Solution, ellipse_of: dict[str, tuple[float, float, float]]) -> str:
-    """Plan view of the network: shots, stops, points and their 95 % ellipses (exaggerated)."""
+def decimated(n: int, limit: int, keep: Collection[int] = ()) -> np.ndarray:
+    """Indices of ``n`` items to draw: all of them up to ``limit``, else every k-th (k = ⌈n/limit⌉),
+    the last, and the ``keep`` ones, in order."""
+    if n <= limit:
+        return np.arange(n)
+    every = np.arange(0, n, math.ceil(n / limit))
+    wanted = np.array([i for i in keep if 0 <= i < n] + [n - 1], dtype=int)
+    return np.union1d(every, wanted)
+
+
+def plan_plot(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots: Collection[int] = ()) -> str:
+    """Plan view of the network: shots, stops, points and their 95 % ellipses (exaggerated).  Beyond
+    :data:`MAX_PLOT_SHOTS` sight lines and :data:`MAX_PLOT_ELLIPSES` ellipses every k-th is drawn, with
+    the ``flagged_shots`` (indices into the log's shots), their ends, the largest ellipse and the last
+    stop; the title says how many."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Ellipse
+    from matplotlib.collections import LineCollection
 
     figure, axes = plt.subplots(figsize=(8, 6))
     log = solution.log
-    xyz = {name: solution.position(name) for name in solution.stations + solution.points}
-    segments = np.array([[xyz[s][:2], xyz[t][:2]] for s, t in zip(log.shot_station, log.shot_target, strict=True)])
-    if len(segments):
-        from matplotlib.collections import LineCollection
-
+    names = solution.stations + solution.points
+    index = {name: i for i, name in enumerate(names)}
+    xy = np.array([solution.position(name)[:2] for name in names]).reshape(-1, 2)
+    shot_ends = np.array(
+        [[index[s], index[t]] for s, t in zip(log.shot_station, log.shot_target, strict=True)], dtype=int
+    ).reshape(-1, 2)
+    shots = decimated(len(shot_ends), MAX_PLOT_SHOTS, flagged_shots)
+    if len(shots):
+        segments = xy[shot_ends[shots]]  # (shots, 2 ends, 2)
         axes.add_collection(LineCollection(segments, colors="0.75", linewidths=0.5, zorder=1))
-    extent = max(np.ptp(np.array(list(xyz.values()))[:, :2], axis=0).max(), 1.0)
-    largest = max((a for a, _, _ in ellipse_of.values()), default=0.0)
-    scale = _round_scale(0.04 * extent / largest) if largest > 0 else 1.0
-    for name, (a, b, angle) in ellipse_of.items():
-        colour = "tab:red" if solution.is_station(name) else "tab:blue"
-        axes.add_patch(
-            Ellipse(
-                xyz[name][:2],
-                2 * a * scale,
-                2 * b * scale,
-                angle=math.degrees(angle),
-                fill=False,
-                edgecolor=colour,
-                linewidth=0.8,
-                zorder=3,
-            )
-        )
-    stations = np.array([xyz[s][:2] for s in solution.stations])
-    points = np.array([xyz[p][:2] for p in solution.points]) if solution.points else np.zeros((0, 2))
-    axes.plot(stations[:, 0], stations[:, 1], "^", color="tab:red", markersize=4, label="stops", zorder=4)
-    axes.plot(points[:, 0], points[:, 1], "o", color="tab:blue", markersize=3, label="points", zorder=4)
+    flagged_ends = shot_ends[[i for i in flagged_shots if 0 <= i < len(shot_ends)]]
+    drawn = _draw_ellipses(axes, solution, ellipse_of, xy, index, flagged_ends)
+    n_stations = len(solution.stations)
+    axes.plot(xy[:n_stations, 0], xy[:n_stations, 1], "^", color="tab:red", markersize=4, label="stops", zorder=4)
+    axes.plot(xy[n_stations:, 0], xy[n_stations:, 1], "o", color="tab:blue", markersize=3, label="points", zorder=4)
     axes.set_aspect("equal", adjustable="datalim")
     axes.set_xlabel("east x (m)")
     axes.set_ylabel("north y (m)")
-    axes.set_title(f"Network plan; 95 % error ellipses x{scale:g}")
+    title = f"Network plan; 95 % error ellipses x{drawn['scale']:g}"
+    if len(shots) < len(shot_ends) or drawn["ellipses"] < len(ellipse_of):
+        title += (
+            f"\n{drawn['ellipses']} of {len(ellipse_of)} ellipses, {len(shots)} of {len(shot_ends)} sight lines drawn"
+        )
+    axes.set_title(title)
     axes.legend(loc="best")
     axes.grid(alpha=0.3)
     out = _png(figure)
     plt.close(figure)
     return out
+
+
+def _draw_ellipses(
+    axes,
+    solution: Solution,
+    ellipse_of: dict[str, Ellipse],
+    xy: FloatArray,
+    index: dict[str, int],
+    keep_ends: np.ndarray,
+) -> dict[str, float]:
+    """The ellipses as one EllipseCollection (one draw call instead of one patch each: 1516 patches
+    cost 9.3 s of a 500-cycle report), the data limits they span as their patches did, so a plan with
+    nothing decimated looks the same.  Returns the exaggeration and how many were drawn."""
+    from matplotlib.collections import EllipseCollection
+
+    extent = max(np.ptp(xy, axis=0).max(), 1.0) if len(xy) else 1.0
+    names = list(ellipse_of)
+    abt = np.array([ellipse_of[name] for name in names], float).reshape(-1, 3)
+    largest = float(abt[:, 0].max()) if len(abt) else 0.0
+    scale = _round_scale(0.04 * extent / largest) if largest > 0 else 1.0
+    if not names:
+        return {"scale": scale, "ellipses": 0}
+    at = np.array([index[name] for name in names], dtype=int)
+    position = {int(i): k for k, i in enumerate(at)}
+    keep = [position[int(i)] for i in keep_ends.ravel() if int(i) in position]
+    keep += [int(np.argmax(abt[:, 0]))] + ([position[index[solution.stations[-1]]]] if solution.stations else [])
+    chosen = decimated(len(names), MAX_PLOT_ELLIPSES, keep)
+    a, b, angle = (abt[chosen, j] for j in range(3))
+    centres = xy[at[chosen]]
+    colours = ["tab:red" if solution.is_station(names[k]) else "tab:blue" for k in chosen]
+    axes.add_collection(
+        EllipseCollection(
+            2 * a * scale,
+            2 * b * scale,
+            np.degrees(angle),
+            units="xy",
+            offsets=centres,
+            offset_transform=axes.transData,
+            facecolors="none",
+            edgecolors=colours,
+            linewidths=0.8,
+            joinstyle="miter",  # an Ellipse patch's, so a plan drawn whole is the one add_patch drew
+            capstyle="butt",
+            zorder=3,
+        ),
+        autolim=False,
+    )
+    # The data limits add_patch gave: the unit circle's Bézier end points and axis-aligned extrema
+    # (in the circle's own frame), mapped through each ellipse (the rotated ellipse's true extent is
+    # up to 0.2 a wider and shifted the axes of the 50-cycle plan by a pixel).
+    u = _unit_circle_limit_points()  # (k, 2)
+    cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    ux, uy = scale * a[:, None] * u[:, 0], scale * b[:, None] * u[:, 1]
+    corners = np.stack([centres[:, :1] + cos * ux - sin * uy, centres[:, 1:] + sin * ux + cos * uy], axis=-1)
+    axes.update_datalim(corners.reshape(-1, 2))
+    return {"scale": scale, "ellipses": len(chosen)}
+
+
+def _unit_circle_limit_points() -> FloatArray:
+    """The points of matplotlib's unit circle its ``Axes._update_patch_limits`` takes for a patch."""
+    from matplotlib.path import Path as MplPath
+
+    points = [curve([0, *curve.axis_aligned_extrema()[1], 1]) for curve, _ in MplPath.unit_circle().iter_bezier()]
+    return np.vstack(points)
 
 
 def _round_scale(x: float) -> float:
@@ -191,14 +295,14 @@ def _observation_table(components: list[Component]) -> str:
     return f"<table>{head}{''.join(body)}</table>"
 
 
-def _coordinate_table(solution: Solution, ellipse_of: dict[str, tuple[float, float, float]]) -> str:
+def _coordinate_table(solution: Solution, ellipse_of: dict[str, Ellipse], names: Sequence[str]) -> str:
     head = (
         "<tr><th>name</th><th>kind</th><th>x (m)</th><th>y (m)</th><th>z (m)</th>"
         "<th>&sigma;x (mm)</th><th>&sigma;y (mm)</th>"
         "<th>&sigma;z (mm)</th><th>a95 (mm)</th><th>b95 (mm)</th><th>&theta; (deg from east)</th></tr>"
     )
     body = []
-    for name in solution.stations + solution.points:
+    for name in names:
         p = solution.position(name)
         sig = np.sqrt(np.clip(np.diag(solution.covariance(name))[:3], 0.0, None))
         a, b, angle = ellipse_of[name]
@@ -209,6 +313,60 @@ def _coordinate_table(solution: Solution, ellipse_of: dict[str, tuple[float, flo
             + f"<td>{a * 1000:.2f}</td><td>{b * 1000:.2f}</td><td>{math.degrees(angle):.1f}</td></tr>"
         )
     return f"<table>{head}{''.join(body)}</table>"
+
+
+def _full_table(file: str, linked: Collection[str]) -> str:
+    return f'<a href="{file}">{file}</a>' if file in linked else file
+
+
+def _worst_components(components: list[Component], limit: int) -> list[Component]:
+    """The ``limit`` components of largest |w|, largest first (those without a w, r = 0, last)."""
+    size = np.array([abs(c.w) if math.isfinite(c.w) else -1.0 for c in components])
+    order = np.argsort(-size, kind="stable")[:limit]
+    return [components[i] for i in order]
+
+
+def _observations_section(adjustment: Adjustment, linked: Collection[str]) -> str:
+    """Every component up to :data:`MAX_REPORT_ROWS`; beyond, the ones of largest |w| first and the
+    full table linked."""
+    components = adjustment.components
+    if len(components) <= MAX_REPORT_ROWS:
+        return _observation_table(components)
+    listed = _observation_table(_worst_components(components, MAX_REPORT_ROWS))
+    return (
+        f"<p>The {MAX_REPORT_ROWS} of largest |w| of {len(components)}, largest first; all of them are in "
+        f"{_full_table('observations.csv', linked)}.</p>{listed}"
+    )
+
+
+def _flagged_section(adjustment: Adjustment, linked: Collection[str]) -> str:
+    suspected = adjustment.suspected
+    if not suspected:
+        return "<p>No component exceeds the critical value.</p>"
+    more = (
+        f"<p>The first {MAX_REPORT_ROWS} of {len(suspected)} flagged; all of them are in "
+        f"{_full_table('observations.csv', linked)} (flagged = true).</p>"
+        if len(suspected) > MAX_REPORT_ROWS
+        else ""
+    )
+    return more + _observation_table(suspected[:MAX_REPORT_ROWS])
+
+
+def _coordinates_section(solution: Solution, ellipse_of: dict[str, Ellipse], linked: Collection[str]) -> str:
+    """Every stop and point up to :data:`MAX_COORDINATE_ROWS`; beyond, the worst (largest a95) first,
+    the full table linked (estimates.csv) or, where the report has no estimates.csv beside it (the map
+    command's folder), collapsed below."""
+    names = solution.stations + solution.points
+    if len(names) <= MAX_COORDINATE_ROWS:
+        return _coordinate_table(solution, ellipse_of, names)
+    a95 = np.array([ellipse_of[name][0] for name in names])
+    worst = [names[i] for i in np.argsort(-a95, kind="stable")[:MAX_COORDINATE_ROWS]]
+    listed = _coordinate_table(solution, ellipse_of, worst)
+    head = f"<p>The {MAX_COORDINATE_ROWS} of largest a95 of {len(names)} stops and points, largest first; "
+    if "estimates.csv" in linked:
+        return f"{head}all of them are in {_full_table('estimates.csv', linked)}.</p>{listed}"
+    full = _coordinate_table(solution, ellipse_of, names)
+    return f"{head}all of them below.</p>{listed}<details><summary>All {len(names)}</summary>{full}</details>"
 
 
 STYLE = """
@@ -222,7 +380,15 @@ img { max-width: 100%; border: 1px solid #ddd; }
 """
 
 
-def report_html(solution: Solution, adjustment: Adjustment, source: str, settings: dict[str, object]) -> str:
+def report_html(
+    solution: Solution,
+    adjustment: Adjustment,
+    source: str,
+    settings: dict[str, object],
+    linked: Collection[str] = (),
+) -> str:
+    """The report's text; ``linked``: the files of :data:`LINKABLE` beside it (a summarised table
+    links to its full version there)."""
     ellipse_of = ellipses(solution)
     test = adjustment.global_test
     verdict = '<span class="pass">passed</span>' if test.passed else '<span class="fail">FAILED</span>'
@@ -245,8 +411,8 @@ def report_html(solution: Solution, adjustment: Adjustment, source: str, setting
         + "".join(f"<tr><th style='text-align:left'>{k}</th><td style='text-align:left'>{v}</td></tr>" for k, v in rows)
         + "</table>"
     )
-    suspected = adjustment.suspected
-    flagged = _observation_table(suspected) if suspected else "<p>No component exceeds the critical value.</p>"
+    flagged = _flagged_section(adjustment, linked)
+    plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected})
     removed = (
         "<ul>"
         + "".join(
@@ -260,12 +426,6 @@ def report_html(solution: Solution, adjustment: Adjustment, source: str, setting
     )
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in adjustment.notes)
     hypotheses = _hypotheses_list(adjustment.hypotheses)
-    listed = adjustment.components[:MAX_REPORT_ROWS]
-    more = (
-        f"<p>First {MAX_REPORT_ROWS} of {len(adjustment.components)}; all are in observations.csv.</p>"
-        if len(adjustment.components) > MAX_REPORT_ROWS
-        else ""
-    )
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Adjustment report: {html.escape(source)}</title>
 <style>{STYLE}</style></head>
@@ -280,15 +440,15 @@ def report_html(solution: Solution, adjustment: Adjustment, source: str, setting
 <h2>Removed by data snooping</h2>
 {removed}{notes}
 <h2>Network plan</h2>
-<img alt="network plan with error ellipses" src="data:image/png;base64,{plan_plot(solution, ellipse_of)}">
+<img alt="network plan with error ellipses" src="data:image/png;base64,{plan}">
 <h2>Coordinates, a-priori σ and 95 % error ellipses</h2>
-{_coordinate_table(solution, ellipse_of)}
+{_coordinates_section(solution, ellipse_of, linked)}
 <h2>Standardized residuals</h2>
 <img alt="histogram of standardized residuals" src="data:image/png;base64,{residual_histogram(adjustment)}">
 <h2>All observations</h2>
 <p>Residual = adjusted &minus; observed; r = redundancy number; w = Baarda's standardized residual; MDB = minimal
 detectable bias (power 0.8); MDB effect = largest coordinate shift an undetected bias of one MDB causes.</p>
-{_observation_table(listed)}{more}
+{_observations_section(adjustment, linked)}
 </body></html>
 """
 
@@ -322,6 +482,7 @@ def _hypotheses_list(hypotheses: list[dict[str, object]]) -> str:
 def write_report(
     solution: Solution, adjustment: Adjustment, path: Path, source: str, settings: dict[str, object]
 ) -> None:
-    text = report_html(solution, adjustment, source, settings)
+    linked = [name for name in LINKABLE if (path.parent / name).is_file()]  # written before the report
+    text = report_html(solution, adjustment, source, settings, linked)
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
