@@ -38,11 +38,13 @@ first: :func:`check_point_cloud_header`); a LAS/LAZ file whose points stop befor
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
 import re
 import stat
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -322,10 +324,10 @@ def _read_las(path: Path, size_bytes: int) -> Scan:
     import laspy
 
     try:
-        with laspy.open(str(path)) as reader:
+        with quiet_laspy_reader(), laspy.open(str(path)) as reader:
             header = reader.header
-        _check_las_size(path, size_bytes, header)
-        las = laspy.read(str(path))
+            _check_las_size(path, size_bytes, header)
+            las = reader.read()
     except (OSError, ValueError, laspy.errors.LaspyException) as exc:
         raise MappingError(f"{path}: cannot read LAS/LAZ ({exc})") from None
     except RuntimeError as exc:  # lazrs.LazrsError: "IoError: failed to fill whole buffer" on a truncated LAZ
@@ -342,6 +344,18 @@ def _read_las(path: Path, size_bytes: int) -> Scan:
     return Scan(
         points, _column(np.asarray(las.intensity), len(points), np.float32), _column(time, len(points), np.float64)
     )
+
+
+@contextlib.contextmanager
+def quiet_laspy_reader() -> Iterator[None]:
+    """laspy's reader logs an ERROR line of its own before it raises (a truncated LAZ: "IoError: failed
+    to fill whole buffer" once per backend tried); the error is reported once, as our one line."""
+    reader_logger = logging.getLogger("laspy.lasreader")
+    was_disabled, reader_logger.disabled = reader_logger.disabled, True
+    try:
+        yield
+    finally:
+        reader_logger.disabled = was_disabled
 
 
 def _check_las_size(path: Path, size_bytes: int, header: laspy.LasHeader) -> None:

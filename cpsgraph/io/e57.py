@@ -104,6 +104,8 @@ def read_e57_scans(path: str | Path) -> list[E57Scan]:
             T[:3, :3], T[:3, 3] = header.rotation_matrix, header.translation
             name = header["name"].value() if header.node.isDefined("name") else f"scan {index}"
             scans.append(E57Scan(name, points, T, intensity))
+    except (pye57.libe57.E57Exception, ValueError, RuntimeError) as exc:
+        raise MappingError(f"{path}: cannot read E57 scan {len(scans)} ({exc})") from None
     finally:
         e57.close()
     return scans

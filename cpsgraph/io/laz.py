@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpsgraph.campaign.scans import quiet_laspy_reader
 from cpsgraph.errors import MappingError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path
@@ -144,17 +145,25 @@ def iter_laz(path: str | Path, chunk_points: int = 1_000_000) -> Iterator[LazPoi
     import laspy
 
     try:
-        with laspy.open(str(path)) as reader:
+        with quiet_laspy_reader(), laspy.open(str(path)) as reader:
             has_time = "gps_time" in reader.header.point_format.dimension_names
+            n_read = 0
             for chunk in reader.chunk_iterator(chunk_points):
+                n_read += len(chunk)
                 yield LazPoints(
                     np.column_stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)]),
                     np.asarray(chunk.point_source_id),
                     np.asarray(chunk.intensity),
                     np.asarray(chunk.gps_time) if has_time else None,
                 )
+            if n_read != reader.header.point_count:  # laspy stops quietly at the end of a cut file
+                raise MappingError(
+                    f"{path}: truncated: header says {reader.header.point_count} points, the file holds {n_read}"
+                )
     except (OSError, ValueError, laspy.errors.LaspyException) as exc:
         raise MappingError(f"{path}: cannot read LAS/LAZ ({exc})") from None
+    except RuntimeError as exc:  # lazrs.LazrsError: "IoError: failed to fill whole buffer" on a truncated LAZ
+        raise MappingError(f"{path}: cannot read LAZ: truncated or corrupt compressed points ({exc})") from None
 
 
 def read_laz(path: str | Path) -> LazPoints:
