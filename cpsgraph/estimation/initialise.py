@@ -10,9 +10,11 @@ order, repeating until nothing new is located; whatever stays unknown is not tie
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import least_squares
 
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
@@ -104,15 +106,19 @@ def level_offsets(log: CampaignLog) -> tuple[FloatArray, FloatArray]:
         offsets = _from_horizontal_distances(log, offset_from_shot(z))
         return offsets, z[:, 1].copy()
     filled = np.where(np.isnan(z), np.array([1.0, 0.0, 0.0]), z)
-    body = offset_from_shot(filled)
+    level = _level_from_body(log, offset_from_shot(filled))
+    offsets = _from_horizontal_distances(log, np.where(np.isnan(z).any(axis=1)[:, None], np.nan, level))
+    azimuth = np.where(np.isnan(z[:, 1]), np.nan, np.arctan2(level[:, 1], level[:, 0]))
+    return offsets, azimuth
+
+
+def _level_from_body(log: CampaignLog, body: FloatArray) -> FloatArray:
+    """Body-frame vectors of each shot in its stop's level frame: R_level_body = Ry(pitch) Rx(roll)."""
     tilt = np.array([log.station_tilt[s] for s in log.shot_station]).reshape(-1, 2)
     cr, sr, cp, sp = np.cos(tilt[:, 0]), np.sin(tilt[:, 0]), np.cos(tilt[:, 1]), np.sin(tilt[:, 1])
     x, y, w = body[:, 0], body[:, 1], body[:, 2]
     y_r, w_r = cr * y - sr * w, sr * y + cr * w  # Rx(roll)
-    level = np.column_stack([cp * x + sp * w_r, y_r, -sp * x + cp * w_r])  # Ry(pitch)
-    offsets = _from_horizontal_distances(log, np.where(np.isnan(z).any(axis=1)[:, None], np.nan, level))
-    azimuth = np.where(np.isnan(z[:, 1]), np.nan, np.arctan2(level[:, 1], level[:, 0]))
-    return offsets, azimuth
+    return np.column_stack([cp * x + sp * w_r, y_r, -sp * x + cp * w_r])  # Ry(pitch)
 
 
 def _from_horizontal_distances(log: CampaignLog, offsets: FloatArray) -> FloatArray:
@@ -321,6 +327,7 @@ def _general_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArr
     for i, s in enumerate(log.shot_station):
         shots_by_station.setdefault(s, []).append(i)
 
+    meas: tuple[FloatArray, FloatArray] | None = None  # level_measurements, made when a closed form stalls
     pending = station_runs(log)
     while pending:
         still: list[StationRun] = []
@@ -344,12 +351,14 @@ def _general_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArr
         progressed = len(still) < len(pending)
         pending = still
         if pending and not progressed and not _intersect_pending(log, guess, azimuth):
-            run = pending[0]
-            raise GraphError(
-                f"{log.source}: stop {run.station} is not tied to the control: it shoots fewer than two located points "
-                f"(targets: {', '.join(sorted({log.shot_target[i] for i in shots_by_station[run.station]}))})"
-            )
+            meas = meas or level_measurements(log, azimuth)
+            if not _place_stalled(log, guess, pending, shots_by_station, meas):
+                run = pending[0]
+                raise GraphError(_untied_stop(log, run.station, shots_by_station[run.station], points, meas))
     _intersect_pending(log, guess, azimuth)
+    if not points.keys() >= set(log.points):
+        meas = meas or level_measurements(log, azimuth)
+        _place_stalled(log, guess, [], shots_by_station, meas)
     for station in log.station_tilt:
         if station not in stations:
             if station in control_position:
@@ -359,8 +368,234 @@ def _general_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArr
             )
     for point in log.points:
         if point not in points:
-            raise GraphError(
-                f"{log.source}: point {point} is not located: "
-                "no complete shot from a located stop and no two crossing directions"
-            )
+            raise GraphError(_unlocated_point(log, point, stations, meas or level_measurements(log, azimuth)))
     return guess
+
+
+# --- Placing a stop or a point from any sufficient subset of observations ---------------------------
+#
+# When the sequential procedure stalls (no stop sees two located points by complete shots, no point is
+# seen by two crossing directions), the unknown's (x, y, z, yaw) of a stop, or (x, y, z) of a point, is
+# fitted by least squares to whatever its shots to located ends measured: slope distances, level-frame
+# azimuths and elevations, horizontal distances, each over its sigma.  Started from a closed form where
+# one exists (one complete shot: the stop on that shot's polar offset, for a ring of yaws) and from a
+# ring around the located ends otherwise; the lowest cost wins and is kept only if its Jacobian has full
+# rank (the observations fix every coordinate).
+
+_YAW_STARTS_RAD = np.linspace(-math.pi, math.pi, 12, endpoint=False)
+_RING_STARTS_RAD = np.linspace(-math.pi, math.pi, 8, endpoint=False)
+# Smallest singular value of the weighted Jacobian relative to the largest below which a coordinate
+# counts as unobserved: a true rank defect sits at 1e-12..1e-16 (rounding); the weakest real geometry
+# seen here (two directions with zenith angles 0.5 m of height apart over 11 m sights) at ~1e-3.
+_RANK_TOLERANCE = 1e-9
+
+
+@dataclass
+class _Sights:
+    """Shots between an unknown and located ends: each other end's position (the prism for a stop's
+    sights, the stop for a point's) and yaw, the prism height, and what the shot measured in the level
+    frame, (range_m, azimuth_rad, elevation_rad, hdist_m) over its sigmas (NaN: not measured)."""
+
+    shots: list[int]
+    end_xyz: FloatArray
+    end_yaw_rad: FloatArray
+    height_m: FloatArray
+    z: FloatArray
+    sigma: FloatArray
+
+    @property
+    def n_equations(self) -> int:
+        return int(np.isfinite(self.z).sum())
+
+    def count(self, columns: list[int]) -> int:
+        """How many sights measured any of ``columns`` (0 range, 1 azimuth, 2 elevation, 3 hdist)."""
+        return int(np.isfinite(self.z[:, columns]).any(axis=1).sum())
+
+
+def level_measurements(log: CampaignLog, azimuth: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(N, 4) range_m, level azimuth_rad, level elevation_rad, hdist_m of every shot and their sigmas.
+
+    Instrument-frame directions are levelled with the logged tilt (a start: the adjustment refines it);
+    an instrument-frame elevation without its azimuth cannot be levelled and is left out here."""
+    rae = log.shots_rae
+    elevation = rae[:, 2].copy()
+    if log.shot_frame != "levelled":
+        unit = np.column_stack([np.ones(len(rae)), np.nan_to_num(rae[:, 1]), np.nan_to_num(rae[:, 2])])
+        level = _level_from_body(log, offset_from_shot(unit))
+        elevation = np.where(
+            np.isnan(rae[:, 1:]).any(axis=1), np.nan, np.arctan2(level[:, 2], np.hypot(*level[:, :2].T))
+        )
+    z = np.column_stack([rae[:, 0], azimuth, elevation, log.shot_hdist_m])
+    sigma = np.column_stack([log.shot_sigmas_rae, log.shot_sigma_hdist_m])
+    return z, sigma
+
+
+def _predict(t_world: FloatArray, yaw_rad: FloatArray, prism_world: FloatArray) -> FloatArray:
+    """(n, 4) range, level azimuth, level elevation, horizontal distance from stops to prisms."""
+    d = prism_world - t_world
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    vx, vy, vz = c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0], d[:, 2]
+    h = np.hypot(vx, vy)
+    return np.column_stack([np.hypot(h, vz), np.arctan2(vy, vx), np.arctan2(vz, h), h])
+
+
+def _weighted(predicted: FloatArray, sights: _Sights) -> FloatArray:
+    diff = predicted - sights.z
+    diff[:, 1] = wrap_angle(diff[:, 1])
+    return (diff / sights.sigma)[np.isfinite(sights.z)]
+
+
+def _best_fit(residuals: Callable[[FloatArray], FloatArray], starts: list[FloatArray]) -> FloatArray | None:
+    """The lowest-cost least-squares fit over the starts, or None if it leaves a coordinate unobserved."""
+    if not starts or residuals(starts[0]).size < len(starts[0]):
+        return None
+    best = None
+    for x0 in starts:
+        fit = least_squares(residuals, x0, method="lm")
+        if np.all(np.isfinite(fit.x)) and (best is None or fit.cost < best.cost):
+            best = fit
+    if best is None:
+        return None
+    singular = np.linalg.svd(best.jac, compute_uv=False)
+    return best.x if singular[-1] > _RANK_TOLERANCE * singular[0] else None
+
+
+def _station_sights(log: CampaignLog, shots: list[int], points: dict[str, FloatArray], meas: tuple) -> _Sights:
+    z, sigma = meas
+    used = [i for i in shots if log.shot_target[i] in points]
+    heights = np.asarray(log.shot_target_height_m, float)[used]
+    prisms = np.array([points[log.shot_target[i]] for i in used], float).reshape(-1, 3) + heights[:, None] * UP
+    return _Sights(used, prisms, np.zeros(len(used)), heights, z[used], sigma[used])
+
+
+def _point_sights(
+    log: CampaignLog, shots: list[int], stations: dict[str, tuple[FloatArray, float]], meas: tuple
+) -> _Sights:
+    z, sigma = meas
+    used = [i for i in shots if log.shot_station[i] in stations]
+    xyz = np.array([stations[log.shot_station[i]][0] for i in used], float).reshape(-1, 3)
+    yaw = np.array([stations[log.shot_station[i]][1] for i in used], float)
+    heights = np.asarray(log.shot_target_height_m, float)[used]
+    return _Sights(used, xyz, yaw, heights, z[used], sigma[used])
+
+
+def _ring(centre: FloatArray, sights: _Sights, heights: tuple[float, ...] = (0.0,)) -> list[FloatArray]:
+    """Starts on rings around the located ends, their radius a measured distance (else 10 m), at
+    ``heights`` times that radius above the ends' mean."""
+    distances = sights.z[:, [0, 3]]
+    radius = float(np.nanmedian(distances)) if np.isfinite(distances).any() else 10.0
+    return [centre + radius * np.array([math.cos(a), math.sin(a), dz]) for dz in heights for a in _RING_STARTS_RAD]
+
+
+def _station_starts(sights: _Sights) -> list[FloatArray]:
+    starts = []
+    complete = np.flatnonzero(np.isfinite(sights.z[:, :3]).all(axis=1))
+    if complete.size:  # the stop on one complete shot's polar offset, for a ring of yaws
+        k = complete[0]
+        v = offset_from_shot(sights.z[k, :3])
+        for yaw in _YAW_STARTS_RAD:
+            starts.append(np.append(sights.end_xyz[k] - np.asarray(_world_from_level_floats(yaw, v.tolist())), yaw))
+    with_azimuth = np.flatnonzero(np.isfinite(sights.z[:, 1]))
+    for t in _ring(sights.end_xyz.mean(axis=0), sights):
+        yaw = 0.0
+        if with_azimuth.size:  # turned so that the first direction points at its prism
+            d = sights.end_xyz[with_azimuth[0]] - t
+            yaw = float(wrap_angle(math.atan2(d[1], d[0]) - sights.z[with_azimuth[0], 1]))
+        starts.append(np.append(t, yaw))
+    return starts
+
+
+def place_station(
+    log: CampaignLog, shots: list[int], points: dict[str, FloatArray], meas: tuple
+) -> tuple[FloatArray, float] | None:
+    """A stop's (xyz, yaw) fitted to its shots to located points, or None if they do not fix it."""
+    sights = _station_sights(log, shots, points, meas)
+    if sights.n_equations < 4 or sights.count([1]) == 0:
+        return None
+
+    def residuals(u: FloatArray) -> FloatArray:
+        return _weighted(_predict(u[:3], u[3], sights.end_xyz), sights)
+
+    u = _best_fit(residuals, _station_starts(sights))
+    return None if u is None else (u[:3].copy(), float(wrap_angle(u[3])))
+
+
+def place_point(
+    log: CampaignLog, shots: list[int], stations: dict[str, tuple[FloatArray, float]], meas: tuple
+) -> FloatArray | None:
+    """A point fitted to its shots from located stops (intersection, trilateration, any mix), or None.
+    A height nothing measures (directions without zenith angles) is held at the stops' mean, as the
+    closed-form intersection does."""
+    sights = _point_sights(log, shots, stations, meas)
+    if sights.n_equations < 2:
+        return None
+    up = sights.height_m[:, None] * UP
+    centre = sights.end_xyz.mean(axis=0)
+
+    def residuals(p: FloatArray) -> FloatArray:
+        return _weighted(_predict(sights.end_xyz, sights.end_yaw_rad, p + up), sights)
+
+    # Rings off the stops' mean height too: distances alone from stops at one height have no height
+    # gradient at that height (LM would stay on it), and a mirror pair of fits about it.
+    p = _best_fit(residuals, _ring(centre, sights, (0.0, 0.25, -0.25)))
+    if p is not None:
+        return p
+    z0 = float(centre[2])
+
+    def horizontal(xy: FloatArray) -> FloatArray:
+        return residuals(np.array([xy[0], xy[1], z0]))
+
+    xy = _best_fit(horizontal, [s[:2] for s in _ring(centre, sights)])
+    return None if xy is None else np.array([xy[0], xy[1], z0])
+
+
+def _place_stalled(
+    log: CampaignLog,
+    guess: InitialGuess,
+    pending: list[StationRun],
+    shots_by_station: dict[str, list[int]],
+    meas: tuple,
+) -> bool:
+    """Place what the closed forms could not: every point its located stops fix, else the first
+    pending stop its located points fix.  True if anything was placed."""
+    placed = False
+    for target, shots in _shots_by_target(log).items():
+        if target not in guess.point_xyz:
+            p = place_point(log, shots, guess.station_xyz_yaw, meas)
+            if p is not None:
+                guess.point_xyz[target], placed = p, True
+    if placed:
+        return True
+    for run in pending:
+        located = place_station(log, shots_by_station[run.station], guess.point_xyz, meas)
+        if located is not None:
+            guess.station_xyz_yaw[run.station] = located
+            return True
+    return False
+
+
+def _shots_by_target(log: CampaignLog) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for i, t in enumerate(log.shot_target):
+        out.setdefault(t, []).append(i)
+    return out
+
+
+def _untied_stop(log: CampaignLog, station: str, shots: list[int], points: dict[str, FloatArray], meas: tuple) -> str:
+    sights = _station_sights(log, shots, points, meas)
+    targets = ", ".join(sorted({log.shot_target[i] for i in shots}))
+    return (
+        f"{log.source}: stop {station} is not tied to the control: it sees {sights.count([1])} located "
+        f"point(s) by direction and {sights.count([0, 3])} by distance (targets: {targets}); it needs "
+        "three located points by direction, or one complete shot and one more direction, or one direction and two "
+        "distances, and a zenith angle or a slope distance for its height"
+    )
+
+
+def _unlocated_point(log: CampaignLog, point: str, stations: dict[str, tuple[FloatArray, float]], meas: tuple) -> str:
+    sights = _point_sights(log, _shots_by_target(log).get(point, []), stations, meas)
+    return (
+        f"{log.source}: point {point} is not located: it is seen from {sights.count([1])} located stop(s) "
+        f"by direction and {sights.count([0, 3])} by distance; it needs one complete shot, two crossing "
+        "directions, or three distances"
+    )
