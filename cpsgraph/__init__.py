@@ -4,15 +4,40 @@
     sol = cpsgraph.solve(log, method="batch")      # or "isam2"
     sol.position("P0010"), sol.covariance("P0010")  # (3,) world metres, 4x4 over (x, y, z, yaw)
 
-The simulated world (``cpsgraph.sim``) is not imported here: a real campaign never loads it.
+The names below load on first use (PEP 562): ``import cpsgraph.cli`` paid 0.86 s for them (GTSAM,
+NumPy, the log reader) before a command had even been parsed.  The simulated world (``cpsgraph.sim``)
+is not among them: a real campaign never loads it.
 """
 
-from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log
-from cpsgraph.errors import ConfigError, CpsError, GraphError, LogFormatError, MappingError, SimulationError
-from cpsgraph.estimation.analytic import analytic_covariances, sequential_information_covariances
-from cpsgraph.estimation.solve import Solution, solve
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log
+    from cpsgraph.errors import ConfigError, CpsError, GraphError, LogFormatError, MappingError, SimulationError
+    from cpsgraph.estimation.analytic import analytic_covariances, sequential_information_covariances
+    from cpsgraph.estimation.solve import Solution, solve
 
 __version__ = "0.1.0"
+
+_HOME = {
+    "CampaignLog": "cpsgraph.campaign.log",
+    "ControlEntry": "cpsgraph.campaign.log",
+    "read_log": "cpsgraph.campaign.log",
+    "write_log": "cpsgraph.campaign.log",
+    "ConfigError": "cpsgraph.errors",
+    "CpsError": "cpsgraph.errors",
+    "GraphError": "cpsgraph.errors",
+    "LogFormatError": "cpsgraph.errors",
+    "MappingError": "cpsgraph.errors",
+    "SimulationError": "cpsgraph.errors",
+    "analytic_covariances": "cpsgraph.estimation.analytic",
+    "sequential_information_covariances": "cpsgraph.estimation.analytic",
+    "Solution": "cpsgraph.estimation.solve",
+    "solve": "cpsgraph.estimation.solve",
+}
 
 __all__ = [
     "CampaignLog",
@@ -30,3 +55,16 @@ __all__ = [
     "solve",
     "write_log",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """The public name from its module, imported on first use and kept."""
+    if name not in _HOME:
+        raise AttributeError(f"module 'cpsgraph' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOME[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_HOME])
