@@ -10,12 +10,11 @@ from cpsgraph.io.atomic import atomic_path
 
 def plot_error_growth(path: Path, table: dict[str, FloatArray], title: str) -> None:
     """Position error against distance travelled, with the marginals' 1-sigma/3-sigma bands."""
-    import matplotlib
+    # A Figure without pyplot: no backend switch for the caller, no figure manager to close.
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     d = table["distance_m"]
     ax.fill_between(d, 0, 3 * table["sigma_m"], color="C0", alpha=0.15, label="3σ (marginal, xyz)")
     ax.fill_between(d, 0, table["sigma_m"], color="C0", alpha=0.35, label="1σ")
@@ -28,4 +27,3 @@ def plot_error_growth(path: Path, table: dict[str, FloatArray], title: str) -> N
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)

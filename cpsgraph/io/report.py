@@ -99,6 +99,15 @@ def ellipses(solution: Solution) -> dict[str, Ellipse]:
     return {name: (float(a[i]), float(b[i]), float(angle[i])) for i, name in enumerate(names)}
 
 
+def _figure(width_in: float, height_in: float):
+    """A figure and its axes without pyplot (no global figure manager to close, no backend switch,
+    0.2 s less to import)."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width_in, height_in))
+    return figure, figure.subplots()
+
+
 def _png(figure) -> str:
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
@@ -120,13 +129,9 @@ def plan_plot(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots:
     :data:`MAX_PLOT_SHOTS` sight lines and :data:`MAX_PLOT_ELLIPSES` ellipses every k-th is drawn, with
     the ``flagged_shots`` (indices into the log's shots), their ends, the largest ellipse and the last
     stop; the title says how many."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    figure, axes = plt.subplots(figsize=(8, 6))
+    figure, axes = _figure(8, 6)
     log = solution.log
     names = solution.stations + solution.points
     index = {name: i for i, name in enumerate(names)}
@@ -154,9 +159,7 @@ def plan_plot(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots:
     axes.set_title(title)
     axes.legend(loc="best")
     axes.grid(alpha=0.3)
-    out = _png(figure)
-    plt.close(figure)
-    return out
+    return _png(figure)
 
 
 def _draw_ellipses(
@@ -235,13 +238,8 @@ def _round_scale(x: float) -> float:
 def residual_histogram(adjustment: Adjustment) -> str:
     """Histogram of the standardized residuals w with the N(0, 1) density they follow if the data
     are as good as stated, and the critical values of the w-test."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     w = np.array([c.w for c in adjustment.components if math.isfinite(c.w)])
-    figure, axes = plt.subplots(figsize=(7, 3.6))
+    figure, axes = _figure(7, 3.6)
     if len(w):
         limit = max(4.0, float(np.abs(w).max()) + 0.5) if len(w) else 4.0
         limit = min(limit, 50.0)
@@ -264,9 +262,7 @@ def residual_histogram(adjustment: Adjustment) -> str:
         f"Standardized residuals; critical |w| = {adjustment.critical_w:.2f} (alpha_w = {adjustment.alpha_w:g})"
     )
     axes.legend(loc="upper right")
-    out = _png(figure)
-    plt.close(figure)
-    return out
+    return _png(figure)
 
 
 def _format(x: float, unit_scale: float = 1.0, digits: int = 4) -> str:
