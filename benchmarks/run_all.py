@@ -9,6 +9,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = [
     ["bench_solve.py", "--cycles", "250", "1000", "4000"],
+    ["bench_cli.py", "--sizes", "250", "1000", "5000", "20000"],  # the whole `cpsgraph solve` beside the core
     ["bench_instrument_frame.py", "--cycles", "1000"],
     ["bench_scanner.py"],
     ["bench_icp.py"],

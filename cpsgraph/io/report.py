@@ -76,8 +76,8 @@ def write_observations(adjustment: Adjustment, path: Path) -> None:
 
 def error_ellipses(covariances_xy: FloatArray, probability: float = 0.95) -> tuple[FloatArray, FloatArray, FloatArray]:
     """:func:`cpsgraph.estimation.quality.error_ellipse` of a stack of (n, 2, 2) covariances at once:
-    one χ² quantile and one batched eigen-decomposition (the quantile per call cost 0.23 ms, 14 s for
-    the 60 000 stops and points of a 20 000-stop chain)."""
+    one χ² quantile and one batched eigen-decomposition, the same numbers (one by one, the quantile
+    alone cost 0.23 ms a call: 14 s for the 60 000 stops and points of a 20 000-stop chain)."""
     from scipy import stats
 
     C = np.asarray(covariances_xy, float).reshape(-1, 2, 2)
