@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpsgraph import GraphError, read_log, write_log
+from cpsgraph import GraphError, LogFormatError, read_log, write_log
 from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.initialise import InitialGuess, initialise, station_runs
@@ -245,3 +245,136 @@ def test_cli_untied_stop_is_one_line_exit_2(tmp_path: Path) -> None:
         "stop P0002 is not tied to the control: it sees 1 located point(s) by direction and 0 by distance" in lines[0]
     )
     assert not (tmp_path / "out").exists()
+
+
+# --- plausibility bounds of log values -----------------------------------------------------------
+
+
+def _edit(path: Path, row: int, column: str, value: str) -> None:
+    lines = path.read_text().splitlines()
+    cells = lines[row - 1].split(",")
+    cells[lines[0].split(",").index(column)] = value
+    lines[row - 1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _add_columns(path: Path, columns: list[str]) -> None:
+    lines = path.read_text().splitlines()
+    lines = [lines[0] + "," + ",".join(columns)] + [line + "," * len(columns) for line in lines[1:]]
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture()
+def format_2_log(tmp_path: Path) -> Path:
+    """A written format-2 log with every optional column (empty), the first stop set up over m0."""
+    log_dir = write_log(simulate(scenario(n_stops=4)).log, tmp_path / "log")
+    (log_dir / "log.yaml").write_text("format_version: 2\n")
+    _add_columns(log_dir / "shots.csv", ["target_height_m", "hdist_m", "sigma_hdist_m"])
+    _add_columns(log_dir / "stations.csv", ["point", "instrument_height_m"])
+    _edit(log_dir / "stations.csv", 2, "point", "m0")
+    read_log(log_dir)  # valid as it is
+    return log_dir
+
+
+BOUND_CASES = {
+    "target height": (
+        [("shots.csv", 7, "target_height_m", "1e9")],
+        "shots.csv: row 7: target_height_m 1e+09 m is not a prism height (|h| <= 100 m)",
+    ),
+    "instrument height": (
+        [("stations.csv", 2, "instrument_height_m", "-500")],
+        "stations.csv: row 2: instrument_height_m -500 m is not an instrument height (|h| <= 100 m)",
+    ),
+    "horizontal distance": (
+        [("shots.csv", 4, "hdist_m", "5e5")],
+        "shots.csv: row 4: hdist_m 500000 m is beyond the total station's 400 m range",
+    ),
+    "horizontal distance sigma": (
+        [("shots.csv", 5, "hdist_m", "12.5"), ("shots.csv", 5, "sigma_hdist_m", "1e4")],
+        "shots.csv: row 5: sigma_hdist_m 10000 m is no distance sigma",
+    ),
+    "range sigma": (
+        [("shots.csv", 3, "sigma_range_m", "1e6")],
+        "shots.csv: row 3: sigma_range_m 1e+06 m is no distance sigma",
+    ),
+    "azimuth sigma": (
+        [("shots.csv", 6, "sigma_azimuth_rad", "7")],
+        "shots.csv: row 6: sigma_azimuth_rad 7 rad is no angle sigma (<= pi",
+    ),
+    "elevation sigma": (
+        [("shots.csv", 2, "sigma_elevation_rad", "1e9")],
+        "shots.csv: row 2: sigma_elevation_rad 1e+09 rad is no angle sigma",
+    ),
+    "tilt sigma": (
+        [("stations.csv", 3, "sigma_pitch_rad", "2")],
+        "stations.csv: row 3: sigma_pitch_rad 2 rad is no tilt sigma (<= pi/2",
+    ),
+    "control x": (
+        [("control.csv", 2, "x_m", "1e9")],
+        "control.csv: row 2: x_m 1e+09 m is not on Earth (|x| <= 2e+07 m)",
+    ),
+    "control z": (
+        [("control.csv", 2, "z_m", "-2e5")],
+        "control.csv: row 2: z_m -200000 m is not a height on Earth (|z| <= 100000 m)",
+    ),
+    "control yaw": ([("control.csv", 2, "yaw_rad", "90")], "control.csv: row 2: yaw_rad 90 is more than one turn"),
+    "control sigma": (
+        [("control.csv", 2, "sigma_y_m", "1e8")],
+        "control.csv: row 2: sigma_y_m 1e+08 m is no coordinate sigma",
+    ),
+    "control yaw sigma": (
+        [("control.csv", 2, "sigma_yaw_rad", "4")],
+        "control.csv: row 2: sigma_yaw_rad 4 rad is no angle sigma",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BOUND_CASES))
+def test_implausible_value_is_one_line_naming_file_row_and_field(format_2_log: Path, case: str) -> None:
+    edits, expected = BOUND_CASES[case]
+    for name, row, column, value in edits:
+        _edit(format_2_log / name, row, column, value)
+    with pytest.raises(LogFormatError) as info:
+        read_log(format_2_log)
+    assert expected in str(info.value) and "\n" not in str(info.value)
+    assert str(info.value).startswith(str(format_2_log))
+
+
+@pytest.mark.parametrize(
+    ("document", "expected"),
+    [
+        ("total_station: {sigma_range_ppm: 1.0e6}", "total_station.sigma_range_ppm: 1e+06 ppm is not plausible"),
+        ("total_station: {sigma_azimuth_arcsec: 1.0e5}", "total_station.sigma_azimuth_arcsec: 100000 arcsec"),
+        ("attitude: {sigma_tilt_arcsec: 1.0e9}", "attitude.sigma_tilt_arcsec: 1e+09 arcsec is not plausible"),
+        ("total_station: {min_range_m: 500.0}", "total_station.min_range_m 500 m is not below max_range_m 400 m"),
+    ],
+)
+def test_implausible_log_yaml_setting_is_named(format_2_log: Path, document: str, expected: str) -> None:
+    (format_2_log / "log.yaml").write_text(f"format_version: 2\n{document}\n")
+    with pytest.raises(LogFormatError) as info:
+        read_log(format_2_log)
+    assert str(info.value).startswith(f"{format_2_log / 'log.yaml'}: ") and expected in str(info.value)
+
+
+def test_values_at_the_bounds_are_read(format_2_log: Path) -> None:
+    _edit(format_2_log / "shots.csv", 7, "target_height_m", "-100")
+    _edit(format_2_log / "stations.csv", 2, "instrument_height_m", "100")
+    _edit(format_2_log / "control.csv", 2, "x_m", "2e7")
+    log = read_log(format_2_log)
+    assert log.shot_target_height_m[5] == -100.0 and log.instrument_height_m("P0000") == 100.0
+    assert log.control["P0000"].xyz_m[0] == 2e7
+
+
+def test_cli_refuses_a_prism_height_of_1e9_before_solving(format_2_log: Path, tmp_path: Path) -> None:
+    # The red team's case: exit 3 with six innocent components flagged, the faulty shot not.
+    _edit(format_2_log / "shots.csv", 7, "target_height_m", "1e9")
+    before = {p.name: p.read_bytes() for p in format_2_log.iterdir()}
+    out = tmp_path / "out"
+    result = subprocess.run(
+        [*CLI, "solve", str(format_2_log), "--out", str(out), "--snoop"], capture_output=True, text=True
+    )
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr
+    assert "shots.csv: row 7: target_height_m 1e+09 m is not a prism height (|h| <= 100 m)" in lines[0]
+    assert {p.name: p.read_bytes() for p in format_2_log.iterdir()} == before
+    assert not out.exists()

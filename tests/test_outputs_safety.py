@@ -194,7 +194,7 @@ def test_overflowing_control_is_blamed_on_the_log_and_keeps_the_previous_output(
     code, err = cli(capsys, "solve", str(bad), "--out", str(out), "--overwrite")
     assert code == 2
     line = one_line_error(err)
-    assert "non-finite" in line and "1e+308" in line and "trajectory.tum" not in line
+    assert "control.csv: row 2: x_m 1e+308 m is not on Earth" in line and "trajectory.tum" not in line
     assert {p.name: p.read_bytes() for p in out.iterdir()} == previous  # the previous run is untouched
     assert leftovers(tmp_path) == []
 

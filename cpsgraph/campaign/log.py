@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -52,6 +53,30 @@ CONTROL_COLUMNS = ["name", "x_m", "y_m", "z_m", "yaw_rad"]
 CONTROL_SIGMA_COLUMNS = ["sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_yaw_rad"]
 ODOMETRY_COLUMNS = ["from_station", "to_station", "forward_m", "left_m", "dyaw_rad"]
 COMPONENTS = ("range", "azimuth", "elevation")
+
+# Plausibility bounds: a value no instrument or survey produces is refused when read, naming the file,
+# row and field, instead of being solved into a wrong answer (a 1e9 m prism height once went through and
+# the quality control then flagged six innocent components).  Each bound with its physical reason:
+# prism poles and instrument tripods or robot masts stand a few metres; 100 m is no pole or mast.
+HEIGHT_LIMIT_M = 100.0
+# Half the Earth's circumference: no projected (grid) coordinate and no datum uncertainty is larger.
+COORDINATE_LIMIT_M = 2.0e7
+# The ground lies between -11 km (Challenger Deep) and 8.8 km (Everest); 100 km covers any height datum.
+HEIGHT_COORDINATE_LIMIT_M = 1.0e5
+# An angle is known on a circle: a sigma above pi says nothing about it; a roll or pitch lies in +-pi/2.
+ANGLE_SIGMA_LIMIT_RAD = math.pi
+TILT_SIGMA_LIMIT_RAD = math.pi / 2
+# A yaw beyond one turn is a unit error (degrees in a radian column), not an orientation.
+YAW_LIMIT_RAD = 2.0 * math.pi
+# log.yaml instrument defaults: EDMs are specified at 1-5 ppm and 1-5 mm, angles at 0.5-20 arcsec and
+# inclinometers at a few to 36 arcsec; 1000 ppm (1 mm per m), 1 m and 1 degree are far beyond any of them.
+SETTINGS_LIMITS = {
+    ("total_station", "sigma_range_ppm"): (1000.0, "ppm", "no EDM is worse than 1 mm per metre"),
+    ("total_station", "sigma_range_constant_m"): (1.0, "m", "no EDM's constant sigma is a metre"),
+    ("total_station", "sigma_azimuth_arcsec"): (3600.0, "arcsec", "no total station's angle sigma is a degree"),
+    ("total_station", "sigma_elevation_arcsec"): (3600.0, "arcsec", "no total station's angle sigma is a degree"),
+    ("attitude", "sigma_tilt_arcsec"): (3600.0, "arcsec", "no inclinometer's sigma is a degree"),
+}
 
 
 @dataclass(frozen=True)
@@ -152,6 +177,30 @@ class CampaignLog:
         return self.station_instrument_height_m.get(station, 0.0)
 
 
+def _check_bound(
+    path: Path, rows: list[int], values: FloatArray, limit: float, message: Callable[[float], str]
+) -> None:
+    """Refuse the first row whose |value| exceeds ``limit`` (NaN: empty, not measured)."""
+    with np.errstate(invalid="ignore"):
+        first_bad(path, rows, np.abs(values) > limit, lambda i: message(float(values[i])))
+
+
+def _check_settings(root: Path, settings: LogSettings) -> None:
+    for (section, name), (limit, unit, reason) in SETTINGS_LIMITS.items():
+        value = getattr(getattr(settings, section), name)
+        if value > limit:
+            raise LogFormatError(
+                f"{root / SETTINGS_FILE}: {section}.{name}: {value:g} {unit} is not plausible "
+                f"(<= {limit:g} {unit}: {reason})"
+            )
+    ts = settings.total_station
+    if ts.min_range_m >= ts.max_range_m:
+        raise LogFormatError(
+            f"{root / SETTINGS_FILE}: total_station.min_range_m {ts.min_range_m:g} m is not below "
+            f"max_range_m {ts.max_range_m:g} m: no range could be measured"
+        )
+
+
 @dataclass
 class _Shots:
     stations: list[str]
@@ -189,11 +238,20 @@ def _shot_hdist(path: Path, body: list, col: dict[str, int], ts: TotalStationCon
         hdist = float_column(path, body, col["hdist_m"], "hdist_m", allow_empty=True)
         with np.errstate(invalid="ignore"):
             first_bad(path, rows, hdist <= 0, lambda i: f"hdist_m {hdist[i]} is not a positive distance")
+        # A horizontal distance is never longer than the slope distance the instrument measured.
+        _check_bound(
+            path,
+            rows,
+            hdist,
+            ts.max_range_m,
+            lambda v: f"hdist_m {v:g} m is beyond the total station's {ts.max_range_m:g} m range",
+        )
     sigma = np.where(np.isnan(hdist), np.nan, ts.sigma_range_m(np.nan_to_num(hdist)))
     if "sigma_hdist_m" in col:
         given = float_column(path, body, col["sigma_hdist_m"], "sigma_hdist_m", allow_empty=True)
         with np.errstate(invalid="ignore"):
             first_bad(path, rows, given <= 0, lambda i: f"sigma_hdist_m {given[i]} is not a positive sigma")
+            _check_bound(path, rows, given, ts.max_range_m, lambda v: _no_distance_sigma("sigma_hdist_m", v, ts))
         sigma = np.where(np.isnan(given) | np.isnan(hdist), sigma, given)
     return hdist, sigma
 
@@ -221,6 +279,13 @@ def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: Total
         )
 
 
+def _no_distance_sigma(name: str, value: float, ts: TotalStationConfig) -> str:
+    return (
+        f"{name} {value:g} m is no distance sigma (<= the total station's {ts.max_range_m:g} m range: "
+        "a distance that uncertain was not measured; leave the distance empty)"
+    )
+
+
 def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray, ts: TotalStationConfig) -> FloatArray:
     rows = [row for row, _ in body]
     r = np.nan_to_num(shots[:, 0], nan=0.0)
@@ -231,6 +296,16 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
         if name in col:
             given = float_column(path, body, col[name], name, allow_empty=True)
             first_bad(path, rows, given < 0, lambda i, name=name, given=given: f"{name} is negative: {given[i]}")
+            if j == 0:
+                _check_bound(path, rows, given, ts.max_range_m, lambda v, name=name: _no_distance_sigma(name, v, ts))
+            else:
+                _check_bound(
+                    path,
+                    rows,
+                    given,
+                    ANGLE_SIGMA_LIMIT_RAD,
+                    lambda v, name=name: f"{name} {v:g} rad is no angle sigma (<= pi: an angle is known on a circle)",
+                )
             sigmas[:, j] = np.where(np.isnan(given), sigmas[:, j], given)
     zero = ~(sigmas > 0) & ~np.isnan(shots)
     first_bad(
@@ -262,6 +337,13 @@ def _read_shots(path: Path, settings: LogSettings) -> _Shots:
         heights = np.nan_to_num(
             float_column(path, body, col["target_height_m"], "target_height_m", allow_empty=True), nan=0.0
         )
+        _check_bound(
+            path,
+            row_numbers,
+            heights,
+            HEIGHT_LIMIT_M,
+            lambda v: f"target_height_m {v:g} m is not a prism height (|h| <= {HEIGHT_LIMIT_M:g} m)",
+        )
     both = set(stations) & set(targets)
     if both:
         raise fail(path, f"name(s) used both as station and as target: {', '.join(sorted(both))}")
@@ -291,6 +373,11 @@ def _read_setup(
         return
     if point in stations or point == station:
         raise fail(path, f"row {row}: {station} is set up over {point}, which is a station; name the point under it")
+    if height is not None and abs(height) > HEIGHT_LIMIT_M:
+        raise fail(
+            path,
+            f"row {row}: instrument_height_m {height:g} m is not an instrument height (|h| <= {HEIGHT_LIMIT_M:g} m)",
+        )
     out.point[station] = point
     out.instrument_height_m[station] = 0.0 if height is None else height
 
@@ -311,7 +398,7 @@ def _bulk_stations(body: list, col: dict[str, int], targets: set[str], sigma_def
     sigmas = []
     for name in STATION_SIGMA_COLUMNS:
         given = bulk_floats(body, col[name], allow_empty=True) if name in col else np.full(len(body), math.nan)
-        if given is None or (given < 0).any():
+        if given is None or (given < 0).any() or (given > TILT_SIGMA_LIMIT_RAD).any():
             return None
         sigmas.append(np.where(np.isnan(given), sigma_default, given).tolist())
     out = _Stations()
@@ -358,6 +445,11 @@ def _row_stations(path: Path, body: list, col: dict[str, int], target_set: set[s
             if "sigma_pitch_rad" in col
             else None
         )
+        for name, value in (("sigma_roll_rad", s_roll), ("sigma_pitch_rad", s_pitch)):
+            if value is not None and value > TILT_SIGMA_LIMIT_RAD:
+                raise fail(
+                    path, f"row {row}: {name} {value:g} rad is no tilt sigma (<= pi/2: roll and pitch lie in +-pi/2)"
+                )
         out.tilt[station] = (roll, pitch)
         out.tilt_sigma[station] = (
             sigma_default if s_roll is None else s_roll,
@@ -365,6 +457,23 @@ def _row_stations(path: Path, body: list, col: dict[str, int], target_set: set[s
         )
         _read_setup(path, row, cells, col, station, out, all_stations)
     return out
+
+
+def _check_control_bounds(path: Path, row: int, xyz: FloatArray, yaw: float | None, sig: list[float]) -> None:
+    limits = (COORDINATE_LIMIT_M, COORDINATE_LIMIT_M, HEIGHT_COORDINATE_LIMIT_M)
+    for name, value, limit in zip(("x_m", "y_m", "z_m"), xyz.tolist(), limits, strict=True):
+        if abs(value) > limit:
+            where = "on Earth" if name != "z_m" else "a height on Earth"
+            raise fail(path, f"row {row}: {name} {value:g} m is not {where} (|{name[0]}| <= {limit:g} m)")
+    if yaw is not None and abs(yaw) > YAW_LIMIT_RAD:
+        raise fail(path, f"row {row}: yaw_rad {yaw:g} is more than one turn (degrees in a radian column?)")
+    for name, value in zip(CONTROL_SIGMA_COLUMNS[:3], sig[:3], strict=True):
+        if value > COORDINATE_LIMIT_M:
+            raise fail(path, f"row {row}: {name} {value:g} m is no coordinate sigma (<= {COORDINATE_LIMIT_M:g} m)")
+    if sig[3] > ANGLE_SIGMA_LIMIT_RAD:
+        raise fail(
+            path, f"row {row}: sigma_yaw_rad {sig[3]:g} rad is no angle sigma (<= pi: a yaw is known on a circle)"
+        )
 
 
 def _read_control(path: Path, stations: list[str], points: set[str]) -> dict[str, ControlEntry]:
@@ -386,6 +495,7 @@ def _read_control(path: Path, stations: list[str], points: set[str]) -> dict[str
             raise fail(path, f"row {row}: {name} is a point (prism), its yaw_rad must be empty")
         sig = [(sigma_cell(path, row, c, cells[col[c]]) if c in col else None) for c in CONTROL_SIGMA_COLUMNS]
         sig = [0.0 if s is None else s for s in sig]
+        _check_control_bounds(path, row, xyz, yaw, sig)
         control[name] = ControlEntry(name, xyz, None if yaw is None else float(yaw), np.array(sig[:3]), float(sig[3]))
     return control
 
@@ -423,6 +533,7 @@ def read_log(
     if not root.is_dir():
         raise LogFormatError(f"{root}: log folder not found")
     settings = read_settings(root)
+    _check_settings(root, settings)
     overrides = {k: v for k, v in (("total_station", total_station), ("attitude", attitude)) if v is not None}
     settings = settings.model_copy(update=overrides)
     shots = _read_shots(root / "shots.csv", settings)
