@@ -3,7 +3,9 @@
 Every ``CpsError`` becomes one line on stderr and exit code 2, a file-system error one line and exit 1,
 Ctrl-C (or SIGTERM) exit 130 (143) with no partial output left.  Every ``--out`` is checked before
 any work (:func:`cpsgraph.io.atomic.prepare_output`): a non-empty folder or a file is refused unless
-``--overwrite`` is given.
+``--overwrite`` is given, and never may it be, hold or replace something inside an input: every file the
+command reads, directly or through a config, scene or campaign (:func:`cpsgraph.studies.config.command_inputs`).
+User text (names, paths) is printed as text, never as rich markup.
 """
 
 from __future__ import annotations
@@ -13,31 +15,50 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
+from rich.text import Text
 
 from cpsgraph.errors import CpsError
 from cpsgraph.io.atomic import prepare_output
+from cpsgraph.studies.config import command_inputs
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="CPS factor-graph estimation: simulate, solve, run experiments."
 )
 console = Console(stderr=True)
 
+
+def _print(*objects: object, **options: Any) -> None:
+    """``console.print`` with user text never read as markup: a name or path may hold ``[/]`` or
+    ``[bold]`` (rich tags: a MarkupError, or a path printed without its brackets, naming no real folder)."""
+    console.print(*objects, markup=False, **options)
+
+
+def _add_row(table: Table, *cells: str) -> None:
+    table.add_row(*(Text(cell) for cell in cells))  # a str cell would be parsed as markup
+
+
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="replace an existing --out (refused otherwise)")]
 
 
-def _scenario(path_or_name: str):
-    from cpsgraph.config import load_config
-    from cpsgraph.sim.scenario import ScenarioConfig
+def _scenario_path(path_or_name: str) -> Path:
+    """A scenario YAML as given, else the built-in scenario of that name (else as given: not found)."""
     from cpsgraph.sim.scenarios import builtin_scenario_path
 
     path = Path(path_or_name)
-    if not path.exists() and builtin_scenario_path(path_or_name) is not None:
-        path = builtin_scenario_path(path_or_name)
+    builtin = None if path.exists() else builtin_scenario_path(path_or_name)
+    return Path(builtin) if builtin is not None else path
+
+
+def _scenario(path: Path):
+    from cpsgraph.config import load_config
+    from cpsgraph.sim.scenario import ScenarioConfig
+
     return load_config(path, ScenarioConfig)
 
 
@@ -53,22 +74,28 @@ def simulate(
     from cpsgraph.sim.simulate import simulate as run_simulation
     from cpsgraph.sim.truth import TRUTH_COLUMNS, truth_rows
 
-    prepare_output(out, overwrite, inputs=[scenario] if Path(scenario).exists() else [])
-    config = _scenario(scenario)
+    scenario_path = _scenario_path(scenario)
+    prepare_output(out, overwrite, inputs=command_inputs(scenario_path))
+    config = _scenario(scenario_path)
     campaign = run_simulation(config, seed=seed)
     truth = {"truth.csv": (TRUTH_COLUMNS, truth_rows(campaign))}
     write_log(campaign.log, out, extra_files=truth, overwrite=overwrite)
-    console.print(
+    _print(
         f"wrote {out}: {len(campaign.parent_stops)} parent stops, {campaign.log.n_shots} shots, "
         f"{campaign.distance_traveled_m:.1f} m travelled"
     )
 
 
+def _truth_files(log_dir: Path) -> tuple[Path, Path]:
+    """Where a simulated log's truth is: the legacy ``LOG/truth.csv``, or the campaign folder's ``truth/``."""
+    return log_dir / "truth.csv", log_dir.parent / "truth" / "poses.csv"
+
+
 def _truth_positions(log_dir: Path) -> dict | None:
-    """Simulated logs: true positions from the legacy ``LOG/truth.csv`` or the campaign folder's ``truth/``."""
+    """Simulated logs: true positions from the first of :func:`_truth_files` that exists."""
     from cpsgraph.campaign.truth import read_truth_poses
 
-    for truth in (log_dir / "truth.csv", log_dir.parent / "truth" / "poses.csv"):
+    for truth in _truth_files(log_dir):
         if truth.is_file():
             stations, points = read_truth_poses(truth)
             return {**{name: T[:3, 3] for name, T in stations.items()}, **points}
@@ -117,7 +144,8 @@ def solve(
     for name, value in (("--alpha", alpha), ("--alpha-w", alpha_w)):
         if value is not None and not 0.0 < value < 1.0:
             raise CpsError(f"{name} must be in (0, 1), not {value}")
-    prepare_output(out, overwrite, inputs=[log_dir])
+    inputs = command_inputs(log_dir, *_truth_files(log_dir))  # the truth outside the log is read too
+    prepare_output(out, overwrite, inputs=inputs)
     log = read_log(log_dir)
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
     built = build_graph(log, model)  # type: ignore[arg-type]
@@ -127,9 +155,9 @@ def solve(
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
     summary.update(robust=robust, adjustment=adjustment.summary())
     settings = {"method": method, "model": model, "alpha_w": alpha_w, "snoop": snoop, "robust": robust or "none"}
-    write_solution(out, solution, summary, adjustment, settings, overwrite=overwrite, inputs=[log_dir])
+    write_solution(out, solution, summary, adjustment, settings, overwrite=overwrite, inputs=inputs)
     test = adjustment.global_test
-    console.print(
+    _print(
         f"wrote {out}/estimates.csv, observations.csv, trajectory.tum, summary.json, report.html ({method}): "
         f"last stop {summary['last_station']} "
         f"sigma_xy = {summary['last_sigma_xy_m'] * 1000:.2f} mm; dof {adjustment.dof}, sigma0 {adjustment.sigma0:.3f}, "
@@ -157,26 +185,24 @@ def map_command(
     from cpsgraph.pipeline import map_campaign
 
     s = map_campaign(campaign, out, method=method, landmarks=landmarks, refine=refine, overwrite=overwrite)
-    console.print(
+    _print(
         f"{s['name']}: {s['n_scans']} scans, {s['n_stops']} stops, {s['n_map_points']} map points "
         f"({s['map_voxel_m']:g} m voxels); last stop sigma_xy = {s['last_sigma_xy_m'] * 1000:.2f} mm"
     )
     if "final_position_error_m" in s:
-        console.print(
+        _print(
             f"against truth/: final error {s['final_position_error_m']:.4f} m ({s['final_error_percent']:.3f} %), "
             f"map RMS {s['map_accuracy_rms_m'] * 1000:.2f} mm "
             f"(floor {s['map_accuracy_true_poses_rms_m'] * 1000:.2f} mm)"
         )
     adjustment = s["adjustment"]
     sigma0 = "n/a" if adjustment["sigma0"] is None else f"{adjustment['sigma0']:.3f}"
-    console.print(
+    _print(
         f"adjustment: sigma0 {sigma0}, global test {'passed' if adjustment['global_test']['passed'] else 'FAILED'}, "
         f"{len(adjustment['suspected'])} shot component(s) flagged (report.html)"
     )
-    console.print(
-        f"wrote {out}: map.ply, map.laz, map.e57, trajectory_estimate.tum, summary.json, report.html, recording.rrd"
-    )
-    console.print(f"open the recording: rerun {out / 'recording.rrd'}", highlight=False, soft_wrap=True)
+    _print(f"wrote {out}: map.ply, map.laz, map.e57, trajectory_estimate.tum, summary.json, report.html, recording.rrd")
+    _print(f"open the recording: rerun {out / 'recording.rrd'}", highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -188,31 +214,31 @@ def run(
     """Run an experiment config end to end and write results.json and its outputs."""
     from cpsgraph.studies import run_experiment
 
-    prepare_output(out, overwrite, inputs=[config])
+    prepare_output(out, overwrite, inputs=command_inputs(config))
     results = run_experiment(config, out, overwrite=overwrite)
     if "_meta" in results:  # a kind: compare config
         _print_comparison(results, out)
         return
-    table = Table(title=f"{config.name} -> {out}")
+    table = Table(title=Text(f"{config.name} -> {out}"))
     table.add_column("result")
     table.add_column("value", justify="right")
     for key, value in results.items():
         if isinstance(value, (int, float, str)):
-            table.add_row(key, f"{value:.6g}" if isinstance(value, float) else str(value))
-    console.print(table)
+            _add_row(table, key, f"{value:.6g}" if isinstance(value, float) else str(value))
+    _print(table)
 
 
 def _print_comparison(comparison: dict, out: Path) -> None:
     from cpsgraph.studies.compare import METRICS, format_stat
 
-    table = Table(title=f"{comparison['_meta']['name']}: {comparison['_meta']['trials']} trials -> {out}")
+    table = Table(title=Text(f"{comparison['_meta']['name']}: {comparison['_meta']['trials']} trials -> {out}"))
     table.add_column("method")
     for metric in METRICS:
         table.add_column(metric, justify="right")
     for method, row in comparison.items():
         if not method.startswith("_"):
-            table.add_row(method, *(format_stat(row[m]) for m in METRICS))
-    console.print(table)
+            _add_row(table, method, *(format_stat(row[m]) for m in METRICS))
+    _print(table)
 
 
 @app.command()
@@ -230,7 +256,7 @@ def compare(
     from cpsgraph.studies.executor import check_executor
 
     check_executor(executor)
-    prepare_output(out, overwrite, inputs=[config])
+    prepare_output(out, overwrite, inputs=command_inputs(config))
     comparison = run_compare(config, out, trials=trials, executor=executor, overwrite=overwrite)
     _print_comparison(comparison, out)
 
@@ -245,14 +271,14 @@ def plan(
     """Plan a campaign: scan stations, route, children's stops, the dance; predicted accuracy, coverage, time."""
     from cpsgraph.studies.planner import run_plan
 
-    prepare_output(out, overwrite, inputs=[scene, *([config] if config else [])])
+    prepare_output(out, overwrite, inputs=command_inputs(scene, config))
     summary = run_plan(scene, out, config, overwrite=overwrite)
-    table = Table(title=f"plan {scene.name} -> {out}/plan.yaml")
+    table = Table(title=Text(f"plan {scene.name} -> {out}/plan.yaml"))
     table.add_column("quantity")
     table.add_column("value", justify="right")
     for key, value in summary.items():
-        table.add_row(key, f"{value:.6g}" if isinstance(value, float) else str(value))
-    console.print(table)
+        _add_row(table, key, f"{value:.6g}" if isinstance(value, float) else str(value))
+    _print(table)
 
 
 @app.command()
@@ -270,17 +296,17 @@ def demo(
         table.add_column(column)
     for key in DEMO_FIGURES:
         value = results[key]
-        table.add_row(key, f"{value:.6g}" if isinstance(value, float) else str(value))
-    console.print(table)
+        _add_row(table, key, f"{value:.6g}" if isinstance(value, float) else str(value))
+    _print(table)
     paths = demo_outputs(out)
     for label, path in paths.items():
-        console.print(f"{label:>16}: {path}", highlight=False, soft_wrap=True)
+        _print(f"{label:>16}: {path}", highlight=False, soft_wrap=True)
     for line in (
         f"open the recording:  rerun {paths['recording']}",
         f"open the map:        CloudCompare {paths['map']}  (any LAS/LAZ viewer; map.ply for Open3D/MeshLab)",
         f"map it again:        cpsgraph map {paths['campaign folder']} --out {paths['campaign folder']}-remapped",
     ):
-        console.print(line, highlight=False, soft_wrap=True)
+        _print(line, highlight=False, soft_wrap=True)
 
 
 import_app = typer.Typer(no_args_is_help=True, help="Import a survey network from another program as a campaign log.")
@@ -305,18 +331,17 @@ def import_gama_command(
     from cpsgraph.campaign.gama import HEIGHT_MODELS
     from cpsgraph.campaign.log import write_log
     from cpsgraph.estimation.screening import screened_gama_import
-    from cpsgraph.io.atomic import prepare_output
 
     if heights not in HEIGHT_MODELS:
         raise CpsError(f"--heights must be {' or '.join(HEIGHT_MODELS)}, not {heights!r}")
-    prepare_output(out, overwrite, inputs=[network])
+    prepare_output(out, overwrite, inputs=command_inputs(network))
     imported = screened_gama_import(network, heights)
     write_log(imported.log, out, overwrite=overwrite)
     for note in imported.notes:
-        console.print(f"note: {note}", highlight=False, soft_wrap=True)
+        _print(f"note: {note}", highlight=False, soft_wrap=True)
     log = imported.log
     n_observations = int(log.measured.sum())
-    console.print(f"wrote {out}: {len(log.stations)} setups, {len(log.points)} points, {n_observations} observations")
+    _print(f"wrote {out}: {len(log.stations)} setups, {len(log.points)} points, {n_observations} observations")
 
 
 export_app = typer.Typer(no_args_is_help=True, help="Export a campaign log for another program.")
@@ -334,11 +359,11 @@ def export_gama_command(
     from cpsgraph.campaign.log import read_log
     from cpsgraph.io.atomic import atomic_path, prepare_output_file
 
-    prepare_output_file(out, overwrite)
+    prepare_output_file(out, overwrite, inputs=command_inputs(log_dir))
     tree = export_gama(read_log(log_dir), out)
     with atomic_path(out) as tmp:
         tree.write(tmp, encoding="utf-8", xml_declaration=True)
-    console.print(f"wrote {out}")
+    _print(f"wrote {out}")
 
 
 def _terminated(signum: int, frame: object) -> None:
@@ -351,14 +376,14 @@ def main() -> None:
     try:
         code = app(standalone_mode=False)  # a command's typer.Exit(n) comes back as n here
     except CpsError as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         console.print("interrupted")
         sys.exit(130)
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
-        console.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False, soft_wrap=True)
+        console.print(f"[bold red]error:[/] {escape(f'{where}{exc.strerror or exc}')}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except Exception as exc:
         # typer vendors its own click: recognise its usage errors and exits by their interface.

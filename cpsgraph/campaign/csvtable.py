@@ -1,4 +1,6 @@
-"""Strict CSV tables: UTF-8 (BOM allowed), spreadsheet row numbers, ASCII numbers only.
+"""Strict CSV tables: UTF-8 (BOM allowed), spreadsheet row numbers, ASCII numbers only; a text cell the
+writer put behind a ``'`` (no formula in a spreadsheet: :func:`cpsgraph.io.atomic.neutralise_cell`) comes back
+as it was written.
 
 Every problem is one :class:`LogFormatError` line naming the file and row (the header is row 1).
 Reading never depends on the locale: bytes are decoded as UTF-8 and numbers parsed by a fixed grammar.
@@ -6,6 +8,7 @@ Reading never depends on the locale: bytes are decoded as UTF-8 and numbers pars
 
 from __future__ import annotations
 
+import codecs
 import csv
 import io
 import math
@@ -16,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cpsgraph.errors import LogFormatError
+from cpsgraph.io.atomic import restore_cell
 
 
 def fail(path: Path, message: str) -> LogFormatError:
@@ -34,11 +38,13 @@ Rows = list[tuple[int, list[str]]]
 
 def _decode(path: Path, data: bytes) -> str:
     """UTF-8 text without its BOM (spreadsheet exports write one); a bad byte is reported with its row."""
+    start = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
     try:
-        return data.decode("utf-8-sig")
+        return data[start:].decode("utf-8")
     except UnicodeDecodeError as exc:
-        row = data.count(b"\n", 0, exc.start) + 1
-        raise fail(path, f"row {row}: not UTF-8 text (byte 0x{data[exc.start]:02x})") from None
+        offset = start + exc.start  # in the file, BOM included
+        row = data.count(b"\n", 0, offset) + 1
+        raise fail(path, f"row {row}: not UTF-8 text (byte 0x{data[offset]:02x})") from None
 
 
 # Characters str.strip() removes from an ASCII cell besides the line ends (which are also every line
@@ -62,9 +68,13 @@ def _plain_csv_rows(text: str) -> Rows | None:
 
 
 def _csv_rows(path: Path, text: str) -> Rows:
-    """Non-blank rows with spreadsheet numbering (header = row 1), cells stripped."""
+    """Non-blank rows with spreadsheet numbering (header = row 1), cells stripped, and a cell written
+    behind a ``'`` so that no spreadsheet runs it as a formula given back as written (``'=A`` -> ``=A``)."""
     plain = _plain_csv_rows(text)
-    return plain if plain is not None else _general_csv_rows(path, text)
+    rows = plain if plain is not None else _general_csv_rows(path, text)
+    if "'" not in text:  # one C scan: a log without quotes pays nothing more
+        return rows
+    return [(number, [restore_cell(cell) for cell in cells]) for number, cells in rows]
 
 
 def _general_csv_rows(path: Path, text: str) -> Rows:

@@ -20,6 +20,7 @@ import numpy as np
 
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import FloatArray
+from cpsgraph.io.atomic import restore_cell
 
 TRUTH_COLUMNS = ["name", "kind", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"]
 POSES_FILE = "poses.csv"
@@ -72,7 +73,7 @@ def read_truth_poses(path: str | Path) -> tuple[dict[str, FloatArray], dict[str,
         if missing:
             raise LogFormatError(f"{path}: missing column(s) {', '.join(missing)}")
         for row_number, row in enumerate(reader, start=2):
-            name, kind = row["name"], row["kind"]
+            name, kind = restore_cell(row["name"]), row["kind"]  # written behind a ' if formula-like
             xyz = np.array([_float(path, row_number, c, row[c]) for c in ("x_m", "y_m", "z_m")])
             if kind == "station":
                 roll, pitch, yaw = (_float(path, row_number, c, row[c]) for c in ("roll_rad", "pitch_rad", "yaw_rad"))

@@ -8,7 +8,11 @@
   by a killed run is recognised as stale (ours, lock free) and removed by the next write in that folder,
   while a folder another process is still writing is left alone;
 * :func:`atomic_path` does the same for one file; :func:`atomic_write_rows` and :func:`atomic_write_json`
-  refuse to write a non-finite number.
+  refuse to write a non-finite number;
+* an input is never replaced: an output may not be an input, hold one, or (when it already exists and
+  would be replaced) lie inside an input folder;
+* a text cell a spreadsheet would run as a formula (OWASP "CSV injection": first character ``=``, ``+``,
+  ``-``, ``@``, tab or CR) is written behind one ``'``; :func:`restore_cell` (used by every reader) undoes it.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -42,6 +47,17 @@ def _holds(folder: Path, path: Path) -> bool:
     return path == folder or folder in path.parents
 
 
+def _refuse_inside_inputs(out: Path, inputs: Iterable[str | os.PathLike[str]]) -> None:
+    """An existing ``out`` (absolute) inside an input folder is refused: replacing it would replace part of
+    the input (``solve LOG --out LOG/stations.csv --overwrite``).  A new one there destroys nothing."""
+    if not (out.is_symlink() or out.exists()):
+        return
+    for given in inputs:
+        source = Path(given).expanduser().resolve()
+        if source.is_dir() and source in out.parents:
+            raise OutputError(f"{out}: lies inside the input folder {given}; choose an output outside it")
+
+
 def prepare_output(
     out: str | os.PathLike[str], overwrite: bool = False, inputs: Iterable[str | os.PathLike[str]] = ()
 ) -> Path:
@@ -58,6 +74,7 @@ def prepare_output(
         source = Path(given).expanduser().resolve()
         if _holds(out, source):
             raise OutputError(f"{out}: holds the input {given}; choose another output folder")
+    _refuse_inside_inputs(out, inputs)
     parent = out.parent
     if parent.exists() and not parent.is_dir():
         raise OutputError(f"{out}: {parent} is a file, not a folder")
@@ -86,8 +103,10 @@ def prepare_output_file(
     out = Path(out).expanduser().resolve()
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; give a file name")
-    if any(out == Path(given).expanduser().resolve() for given in inputs):
-        raise OutputError(f"{out}: is an input; choose another output file")
+    for given in inputs:
+        if out == Path(given).expanduser().resolve():
+            raise OutputError(f"{out}: is an input ({given}); choose another output file")
+    _refuse_inside_inputs(out, inputs)
     if (out.is_symlink() or out.exists()) and not overwrite:
         raise OutputError(f"{out}: exists; give --overwrite to replace it")
     if not out.parent.is_dir():
@@ -237,11 +256,42 @@ def check_finite_rows(path: str | os.PathLike[str], header: list[str], rows: Ite
                 raise OutputError(f"{path}: row {i + 2}, {column} would be {value}; refusing to write it")
 
 
+# OWASP "CSV injection": a cell whose first character is one of these is run as a formula by
+# spreadsheets (tab and CR too: some strip them first).  Such a text cell is written behind one "'",
+# and so is one already starting with quotes then a trigger, so that restore_cell is exact.
+_FORMULA_CELL = re.compile(r"'*[=+\-@\t\r]")
+# A text cell that is a plain decimal number (write_log formats its numbers as text) stays a number:
+# a spreadsheet reads "-1.5" as minus one and a half, not as a formula.
+_NUMBER_TEXT = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def neutralise_cell(text: str) -> str:
+    """``text`` as a CSV cell no spreadsheet runs as a formula (``=A`` -> ``'=A``; ``-1.5`` unchanged)."""
+    if _FORMULA_CELL.match(text) and not _NUMBER_TEXT.fullmatch(text):
+        return "'" + text
+    return text
+
+
+def restore_cell(text: str) -> str:
+    """The text :func:`neutralise_cell` was given: one leading ``'`` dropped when quotes then a formula
+    character follow (``'=A`` -> ``=A``, ``''=A`` -> ``'=A``); any other cell is returned as is."""
+    if text.startswith("'") and _FORMULA_CELL.match(text, 1):
+        return text[1:]
+    return text
+
+
+def _cell(value: object) -> object:
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    return neutralise_cell(value) if isinstance(value, str) else value
+
+
 def atomic_write_rows(path: str | os.PathLike[str], header: list[str], rows: list[list[object]]) -> None:
     """One CSV file (header + rows; floats written with ``repr``), through :func:`atomic_path`.
-    A NaN or infinite number is refused (row numbers as in a spreadsheet: header = row 1)."""
+    A NaN or infinite number is refused (row numbers as in a spreadsheet: header = row 1); a text cell
+    a spreadsheet would run as a formula is written behind a ``'`` (:func:`neutralise_cell`)."""
     check_finite_rows(path, header, rows)
-    cells = [[repr(float(v)) if isinstance(v, (float, np.floating)) else v for v in row] for row in rows]
+    cells = [[_cell(v) for v in row] for row in rows]
     with atomic_path(path) as tmp, tmp.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(header)

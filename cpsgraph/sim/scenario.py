@@ -17,6 +17,10 @@ from cpsgraph.sim.terrain import TerrainConfig
 __all__ = ["PARENT", "ErrorSourcesConfig", "ScenarioConfig"]
 
 PARENT = "parent"
+# The solver's benchmark (benchmarks/README.md) reaches 4000 cycles in 1.2 s (LM), growing x2.1 per
+# doubling (GTSAM's marginals fall back to QR beyond ~2000): 100 000 parent stops are minutes of solving
+# and a 400 000-shot log; a route of millions of stops is a typo (a step_m in km, not m), refused.
+MAX_PARENT_STOPS = 100_000
 
 
 class ChildSlot(StrictModel):
@@ -67,6 +71,24 @@ class RouteConfig(StrictModel):
         if self.step_m > length_m:
             raise ValueError(
                 f"step_m {self.step_m:g} m is longer than the route ({length_m:g} m): the parent would never move"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _bounded(self) -> RouteConfig:
+        """At most MAX_PARENT_STOPS stops (counted as the simulator places them: every step_m, start included)."""
+        if self.stops_xy_m is not None:
+            n_stops = float(len(self.stops_xy_m))
+        else:
+            xy = self.waypoints_xy_m
+            length_m = sum(math.dist(a, b) for a, b in zip(xy[:-1], xy[1:], strict=True))
+            n_stops = length_m / self.step_m + 1.0  # may be inf for a route of 1e308 m: refused below
+            if self.n_stops is not None:
+                n_stops = min(n_stops, float(self.n_stops))
+        if not n_stops <= MAX_PARENT_STOPS:
+            raise ValueError(
+                f"{n_stops:.3g} parent stops (at most {MAX_PARENT_STOPS:,}: minutes of solving at that size); "
+                "shorten the route, lengthen step_m or set n_stops"
             )
         return self
 

@@ -46,7 +46,7 @@ from cpsgraph.sim.scene import SceneConfig, SceneRaycaster
 from cpsgraph.sim.simulate import simulate
 from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.compare_methods import METHOD_REGISTRY, TrialJob, run_trial
-from cpsgraph.studies.config import resolve_config_path
+from cpsgraph.studies.config import command_inputs, resolve_config_path
 from cpsgraph.studies.executor import run_trials
 from cpsgraph.studies.mapping_run import MappingExperimentConfig, deep_update, load_mapping_experiment
 
@@ -56,6 +56,12 @@ METHODS = ("dead_reckoning", "icp_only", "cps", "cps_bp", "cps_icp", "cps_bp_icp
 EXTRA_METHODS = ("icp_kiss",)
 assert set(METHOD_REGISTRY) == {*METHODS, *EXTRA_METHODS}
 METRICS = ("final_error_percent", "ate_rmse_m", "map_accuracy_rms_m", "runtime_s")
+# A trial is a whole mapping run per method: the comparisons of experiments/README.md take 1.5-12 s per
+# trial on 2 workers (20 trials in 32-239 s), so 10 000 trials are 4-33 hours; beyond that a typo, not a study.
+MAX_TRIALS = 10_000
+# A worker is a process holding the scene's raycaster and a trial's scans (hundreds of MB); no machine
+# this runs on has more cores than this, and a process per trial beyond the cores only costs memory.
+MAX_WORKERS = 256
 
 
 class CompareConfig(StrictModel):
@@ -72,8 +78,8 @@ class CompareConfig(StrictModel):
     calibration_pairs: Literal["route", "scene"] = Field(
         "route", description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
         "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)")
-    trials: int = Field(20, ge=1)
-    workers: int = Field(2, ge=1)
+    trials: int = Field(20, ge=1, le=MAX_TRIALS)
+    workers: int = Field(2, ge=1, le=MAX_WORKERS)
     seed: int = 1000
     map_accuracy_points: int | None = Field(
         30000, ge=100, description="raw map points measured for accuracy (the same sample for every method of a "
@@ -101,8 +107,8 @@ def load_compare(config_path: Path, trials: int | None = None, data: dict | None
     if unknown:
         raise ConfigError(f"{config_path}: methods: unknown method(s) {', '.join(unknown)}")
     if trials is not None:
-        if trials < 1:
-            raise ConfigError(f"--trials must be >= 1, not {trials}")
+        if not 1 <= trials <= MAX_TRIALS:
+            raise ConfigError(f"--trials must be between 1 and {MAX_TRIALS} (a trial takes seconds), not {trials}")
         config = config.model_copy(update={"trials": trials})
     experiment_path = resolve_config_path(config.experiment, config_path, "experiment")
     experiment = deep_update(read_yaml(experiment_path), config.overrides)
@@ -298,7 +304,8 @@ def run_compare(
     ``data``: the config's YAML if already read (``cpsgraph run`` of a compare config).
     """
     config_path = Path(config_path)
-    prepare_output(out_dir, overwrite, inputs=[config_path])
+    inputs = command_inputs(config_path)  # the experiment, its scene and mesh too
+    prepare_output(out_dir, overwrite, inputs=inputs)
     loaded = load_compare(config_path, trials, data)
     config = loaded.config
     start = time.perf_counter()
@@ -325,7 +332,7 @@ def run_compare(
     meta = _meta(config, results, summary, timings)
     meta["icp_calibration"] = _calibration_meta(calibration, failure)
     comparison = {**summary, "_meta": meta}
-    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=[config_path]) as scratch:
+    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as scratch:
         atomic_write_json(scratch / "comparison.json", comparison)
         atomic_write_json(scratch / "trials.json", results, indent=None)
         atomic_write_text(scratch / "comparison.md", comparison_markdown(config.name, summary, config.trials, meta))

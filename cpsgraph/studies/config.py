@@ -38,6 +38,58 @@ def resolve_config_path(value: str | os.PathLike[str], config_path: Path | None,
     return path
 
 
+# The keys of a config that name another file the command then reads, each relative to the folder of
+# the file holding it: a mapping experiment's scene, a comparison's experiment, a plan's model
+# experiment, a scene's mesh (``scene.mesh.file``).
+_REFERENCE_KEYS = (("scene_file",), ("experiment",), ("like_experiment",), ("scene", "mesh", "file"))
+_YAML_SUFFIXES = (".yaml", ".yml")
+
+
+def _reference(data: dict[str, Any], keys: tuple[str, ...]) -> str | None:
+    value: Any = data
+    for key in keys:
+        value = value.get(key) if isinstance(value, dict) else None
+    return value if isinstance(value, str) else None
+
+
+def config_inputs(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None) -> list[Path]:
+    """Every file a YAML config makes a command read: itself, and the files it names, recursively
+    (experiment -> scene file -> mesh).  ``overrides``: a comparison's, merged into its experiment.
+
+    A file that cannot be read or parsed is listed alone: the command's own loader names its fault."""
+    found: list[Path] = []
+    pending: list[tuple[Path, dict[str, Any] | None]] = [(Path(path), overrides)]
+    while pending:
+        source, merge = pending.pop()
+        if source in found:  # a config naming itself (or a cycle) is read once
+            continue
+        found.append(source)
+        if source.suffix.lower() not in _YAML_SUFFIXES or not source.is_file():
+            continue
+        try:
+            data = {**read_yaml(source), **(merge or {})}
+        except ConfigError:
+            continue
+        for keys in _REFERENCE_KEYS:
+            value = _reference(data, keys)
+            if value is not None:
+                sub = data.get("overrides") if keys == ("experiment",) else None
+                pending.append((source.parent / value, sub if isinstance(sub, dict) else None))
+    return found
+
+
+def command_inputs(*given: str | os.PathLike[str] | None) -> list[Path]:
+    """What a command reads, for :func:`cpsgraph.io.atomic.prepare_output` to protect: a folder (a log,
+    a campaign: every file inside it) as itself, a YAML config with everything it names
+    (:func:`config_inputs`), any other file as itself.  ``None`` (an option not given) is skipped."""
+    inputs: list[Path] = []
+    for path in given:
+        if path is None:
+            continue
+        inputs += [p for p in config_inputs(path) if p not in inputs]
+    return inputs
+
+
 def experiment_kind(data: dict[str, Any], source: str) -> str:
     kind = data.get("kind", DEFAULT_KIND)
     if kind not in KINDS:

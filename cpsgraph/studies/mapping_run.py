@@ -53,7 +53,7 @@ from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.scene import SceneConfig, SceneRaycaster, build_scene_mesh, load_scene
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 from cpsgraph.sim.terrain import TerrainConfig
-from cpsgraph.studies.config import resolve_config_path
+from cpsgraph.studies.config import command_inputs, resolve_config_path
 from cpsgraph.studies.planner.duration import campaign_duration_s
 from cpsgraph.studies.planner.surfaces import scene_target_samples
 
@@ -278,7 +278,7 @@ def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | N
     config_path = Path(config_path)
     config, scene, terrain = load_mapping_experiment(data, config_path)
     seed = config.effective_seed
-    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=[config_path]) as scratch:
+    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=command_inputs(config_path)) as scratch:
         t = time.perf_counter()
         mesh = build_scene_mesh(scene, terrain)
         raycaster = SceneRaycaster(mesh)

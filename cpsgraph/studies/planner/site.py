@@ -11,6 +11,7 @@ top of a closed body seen from inside) and no surface comes closer than the robo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import numpy as np
 
 from cpsgraph.errors import ConfigError
 from cpsgraph.geometry import FloatArray
-from cpsgraph.mapping.coverage import sample_surfaces
+from cpsgraph.mapping.coverage import sample_surfaces, triangle_areas
 from cpsgraph.sim.scene import SceneConfig, SceneRaycaster, build_scene_mesh, load_scene
 from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.planner.config import PlanConfig
@@ -32,6 +33,14 @@ from cpsgraph.studies.planner.surfaces import (
 
 CLEARANCE_HEIGHTS_M = (0.3, 1.0)
 N_CLEARANCE_RAYS = 16
+# Bounds, checked before any work.  The drivable test holds, per grid cell and height, 16 clearance
+# rays (origin + direction: 48 B in float64, 24 B in Open3D's float32 copy) and their hits: ~1.3 KB
+# per cell.  500 000 cells (a 700 m square at the default 1 m) are ~0.7 GB; the 30 x 14 m hall at
+# grid_m 0.01 would be 4.2 million cells (5.5 GB).
+MAX_GRID_CELLS = 500_000
+# Each candidate scan station casts a ray to every planning sample (station choice): samples are the
+# multiplier of the plan's ray count; a million samples (1 m spacing over a km^2 of wall) is plenty.
+MAX_PLANNING_SAMPLES = 1_000_000
 
 
 @dataclass
@@ -83,6 +92,7 @@ def load_site(path: Path, config: PlanConfig) -> Site:
         raise ConfigError(
             f"{path}: a scene is a scene parameter file (.yaml) or a mesh (.ply, .obj), not {path.suffix!r}"
         )
+    _refuse_oversize(path, extent, corners, config)
     cells_xy, shape = _grid(extent, config.grid_m)
     free, clearance = _drivable(cells_xy, raycaster, terrain, config)
     if not free.any():
@@ -111,6 +121,29 @@ def _mesh_site(path: Path, config: PlanConfig) -> tuple[Any, SceneRaycaster, Ter
     z0, sx, sy = np.linalg.lstsq(A, c[:, 2], rcond=None)[0]
     terrain = TerrainConfig(z0_m=float(z0), slope_x=float(sx), slope_y=float(sy))
     return mesh, raycaster, terrain, corners[~ground]
+
+
+def _refuse_oversize(
+    path: Path, extent: tuple[float, float, float, float], corners: FloatArray, config: PlanConfig
+) -> None:
+    """One line naming the PLAN.yaml field when the grid or the samples exceed the bounds above."""
+    width_m, depth_m = extent[2] - extent[0], extent[3] - extent[1]
+    n_cells = math.ceil(width_m / config.grid_m) * math.ceil(depth_m / config.grid_m)
+    if n_cells > MAX_GRID_CELLS:
+        smallest_m = math.sqrt(width_m * depth_m / MAX_GRID_CELLS)
+        raise ConfigError(
+            f"grid_m: {config.grid_m:g} m over the {width_m:g} x {depth_m:g} m site {path} is {n_cells:,} cells "
+            f"(at most {MAX_GRID_CELLS:,}, ~1.3 KB each); give grid_m >= {smallest_m:.2g} m"
+        )
+    area_m2 = float(triangle_areas(corners).sum())
+    n_samples = area_m2 / config.planning_sample_spacing_m**2
+    if n_samples > MAX_PLANNING_SAMPLES:
+        smallest_m = math.sqrt(area_m2 / MAX_PLANNING_SAMPLES)
+        raise ConfigError(
+            f"planning_sample_spacing_m: {config.planning_sample_spacing_m:g} m over the {area_m2:,.0f} m^2 of "
+            f"targets of {path} is {n_samples:,.0f} samples (at most {MAX_PLANNING_SAMPLES:,}); "
+            f"give planning_sample_spacing_m >= {smallest_m:.2g} m"
+        )
 
 
 def _scene_extent(scene: SceneConfig, vertices: FloatArray) -> tuple[float, float, float, float]:
