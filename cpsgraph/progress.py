@@ -13,6 +13,7 @@ def progress_bar(enabled: bool | None = None) -> Progress:
     if enabled is None:
         enabled = os.isatty(2)
     return Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("{task.description}", style="bold", markup=False),  # a name may hold "[/]": text, not markup
+        BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         console=Console(stderr=True), transient=True, disable=not enabled,
     )

@@ -413,3 +413,13 @@ def test_a_route_of_sixteen_million_stops_is_refused(tmp_path: Path, capsys: pyt
     code, _, err = cli(capsys, "simulate", str(scenario), "--out", str(tmp_path / "out"))
     assert code == 0, err
     assert "31 parent stops" in err
+
+
+def test_a_progress_description_is_not_markup() -> None:
+    """The runs' progress bars show a config's or campaign's name: ``[/]`` in it was a MarkupError."""
+    from cpsgraph.progress import progress_bar
+
+    bar = progress_bar(True)
+    task = bar.add_task("[/]hall [bold]x: solve", total=3)
+    text = bar.columns[0].render(bar.tasks[task])  # type: ignore[union-attr]
+    assert text.plain == "[/]hall [bold]x: solve" and str(text.style) == "bold"
