@@ -241,6 +241,7 @@ def test_a_non_utf8_rig_file_is_one_line(tmp_path: Path, log_dir: Path, capsys: 
         ("experiment.yaml", ["run", "{tmp}/experiment.yaml", "--out", "{tmp}/out"]),
         ("plan.yaml", ["plan", str(SMALL_HALL), "--config", "{tmp}/plan.yaml", "--out", "{tmp}/out"]),
         ("log/control.csv", ["solve", "{tmp}/log", "--out", "{tmp}/out"]),
+        ("log/truth.csv", ["solve", "{tmp}/log", "--out", "{tmp}/out"]),
     ],
     ids=lambda v: v if isinstance(v, str) else v[0],
 )
@@ -257,7 +258,7 @@ def test_a_non_utf8_text_input_is_one_line(
     line = one_line_error(err)
     offset, line_number = 3 + len(text), text.count(b"\n") + 1
     assert line.startswith(f"error: {bad}: ") and "not UTF-8 text (byte 0xff" in line
-    if file.endswith(".yaml"):
+    if file.endswith((".yaml", "truth.csv")):  # read whole (config.read_text); the log's tables name the row
         assert f"line {line_number}: not UTF-8 text (byte 0xff at offset {offset})" in line
     else:
         assert f"row {line_number}: not UTF-8 text (byte 0xff)" in line

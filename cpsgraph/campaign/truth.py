@@ -11,6 +11,7 @@ Evaluation only (:mod:`cpsgraph.evaluation`); the estimator never reads it.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from cpsgraph.config import read_text
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import restore_cell
@@ -61,10 +63,7 @@ def _float(path: Path, row: int, column: str, text: str | None) -> float:
 def read_truth_poses(path: str | Path) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
     """``truth/poses.csv`` (or a log's legacy ``truth.csv``) -> (T_world_station 4x4, p_world_point)."""
     path = Path(path)
-    try:
-        handle = path.open(newline="", encoding="utf-8-sig")
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    handle = io.StringIO(read_text(path, LogFormatError), newline="")  # UTF-8 whatever the locale, or one line
     stations: dict[str, FloatArray] = {}
     points: dict[str, FloatArray] = {}
     with handle:
