@@ -201,8 +201,11 @@ def test_a_point_seen_by_one_direction_says_what_it_needs() -> None:
     stops = {"S": (STOP_XYZ, STOP_YAW)}
     points = {**CONTROL_POINTS, "Q": np.array([2.0, 1.0, 0.5])}
     shots = [("S", "A", (0, 1, 2)), ("S", "B", (0, 1, 2)), ("S", "Q", (1, 2))]
-    with pytest.raises(GraphError, match="point Q is not located: it is seen from 1 located stop"):
-        initialise(_network(shots, stops, points, ["A", "B"]))
+    log = _network(shots, stops, points, ["A", "B"])
+    # with a (hanging) prism height too: a zenith angle against a guessed height must not place Q
+    for heights in (np.zeros(3), np.array([0.0, 0.0, -1.5])):
+        with pytest.raises(GraphError, match="point Q is not located: it is seen from 1 located stop"):
+            initialise(dataclasses.replace(log, shot_target_height_m=heights))
 
 
 def test_cli_solves_a_log_with_an_empty_range_cell(tmp_path: Path) -> None:

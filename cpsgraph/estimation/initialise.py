@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -540,10 +540,13 @@ def place_point(
     p = _best_fit(residuals, _ring(centre, sights, (0.0, 0.25, -0.25)))
     if p is not None:
         return p
+    # Only what does not depend on the held height: azimuths and horizontal distances (a zenith angle
+    # or slope distance against a guessed height would place a point seen by one direction).
     z0 = float(centre[2])
+    flat = replace(sights, z=np.where([True, False, True, False], np.nan, sights.z))
 
     def horizontal(xy: FloatArray) -> FloatArray:
-        return residuals(np.array([xy[0], xy[1], z0]))
+        return _weighted(_predict(flat.end_xyz, flat.end_yaw_rad, np.array([xy[0], xy[1], z0]) + up), flat)
 
     xy = _best_fit(horizontal, [s[:2] for s in _ring(centre, sights)])
     return None if xy is None else np.array([xy[0], xy[1], z0])
