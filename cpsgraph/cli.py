@@ -287,9 +287,9 @@ def demo(
     overwrite: Overwrite = False,
 ) -> None:
     """A small simulated building measured end to end: campaign folder written, mapped, report and recording."""
-    from cpsgraph.studies.demo import DEMO_FIGURES, demo_outputs, run_demo
+    from cpsgraph.studies.demo import DEMO_CONFIG, DEMO_FIGURES, demo_outputs, run_demo
 
-    prepare_output(out, overwrite)
+    prepare_output(out, overwrite, inputs=command_inputs(DEMO_CONFIG))
     results = run_demo(out, overwrite=overwrite)
     table = Table(title="cpsgraph demo: a small building (cpsgraph/sim/scenarios/demo_building.yaml)")
     for column in ("quantity", "value"):

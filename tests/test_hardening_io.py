@@ -156,6 +156,32 @@ def test_out_holding_a_file_the_config_names_is_refused(
     assert snapshot(tmp_path) == before
 
 
+def test_map_out_onto_a_folder_of_the_campaign_is_refused(
+    tmp_path: Path, log_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    campaign = tmp_path / "campaign"
+    shutil.copytree(log_dir, campaign / "log")
+    (campaign / "scans").mkdir()
+    (campaign / "scans" / "P0000.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    (campaign / "rig.yaml").write_text("scanner_model: test\n")
+    before = snapshot(campaign)
+    code, _, err = cli(capsys, "map", str(campaign), "--out", str(campaign / "scans"), "--overwrite")
+    assert code == 2
+    line = one_line_error(err)  # pipeline.py's own check, or prepare_output's: either refuses before any work
+    assert f"{campaign / 'scans'}" in line and f"{campaign}" in line and "outside" in line
+    assert snapshot(campaign) == before
+
+
+def test_demo_out_holding_its_builtin_config_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    from cpsgraph.studies.demo import DEMO_CONFIG
+
+    before = snapshot(DEMO_CONFIG.parent)
+    code, _, err = cli(capsys, "demo", "--out", str(DEMO_CONFIG.parent), "--overwrite")
+    assert code == 2
+    assert f"{DEMO_CONFIG.parent}: holds the input {DEMO_CONFIG}" in one_line_error(err)
+    assert snapshot(DEMO_CONFIG.parent) == before
+
+
 def test_plan_out_holding_the_mesh_the_scene_names_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
