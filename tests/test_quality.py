@@ -54,7 +54,7 @@ def test_normal_matrix_inverse_equals_gtsam_marginals() -> None:
     built = build_graph(simulate(scenario(n_stops=10)).log, "fast")
     solution = solve_built(built)
     D = design(built, solution.values)
-    normal = _Normal(D.A)
+    normal = _Normal(D, built.keys)
     last = solution.stations[-1]
     cols = [i for i, name in enumerate(D.names) if name == last]
     E = np.zeros((len(D.names), len(cols)))

@@ -25,6 +25,7 @@ pose, the target point and the measured (range, azimuth, elevation), returns the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,7 +34,6 @@ import gtsam
 import numpy as np
 import scipy.sparse as sp
 from scipy import stats
-from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import BuiltGraph
@@ -45,17 +45,24 @@ HDISTANCE = 3
 POWER_BETA = 0.8  # Baarda's usual power of the w-test (the issue's β = 0.8)
 DEFAULT_ALPHA = 0.05  # global test
 DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
-# Pivot (on the unit-diagonal normal matrix, far end of the network eliminated first) below which
-# an unknown counts as under-determined.  Measured: RANK_PIVOT_MEASURED
+# An unknown counts as under-determined when, given the unknowns nearer the datum (far end of the
+# network eliminated first), some direction of it is known to less than this fraction of what one
+# observation tells of it (:func:`_reference_information`).  Measured: see tests/test_quality.py.
 RANK_PIVOT = 1e-4
+# Eigenvalues of a reference information below this fraction of its largest: a direction it does
+# not reach (an exact zero comes out of the sums at ~1e-16 of the largest).
+_NULL_REL = 1e-12
+# External reliability (a column of N⁻¹ per component) for every component up to this many, beyond
+# it for the flagged ones only: its cost grows with components x unknowns, the rest of the quality
+# control with the components.
+EXTERNAL_ALL_MAX = 3000
 # A non-shot row whose whitened coefficient exceeds this is a constraint (sigma below 1e-5 m or rad:
 # ties, level pins, fixed control at 1e-6 m / 1e-7 rad); shots are observations whatever their sigma.
 TIGHT_WHITENED = 1e5
 # A non-shot row whose whitened coefficients all stay below this is no equation: a prior of sigma
 # above 1 km stands for "free" (the Gama importer's weak prior on a coordinate Gama adjusts).
 VOID_WHITENED = 1e-3
-_RIDGE = 1e-12  # keeps LU defined on an exact null space (its pivot is then ~1e-12)
-_CHUNK = 256  # right-hand sides per triangular solve batch
+_CHUNK = 256  # right-hand sides per sparse solve batch (external reliability)
 
 ShotModel = Callable[[gtsam.Pose3, FloatArray, FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
 
@@ -188,11 +195,19 @@ class ShotTest:
 
 @dataclass
 class GlobalTest:
+    """The two-sided χ² test of vᵀPv; ``passed`` is None when no test is possible (dof 0: no
+    redundancy, nothing can be checked), never True then."""
+
     statistic: float
     lower: float
     upper: float
     alpha: float
-    passed: bool
+    passed: bool | None
+
+    @property
+    def verdict(self) -> str:
+        """'passed', 'FAILED' or 'not possible (dof 0)', for a message."""
+        return {True: "passed", False: "FAILED", None: "not possible (dof 0)"}[self.passed]
 
 
 @dataclass
@@ -224,8 +239,8 @@ class Adjustment:
             "sigma0": _finite_or_none(self.sigma0),
             "global_test": {
                 "statistic": t.statistic,
-                "lower": t.lower,
-                "upper": t.upper,
+                "lower": _finite_or_none(t.lower),
+                "upper": _finite_or_none(t.upper),
                 "alpha": t.alpha,
                 "passed": t.passed,
             },
@@ -250,6 +265,18 @@ class _Design:
     dims: list[int]  # tangent index within the variable of each column
     translation: FloatArray  # bool per column: a position coordinate
     tight: FloatArray  # bool per row: a tie, pin or fixed prior (a constraint, not an observation)
+    groups: list[_Group] = field(default_factory=list)  # the rows factor by factor, for the elimination
+
+
+@dataclass
+class _Group:
+    """Consecutive rows of one factor (a shot's components, or another factor's whitened rows): its
+    variables' keys and the dense whitened blocks, ``A[lo:hi]`` restricted to each key's columns."""
+
+    lo: int
+    hi: int
+    keys: list[int]
+    blocks: list[FloatArray]
 
 
 def _variable_order(built: BuiltGraph, values: gtsam.Values) -> list[str]:
@@ -320,85 +347,112 @@ def _columns(built: BuiltGraph, values: gtsam.Values) -> tuple[dict[int, int], l
 
 def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]] = frozenset()) -> _Design:
     """Linearise every factor at ``values``: shot components first (one row each), then the rest."""
-    log = built.log
     start, names, dims, translation = _columns(built, values)
-    width = {key: (6 if built.is_station(name) else 3) for name, key in built.keys.items()}
-    model = SHOT_MODELS[shot_frame(built)]
-    rows_of_csv = shot_rows(built)
-    shot_ids = shot_factor_ids(built)
-    heights = target_heights(built)
-    data: list[float] = []
-    cols: list[int] = []
-    indptr = [0]
-    e: list[float] = []
-    tight: list[bool] = []
-    components: list[Component] = []
-    for i, f in enumerate(shot_ids):
-        keys = built.graph.at(f).keys()
-        observed = log.shots_rae[i]
-        sigmas = log.shot_sigmas_rae[i]
-        p_prism = np.asarray(values.atPoint3(keys[1]), float) + np.array(
-            [0.0, 0.0, _height_to_add(built, i, keys, heights)]
-        )
-        error, H_pose, H_point = model(values.atPose3(keys[0]), p_prism, np.nan_to_num(observed))
-        for c in range(3):
-            if (i, c) in excluded or not math.isfinite(observed[c]):
-                continue
-            s = float(sigmas[c])
-            components.append(
-                Component(
-                    i,
-                    rows_of_csv[i],
-                    log.shot_station[i],
-                    log.shot_target[i],
-                    COMPONENTS[c],
-                    float(observed[c]),
-                    s,
-                    float(error[c]),
-                )
-            )
-            for key, H in ((keys[0], H_pose), (keys[1], H_point)):
-                cols.extend(range(start[key], start[key] + H.shape[1]))
-                data.extend((H[c] / s).tolist())
-            indptr.append(len(data))
-            e.append(float(error[c]) / s)
-            tight.append(False)
-        hd = _hdist_row(built, i, keys, values, excluded)
-        if hd is not None:
-            components.append(hd[0])
-            for key, H in ((keys[0], hd[1]), (keys[1], hd[2])):
-                cols.extend(range(start[key], start[key] + H.shape[1]))
-                data.extend((H[0] / hd[0].sigma).tolist())
-            indptr.append(len(data))
-            e.append(hd[0].residual / hd[0].sigma)
-            tight.append(False)
-    shot_set = set(shot_ids) | set(built.hdist_factor_index.values())
+    rows = _Rows(start, {key: (6 if built.is_station(name) else 3) for name, key in built.keys.items()})
+    components = _shot_rows(built, values, excluded, rows)
+    shot_set = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
         if f in shot_set or factor is None:
             continue
         linear = factor.linearize(values)
         A_f, b_f = linear.jacobian()
-        offsets = [start[k] for k in linear.keys()]
-        widths = [width[k] for k in linear.keys()]
-        for row in range(A_f.shape[0]):
-            if np.abs(A_f[row]).max() < VOID_WHITENED:
-                continue
-            col = 0
-            for o, w in zip(offsets, widths, strict=True):
-                cols.extend(range(o, o + w))
-                data.extend(A_f[row, col : col + w].tolist())
-                col += w
-            indptr.append(len(data))
-            e.append(-float(b_f[row]))  # GTSAM's b is minus the whitened error
-            tight.append(bool(np.abs(A_f[row]).max() > TIGHT_WHITENED))
+        keep = np.abs(A_f).max(axis=1) >= VOID_WHITENED
+        if not keep.any():
+            continue
+        keys = list(linear.keys())
+        widths = [rows.width[k] for k in keys]
+        splits = np.cumsum(widths)[:-1]
+        tight = np.abs(A_f[keep]).max(axis=1) > TIGHT_WHITENED
+        rows.add(keys, np.split(A_f[keep], splits, axis=1), -b_f[keep], tight)  # GTSAM's b is minus the error
     A = sp.csr_matrix(
-        (np.asarray(data), np.asarray(cols, dtype=np.int64), np.asarray(indptr, dtype=np.int64)),
-        shape=(len(e), len(names)),
+        (np.asarray(rows.data), np.asarray(rows.cols, dtype=np.int64), np.asarray(rows.indptr, dtype=np.int64)),
+        shape=(len(rows.e), len(names)),
     )
     return _tied_first(
-        _Design(A, np.asarray(e), components, names, dims, np.asarray(translation), np.asarray(tight, bool))
+        _Design(
+            A,
+            np.asarray(rows.e),
+            components,
+            names,
+            dims,
+            np.asarray(translation),
+            np.asarray(rows.tight, bool),
+            rows.groups,
+        )
     )
+
+
+class _Rows:
+    """The whitened rows as they are made: CSR arrays for ``A`` and the factor groups beside them."""
+
+    def __init__(self, start: dict[int, int], width: dict[int, int]) -> None:
+        self.start, self.width = start, width
+        self.data: list[float] = []
+        self.cols: list[int] = []
+        self.indptr = [0]
+        self.e: list[float] = []
+        self.tight: list[bool] = []
+        self.groups: list[_Group] = []
+
+    def add(self, keys: list[int], blocks: list[FloatArray], e: FloatArray, tight: FloatArray) -> None:
+        """Rows over ``keys`` (one whitened block per key, equal row counts), errors ``e``."""
+        lo = len(self.e)
+        columns = [range(self.start[k], self.start[k] + self.width[k]) for k in keys]
+        for row in range(len(e)):
+            for cols, block in zip(columns, blocks, strict=True):
+                self.cols.extend(cols)
+                self.data.extend(block[row].tolist())
+            self.indptr.append(len(self.data))
+        self.e.extend(np.asarray(e, float).tolist())
+        self.tight.extend(bool(t) for t in tight)
+        self.groups.append(_Group(lo, len(self.e), list(keys), [np.ascontiguousarray(b, float) for b in blocks]))
+
+
+def _shot_rows(
+    built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]], rows: _Rows
+) -> list[Component]:
+    """One row per measured shot component (range, azimuth, elevation, horizontal distance), a
+    group per shot, from the shot model of the log's frame."""
+    log = built.log
+    model = SHOT_MODELS[shot_frame(built)]
+    rows_of_csv = shot_rows(built)
+    heights = target_heights(built)
+    components: list[Component] = []
+    for i, f in enumerate(shot_factor_ids(built)):
+        keys = list(built.graph.at(f).keys())
+        observed = log.shots_rae[i]
+        sigmas = log.shot_sigmas_rae[i]
+        p_prism = np.asarray(values.atPoint3(keys[1]), float) + np.array(
+            [0.0, 0.0, _height_to_add(built, i, keys, heights)]
+        )
+        error, H_pose, H_point = model(values.atPose3(keys[0]), p_prism, np.nan_to_num(observed))
+        kept = [c for c in range(3) if (i, c) not in excluded and math.isfinite(observed[c])]
+        s = np.asarray(sigmas, float)[kept]
+        H_pose, H_point, e = H_pose[kept] / s[:, None], H_point[kept] / s[:, None], error[kept] / s
+        for c in kept:
+            component = COMPONENTS[c]
+            components.append(
+                Component(
+                    i,
+                    rows_of_csv[i],
+                    log.shot_station[i],
+                    log.shot_target[i],
+                    component,
+                    float(observed[c]),
+                    float(sigmas[c]),
+                    float(error[c]),
+                )
+            )
+        hd = _hdist_row(built, i, keys, values, excluded)
+        if hd is not None:
+            components.append(hd[0])
+            H_pose = np.vstack([H_pose, hd[1] / hd[0].sigma])
+            H_point = np.vstack([H_point, hd[2] / hd[0].sigma])
+            e = np.append(e, hd[0].residual / hd[0].sigma)
+        if len(e):
+            rows.add(keys, [H_pose, H_point], e, np.zeros(len(e), bool))
+    return components
 
 
 def _hdist_row(
@@ -419,59 +473,177 @@ def _hdist_row(
 
 
 class _Normal:
-    """Banded Cholesky of the column-scaled normal matrix D AᵀA D (unit diagonal, tiny ridge) in the
-    design's column order (arrival order reversed keeps a chain's band narrow, ~30; the pivots are
-    the rank test, see :func:`_variable_order`).  Measured: 3600 unknowns, 3600 components, 0.3 s."""
+    """The normal equations N = AᵀA of a design, eliminated once by GTSAM (multifrontal QR of the
+    whitened rows, factor by factor, in the design's column order: the far end of the network first,
+    see :func:`_variable_order`).  From the Bayes tree: the joint marginal covariance of any factor's
+    variables (redundancy numbers and shot tests in O(m), however the network closes loops) and each
+    variable's conditional information (the rank test).  ``solve`` (N⁻¹B, the external reliability)
+    uses a sparse LU of the column-scaled N."""
 
-    def __init__(self, A: sp.csr_matrix, tight: FloatArray | None = None) -> None:
-        N = (A.T @ A).tocoo()
-        diag = N.diagonal()
-        self.dead = np.flatnonzero(diag <= 0)
-        diag = np.where(diag > 0, diag, 1.0)
-        if tight is not None and tight.any():
-            # Scale by the information of the observations alone: a unknown rigidly tied to another
-            # (a setup over its mark, a prism on its point) is judged by what observes it.
-            loose = np.asarray(A[~tight].multiply(A[~tight]).sum(axis=0)).ravel()
-            diag = np.where(loose > 0, loose, diag)
-        self.scale = 1.0 / np.sqrt(diag)
-        n = len(diag)
-        lower = N.row >= N.col
-        bandwidth = int((N.row[lower] - N.col[lower]).max()) if lower.any() else 0
-        ab = np.zeros((bandwidth + 1, n))
-        r, c = N.row[lower], N.col[lower]
-        ab[r - c, c] = N.data[lower] * self.scale[r] * self.scale[c]
-        ab[0] += _RIDGE
-        ab[0, self.dead] = 1.0
+    def __init__(self, D: _Design, keys: dict[str, int]) -> None:
+        self.D = D
+        self.variables = list(dict.fromkeys(D.names))
+        self.key_of = {name: keys[name] for name in self.variables}
+        self.columns: dict[int, list[int]] = {}
+        for j, name in enumerate(D.names):
+            self.columns.setdefault(keys[name], []).append(j)
+        graph = gtsam.GaussianFactorGraph()
+        for g in D.groups:
+            graph.add(_jacobian_factor(g, D.e))
+        ordering = gtsam.Ordering()
+        for name in self.variables:
+            ordering.push_back(self.key_of[name])
         try:
-            self.factor = cholesky_banded(ab, lower=True)
-        except np.linalg.LinAlgError:
-            raise GraphError("rank-deficient network: the normal matrix is not positive definite") from None
+            self.tree = graph.eliminateMultifrontal(ordering, gtsam.EliminateQR)
+        except RuntimeError as exc:
+            raise GraphError(f"rank-deficient network: {str(exc).strip().splitlines()[0]}") from None
+        self._lu: object = None
+
+    def joint(self, keys: list[int]) -> FloatArray:
+        """Joint marginal covariance of ``keys`` (their tangent blocks in that order), by QR all the
+        way: GTSAM's own ``jointMarginalCovariance`` eliminates the shortcuts by Cholesky, which
+        refuses the 1e-6 m control priors beside metre-level sigmas of a Gama network."""
+        try:
+            net = self.tree.jointBayesNet(keys, gtsam.EliminateQR)
+        except RuntimeError as exc:
+            raise GraphError(f"marginal covariance failed ({str(exc).strip().splitlines()[0]})") from None
+        R, _ = net.matrix()
+        order: list[int] = []
+        for i in range(net.size()):
+            conditional = net.at(i)
+            rows, width = np.asarray(conditional.R()).shape[0], 0
+            for key in conditional.keys():
+                if width >= rows:
+                    break
+                order.append(key)
+                width += len(self.columns[key])
+        R_inv = np.linalg.inv(R)  # upper triangular, small (9 x 9 for a shot): 10x faster than scipy here
+        S = R_inv @ R_inv.T
+        offsets = np.cumsum([0] + [len(self.columns[k]) for k in order])
+        index = np.concatenate([np.arange(offsets[order.index(k)], offsets[order.index(k) + 1]) for k in keys])
+        return S[np.ix_(index, index)]
+
+    def conditional_information(self) -> dict[int, FloatArray]:
+        """Each variable's information given the variables eliminated after it (R_vvᵀ R_vv of its
+        frontal block in the Bayes tree): zero in a direction the observations do not determine."""
+        out: dict[int, FloatArray] = {}
+        for name in self.variables:
+            key = self.key_of[name]
+            if key in out:
+                continue
+            conditional = self.tree[key].conditional()
+            R = np.asarray(conditional.R())
+            offset = 0
+            for frontal in conditional.keys():
+                if offset >= R.shape[0]:
+                    break
+                width = len(self.columns[frontal])
+                block = R[offset : offset + width, offset : offset + width]
+                out[frontal] = block.T @ block
+                offset += width
+        return out
 
     def solve(self, B: FloatArray) -> FloatArray:
         """N⁻¹ B for a dense block of right-hand sides."""
-        return self.scale[:, None] * cho_solve_banded((self.factor, True), self.scale[:, None] * B)
+        if self._lu is None:
+            from scipy.sparse.linalg import splu
 
-    def pivots(self) -> FloatArray:
-        """Pivot of every unknown in column order (1 = as well determined as with all others known)."""
-        d = self.factor[0] ** 2
-        d[self.dead] = 0.0
-        return d
+            A = self.D.A.tocsc()
+            N = (A.T @ A).tocsc()
+            diag = N.diagonal()
+            self._scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+            S = sp.diags(self._scale)
+            self._lu = splu((S @ N @ S).tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        B = np.asarray(B, float)
+        x = self._lu.solve(self._scale[:, None] * B.reshape(B.shape[0], -1))  # type: ignore[attr-defined]
+        return (self._scale[:, None] * x).reshape(B.shape)
 
 
-def underdetermined(design_: _Design, pivots: FloatArray, is_station: Callable[[str], bool]) -> dict[str, list[str]]:
-    """Variables with a pivot below :data:`RANK_PIVOT`, with which of position / orientation is loose."""
+def _jacobian_factor(g: _Group, e: FloatArray) -> gtsam.JacobianFactor:
+    """A group's whitened rows as one GTSAM JacobianFactor (unit noise: the rows are whitened)."""
+    noise = gtsam.noiseModel.Unit.Create(g.hi - g.lo)
+    b = -np.asarray(e[g.lo : g.hi], float)
+    if len(g.keys) > 3:  # GTSAM's Python JacobianFactor constructors stop at three keys
+        raise GraphError(f"a factor on {len(g.keys)} variables: the quality control handles up to three")
+    args: list[object] = []
+    for key, block in zip(g.keys, g.blocks, strict=True):
+        args += [key, block]
+    return gtsam.JacobianFactor(*args, b, noise)
+
+
+def _reference_information(D: _Design, columns: dict[int, list[int]]) -> dict[int, tuple[FloatArray, FloatArray]]:
+    """What one observation tells of each variable: the information of the observation groups
+    (rows that are not constraints) on it, averaged over those groups; in directions no
+    observation reaches (a mark under its setup, the pinned roll and pitch of a level pose), the
+    constraints' average.  Dividing by it makes the rank test blind to units, to how strongly
+    one observation sees a variable (a near-vertical shot's azimuth) and to how often it is
+    repeated (one shot taken 2000 times).  Returned with the directions nothing reaches (columns
+    of an orthonormal basis; the reference there is set to the identity)."""
+    loose: dict[int, list[FloatArray]] = {}
+    tight: dict[int, list[FloatArray]] = {}
+    for g in D.groups:
+        rows_tight = D.tight[g.lo : g.hi]
+        for key, block in zip(g.keys, g.blocks, strict=True):
+            if (~rows_tight).any():
+                loose.setdefault(key, []).append(block[~rows_tight].T @ block[~rows_tight])
+            if rows_tight.any():
+                tight.setdefault(key, []).append(block[rows_tight].T @ block[rows_tight])
+    out: dict[int, tuple[FloatArray, FloatArray]] = {}
+    for key, cols in columns.items():
+        n = len(cols)
+        B = np.mean(loose[key], axis=0) if key in loose else np.zeros((n, n))
+        null = _null_basis(B)
+        if null.shape[1] and key in tight:
+            T = null.T @ np.mean(tight[key], axis=0) @ null
+            B = B + null @ T @ null.T
+            null = null @ _null_basis(T)
+        out[key] = (B + null @ null.T, null)
+    return out
+
+
+def _null_basis(M: FloatArray) -> FloatArray:
+    """Orthonormal basis of the directions a symmetric PSD matrix does not reach (relative to its largest)."""
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    top = float(lam.max()) if lam.size else 0.0
+    return V[:, lam <= _NULL_REL * top] if top > 0 else np.eye(len(M))
+
+
+def _loose_directions(C: FloatArray, B: FloatArray, null: FloatArray) -> list[FloatArray]:
+    """Directions (unit vectors in the variable's tangent) whose conditional information ``C``
+    falls below RANK_PIVOT of the reference ``B`` (generalized eigenvalues of (C, B)), and the
+    directions nothing reaches (``null``)."""
+    from scipy.linalg import eigh
+
+    out = [null[:, j] for j in range(null.shape[1])]
+    mu, Y = eigh(0.5 * (C + C.T), 0.5 * (B + B.T))
+    for j in np.flatnonzero(mu < RANK_PIVOT):
+        u = Y[:, j]
+        if null.shape[1] and np.linalg.norm(null.T @ u) > 0.5 * np.linalg.norm(u):
+            continue  # already listed
+        out.append(u / np.linalg.norm(u))
+    return out
+
+
+def underdetermined(D: _Design, normal: _Normal, is_station: Callable[[str], bool]) -> dict[str, list[str]]:
+    """Variables with a direction the observations do not determine (RANK_PIVOT), with which of
+    position / orientation is loose."""
+    conditional = normal.conditional_information()
+    reference = _reference_information(D, normal.columns)
     out: dict[str, list[str]] = {}
-    for name, is_t, d in zip(design_.names, design_.translation, pivots, strict=True):
-        if d < RANK_PIVOT:
-            what = "position" if is_t or not is_station(name) else "orientation"
+    for name in normal.variables:
+        key = normal.key_of[name]
+        translation = D.translation[normal.columns[key]]
+        for u in _loose_directions(conditional[key], *reference[key]):
+            moved = float(np.sum(u[translation] ** 2))
+            what = "position" if moved >= 0.5 or not is_station(name) else "orientation"
             parts = out.setdefault(name, [])
             if what not in parts:
                 parts.append(what)
     return out
 
 
-def check_rank(design_: _Design, normal: _Normal, is_station: Callable[[str], bool]) -> None:
-    loose = underdetermined(design_, normal.pivots(), is_station)
+def check_rank(D: _Design, normal: _Normal, is_station: Callable[[str], bool]) -> None:
+    loose = underdetermined(D, normal, is_station)
     if loose:
         listed = [f"{name} ({', '.join(parts)})" for name, parts in loose.items()]
         more = f" and {len(listed) - 12} more" if len(listed) > 12 else ""
@@ -484,7 +656,7 @@ def check_rank(design_: _Design, normal: _Normal, is_station: Callable[[str], bo
 def global_test(vtpv: float, dof: int, alpha: float) -> GlobalTest:
     """Two-sided χ² test of vᵀPv against χ²(dof) at level α."""
     if dof <= 0:
-        return GlobalTest(vtpv, 0.0, 0.0, alpha, True)
+        return GlobalTest(float(vtpv), float("nan"), float("nan"), float(alpha), None)
     lower = float(stats.chi2.ppf(alpha / 2, dof))
     upper = float(stats.chi2.ppf(1 - alpha / 2, dof))
     return GlobalTest(float(vtpv), lower, upper, float(alpha), bool(lower <= vtpv <= upper))
@@ -497,12 +669,18 @@ def adjust(
     alpha: float = DEFAULT_ALPHA,
     alpha_w: float = DEFAULT_ALPHA_W,
     excluded: frozenset[tuple[int, int]] = frozenset(),
+    external: bool | None = None,
 ) -> Adjustment:
-    """The adjustment statistics of a solved graph; raises GraphError on a rank-deficient network."""
+    """The adjustment statistics of a solved graph; raises GraphError on a rank-deficient network.
+
+    ``external``: compute every component's external reliability (True), only the flagged ones'
+    (False), or every one up to :data:`EXTERNAL_ALL_MAX` components (None).  With no redundancy
+    (dof 0) no test is possible: w, MDB and the external reliability stay undefined (NaN) and the
+    global test's ``passed`` is None."""
     if not (0.0 < alpha < 1.0 and 0.0 < alpha_w < 1.0):
         raise GraphError(f"significance levels must be in (0, 1): alpha={alpha}, alpha_w={alpha_w}")
     D = design(built, values, excluded)
-    normal = _Normal(D.A, D.tight)
+    normal = _Normal(D, built.keys)
     check_rank(D, normal, built.is_station)
     m, n = D.A.shape
     dof = m - n
@@ -510,39 +688,51 @@ def adjust(
     sigma0 = math.sqrt(vtpv / dof) if dof > 0 else float("nan")
     critical = float(stats.norm.ppf(1 - alpha_w / 2))
     lambda0 = (critical + float(stats.norm.ppf(POWER_BETA))) ** 2
-    n_comp = len(D.components)
-    A_shot = D.A[:n_comp].toarray() if n_comp else np.zeros((0, n))
     shots: list[ShotTest] = []
-    for lo, hi in _shot_aligned_chunks(D.components):
-        X = normal.solve(A_shot[lo:hi].T)  # n x chunk: N⁻¹ a_iᵀ
-        h = np.einsum("in,ni->i", A_shot[lo:hi], X)
-        for j, c in enumerate(D.components[lo:hi]):
-            r = float(np.clip(1.0 - h[j], 0.0, 1.0))
+    for g in _component_groups(D):
+        R = _redundancy_block(normal, g)
+        for j, c in enumerate(D.components[g.lo : g.hi]):
+            r = float(np.clip(R[j, j], 0.0, 1.0))
             c.redundancy = r
-            if r > 1e-9:
+            if dof > 0 and r > 1e-9:
                 c.w = (c.residual / c.sigma) / math.sqrt(r)
                 c.mdb = c.sigma * math.sqrt(lambda0 / r)
-                shift = X[:, j] * (c.mdb / c.sigma)
-                c.external_m = _largest_position_shift(shift, D)
                 c.flagged = abs(c.w) > critical
-        shots.extend(_shot_tests(D.components, A_shot, X, lo, hi, alpha_w))
-    return Adjustment(
-        dof, vtpv, sigma0, global_test(vtpv, dof, alpha), D.components, critical, alpha_w, m, n, shots=shots
-    )
+        test = _shot_test(D.components, g, R, alpha_w) if dof > 0 else None
+        if test is not None:
+            shots.append(test)
+    every = len(D.components) <= EXTERNAL_ALL_MAX if external is None else external
+    _external_reliability(D, normal, [k for k, c in enumerate(D.components) if every or c.flagged])
+    notes = [] if every else ["external reliability (MDB effect) computed for the flagged components only"]
+    test = global_test(vtpv, dof, alpha)
+    return Adjustment(dof, vtpv, sigma0, test, D.components, critical, alpha_w, m, n, notes=notes, shots=shots)
 
 
-def _shot_aligned_chunks(components: list[Component]) -> list[tuple[int, int]]:
-    """Ranges of about :data:`_CHUNK` components that never split a shot."""
-    out: list[tuple[int, int]] = []
-    lo = 0
-    for k in range(1, len(components) + 1):
-        end = k == len(components) or components[k].shot != components[k - 1].shot
-        if end and (k - lo >= _CHUNK or k == len(components)):
-            out.append((lo, k))
-            lo = k
-    return out
+def _component_groups(D: _Design) -> list[_Group]:
+    """The groups of shot components (rows 0..len(components)-1, one group per shot)."""
+    n_comp = len(D.components)
+    return [g for g in D.groups if g.lo < n_comp]
 
 
+def _redundancy_block(normal: _Normal, g: _Group) -> FloatArray:
+    """(Q_v)_gg = I - A_g N⁻¹ A_gᵀ (whitened) of one group, from the joint marginal of its variables."""
+    A_g = np.hstack(g.blocks)
+    S = normal.joint(g.keys)
+    return np.eye(g.hi - g.lo) - A_g @ S @ A_g.T
+
+
+def _external_reliability(D: _Design, normal: _Normal, indices: list[int]) -> None:
+    """Largest position shift one undetected MDB of component i causes: N⁻¹ a_iᵀ MDB_i / σ_i."""
+    indices = [k for k in indices if math.isfinite(D.components[k].mdb)]
+    for lo in range(0, len(indices), _CHUNK):
+        chunk = indices[lo : lo + _CHUNK]
+        X = normal.solve(D.A[chunk].toarray().T)
+        for j, k in enumerate(chunk):
+            c = D.components[k]
+            c.external_m = _largest_position_shift(X[:, j] * (c.mdb / c.sigma), D)
+
+
+@functools.lru_cache(maxsize=256)
 def b_method_critical(q: int, alpha_w: float = DEFAULT_ALPHA_W, beta: float = POWER_BETA) -> float:
     """Baarda's B-method: the critical value of a q-dimensional test with the same power β for the
     same non-centrality λ0 as the one-dimensional w-test at α_w (q = 1 gives z²_{1-α_w/2})."""
@@ -550,30 +740,19 @@ def b_method_critical(q: int, alpha_w: float = DEFAULT_ALPHA_W, beta: float = PO
     return float(stats.ncx2.ppf(1.0 - beta, q, lambda0))
 
 
-def _shot_tests(
-    components: list[Component], A_shot: FloatArray, X: FloatArray, lo: int, hi: int, alpha_w: float
-) -> list[ShotTest]:
-    """The whole-shot test of every shot in components[lo:hi]: T_q = e_sᵀ (Q_v)_ss⁻¹ e_s over its q
-    measured components (whitened; (Q_v)_ss = I - A_s N⁻¹ A_sᵀ), q = rank of (Q_v)_ss."""
-    out: list[ShotTest] = []
-    k = lo
-    while k < hi:
-        end = k
-        while end < hi and components[end].shot == components[k].shot:
-            end += 1
-        rows = list(range(k, end))
-        R = np.eye(len(rows)) - A_shot[rows] @ X[:, [r - lo for r in rows]]
-        e = np.array([components[r].residual / components[r].sigma for r in rows])
-        eigenvalues, vectors = np.linalg.eigh(0.5 * (R + R.T))
-        keep = eigenvalues > 1e-9
-        q = int(keep.sum())
-        if q:
-            projected = vectors[:, keep].T @ e
-            T = float(projected @ (projected / eigenvalues[keep]))
-            critical = b_method_critical(q, alpha_w)
-            out.append(ShotTest(components[k].shot, rows, q, T, critical))
-        k = end
-    return out
+def _shot_test(components: list[Component], g: _Group, R: FloatArray, alpha_w: float) -> ShotTest | None:
+    """The whole-shot test of a shot: T_q = e_sᵀ (Q_v)_ss⁻¹ e_s over its measured components
+    (whitened; (Q_v)_ss = I - A_s N⁻¹ A_sᵀ), q = rank of (Q_v)_ss; None when q = 0."""
+    rows = list(range(g.lo, g.hi))
+    e = np.array([components[r].residual / components[r].sigma for r in rows])
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (R + R.T))
+    keep = eigenvalues > 1e-9
+    q = int(keep.sum())
+    if not q:
+        return None
+    projected = vectors[:, keep].T @ e
+    T = float(projected @ (projected / eigenvalues[keep]))
+    return ShotTest(components[g.lo].shot, rows, q, T, b_method_critical(q, alpha_w))
 
 
 def w_correlations(
@@ -583,15 +762,14 @@ def w_correlations(
     ρ_ij = R_ij / √(r_i r_j), R = I - A N⁻¹ Aᵀ.  |ρ| near 1: the two cannot be told apart (the
     separability of Baarda's tests); NaN where r = 0."""
     D = design(built, values, excluded)
-    normal = _Normal(D.A)
+    normal = _Normal(D, built.keys)
     n_comp = len(D.components)
-    A_shot = D.A[:n_comp].toarray()
-    x = normal.solve(A_shot[index][:, None])[:, 0]
-    R_row = -A_shot @ x
+    x = normal.solve(D.A[index].toarray().T)[:, 0]
+    R_row = -(D.A[:n_comp] @ x)
     R_row[index] += 1.0
-    r = np.array([1.0 - float(a @ normal.solve(a[:, None])[:, 0]) for a in A_shot]) if n_comp < 2000 else None
-    if r is None:
-        raise GraphError("w correlations are computed for networks of fewer than 2000 components")
+    r = np.zeros(n_comp)
+    for g in _component_groups(D):
+        r[g.lo : g.hi] = np.diag(_redundancy_block(normal, g))
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = R_row / np.sqrt(np.clip(r, 0.0, None) * max(r[index], 0.0))
     rho[r < 1e-9] = np.nan
