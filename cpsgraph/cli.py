@@ -35,7 +35,9 @@ console = Console(stderr=True)
 
 def _print(*objects: object, **options: Any) -> None:
     """``console.print`` with user text never read as markup: a name or path may hold ``[/]`` or
-    ``[bold]`` (rich tags: a MarkupError, or a path printed without its brackets, naming no real folder)."""
+    ``[bold]`` (rich tags: a MarkupError, or a path printed without its brackets, naming no real folder).
+    A line of text is never wrapped either: piped, rich wraps at 80 columns, splitting a long path in two."""
+    options.setdefault("soft_wrap", all(isinstance(o, str) for o in objects))
     console.print(*objects, markup=False, **options)
 
 

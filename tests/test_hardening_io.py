@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -450,3 +452,18 @@ def test_a_progress_description_is_not_markup() -> None:
     task = bar.add_task("[/]hall [bold]x: solve", total=3)
     text = bar.columns[0].render(bar.tasks[task])  # type: ignore[union-attr]
     assert text.plain == "[/]hall [bold]x: solve" and str(text.style) == "bold"
+
+
+def test_a_long_path_is_printed_on_one_line_when_piped(tmp_path: Path) -> None:
+    """Piped (CI logs, ``2> file``), rich wraps at 80 columns: a path split in two names no folder."""
+    out = tmp_path / ("a_folder_name_long_enough_to_pass_eighty_columns_" * 2) / "log"
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    result = subprocess.run(
+        [sys.executable, "-m", "cpsgraph.cli", "simulate", "default", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.splitlines() == [f"wrote {out}: 31 parent stops, 120 shots, 300.2 m travelled"]
