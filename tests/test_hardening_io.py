@@ -467,3 +467,58 @@ def test_a_long_path_is_printed_on_one_line_when_piped(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert result.stderr.splitlines() == [f"wrote {out}: 31 parent stops, 120 shots, 300.2 m travelled"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            {"scanner": {"slit_step_deg": 0.001}},
+            "<root>: Value error, scanner: 1.3e+08 rays per scan (at most 10,000,000; the LMS200 is 361 x 720); "
+            "raise slit_step_deg, table_step_deg or decimation",
+        ),
+        (
+            {"scenario": {"route": {"step_m": 0.01, "n_stops": None}}},
+            "<root>: Value error, up to 17,602 scans of 259,920 rays: 4.58e+09 rays (at most 4e+09, ~17 min of "
+            "casting); fewer stops (scenario.route), a larger scenario.scan_stride or a coarser scanner",
+        ),
+    ],
+    ids=["rays_per_scan", "rays_per_run"],
+)
+def test_a_mapping_run_beyond_its_ray_budget_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], change: dict, message: str
+) -> None:
+    import yaml
+
+    from cpsgraph.studies.mapping_run import deep_update
+
+    data = yaml.safe_load((REPO / "experiments" / "indoor_hall.yaml").read_text())
+    data["scene_file"] = str(REPO / "datasets" / "indoor_hall.yaml")
+    config = tmp_path / "experiment.yaml"
+    config.write_text(yaml.safe_dump(deep_update(data, change)))
+    code, _, err = cli(capsys, "run", str(config), "--out", str(tmp_path / "out"))
+    assert code == 2
+    assert one_line_error(err) == f"error: {config}: {message}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["experiment.yaml"]
+
+
+def test_rays_per_scan_counts_the_direction_table() -> None:
+    from cpsgraph.sensors.laser_scanner import LaserScannerConfig
+    from cpsgraph.studies.mapping_run import rays_per_scan
+
+    for settings in ({}, {"decimation": 6}, {"table_span_deg": 90.0, "decimation": 7, "slit_step_deg": 0.7}):
+        scanner = LaserScannerConfig(**settings)
+        assert rays_per_scan(scanner) == len(scanner.directions_scanner())
+
+
+def test_prepare_output_reads_a_generator_of_inputs_whole(tmp_path: Path, log_dir: Path) -> None:
+    """The inputs are checked twice (holds, lies inside): a generator must not be used up by the first."""
+    from cpsgraph.errors import OutputError
+    from cpsgraph.io.atomic import prepare_output, prepare_output_file
+
+    log = shutil.copytree(log_dir, tmp_path / "log")
+    with pytest.raises(OutputError, match="lies inside the input folder"):
+        prepare_output(log / "shots.csv", True, inputs=(p for p in [log]))
+    with pytest.raises(OutputError, match="lies inside the input folder"):
+        prepare_output_file(log / "shots.csv", True, inputs=(p for p in [log]))
+    assert snapshot(log) == snapshot(log_dir)

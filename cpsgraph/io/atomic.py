@@ -67,7 +67,7 @@ def prepare_output(
     ``inputs``, a parent that is not a folder or not writable; without ``overwrite`` also an existing file
     and a non-empty folder.
     """
-    out = Path(out).expanduser().resolve()
+    out, inputs = Path(out).expanduser().resolve(), list(inputs)  # read twice below: not a generator
     if _holds(out, Path.cwd().resolve()):
         raise OutputError(f"{out}: is the current folder or holds it; choose a new output folder")
     for given in inputs:
@@ -100,7 +100,7 @@ def prepare_output_file(
     """The single-file twin of :func:`prepare_output`: ``out`` may be written as one file (through
     :func:`atomic_path`).  Refused: a folder, one of ``inputs``, a missing or read-only parent folder;
     without ``overwrite`` also an existing file."""
-    out = Path(out).expanduser().resolve()
+    out, inputs = Path(out).expanduser().resolve(), list(inputs)  # read twice below: not a generator
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; give a file name")
     for given in inputs:

@@ -74,17 +74,20 @@ class RouteConfig(StrictModel):
             )
         return self
 
+    @property
+    def n_stops_bound(self) -> float:
+        """Parent stops, at most (every step_m of the route, start included; inf for a route of 1e308 m)."""
+        if self.stops_xy_m is not None:
+            return float(len(self.stops_xy_m))
+        xy = self.waypoints_xy_m
+        length_m = sum(math.dist(a, b) for a, b in zip(xy[:-1], xy[1:], strict=True))
+        n_stops = length_m / self.step_m + 1.0
+        return min(n_stops, float(self.n_stops)) if self.n_stops is not None else n_stops
+
     @model_validator(mode="after")
     def _bounded(self) -> RouteConfig:
-        """At most MAX_PARENT_STOPS stops (counted as the simulator places them: every step_m, start included)."""
-        if self.stops_xy_m is not None:
-            n_stops = float(len(self.stops_xy_m))
-        else:
-            xy = self.waypoints_xy_m
-            length_m = sum(math.dist(a, b) for a, b in zip(xy[:-1], xy[1:], strict=True))
-            n_stops = length_m / self.step_m + 1.0  # may be inf for a route of 1e308 m: refused below
-            if self.n_stops is not None:
-                n_stops = min(n_stops, float(self.n_stops))
+        """At most MAX_PARENT_STOPS stops."""
+        n_stops = self.n_stops_bound
         if not n_stops <= MAX_PARENT_STOPS:
             raise ValueError(
                 f"{n_stops:.3g} parent stops (at most {MAX_PARENT_STOPS:,}: minutes of solving at that size); "

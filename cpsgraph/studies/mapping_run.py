@@ -26,12 +26,13 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from cpsgraph.campaign.folder import CampaignInfo, MapDefaults, read_campaign
 from cpsgraph.campaign.rig import RigConfig
@@ -94,6 +95,15 @@ OUTPUT_FILES = (
 )
 
 
+# Bounds, checked when the config is validated.  The scanner casts ~4 M rays/s on the 2-core box
+# (benchmarks/README.md); a scan's direction table is float64 (24 B/ray) plus per-ray work arrays, so
+# 10 M rays per scan (38x the LMS200's 361 x 720) is ~1 GB of transient memory, and 4e9 rays per run
+# ~17 min of casting: a run beyond either is a mistyped step, not an experiment.
+RAYS_PER_S = 4.0e6
+MAX_RAYS_PER_SCAN = 10_000_000
+MAX_RAYS_PER_RUN = 4.0e9
+
+
 class PaperFigures(StrictModel):
     """What the paper reports for this experiment (for the side-by-side comparison)."""
 
@@ -132,6 +142,34 @@ class MappingExperimentConfig(StrictModel):
     @property
     def effective_seed(self) -> int:
         return self.scenario.seed if self.seed is None else self.seed
+
+    @model_validator(mode="after")
+    def _bounded_scans(self) -> MappingExperimentConfig:
+        """Rays per scan and per run within MAX_RAYS_PER_SCAN and MAX_RAYS_PER_RUN (counted, not cast)."""
+        per_scan = rays_per_scan(self.scanner)
+        if per_scan > MAX_RAYS_PER_SCAN:
+            raise ValueError(
+                f"scanner: {per_scan:.3g} rays per scan (at most {MAX_RAYS_PER_SCAN:,}; the LMS200 is 361 x 720); "
+                "raise slit_step_deg, table_step_deg or decimation"
+            )
+        scan_steps = sum(step.scan for step in self.scenario.dance_steps())
+        n_scans = math.ceil(self.scenario.route.n_stops_bound / self.scenario.scan_stride) * scan_steps
+        if n_scans * per_scan > MAX_RAYS_PER_RUN:
+            raise ValueError(
+                f"up to {n_scans:,} scans of {per_scan:,} rays: {n_scans * per_scan:.3g} rays (at most "
+                f"{MAX_RAYS_PER_RUN:.0e}, ~{MAX_RAYS_PER_RUN / RAYS_PER_S / 60:.0f} min of casting); "
+                "fewer stops (scenario.route), a larger scenario.scan_stride or a coarser scanner"
+            )
+        return self
+
+
+def rays_per_scan(scanner: LaserScannerConfig) -> int:
+    """len(scanner.directions_scanner()) without building the table (laser_scanner._ray_directions' count)."""
+    n_beams = math.floor((scanner.slit_max_elevation_deg - scanner.slit_min_elevation_deg) / scanner.slit_step_deg + 1e-9) + 1
+    n_table = math.ceil(scanner.table_span_deg / scanner.table_step_deg - 1e-9)
+    if scanner.table_span_deg < 360.0 and n_table * scanner.table_step_deg <= scanner.table_span_deg + 1e-9:
+        n_table += 1
+    return math.ceil(n_beams / scanner.decimation) * math.ceil(n_table / scanner.decimation)
 
 
 # --------------------------------------------------------------------------- config loading
