@@ -14,10 +14,12 @@ its first step, a prism with the step that first shoots it, a scan with its stop
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,7 +30,7 @@ from cpsgraph.campaign.filters import without_targets
 from cpsgraph.campaign.folder import CampaignFolder, read_campaign
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.scans import Scan, read_scan
-from cpsgraph.errors import ConfigError, CpsError, MappingError
+from cpsgraph.errors import ConfigError, CpsError, MappingError, OutputError
 from cpsgraph.estimation.solve import Solution, solve
 from cpsgraph.evaluation import MapAccuracy, Truth, error_growth_table, positioning_metrics, read_truth
 from cpsgraph.geometry import FloatArray
@@ -451,5 +453,27 @@ def map_campaign(
     prepare_output(out_dir, overwrite, inputs=[campaign_dir])
     folder = read_campaign(campaign_dir)
     options = map_options(folder, method, landmarks, refine)
-    with atomic_output_dir(out_dir, overwrite, inputs=[campaign_dir]) as scratch:
+    with atomic_output_dir(out_dir, overwrite, inputs=[campaign_dir]) as scratch, named_as_output(scratch, out_dir):
         return map_into(folder, scratch, options, progress)
+
+
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}
+
+
+@contextlib.contextmanager
+def named_as_output(scratch: Path, out_dir: Path) -> Iterator[None]:
+    """An error raised while writing into ``scratch`` names the output the user gave, never the scratch
+    folder (which is removed on the way out); a full disk met by a writer that names no file (numpy,
+    the csv module) is one line naming ``out_dir``."""
+    try:
+        yield
+    except CpsError as exc:
+        message = str(exc)
+        if str(scratch) not in message:
+            raise
+        raise type(exc)(message.replace(str(scratch), str(out_dir))) from None
+    except OSError as exc:
+        if exc.errno not in _WRITE_ERRNOS:
+            raise
+        where = str(exc.filename).replace(str(scratch), str(out_dir)) if exc.filename else str(out_dir)
+        raise OutputError(f"{where}: cannot write ({exc.strerror})") from None

@@ -22,7 +22,7 @@ writer closes without error (:func:`cpsgraph.io.atomic.atomic_path`).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cpsgraph.campaign.scans import points_from_e57_fields
-from cpsgraph.errors import MappingError
+from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray, as_pose_matrix
 from cpsgraph.io.atomic import atomic_path
 
@@ -56,8 +56,27 @@ class E57Writer:
         data = {"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2]}  # pye57 copies
         if intensity is not None:
             data["intensity"] = np.ascontiguousarray(np.asarray(intensity, dtype=np.float64).reshape(len(points)))
-        self._e57.write_scan_raw(data, name=str(name), rotation=np.array([w, x, y, z]), translation=T[:3, 3].copy())
+        problem = _e57_call(
+            self._e57.write_scan_raw, data, name=str(name), rotation=np.array([w, x, y, z]), translation=T[:3, 3].copy()
+        )
+        if problem is not None:
+            raise OutputError(f"{self._target}: cannot write scan {name!r} ({problem})")
         self.n_scans += 1
+
+
+def _e57_call(function: Callable[..., object], *args: object, **kwargs: object) -> str | None:
+    """Call a pye57 writer; libE57's error as one line (None: success).
+
+    The exception is dropped before the caller raises its own: its traceback holds pye57's half-written
+    ``CompressedVectorWriter``, and freeing that after the file is cancelled crashed the interpreter
+    (segmentation fault at exit, measured on a full disk)."""
+    import pye57
+
+    try:
+        function(*args, **kwargs)
+    except (pye57.libe57.E57Exception, RuntimeError) as exc:
+        return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return None
 
 
 @contextlib.contextmanager
@@ -68,11 +87,28 @@ def open_e57_writer(path: str | Path) -> Iterator[E57Writer]:
     target = Path(path)
     with atomic_path(target) as tmp:
         tmp.unlink()  # libE57 creates the file itself
-        e57 = pye57.E57(str(tmp), mode="w")
+        try:
+            e57 = pye57.E57(str(tmp), mode="w")
+        except (pye57.libe57.E57Exception, OSError) as exc:
+            raise OutputError(f"{target}: cannot write ({str(exc).splitlines()[0]})") from None
         try:
             yield E57Writer(e57, target)
-        finally:
-            e57.close()
+        except BaseException:
+            _cancel(e57)
+            raise
+        problem = _e57_call(e57.close)  # writes the XML section: a full disk shows here
+        if problem is not None:
+            _cancel(e57)
+            raise OutputError(f"{target}: cannot write ({problem})")
+
+
+def _cancel(e57: object) -> None:
+    """Stop a failed E57 file's I/O and delete it (libE57's ``ImageFile.cancel``); pye57's own ``close``
+    (it runs again when the object is freed) would try to finish it."""
+    image_file = getattr(e57, "image_file", None)
+    if image_file is not None:
+        _e57_call(image_file.cancel)
+        del e57.image_file  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,9 @@ so a reader never sees a half-written file and a failed write leaves the old fil
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cpsgraph._open3d import import_open3d
-from cpsgraph.errors import MappingError
+from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray, as_pose_matrix
 from cpsgraph.io.atomic import atomic_path
 
@@ -41,9 +42,18 @@ def write_ply(path: str | Path, points_xyz: FloatArray) -> None:
         "ply\nformat binary_little_endian 1.0\ncomment Created by cpsgraph\n"
         f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\nend_header\n"
     )
-    with atomic_path(path) as tmp, tmp.open("wb") as handle:
+    with atomic_path(path) as tmp, write_errors(path), tmp.open("wb") as handle:
         handle.write(header.encode("ascii"))
-        points.tofile(handle)
+        handle.write(memoryview(points).cast("B"))  # no copy; unlike ndarray.tofile, a full disk is ENOSPC
+
+
+@contextlib.contextmanager
+def write_errors(path: str | Path) -> Iterator[None]:
+    """A failed write (a full disk: an OSError without a file name) as one line naming ``path``."""
+    try:
+        yield
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
 def read_ply(path: str | Path) -> FloatArray:
@@ -74,8 +84,11 @@ def write_las(path: str | Path, points_xyz: FloatArray) -> None:
         raise MappingError(f"{path}: cloud spans {span_m.max():.0f} m, too large for LAS at {LAS_SCALE_M} m scale")
     las = laspy.LasData(header)
     las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
-    with atomic_path(path) as tmp:
-        las.write(str(tmp))
+    with atomic_path(path) as tmp, write_errors(path):
+        try:
+            las.write(str(tmp))
+        except RuntimeError as exc:  # lazrs
+            raise OutputError(f"{path}: cannot write ({exc})") from None
 
 
 def read_las(path: str | Path) -> FloatArray:
@@ -105,7 +118,7 @@ def write_tum(path: str | Path, timestamps_s: Sequence[float] | FloatArray, pose
     for t, T, q in zip(stamps, matrices, quats_xyzw, strict=True):
         values = [*T[:3, 3], *q]
         lines.append(f"{t:.9f} " + " ".join(f"{v:.12g}" for v in values))
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, write_errors(path):
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

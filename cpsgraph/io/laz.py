@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cpsgraph.campaign.scans import quiet_laspy_reader
-from cpsgraph.errors import MappingError
+from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path
 from cpsgraph.io.formats import LAS_SCALE_M
@@ -31,8 +31,8 @@ _MAX_STEPS = 2**31 - 1  # int32 coordinates
 class LazWriter:
     """Appends chunks of points to an open LAZ file; use through :func:`open_laz_writer`."""
 
-    def __init__(self, tmp_path: Path, target: Path, offset_xyz_m: FloatArray | None, stack: contextlib.ExitStack):
-        self._tmp, self._target, self._stack = tmp_path, target, stack
+    def __init__(self, tmp_path: Path, target: Path, offset_xyz_m: FloatArray | None):
+        self._tmp, self._target = tmp_path, target
         self._offset = None if offset_xyz_m is None else np.asarray(offset_xyz_m, dtype=np.float64).reshape(3)
         self._writer = None
         self.n_points = 0
@@ -44,7 +44,29 @@ class LazWriter:
         header.scales = np.full(3, LAS_SCALE_M)
         header.offsets = self._offset if self._offset is not None else np.floor(first_points.min(axis=0))
         self._header = header
-        self._writer = self._stack.enter_context(laspy.open(str(self._tmp), mode="w", header=header, do_compress=True))
+        with self._write_errors():
+            self._writer = laspy.open(str(self._tmp), mode="w", header=header, do_compress=True)
+
+    @contextlib.contextmanager
+    def _write_errors(self) -> Iterator[None]:
+        """lazrs' and the file system's errors (a full disk: "LazrsError: IoError: Failed to call write")
+        as one line naming the target."""
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            raise OutputError(f"{self._target}: cannot write ({getattr(exc, 'strerror', None) or exc})") from None
+
+    def close(self) -> None:
+        """Finish the file (laspy writes the header's bounds and count here); errors name the target."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            with self._write_errors():
+                writer.close()
+
+    def abandon(self) -> None:
+        """Close after a failure, quietly: the first error (or Ctrl-C) is the one the caller sees."""
+        with contextlib.suppress(Exception):
+            self.close()
 
     def append(
         self,
@@ -86,7 +108,8 @@ class LazWriter:
             record.intensity = _uint16(self._target, intensity, len(points))
         if gps_time_s is not None:
             record.gps_time = np.asarray(gps_time_s, dtype=np.float64).reshape(len(points))
-        self._writer.write_points(record)
+        with self._write_errors():
+            self._writer.write_points(record)
         self.n_points += len(points)
 
 
@@ -122,12 +145,17 @@ def open_laz_writer(path: str | Path, offset_xyz_m: FloatArray | None = None) ->
     An empty file (no chunk appended) is still a valid LAZ with zero points.
     """
     target = Path(path)
-    with atomic_path(target) as tmp, contextlib.ExitStack() as stack:
-        writer = LazWriter(tmp, target, offset_xyz_m, stack)
-        yield writer
-        if writer._writer is None:  # nothing appended: write a valid empty file
-            writer._offset = np.zeros(3) if writer._offset is None else writer._offset
-            writer._open(np.zeros((1, 3)))
+    with atomic_path(target) as tmp:
+        writer = LazWriter(tmp, target, offset_xyz_m)
+        try:
+            yield writer
+            if writer._writer is None:  # nothing appended: write a valid empty file
+                writer._offset = np.zeros(3) if writer._offset is None else writer._offset
+                writer._open(np.zeros((1, 3)))
+        except BaseException:
+            writer.abandon()
+            raise
+        writer.close()
 
 
 @dataclass(frozen=True)

@@ -19,16 +19,17 @@ Read back (rerun-sdk 0.41): ``rr.chunk.RrdReader(path).stream()`` yields ``rr.ch
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
-from cpsgraph.errors import MappingError
+from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray, as_pose_matrix
 from cpsgraph.io.atomic import atomic_path
 
@@ -59,6 +60,10 @@ def _ellipsoid(covariance_xyz: FloatArray, n_sigma: float) -> tuple[FloatArray, 
     return half_sizes, Rotation.from_matrix(eigenvectors).as_quat()
 
 
+# Encoding the last chunks and the footer takes milliseconds; a minute means rerun is stuck.
+FLUSH_TIMEOUT_S = 60.0
+
+
 def write_recording(
     path: str | Path,
     scene_mesh: Any | None,
@@ -74,69 +79,110 @@ def write_recording(
 
     ``stops``: dicts ``{name, step, T_world_body (4x4 or Pose3), covariance_xyz (3x3, m^2) or None}``;
     ``shots``: ``(step, from_xyz, to_xyz)`` in the world frame; ``scans_world``: ``(step, points (N, 3))``.
+
+    rerun encodes into memory (``binary_stream``) and this function writes the bytes: ``rr.save``'s
+    file sink wrote from a background thread, logged ENOSPC there and left the final flush waiting for
+    ever, deaf to Ctrl-C and SIGTERM (issue 16).  Here a failed write raises :class:`OutputError`.  The
+    encoded recording is held in memory until written: about the size of the clouds given (already in memory).
     """
     import rerun as rr
 
     rec = rr.RecordingStream("cpsgraph")
     rec.set_log_time_enabled(False)  # only the cps_step timeline: no wall-clock noise in the file
-    with atomic_path(path) as tmp:
-        rec.save(tmp)
-        if scene_mesh is not None and len(scene_mesh.triangles):
-            if not scene_mesh.has_vertex_normals():
-                scene_mesh.compute_vertex_normals()
-            rec.log(
-                "world/scene",
-                rr.Mesh3D(
-                    vertex_positions=np.asarray(scene_mesh.vertices, dtype=np.float32),
-                    triangle_indices=np.asarray(scene_mesh.triangles, dtype=np.uint32),
-                    vertex_normals=np.asarray(scene_mesh.vertex_normals, dtype=np.float32),
-                    albedo_factor=[180, 180, 190, 255],
-                ),
-                static=True,
-            )
-
-        tracks: dict[str, list[tuple[int, FloatArray]]] = defaultdict(list)
-        for stop in stops:
-            try:
-                name, step, T = str(stop["name"]), int(stop["step"]), as_pose_matrix(stop["T_world_body"])
-            except KeyError as exc:
-                raise MappingError(f"{path}: a stop lacks the key {exc}") from None
-            entity = entity_name(name)
-            tracks[_robot_of(name)].append((step, T[:3, 3]))
-            rec.set_time(TIMELINE, sequence=step)
-            rec.log(
-                f"world/stops/{entity}",
-                rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
-                rr.TransformAxes3D(axis_length_m),
-            )
-            covariance = stop.get("covariance_xyz")
-            if covariance is not None:
-                half_sizes, quat_xyzw = _ellipsoid(np.asarray(covariance, dtype=np.float64), ellipsoid_sigma)
-                rec.log(
-                    f"world/covariance/{entity}",
-                    rr.Ellipsoids3D(
-                        centers=[T[:3, 3]], half_sizes=[half_sizes], quaternions=[quat_xyzw], labels=[name]
-                    ),
-                )
-        for robot, track in tracks.items():
-            positions = np.array([p for _, p in sorted(track, key=lambda sp: sp[0])])
-            rec.log(f"world/trajectory/{entity_name(robot)}", rr.LineStrips3D([positions]), static=True)
-
-        shots_by_step: dict[int, list[FloatArray]] = defaultdict(list)
-        for step, from_xyz, to_xyz in shots:
-            shots_by_step[int(step)].append(np.array([from_xyz, to_xyz], dtype=np.float64))
-        for step, strips in sorted(shots_by_step.items()):
-            rec.set_time(TIMELINE, sequence=step)
-            rec.log("world/shots", rr.LineStrips3D(strips, colors=[[255, 80, 40]]))
-
-        for i, (step, points) in enumerate(scans_world):
-            rec.set_time(TIMELINE, sequence=int(step))
-            rec.log(f"world/scans/scan_{i:03d}", rr.Points3D(np.asarray(points, dtype=np.float32), radii=0.02))
-
-        if map_points is not None:
-            rec.log("world/map", rr.Points3D(np.asarray(map_points, dtype=np.float32), radii=0.02), static=True)
-        rec.flush()
-        rec.disconnect()
+    stream = rec.binary_stream()
+    with atomic_path(path) as tmp, _output_file(path, tmp) as handle:
+        try:
+            _log_scene(rec, scene_mesh)
+            _log_stops(rec, path, stops, ellipsoid_sigma, axis_length_m)
+            _log_shots(rec, shots)
+            for i, (step, points) in enumerate(scans_world):
+                rec.set_time(TIMELINE, sequence=int(step))
+                rec.log(f"world/scans/scan_{i:03d}", rr.Points3D(np.asarray(points, dtype=np.float32), radii=0.02))
+            if map_points is not None:
+                rec.log("world/map", rr.Points3D(np.asarray(map_points, dtype=np.float32), radii=0.02), static=True)
+            handle.write(_finish(path, stream))  # one read: the bytes of several reads failed rerun's CRC check
+        finally:
+            rec.disconnect()
     logger.info(
         "wrote rerun recording %s (%d stops, %d shots, %d scans)", path, len(stops), len(shots), len(scans_world)
     )
+
+
+@contextlib.contextmanager
+def _output_file(path: str | Path, tmp: Path) -> Iterator[BinaryIO]:
+    """``tmp`` open for writing; a failed write or close (disk full) is one line naming ``path``."""
+    try:
+        with tmp.open("wb") as handle:
+            yield handle
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+
+def _finish(path: str | Path, stream: Any) -> bytes:
+    """The stream's last bytes (its final chunks and footer), waiting at most :data:`FLUSH_TIMEOUT_S`."""
+    try:
+        return stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
+    except (RuntimeError, TimeoutError) as exc:
+        raise OutputError(f"{path}: rerun did not finish the recording ({exc})") from None
+
+
+def _log_scene(rec: Any, scene_mesh: Any | None) -> None:
+    import rerun as rr
+
+    if scene_mesh is None or not len(scene_mesh.triangles):
+        return
+    if not scene_mesh.has_vertex_normals():
+        scene_mesh.compute_vertex_normals()
+    rec.log(
+        "world/scene",
+        rr.Mesh3D(
+            vertex_positions=np.asarray(scene_mesh.vertices, dtype=np.float32),
+            triangle_indices=np.asarray(scene_mesh.triangles, dtype=np.uint32),
+            vertex_normals=np.asarray(scene_mesh.vertex_normals, dtype=np.float32),
+            albedo_factor=[180, 180, 190, 255],
+        ),
+        static=True,
+    )
+
+
+def _log_stops(
+    rec: Any, path: str | Path, stops: Sequence[dict[str, Any]], ellipsoid_sigma: float, axis_length_m: float
+) -> None:
+    """Each stop's pose and covariance ellipsoid at its step; each robot's trajectory, static."""
+    import rerun as rr
+
+    tracks: dict[str, list[tuple[int, FloatArray]]] = defaultdict(list)
+    for stop in stops:
+        try:
+            name, step, T = str(stop["name"]), int(stop["step"]), as_pose_matrix(stop["T_world_body"])
+        except KeyError as exc:
+            raise MappingError(f"{path}: a stop lacks the key {exc}") from None
+        entity = entity_name(name)
+        tracks[_robot_of(name)].append((step, T[:3, 3]))
+        rec.set_time(TIMELINE, sequence=step)
+        rec.log(
+            f"world/stops/{entity}",
+            rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+            rr.TransformAxes3D(axis_length_m),
+        )
+        covariance = stop.get("covariance_xyz")
+        if covariance is not None:
+            half_sizes, quat_xyzw = _ellipsoid(np.asarray(covariance, dtype=np.float64), ellipsoid_sigma)
+            rec.log(
+                f"world/covariance/{entity}",
+                rr.Ellipsoids3D(centers=[T[:3, 3]], half_sizes=[half_sizes], quaternions=[quat_xyzw], labels=[name]),
+            )
+    for robot, track in tracks.items():
+        positions = np.array([p for _, p in sorted(track, key=lambda sp: sp[0])])
+        rec.log(f"world/trajectory/{entity_name(robot)}", rr.LineStrips3D([positions]), static=True)
+
+
+def _log_shots(rec: Any, shots: Sequence[tuple[int, FloatArray, FloatArray]]) -> None:
+    import rerun as rr
+
+    shots_by_step: dict[int, list[FloatArray]] = defaultdict(list)
+    for step, from_xyz, to_xyz in shots:
+        shots_by_step[int(step)].append(np.array([from_xyz, to_xyz], dtype=np.float64))
+    for step, strips in sorted(shots_by_step.items()):
+        rec.set_time(TIMELINE, sequence=step)
+        rec.log("world/shots", rr.LineStrips3D(strips, colors=[[255, 80, 40]]))
