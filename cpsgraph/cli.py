@@ -104,6 +104,24 @@ def _truth_positions(log_dir: Path) -> dict | None:
     return None
 
 
+# Exit codes of a command that adjusts: 0 the global test passes, 3 it fails (results written),
+# 4 no test was possible (dof 0) or the result is unverifiable (a removal the adapted network could
+# not have detected); 2 bad input.
+EXIT_CODES = {"passed": 0, "failed": 3, "no test": 4, "unverifiable": 4}
+
+
+def _test_line(adjustment) -> str:  # noqa: ANN001 (an Adjustment; imported lazily)
+    """The global test in one phrase: passed / FAILED with its bounds, not possible at dof 0, or
+    unverifiable after snooping."""
+    t = adjustment.global_test
+    if adjustment.status == "no test":
+        return "no global test possible (dof 0: no redundancy; nothing is checked)"
+    bounds = f"({t.lower:.1f} <= {t.statistic:.1f} <= {t.upper:.1f})"
+    if adjustment.status == "unverifiable":
+        return f"global test passed {bounds} only after removals it could not have detected: UNVERIFIABLE"
+    return f"global test {'passed' if t.passed else 'FAILED'} {bounds}"
+
+
 @app.command()
 def solve(
     log_dir: Annotated[Path, typer.Argument(help="campaign log folder")],
@@ -128,7 +146,8 @@ def solve(
 ) -> None:
     """Solve a campaign log with quality control; write estimates.csv (world-frame sigmas),
     observations.csv, trajectory.tum, summary.json and report.html.  Exit 0: the global test
-    passes; 3: it fails (results written); 2: bad input or a rank-deficient network."""
+    passes; 3: it fails (results written); 4: no test possible (dof 0) or unverifiable after
+    --snoop (results written); 2: bad input, a rank-deficient network or a solve that did not converge."""
     from cpsgraph.campaign.log import read_log
     from cpsgraph.estimation.build import build_graph
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
@@ -158,18 +177,16 @@ def solve(
     summary.update(robust=robust, adjustment=adjustment.summary())
     settings = {"method": method, "model": model, "alpha_w": alpha_w, "snoop": snoop, "robust": robust or "none"}
     write_solution(out, solution, summary, adjustment, settings, overwrite=overwrite, inputs=inputs)
-    test = adjustment.global_test
     _print(
         f"wrote {out}/estimates.csv, observations.csv, trajectory.tum, summary.json, report.html ({method}): "
         f"last stop {summary['last_station']} "
         f"sigma_xy = {summary['last_sigma_xy_m'] * 1000:.2f} mm; dof {adjustment.dof}, sigma0 {adjustment.sigma0:.3f}, "
-        f"global test {'passed' if test.passed else 'FAILED'} "
-        f"({test.lower:.1f} <= {test.statistic:.1f} <= {test.upper:.1f}), "
+        f"{_test_line(adjustment)}, "
         f"{len(adjustment.suspected)} flagged, {len(adjustment.removed)} removed",
         highlight=False,
     )
-    if not test.passed:
-        raise typer.Exit(3)
+    if adjustment.status != "passed":
+        raise typer.Exit(EXIT_CODES[adjustment.status])
 
 
 @app.command("map")

@@ -225,6 +225,19 @@ class Adjustment:
     notes: list[str] = field(default_factory=list)
     shots: list[ShotTest] = field(default_factory=list)
     hypotheses: list[dict[str, object]] = field(default_factory=list)  # identified and adapted (DIA)
+    # Removals the adapted network could not have detected (DIA's external check): not verified.
+    unverifiable: list[dict[str, object]] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        """'passed', 'failed', 'no test' (dof 0: nothing can be checked) or 'unverifiable' (the
+        test passes only after removals the adapted network could not have detected)."""
+        passed = self.global_test.passed
+        if passed is None:
+            return "no test"
+        if not passed:
+            return "failed"
+        return "unverifiable" if self.unverifiable else "passed"
 
     @property
     def suspected(self) -> list[Component]:
@@ -242,11 +255,14 @@ class Adjustment:
                 "lower": _finite_or_none(t.lower),
                 "upper": _finite_or_none(t.upper),
                 "alpha": t.alpha,
-                "passed": t.passed,
+                "passed": t.passed if self.status != "unverifiable" else None,
             },
+            "status": self.status,
             "suspected": [c.identity() for c in self.suspected],
             "removed": list(self.removed),
             "hypotheses": list(self.hypotheses),
+            "unverifiable": list(self.unverifiable),
+            "notes": list(self.notes),
         }
 
 

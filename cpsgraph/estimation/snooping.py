@@ -27,6 +27,7 @@ from cpsgraph.estimation.quality import (
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
     HDISTANCE,
+    POWER_BETA,
     SHOT_MODELS,
     Adjustment,
     Component,
@@ -379,7 +380,8 @@ def solve_with_quality_control(
     state = _State(built, set(), solution, adjustment)
     removed: list[dict[str, object]] = []
     adapted: list[dict[str, object]] = []
-    while snoop and not state.adjustment.global_test.passed:
+    linear_removals: list[tuple[dict[str, object], set[tuple[int, int]]]] = []
+    while snoop and state.adjustment.global_test.passed is False:
         if max_removals is not None and len(adapted) >= max_removals:
             break
         tried = _first_adaptable(state, _linear_candidates(state.adjustment, hypotheses), method, alpha, alpha_w)
@@ -393,28 +395,90 @@ def solve_with_quality_control(
         if kind == "component":
             described["component"] = components[0].component
         swap = None
-        if "swap" in hypotheses and not linear.adjustment.global_test.passed:
+        if "swap" in hypotheses and _swap_possible(state, shot):
             swap = _accepted_swap(state, shot, linear, method, alpha, alpha_w)
         if swap is not None:
             next_state, described = swap
         else:
             removed.extend(c.identity() for c in components)
             next_state = linear
+            linear_removals.append((described, {(c.shot, COMPONENTS.index(c.component)) for c in components}))
         adapted.append(described)
         logger.info("DIA adapted %s", described)
         state = next_state
+    if state.adjustment.global_test.passed and linear_removals:
+        _verify_removals(state, linear_removals, method, alpha, alpha_w)
     state.adjustment.removed = removed
     state.adjustment.hypotheses = adapted
     return QualityControlled(state.solution, state.adjustment, robust)
 
 
+def _verify_removals(
+    state: _State,
+    removals: list[tuple[dict[str, object], set[tuple[int, int]]]],
+    method: str,
+    alpha: float,
+    alpha_w: float,
+) -> None:
+    """External check of each removal in the adapted network: put the removed components back
+    alone (every other adaptation kept) and ask whether the network could have detected the
+    error they carry -- its estimated size at least the MDB, i.e. the re-inserted test statistic
+    (w², or the whole-shot T_q) at least λ0, the non-centrality the tests detect with power β.
+    A removal that fails it (the others' removal left it unchecked, or no redundancy to see it)
+    makes the result unverifiable: recorded in ``adjustment.unverifiable``, never "passed"."""
+    lambda0 = (float(stats.norm.ppf(1 - alpha_w / 2)) + float(stats.norm.ppf(POWER_BETA))) ** 2
+    for described, pairs in removals:
+        try:
+            back = _adapt(state, state.built, state.excluded - pairs, state.solution.values, method, alpha, alpha_w)
+            statistic = _reinserted_statistic(back.adjustment, pairs)
+        except CpsError as exc:
+            statistic = float("nan")
+            logger.info("DIA check of %s: %s", described, exc)
+        described["reinserted_statistic"] = statistic if math.isfinite(statistic) else None
+        described["detectable"] = bool(math.isfinite(statistic) and statistic >= lambda0)
+        if not described["detectable"]:
+            state.adjustment.unverifiable.append(
+                {
+                    "rows": described["rows"],
+                    "station": described["station"],
+                    "reason": "the adapted network could not have detected the removed error "
+                    f"(re-inserted statistic {statistic:.3g} < {lambda0:.3g})",
+                }
+            )
+
+
+def _reinserted_statistic(adjustment: Adjustment, pairs: set[tuple[int, int]]) -> float:
+    """w² of one re-inserted component, or the whole-shot T_q of a re-inserted shot."""
+    indices = [k for k, c in enumerate(adjustment.components) if (c.shot, COMPONENTS.index(c.component)) in pairs]
+    if len(indices) == 1:
+        w = adjustment.components[indices[0]].w
+        return w * w if math.isfinite(w) else float("nan")
+    shot = adjustment.components[indices[0]].shot if indices else -1
+    test = next((t for t in adjustment.shots if t.shot == shot), None)
+    return test.statistic if test is not None else float("nan")
+
+
+def _swap_possible(state: _State, shot: int) -> bool:
+    """The suspected shot's station shoots another target too (a name can have been exchanged)."""
+    log = state.built.log
+    station = log.shot_station[shot]
+    return any(
+        log.shot_station[k] == station and log.shot_target[k] != log.shot_target[shot] for k in range(log.n_shots)
+    )
+
+
 def _accepted_swap(
     state: _State, shot: int, linear: _State, method: str, alpha: float, alpha_w: float
 ) -> tuple[_State, dict[str, object]] | None:
-    """The best swap, if it fits better than the linear adaptation and its exchanged values are
-    consistent with the data: vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j)."""
+    """The best swap, if it explains the data -- it fits better than the linear adaptation, or it
+    passes the global test itself (a relabelling spends no observation, where the linear
+    adaptation removes some to fit) -- and its exchanged values are consistent with the data:
+    vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j).  Tried even when the linear
+    adaptation passes the global test: removing the one elevation that shows two exchanged names
+    (the paper's two-child formation) passed it with the chain turned by the swap, 313 m off at
+    the last stop; with this rule 31 of 31 single swaps of `simulate default` are undone."""
     swaps = _best_swaps(state, shot, method)
-    if not swaps or swaps[0][0] >= linear.adjustment.vtpv:
+    if not swaps:
         return None
     vtpv, i, j = swaps[0]
     both = state.excluded | {(k, c) for k in (i, j) for c in measured_components(state.built, k)}
@@ -427,6 +491,8 @@ def _accepted_swap(
         return None
     limit = float(stats.chi2.ppf(1.0 - alpha, q))
     if vtpv - free > limit:
+        return None
+    if vtpv >= linear.adjustment.vtpv and adapted.adjustment.global_test.passed is not True:
         return None
     described = _describe(state, "swap", [i, j], state.adjustment.vtpv - vtpv, q, limit)
     described["vtpv_after"] = float(vtpv)
