@@ -135,7 +135,10 @@ def bench(cycles: int, args: argparse.Namespace, scratch: Path) -> dict:
         if args.browser and _chromium():
             blank = scratch / "blank.html"
             blank.write_text("<!DOCTYPE html><html><body><p>blank</p></body></html>")
-            row["browser_s"] = browser_s(report, scratch) - browser_s(blank, scratch)
+            # best of 2 each: one start-up of the browser swung 0.9-2.1 s for the blank page (load 4-5)
+            row["browser_s"] = min(browser_s(report, scratch) for _ in range(2)) - min(
+                browser_s(blank, scratch) for _ in range(2)
+            )
     shutil.rmtree(out, ignore_errors=True)
     shutil.rmtree(log_dir, ignore_errors=True)
     return row

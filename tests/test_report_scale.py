@@ -137,12 +137,17 @@ def _written(network: tuple, out: Path) -> str:
     return (out / "report.html").read_text()
 
 
-def test_long_tables_list_the_worst_first_and_link_the_full_csv(
-    networks: dict[int, tuple], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _summarised(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Limits both networks are past (77 and 317 stops and points)."""
     for name, value in (("MAX_REPORT_ROWS", 40), ("MAX_COORDINATE_ROWS", 20), ("MAX_PLOT_ELLIPSES", 30)):
         monkeypatch.setattr(report, name, value)
     monkeypatch.setattr(report, "MAX_PLOT_SHOTS", 50)
+
+
+def test_long_tables_list_the_worst_first_and_link_the_full_csv(
+    networks: dict[int, tuple], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _summarised(monkeypatch)
     log_dir, solution, adjustment = networks[80]
     before = sorted(p.name for p in log_dir.iterdir())
     text = _written(networks[80], tmp_path / "out")
@@ -177,9 +182,9 @@ def test_without_estimates_csv_beside_it_the_full_table_is_collapsed_not_lost(
     assert full.count("<tr>") == 1 + 77
 
 
-def _page_bytes(network: tuple, out: Path) -> int:
-    _written(network, out)
-    return (out / "report.html").stat().st_size
+def _page_bytes(network: tuple) -> int:
+    _, solution, adjustment = network
+    return len(report.report_html(solution, adjustment, "log", {}, linked=report.LINKABLE).encode())
 
 
 def _chromium() -> str | None:
@@ -208,24 +213,28 @@ def _browser_s(page: Path, scratch: Path) -> float:
     return time.perf_counter() - start
 
 
-def test_page_size_grows_sublinearly_past_the_limits_and_opens_quickly(
-    networks: dict[int, tuple], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+def test_page_size_grows_sublinearly_past_the_limits(
+    networks: dict[int, tuple], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Listed whole (the limits above both sizes) the page grows with the network ...
-    whole = [_page_bytes(networks[n], tmp_path / f"whole{n}") for n in (20, 80)]
+    whole = [_page_bytes(networks[n]) for n in (20, 80)]
     assert math.log(whole[1] / whole[0]) / math.log(4) > 0.5, whole
-    # ... summarised (both past the limits) it barely does: the log-log slope of its size.
-    for name, value in (("MAX_REPORT_ROWS", 40), ("MAX_COORDINATE_ROWS", 20), ("MAX_PLOT_ELLIPSES", 30)):
-        monkeypatch.setattr(report, name, value)
-    monkeypatch.setattr(report, "MAX_PLOT_SHOTS", 50)
-    summarised = [_page_bytes(networks[n], tmp_path / f"summarised{n}") for n in (20, 80)]
+    # ... summarised (both past the limits) it does not: the log-log slope of its size.
+    _summarised(monkeypatch)
+    summarised = [_page_bytes(networks[n]) for n in (20, 80)]
     assert math.log(summarised[1] / summarised[0]) / math.log(4) < 0.25, summarised
-    if _chromium() is None:
-        pytest.skip("Debian's chromium is installed by .ci/run")
+
+
+@pytest.mark.skipif(_chromium() is None, reason="Debian's chromium is installed by .ci/run")
+def test_report_opens_in_headless_chromium_in_seconds(networks: dict[int, tuple], tmp_path: Path) -> None:
+    page = tmp_path / "report.html"
+    _, solution, adjustment = networks[80]
+    page.write_text(report.report_html(solution, adjustment, "log", {}, linked=report.LINKABLE), encoding="utf-8")
     blank = tmp_path / "blank.html"
     blank.write_text("<!DOCTYPE html><html><body><p>blank</p></body></html>")
-    # less the browser's own start-up (a blank page: 1-2 s here, more under load)
-    opened_s = _browser_s(tmp_path / "whole80" / "report.html", tmp_path) - _browser_s(blank, tmp_path)
+    # best of 2 each, less the browser's own start-up: a blank page swung 0.9-2.1 s under a load of 4-5
+    report_s = min(_browser_s(page, tmp_path) for _ in range(2))
+    opened_s = report_s - min(_browser_s(blank, tmp_path) for _ in range(2))
     assert opened_s < 5.0
 
 
