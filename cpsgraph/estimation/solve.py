@@ -64,6 +64,7 @@ class Solution:
     isam: gtsam.ISAM2 | None = None  # the incremental solver (method "isam2"): its marginals are exact QR ones
     _marginals: object = None
     _covariance_cache: dict[str, FloatArray] = field(default_factory=dict)
+    newton_steps: int = 0  # Gauss-Newton (QR) steps after LM or iSAM2 until converged (:func:`converge`)
 
     @property
     def log(self) -> CampaignLog:
@@ -150,17 +151,37 @@ def batch_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     return isam
 
 
+# Converged when the Gauss-Newton step left is below this in its own metric: λ² = δᵀNδ, the
+# squared step in units of the estimate's standard deviations (whitened problem: χ² units).
+# Problem-relative, unlike a relative cost decrease: at 4000 cycles LM stopped at λ² = 1.2e-6 by its
+# relative tolerance (1e-10 of the cost), 4.7 cm from the optimum along the chain's flat direction;
+# two QR Gauss-Newton steps reach 2.4e-14 (the rounding floor) and agree with iSAM2 to 1e-8 m.
+CONVERGED_DECREMENT = 1e-10
+MAX_NEWTON_STEPS = 20
+# A full Gauss-Newton step this small (within 0.03 sigma) is taken even if the cost does not drop:
+# there the cost's change is rounding and curvature, the decrement decides.
+SMALL_DECREMENT = 1e-3
+# The rounding floor: a decrement that stays within a factor 2 for FLOOR_STEPS steps, below
+# FLOOR_DECREMENT (steps of 1e-3 sigma), is as far as float64 resolves the optimum.  Measured: GNU
+# Gama's zoltan network (cost 3e4, sigma0 20) sits at 1.43e-7 for ten steps with the cost unchanged to
+# 1e-15 of itself; coordinates agree with Gama to 6.5 um there.
+FLOOR_DECREMENT = 1e-6
+FLOOR_STEPS = 3
+
+
 def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
+    """Solve, then check convergence (:func:`converge`): a result that is not the optimum is an
+    error (:class:`GraphError`), never returned."""
     start = time.perf_counter()
+    isam = None
     if method == "batch":
         optimizer = gtsam.LevenbergMarquardtOptimizer(built.graph, built.initial, lm_params())
         try:
             values = optimizer.optimize()
-        except RuntimeError as exc:
-            raise GraphError(f"batch solve failed: {exc}") from None
-        iterations = optimizer.iterations()
-        if iterations >= lm_params().getMaxIterations():
-            values, iterations = _polish_with_gauss_newton(built, values, iterations)
+            iterations = optimizer.iterations()
+        except RuntimeError as exc:  # LM's Cholesky refuses an ill-conditioned system: QR from the start
+            logger.info("LM failed (%s); Gauss-Newton (QR) from the initial values", str(exc).strip().splitlines()[0])
+            values, iterations = built.initial, 0
     elif method == "isam2":
         isam = gtsam.ISAM2(isam2_params())
         iterations = 0
@@ -177,28 +198,87 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
     else:
         raise GraphError(f"unknown method {method!r}: use batch or isam2")
     _check_finite(built, values, method)
-    return Solution(
-        built, method, values, time.perf_counter() - start, iterations, isam=isam if method == "isam2" else None
+    values, steps = converge(built.graph, values, method)
+    _check_finite(built, values, method)
+    return Solution(built, method, values, time.perf_counter() - start, iterations, isam=isam, newton_steps=steps)
+
+
+def newton_decrement(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[float, gtsam.VectorValues]:
+    """λ² = δᵀNδ of the Gauss-Newton step δ at ``values`` (multifrontal QR: no normal equations,
+    so an ill-conditioned network that Cholesky refuses is still solved), and δ."""
+    linear = graph.linearize(values)
+    try:
+        tree = linear.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(linear), gtsam.EliminateQR)
+        delta = tree.optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"the linearised network cannot be solved ({str(exc).strip().splitlines()[0]})") from None
+    return max(-float(delta.dot(linear.gradientAtZero())), 0.0), delta
+
+
+def converge(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, method: str = "batch"
+) -> tuple[gtsam.Values, int]:
+    """Gauss-Newton (QR) steps from ``values`` until the decrement is below CONVERGED_DECREMENT
+    (a step that raises the cost is halved); if that stalls, Powell's dogleg from the best point,
+    then the check again.  Raises GraphError when nothing converges: a non-answer is never returned
+    (LM stopping at 0 iterations on a Gama network wrote its initial values as the result)."""
+    steps = 0
+    cost = graph.error(values)
+    history: list[float] = []
+    for _ in range(MAX_NEWTON_STEPS):
+        decrement, delta = newton_decrement(graph, values)
+        if not math.isfinite(decrement):
+            break
+        history.append(decrement)
+        if decrement <= CONVERGED_DECREMENT or _at_rounding_floor(history):
+            return values, steps
+        moved = _step(graph, values, cost, delta, decrement)
+        if moved is None:
+            break
+        values, cost = moved
+        steps += 1
+    values, cost = _dogleg(graph, values, cost)
+    decrement, _ = newton_decrement(graph, values)
+    if decrement <= CONVERGED_DECREMENT:
+        return values, steps
+    raise GraphError(
+        f"{method} solve did not converge: the Gauss-Newton step left is {math.sqrt(decrement):.3g} standard "
+        f"deviations after {steps} step(s) and dogleg (converged below {math.sqrt(CONVERGED_DECREMENT):.0e}); "
+        "nothing written. Check the log for gross errors or a poor initial geometry"
     )
 
 
-def _polish_with_gauss_newton(built: BuiltGraph, values: gtsam.Values, iterations: int) -> tuple[gtsam.Values, int]:
-    """LM that stops at its iteration cap has not converged: on GNU Gama's zoltan network (sigma0 20) it creeps
-    along a flat valley and stops 0.21 mm from Gama's coordinates, where Gauss-Newton (QR) from there reaches
-    them to 6.5 um in a few steps.  Kept only if it lowers the graph's error."""
-    params = gtsam.GaussNewtonParams()
+def _at_rounding_floor(history: list[float]) -> bool:
+    last = history[-FLOOR_STEPS:]
+    return len(last) == FLOOR_STEPS and max(last) < FLOOR_DECREMENT and max(last) <= 2.0 * min(last)
+
+
+def _step(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cost: float, delta: gtsam.VectorValues, decrement: float
+) -> tuple[gtsam.Values, float] | None:
+    """The Gauss-Newton step, halved until the cost drops (at most 12 halvings); None if it never does."""
+    scale = 1.0
+    for _ in range(12):
+        trial = values.retract(delta if scale == 1.0 else delta.scale(scale))
+        trial_cost = graph.error(trial)
+        if math.isfinite(trial_cost) and (trial_cost < cost or (scale == 1.0 and decrement < SMALL_DECREMENT)):
+            return trial, trial_cost
+        scale *= 0.5
+    return None
+
+
+def _dogleg(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cost: float) -> tuple[gtsam.Values, float]:
+    params = gtsam.DoglegParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
-    params.setRelativeErrorTol(1e-10)
-    params.setAbsoluteErrorTol(0.0)
-    params.setMaxIterations(20)
-    optimizer = gtsam.GaussNewtonOptimizer(built.graph, values, params)
+    params.setRelativeErrorTol(0.0)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(200)
     try:
-        polished = optimizer.optimize()
+        found = gtsam.DoglegOptimizer(graph, values, params).optimize()
     except RuntimeError:
-        return values, iterations
-    if built.graph.error(polished) < built.graph.error(values):
-        return polished, iterations + optimizer.iterations()
-    return values, iterations
+        return values, cost
+    found_cost = graph.error(found)
+    return (found, found_cost) if math.isfinite(found_cost) and found_cost <= cost else (values, cost)
 
 
 def _check_finite(built: BuiltGraph, values: gtsam.Values, method: str) -> None:
