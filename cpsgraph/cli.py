@@ -10,6 +10,7 @@ User text (names, paths) is printed as text, never as rich markup.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -24,8 +25,12 @@ from rich.table import Table
 from rich.text import Text
 
 from cpsgraph.errors import CpsError
-from cpsgraph.io.atomic import prepare_output
-from cpsgraph.studies.config import command_inputs
+from cpsgraph.progress import STOP_SIGNALS, stop_on_signals, stop_signal
+
+stop_on_signals()  # before numpy and pydantic load (0.2 + 0.5 s): a signal while they load exits 130/143 too
+
+from cpsgraph.io.atomic import prepare_output  # noqa: E402
+from cpsgraph.studies.config import command_inputs  # noqa: E402
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="CPS factor-graph estimation: simulate, solve, run experiments."
@@ -386,41 +391,75 @@ def export_gama_command(
 
 
 def _terminated(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)  # unwinds like Ctrl-C: scratch folders are removed on the way out
+    """A stop signal once the command is over (its outputs complete and in place): exit at once, 128 + n.
+    (Later, while the interpreter shuts down, Python's default actions are back: killed by the signal.)"""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(128 + signum)
 
 
 def main() -> None:
+    stop_on_signals()  # again for in-process callers: forget the signals of an earlier run
     logging.basicConfig(level=os.environ.get("CPSGRAPH_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
-    signal.signal(signal.SIGTERM, _terminated)
+    try:
+        code = _run_command()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    except BaseException:
+        if stop_signal() is None:
+            raise
+        code = 1
+    for signum in STOP_SIGNALS:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            signal.signal(signum, _terminated)
+    signum = stop_signal()
+    if signum is not None:  # whatever came out of the interrupted run: ImportError, click's Abort, even success
+        console.print("interrupted" if signum == signal.SIGINT else "terminated")
+        logging.shutdown()
+        # Not sys.exit: a SIGINT inside an extension's start-up code (GTSAM's, run by pybind11 through
+        # PyRun_String) leaves CPython's "unhandled KeyboardInterrupt" mark set, and the interpreter then
+        # killed itself with SIGINT at exit (status -2) after printing "interrupted".
+        _terminated(signum, None)
+    if code:
+        sys.exit(code)
+
+
+def _run_command() -> int:
     try:
         code = app(standalone_mode=False)  # a command's typer.Exit(n) comes back as n here
-    except CpsError as exc:
+    except BaseException as exc:
+        if stop_signal() is not None:
+            raise  # reported once, by main(), as the signal
+        return _reported(exc)
+    return code if isinstance(code, int) else 0
+
+
+def _reported(exc: BaseException) -> int:
+    """One line for ``exc`` on stderr; its exit code.  Anything else is raised again."""
+    if isinstance(exc, CpsError):
         console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
+        return 2
+    if isinstance(exc, KeyboardInterrupt):
         console.print("interrupted")
-        sys.exit(130)
-    except OSError as exc:
+        return 130
+    if isinstance(exc, OSError):
         where = f"{exc.filename}: " if exc.filename else ""
         console.print(f"[bold red]error:[/] {escape(f'{where}{exc.strerror or exc}')}", highlight=False, soft_wrap=True)
-        sys.exit(1)
-    except Exception as exc:
+        return 1
+    if isinstance(exc, Exception):
         # typer vendors its own click: recognise its usage errors and exits by their interface.
         name = type(exc).__name__
         if name == "Exit":
-            sys.exit(getattr(exc, "exit_code", 0))
+            return int(getattr(exc, "exit_code", 0))
         if name == "Abort":
             console.print("aborted")
-            sys.exit(1)
+            return 1
         show, exit_code = getattr(exc, "show", None), getattr(exc, "exit_code", None)
         if callable(show) and isinstance(exit_code, int):
             show()
-            sys.exit(exit_code)
-        raise
-    if isinstance(code, int) and code != 0:  # typer turns Ctrl-C into Exit(130) and returns its code
-        if code == 130:
-            console.print("interrupted")
-        sys.exit(code)
+            return exit_code
+    raise exc
 
 
 if __name__ == "__main__":

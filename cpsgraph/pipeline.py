@@ -39,7 +39,7 @@ from cpsgraph.io.plots import plot_error_growth
 from cpsgraph.io.report import write_observations, write_report
 from cpsgraph.mapping import map_accuracy, scan_to_world, write_ply, write_tum
 from cpsgraph.mapping.stream import VoxelMap
-from cpsgraph.progress import progress_bar
+from cpsgraph.progress import check_stop, progress_bar
 from cpsgraph.streaming import stream_campaign_map
 
 logger = logging.getLogger(__name__)
@@ -381,6 +381,7 @@ def map_into(
         landmark_figures["adjustment"] = adjustment.summary()
         t = lap("solve_s", t)
         if options.refine == "icp":
+            check_stop()
             bar.update(task, description=f"{name}: ICP refinement")
             solution, icp_figures = refine_stage(folder, solution, options)
             landmark_figures.update(icp_figures)
@@ -392,10 +393,12 @@ def map_into(
         if missing:
             raise MappingError(f"{folder.root}: scan(s) of stop(s) the solve does not hold: {', '.join(missing[:5])}")
 
+        check_stop()
         bar.update(task, description=f"{name}: scans to world")
         placed = place_scans(folder, solution, options, truth, last, out_dir, advance=lambda: bar.advance(task))
         t = lap("scans_to_world_s", t)
 
+        check_stop()
         bar.update(task, description=f"{name}: outputs")
         write_ply(out_dir / "map.ply", placed.map_points)
         stamps = [float(first[s]) for s in scan_stations]
@@ -424,10 +427,12 @@ def map_into(
         t = lap("outputs_s", t)
         bar.advance(task)
 
+        check_stop()
         bar.update(task, description=f"{name}: recording")
         write_recording_stage(out_dir / "recording.rrd", folder, solution, truth, placed, options)
         lap("recording_s", t)
         bar.advance(task)
+    check_stop()
     summary["timings"] = {**timings, "scans_to_world_stages_s": placed.stage_seconds}
     summary["runtime_s"] = time.perf_counter() - start
     atomic_write_json(out_dir / "summary.json", summary)
@@ -454,7 +459,9 @@ def map_campaign(
     folder = read_campaign(campaign_dir)
     options = map_options(folder, method, landmarks, refine)
     with atomic_output_dir(out_dir, overwrite, inputs=[campaign_dir]) as scratch, named_as_output(scratch, out_dir):
-        return map_into(folder, scratch, options, progress)
+        summary = map_into(folder, scratch, options, progress)
+        check_stop()  # the last moment a swallowed signal can keep the output from appearing
+        return summary
 
 
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}

@@ -40,6 +40,7 @@ from cpsgraph.geometry import as_pose_matrix, transform_points
 from cpsgraph.io.e57 import open_e57_writer
 from cpsgraph.io.laz import las_intensity, open_laz_writer
 from cpsgraph.mapping.stream import StreamingVoxelMap, VoxelMap
+from cpsgraph.progress import check_stop
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +85,7 @@ def stream_campaign_map(
         writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
         with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
             for scan_id, (station, path) in enumerate(stops):
+                check_stop()  # a signal swallowed while Open3D was first imported (the first read) stops here
                 scan = clock.run("read", read_scan, path, rig)
                 T_world_scanner = as_pose_matrix(T_world_body[station]) @ T_body_scanner
                 points_world = clock.run(
