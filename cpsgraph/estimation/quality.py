@@ -300,7 +300,8 @@ def _variable_order(built: BuiltGraph, values: gtsam.Values) -> list[str]:
     end of a chain first makes every pivot the precision of a variable *given the ones nearer the
     datum*, which a sound chain keeps near 1 however long it is and a null direction drives to 0."""
     arrival = [name for _, new_names in built.updates for name in new_names]
-    arrival += [name for name in built.keys if name not in set(arrival)]
+    arrived = set(arrival)
+    arrival += [name for name in built.keys if name not in arrived]
     return [name for name in reversed(arrival) if values.exists(built.keys[name])]
 
 
@@ -325,7 +326,8 @@ def _tied_first(D: _Design) -> _Design:
     tied = [v for v in variables if partners.get(v) and (loose[columns[v]] <= 0).any()]
     if not tied:
         return D
-    rest = [v for v in variables if v not in set(tied)]
+    tied_set = set(tied)
+    rest = [v for v in variables if v not in tied_set]
     position = {v: i for i, v in enumerate(rest)}
     before: dict[int, list[str]] = {}
     for v in tied:
@@ -488,6 +490,36 @@ def _hdist_row(
     return component, H_pose, H_point
 
 
+@dataclass
+class _Clique:
+    """One clique of the Bayes tree: keys (frontals first), their tangent widths, the conditional's
+    blocks R (frontal) and S (separator), and, once computed, the joint covariance over all keys."""
+
+    keys: list[int]
+    widths: list[int]
+    n_frontal: int
+    R: FloatArray
+    S: FloatArray
+    covariance: FloatArray | None = None
+
+    def offsets(self) -> dict[int, tuple[int, int]]:
+        ends = np.cumsum(self.widths)
+        return {k: (int(e - w), int(e)) for k, w, e in zip(self.keys, self.widths, ends, strict=True)}
+
+
+def _block_of(owner: dict[int, _Clique], keys: list[int], position: dict[int, int]) -> FloatArray:
+    """The joint covariance of ``keys`` from the clique that eliminates the first of them (which
+    holds all of them when they share a factor, or form a separator)."""
+    clique = owner[min(keys, key=lambda k: position[k])]
+    assert clique.covariance is not None
+    offsets = clique.offsets()
+    missing = [k for k in keys if k not in offsets]
+    if missing:
+        raise GraphError(f"internal: variables {missing} are not in the clique of {clique.keys[0]}")
+    index = np.concatenate([np.arange(*offsets[k]) for k in keys])
+    return clique.covariance[np.ix_(index, index)]
+
+
 class _Normal:
     """The normal equations N = AᵀA of a design, eliminated once by GTSAM (multifrontal QR of the
     whitened rows, factor by factor, in the design's column order: the far end of the network first,
@@ -513,49 +545,76 @@ class _Normal:
             self.tree = graph.eliminateMultifrontal(ordering, gtsam.EliminateQR)
         except RuntimeError as exc:
             raise GraphError(f"rank-deficient network: {str(exc).strip().splitlines()[0]}") from None
+        self.position = {self.key_of[name]: i for i, name in enumerate(self.variables)}
         self._lu: object = None
+        self._clique_list: list[_Clique] | None = None
+        self._owner: dict[int, _Clique] | None = None
+
+    def _cliques(self) -> list[_Clique]:
+        """The Bayes tree's cliques, each with its conditional's blocks, parents before children."""
+        if self._clique_list is None:
+            seen: set[int] = set()
+            cliques: list[_Clique] = []
+            for name in self.variables:
+                key = self.key_of[name]
+                if key in seen:
+                    continue
+                conditional = self.tree[key].conditional()
+                R, S = np.array(conditional.R()), np.array(conditional.S())
+                keys = list(conditional.keys())
+                widths = [len(self.columns[k]) for k in keys]
+                n_frontal = int(np.searchsorted(np.cumsum(widths), R.shape[0]) + 1)
+                seen.update(keys[:n_frontal])
+                cliques.append(_Clique(keys, widths, n_frontal, R, S))
+            # A parent's frontals are eliminated after its children's: latest first is top-down.
+            cliques.sort(key=lambda c: -self.position[c.keys[0]])
+            self._clique_list = cliques
+        return self._clique_list
+
+    def _clique_covariances(self) -> None:
+        """Selected inversion down the tree: each clique's joint covariance over its frontal and
+        separator variables, from its conditional R x_F + S x_sep = d and its separator's covariance
+        (a block of its parent's): Σ_FF = R⁻¹R⁻ᵀ + K Σ_ss Kᵀ, Σ_Fs = -K Σ_ss, K = R⁻¹S.  Each clique
+        costs its own size cubed, so the whole is linear in a chain and under loop closures (GTSAM's
+        jointMarginalCovariance recomputes the separator marginals to the root for every query:
+        62 s at 5000 cycles)."""
+        owner: dict[int, _Clique] = {}
+        for clique in self._cliques():
+            n_f = sum(clique.widths[: clique.n_frontal])
+            R_inv = np.linalg.inv(clique.R)  # upper triangular, small
+            separator = clique.keys[clique.n_frontal :]
+            if separator:
+                Sigma_ss = _block_of(owner, separator, self.position)
+                K = R_inv @ clique.S
+                cross = -K @ Sigma_ss
+                top = np.hstack([R_inv @ R_inv.T - cross @ K.T, cross])
+                cov = np.vstack([top, np.hstack([cross.T, Sigma_ss])])
+            else:
+                cov = R_inv @ R_inv.T
+            clique.covariance = cov
+            assert cov.shape[0] == n_f + sum(clique.widths[clique.n_frontal :])
+            for key in clique.keys[: clique.n_frontal]:
+                owner[key] = clique
+        self._owner = owner
 
     def joint(self, keys: list[int]) -> FloatArray:
-        """Joint marginal covariance of ``keys`` (their tangent blocks in that order), by QR all the
-        way: GTSAM's own ``jointMarginalCovariance`` eliminates the shortcuts by Cholesky, which
-        refuses the 1e-6 m control priors beside metre-level sigmas of a Gama network."""
-        try:
-            net = self.tree.jointBayesNet(keys, gtsam.EliminateQR)
-        except RuntimeError as exc:
-            raise GraphError(f"marginal covariance failed ({str(exc).strip().splitlines()[0]})") from None
-        R, _ = net.matrix()
-        order: list[int] = []
-        for i in range(net.size()):
-            conditional = net.at(i)
-            rows, width = np.asarray(conditional.R()).shape[0], 0
-            for key in conditional.keys():
-                if width >= rows:
-                    break
-                order.append(key)
-                width += len(self.columns[key])
-        R_inv = np.linalg.inv(R)  # upper triangular, small (9 x 9 for a shot): 10x faster than scipy here
-        S = R_inv @ R_inv.T
-        offsets = np.cumsum([0] + [len(self.columns[k]) for k in order])
-        index = np.concatenate([np.arange(offsets[order.index(k)], offsets[order.index(k) + 1]) for k in keys])
-        return S[np.ix_(index, index)]
+        """Joint marginal covariance of ``keys`` (their tangent blocks in that order): a block of the
+        covariance of the clique where the first of them is eliminated, which holds every variable
+        of a factor (:meth:`_clique_covariances`)."""
+        if self._owner is None:
+            self._clique_covariances()
+        assert self._owner is not None
+        return _block_of(self._owner, keys, self.position)
 
     def conditional_information(self) -> dict[int, FloatArray]:
         """Each variable's information given the variables eliminated after it (R_vvᵀ R_vv of its
         frontal block in the Bayes tree): zero in a direction the observations do not determine."""
         out: dict[int, FloatArray] = {}
-        for name in self.variables:
-            key = self.key_of[name]
-            if key in out:
-                continue
-            conditional = self.tree[key].conditional()
-            R = np.asarray(conditional.R())
+        for clique in self._cliques():
             offset = 0
-            for frontal in conditional.keys():
-                if offset >= R.shape[0]:
-                    break
-                width = len(self.columns[frontal])
-                block = R[offset : offset + width, offset : offset + width]
-                out[frontal] = block.T @ block
+            for key, width in zip(clique.keys[: clique.n_frontal], clique.widths, strict=False):
+                block = clique.R[offset : offset + width, offset : offset + width]
+                out[key] = block.T @ block
                 offset += width
         return out
 
