@@ -112,9 +112,16 @@ class Solution:
             else:
                 self._marginals = batch_marginals(self.built.graph, self.values)
         try:
-            return np.asarray(self._marginals.marginalCovariance(key))
-        except RuntimeError as exc:
-            raise GraphError(f"marginal covariance failed ({str(exc).strip().splitlines()[0]})") from None
+            S = np.asarray(self._marginals.marginalCovariance(key))
+        except (RuntimeError, GraphError) as exc:
+            raise GraphError(f"marginal covariance of {self._name_of(key)} failed: {_first_line(exc)}") from None
+        # A marginal that cannot be computed is an error, never a silent NaN in estimates.csv.
+        if not (np.all(np.isfinite(S)) and np.all(np.diag(S) >= 0.0)):
+            raise GraphError(f"marginal covariance of {self._name_of(key)} is not finite and non-negative")
+        return S
+
+    def _name_of(self, key: int) -> str:
+        return next((n for n, k in self.built.keys.items() if k == key), str(gtsam.DefaultKeyFormatter(key)))
 
     def covariance(self, name: str) -> FloatArray:
         """World-frame marginal: 4x4 over (x, y, z, yaw) for a stop, 3x3 over (x, y, z) for a point."""
@@ -132,23 +139,45 @@ class Solution:
 
 
 def batch_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> object:
-    """Marginals by Cholesky; on an ill-conditioned system (metres of drift against 1e-7 rad
-    control sigmas) fall back to a QR factorisation of the same linearisation, through iSAM2."""
+    """Marginals by Cholesky, variable by variable falling back to a QR factorisation of the same
+    linearisation (through iSAM2) where Cholesky fails: on an ill-conditioned system (metres of drift
+    against 1e-7 rad control sigmas) the whole factorisation, on GNU Gama's zoltan-test_2d_dms (heights
+    held, 10 km priors on x, y) only 30 of 67 marginals ("Indeterminate linear system"); QR gives
+    iSAM2's sigma on every one."""
     try:
-        marginals = gtsam.Marginals(graph, values)
-        return marginals
+        return _CholeskyThenQR(graph, values, gtsam.Marginals(graph, values))
     except RuntimeError:
         logger.info("Cholesky marginals failed; using QR")
-    params = isam2_params()
-    params.enableRelinearization = False
-    isam = gtsam.ISAM2(params)
-    try:
-        isam.update(graph, values)
-    except RuntimeError as exc:
-        raise GraphError(
-            f"marginals failed ({str(exc).strip().splitlines()[0]}); is every coordinate observed?"
-        ) from None
-    return isam
+    return _CholeskyThenQR(graph, values, None)
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+class _CholeskyThenQR:
+    """``marginalCovariance`` by Cholesky where it succeeds, else by QR (built once, on demand)."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cholesky: object) -> None:
+        self.graph, self.values, self.cholesky = graph, values, cholesky
+        self.qr: gtsam.ISAM2 | None = None
+
+    def marginalCovariance(self, key: int) -> FloatArray:  # noqa: N802 (GTSAM's name)
+        if self.cholesky is not None:
+            try:
+                return np.asarray(self.cholesky.marginalCovariance(key))
+            except RuntimeError as exc:
+                logger.info("Cholesky marginal failed (%s); using QR", _first_line(exc))
+        if self.qr is None:
+            params = isam2_params()
+            params.enableRelinearization = False
+            isam = gtsam.ISAM2(params)
+            try:
+                isam.update(self.graph, self.values)
+            except RuntimeError as exc:
+                raise GraphError(f"marginals failed ({_first_line(exc)}); is every coordinate observed?") from None
+            self.qr = isam
+        return np.asarray(self.qr.marginalCovariance(key))
 
 
 # Converged when the Gauss-Newton step left is below this in its own metric: λ² = δᵀNδ, the
