@@ -25,9 +25,9 @@ from rich.table import Table
 from rich.text import Text
 
 from cpsgraph.errors import CpsError
-from cpsgraph.progress import STOP_SIGNALS, stop_on_signals, stop_signal
+from cpsgraph.progress import restore_signals, stop_on_signals, stop_signal
 
-stop_on_signals()  # before numpy and pydantic load (0.2 + 0.5 s): a signal while they load exits 130/143 too
+stop_on_signals(program_only=True)  # before numpy, pydantic load (0.2 + 0.5 s): a signal then exits 130/143 too
 
 from cpsgraph.io.atomic import prepare_output  # noqa: E402
 from cpsgraph.studies.config import command_inputs  # noqa: E402
@@ -391,8 +391,12 @@ def export_gama_command(
 
 
 def _terminated(signum: int, frame: object) -> None:
-    """A stop signal once the command is over (its outputs complete and in place): exit at once, 128 + n.
-    (Later, while the interpreter shuts down, Python's default actions are back: killed by the signal.)"""
+    """Leave at once with 128 + ``signum`` after an interrupted command (its outputs removed).
+
+    Not ``sys.exit``: a SIGINT inside an extension's start-up code (GTSAM's, run by pybind11 through
+    ``PyRun_String``) leaves CPython's "unhandled KeyboardInterrupt" mark set, and the interpreter then
+    killed itself with SIGINT at exit (status -2 after printing "interrupted")."""
+    logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
@@ -400,7 +404,7 @@ def _terminated(signum: int, frame: object) -> None:
 
 
 def main() -> None:
-    stop_on_signals()  # again for in-process callers: forget the signals of an earlier run
+    previous = stop_on_signals()  # again for in-process callers: forget the signals of an earlier run
     logging.basicConfig(level=os.environ.get("CPSGRAPH_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     try:
         code = _run_command()
@@ -410,17 +414,11 @@ def main() -> None:
         if stop_signal() is None:
             raise
         code = 1
-    for signum in STOP_SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            signal.signal(signum, _terminated)
     signum = stop_signal()
     if signum is not None:  # whatever came out of the interrupted run: ImportError, click's Abort, even success
         console.print("interrupted" if signum == signal.SIGINT else "terminated")
-        logging.shutdown()
-        # Not sys.exit: a SIGINT inside an extension's start-up code (GTSAM's, run by pybind11 through
-        # PyRun_String) leaves CPython's "unhandled KeyboardInterrupt" mark set, and the interpreter then
-        # killed itself with SIGINT at exit (status -2) after printing "interrupted".
         _terminated(signum, None)
+    restore_signals(previous)  # the program: the import-time handlers again; an in-process caller: its own
     if code:
         sys.exit(code)
 

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
+from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rich.progress import Progress
@@ -41,15 +43,33 @@ def progress_bar(enabled: bool | None = None) -> Progress:
     )
 
 
-def stop_on_signals() -> None:
-    """Install the stop handlers for SIGINT and SIGTERM (main thread only) and forget earlier signals.
+def stop_on_signals(program_only: bool = False) -> dict[int, Any]:
+    """Install the stop handlers for SIGINT and SIGTERM (main thread only), forget earlier signals and
+    return the handlers they replace (for :func:`restore_signals`).
 
     A signal the process was started ignoring (``nohup``, a shell's background job, a pytest-xdist
-    worker's SIGINT) stays ignored."""
+    worker's SIGINT) stays ignored.  ``program_only``: only in the ``cpsgraph`` program itself (the
+    console script or ``python -m cpsgraph.cli``), not in a process that merely imports the CLI (pytest).
+    """
+    if program_only and not _running_as_cpsgraph():
+        return {}
     _received.clear()
+    previous = {}
     for signum in STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:
-            signal.signal(signum, _stop)
+            previous[signum] = signal.signal(signum, _stop)
+    return previous
+
+
+def restore_signals(previous: dict[int, Any]) -> None:
+    """Put back the handlers :func:`stop_on_signals` replaced."""
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
+
+
+def _running_as_cpsgraph() -> bool:
+    main_spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return getattr(main_spec, "name", None) == "cpsgraph.cli" or Path(sys.argv[0]).name == "cpsgraph"
 
 
 def _stop(signum: int, frame: FrameType | None) -> None:
