@@ -100,8 +100,8 @@ def ellipses(solution: Solution) -> dict[str, Ellipse]:
 
 
 def _figure(width_in: float, height_in: float):
-    """A figure and its axes without pyplot (no global figure manager to close, no backend switch,
-    0.2 s less to import)."""
+    """A figure and its axes without pyplot: no global figure manager to close, no backend switch
+    for the process that called."""
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=(width_in, height_in))
