@@ -22,6 +22,7 @@ from test_experiments import EXPERIMENTS, reduced_data
 from cpsgraph.campaign.scans import Scan, read_scan
 from cpsgraph.cli import main
 from cpsgraph.errors import MappingError
+from cpsgraph.io.formats import read_ply, write_ply
 from cpsgraph.io.laz import read_laz
 from cpsgraph.io.scan_files import write_scan
 from cpsgraph.studies.mapping_run import run_mapping
@@ -119,6 +120,7 @@ CASES = {
     ),
     "symlink loop": (_replace_by(lambda p: p.symlink_to(p.name)), "scans/P0003.ply: symlink loop"),
     "folder named like a scan": (_replace_by(lambda p: p.mkdir()), "scans/P0003.ply: is a folder, not a scan file"),
+    "fifo named like a scan": (_replace_by(os.mkfifo), "scans/P0003.ply: is a fifo, not a scan file"),  # open() blocks
     "truncated LAZ": (
         _truncated_laz,
         "scans/P0003.laz: cannot read LAZ: truncated or corrupt compressed points "
@@ -239,6 +241,16 @@ def test_a_las_cut_at_a_record_boundary_is_refused(tmp_path: Path) -> None:
         read_scan(path)
     with pytest.raises(MappingError, match=expected):
         read_laz(path)
+
+
+def test_map_ply_is_read_completely_or_refused(tmp_path: Path) -> None:
+    path = tmp_path / "map.ply"
+    points = _cloud().points_scanner_xyz
+    write_ply(path, points)
+    np.testing.assert_array_equal(read_ply(path), points)
+    _cut(path, 0.5)
+    with pytest.raises(MappingError, match=r"map\.ply: truncated: header says 300 vertices, the file holds \d+$"):
+        read_ply(path)
 
 
 def test_a_ply_longer_than_its_header_is_refused(tmp_path: Path) -> None:

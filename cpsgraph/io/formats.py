@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cpsgraph._open3d import import_open3d
+from cpsgraph.campaign.scans import check_point_cloud_header, regular_file_size
 from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray, as_pose_matrix
 from cpsgraph.io.atomic import atomic_path
@@ -57,10 +58,14 @@ def write_errors(path: str | Path) -> Iterator[None]:
 
 
 def read_ply(path: str | Path) -> FloatArray:
-    """(N, 3) points of a PLY point cloud."""
-    if not Path(path).is_file():
-        raise MappingError(f"{path}: no such file")
-    return np.asarray(import_open3d().io.read_point_cloud(str(path)).points, dtype=np.float64)
+    """(N, 3) points of a PLY point cloud, read completely or refused (the header checked against the
+    file's size first, as for a scan: :func:`cpsgraph.campaign.scans.check_point_cloud_header`)."""
+    path = Path(path)
+    n_declared = check_point_cloud_header(path, regular_file_size(path))
+    points = np.asarray(import_open3d().io.read_point_cloud(str(path)).points, dtype=np.float64)
+    if len(points) != n_declared:
+        raise MappingError(f"{path}: Open3D read {len(points)} points but the header declares {n_declared}")
+    return points
 
 
 def write_mesh_ply(path: str | Path, mesh: Any) -> None:
