@@ -106,10 +106,51 @@ class GamaImport:
                 f"{rows[i].labels[k]}: left out, absolute term {term * 1e3:.0f} mm "
                 f"> tol-abs {self.tol_abs_m * 1e3:g} mm"
             )
-        kept = [r for r in rows if not all(math.isnan(v) for v in r.rae)]
+        kept = _orient_or_leave_out([r for r in rows if not all(math.isnan(v) for v in r.rae)], self._reader, notes)
         labels = [[label if not math.isnan(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept]
-        log = _to_log(self._reader, self._control, kept)
-        return GamaImport(log, notes, self.tol_abs_m, self._reader, self._control, labels)
+        control = _observed_control(self._control, kept, self._reader, notes)
+        log = _to_log(self._reader, control, kept)
+        return GamaImport(log, notes, self.tol_abs_m, self._reader, control, labels)
+
+
+def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) -> list[_Row]:
+    """A setup whose directions were all left out has a yaw nothing determines (the log would not
+    solve: alex-2015-05-17's setup at 49).  Its horizontal distances (and slope distances without
+    heights) are symmetric: they join a setup at the target that has directions, as the reverse
+    shot; its other components are left out, one note each."""
+    oriented = {r.station for r in rows if not math.isnan(r.rae[1])}
+    out: list[_Row] = []
+    for row in rows:
+        if row.station in oriented:
+            out.append(row)
+            continue
+        point, height = reader.setups[row.station]
+        host = next((s for s in reader.setups if s in oriented and reader.setups[s][0] == row.target), None)
+        symmetric = [3] + ([0] if not (height or row.target_height_m) else [])
+        reverse = _Row(host or "", point, [math.nan] * 4, [math.nan] * 4, 0.0 if 0 in symmetric else None, row.element)
+        for k in range(4):
+            if math.isnan(row.rae[k]):
+                continue
+            if host is not None and k in symmetric:
+                reverse.rae[k], reverse.sigma[k], reverse.labels[k] = row.rae[k], row.sigma[k], row.labels[k]
+                continue
+            notes.append(f"{row.labels[k]}: left out, its set has no direction left to orient it")
+        if host is not None and not all(math.isnan(v) for v in reverse.rae):
+            notes.append(f"{row.element}: kept as the reverse distance from the setup {host} at {row.target}")
+            out.append(reverse)
+    return out
+
+
+def _observed_control(
+    control: dict[str, ControlEntry], rows: list[_Row], reader: _Reader, notes: list[str]
+) -> dict[str, ControlEntry]:
+    """Control without the points no observation is left on (a log names only points it observes;
+    alex-2015-05-17's fixed point 69 loses all its observations to tol-abs), one note each."""
+    used = {r.target for r in rows} | {reader.setups[r.station][0] for r in rows}
+    for name in control:
+        if name not in used:
+            notes.append(f"point {name}: left out, no observation of it is left")
+    return {name: entry for name, entry in control.items() if name in used}
 
 
 def _tag(element: ET.Element) -> str:
@@ -404,6 +445,11 @@ def _control(reader: _Reader, notes: list[str]) -> dict[str, ControlEntry]:
             continue
         fix = p["fix"]
         fixed_xy, fixed_z = "xy" in fix, "z" in fix
+        if any(c.isupper() for c in p["adj"]):
+            notes.append(
+                f"point {name}: adj={p['adj']!r}: constrained coordinates (a free network's datum) are read as "
+                "adjusted; the datum is then the importer's, not Gama's constraint"
+            )
         if not (fixed_xy or fixed_z):
             if not _z_determined(reader, name):  # a point of a 2-D network: Gama adjusts its x, y only
                 reader.held_heights[name] = 0.0 if p["z"] is None else p["z"]
@@ -463,7 +509,19 @@ def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row])
         station_instrument_height_m={s: reader.setups[s][1] or 0.0 for s in stations},
         shot_hdist_m=rae[:, 3],
         shot_sigma_hdist_m=sigma[:, 3],
+        approximate_xyz_m=_approximate(reader, control, rows),
     )
+
+
+def _approximate(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row]) -> dict[str, np.ndarray]:
+    """The x, y (and z) the file gives on adjusted points: Gama's approximate coordinates, the
+    initial values where the sequential initialisation cannot place a point."""
+    used = {r.target for r in rows} | {reader.setups[r.station][0] for r in rows}
+    out: dict[str, np.ndarray] = {}
+    for name, p in reader.points.items():
+        if name in used and name not in control and p["x"] is not None and p["y"] is not None:
+            out[name] = np.array([*reader.enu(p["x"], p["y"]), math.nan if p["z"] is None else p["z"]])
+    return out
 
 
 def reduce_heights_like_gama(reader: _Reader) -> None:

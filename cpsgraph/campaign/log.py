@@ -6,6 +6,8 @@
 * ``stations.csv`` station,roll_rad,pitch_rad[,sigma_roll_rad,sigma_pitch_rad][,point,instrument_height_m]
 * ``control.csv``  name,x_m,y_m,z_m,yaw_rad[,sigma_x_m,sigma_y_m,sigma_z_m,sigma_yaw_rad]
 * ``odometry.csv`` (optional) from_station,to_station,forward_m,left_m,dyaw_rad
+* ``approximate.csv`` (optional) name,x_m,y_m,z_m: initial values where the sequential initialisation
+  cannot place a point (z empty: unknown)
 
 Every problem is reported as one :class:`LogFormatError` line naming the file and row (rows are
 counted as in a spreadsheet: the header is row 1).  Empty optional sigmas take instrument
@@ -52,6 +54,7 @@ STATION_SETUP_COLUMNS = ["point", "instrument_height_m"]
 CONTROL_COLUMNS = ["name", "x_m", "y_m", "z_m", "yaw_rad"]
 CONTROL_SIGMA_COLUMNS = ["sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_yaw_rad"]
 ODOMETRY_COLUMNS = ["from_station", "to_station", "forward_m", "left_m", "dyaw_rad"]
+APPROXIMATE_COLUMNS = ["name", "x_m", "y_m", "z_m"]
 COMPONENTS = ("range", "azimuth", "elevation")
 
 # Plausibility bounds: a value no instrument or survey produces is refused when read, naming the file,
@@ -114,6 +117,8 @@ class CampaignLog:
     shot_rows: list[int] | None = None  # shots.csv row of each shot (header = row 1)
     shot_hdist_m: FloatArray | None = None  # (N,) horizontal distance; NaN = not measured
     shot_sigma_hdist_m: FloatArray | None = None  # (N,)
+    # point -> approximate (x, y, z) m (z NaN: not given): initial values only (approximate.csv)
+    approximate_xyz_m: dict[str, FloatArray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.shot_station)
@@ -522,6 +527,22 @@ def _read_odometry(path: Path, stations: dict[str, tuple[float, float]]) -> list
     return odometry
 
 
+def _read_approximate(path: Path, points: set[str]) -> dict[str, FloatArray]:
+    header, body = read_table(path, APPROXIMATE_COLUMNS, [], must_exist=False)
+    col = {name: header.index(name) for name in header}
+    out: dict[str, FloatArray] = {}
+    for row, cells in body:
+        name = name_cell(path, row, "name", cells[col["name"]])
+        if name in out:
+            raise fail(path, f"row {row}: duplicated name {name}")
+        if name not in points:
+            raise fail(path, f"row {row}: {name} is not a point of the log (a shot target or a setup's point)")
+        z = number(path, row, "z_m", cells[col["z_m"]], allow_empty=True)
+        xy = [number(path, row, c, cells[col[c]]) for c in ("x_m", "y_m")]
+        out[name] = np.array([*xy, math.nan if z is None else z], float)
+    return out
+
+
 def read_log(
     log_dir: str | os.PathLike[str],
     total_station: TotalStationConfig | None = None,
@@ -541,6 +562,7 @@ def read_log(
     points = set(shots.targets) | set(stations.point.values())
     control = _read_control(root / "control.csv", list(stations.tilt), points)
     odometry = _read_odometry(root / "odometry.csv", stations.tilt)
+    approximate = _read_approximate(root / "approximate.csv", points)
     return CampaignLog(
         shots.stations,
         shots.targets,
@@ -558,6 +580,7 @@ def read_log(
         shot_rows=shots.rows,
         shot_hdist_m=shots.hdist_m,
         shot_sigma_hdist_m=shots.sigma_hdist_m,
+        approximate_xyz_m=approximate,
     )
 
 
@@ -658,6 +681,12 @@ def write_log(
                 tmp / "odometry.csv",
                 ODOMETRY_COLUMNS,
                 [[a, b, _fmt(f), _fmt(left), _fmt(d)] for a, b, f, left, d in log.odometry],
+            )
+        if log.approximate_xyz_m:
+            _write_csv(
+                tmp / "approximate.csv",
+                APPROXIMATE_COLUMNS,
+                [[n, *(_fmt(float(v)) for v in xyz)] for n, xyz in log.approximate_xyz_m.items()],
             )
         if settings != version_1_settings():
             atomic_write_text(tmp / SETTINGS_FILE, yaml.safe_dump(settings_document(settings), sort_keys=False))

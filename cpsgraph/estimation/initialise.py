@@ -352,13 +352,15 @@ def _general_initialise(log: CampaignLog, offsets: FloatArray, azimuth: FloatArr
         pending = still
         if pending and not progressed and not _intersect_pending(log, guess, azimuth):
             meas = meas or level_measurements(log, azimuth)
-            if not _place_stalled(log, guess, pending, shots_by_station, meas):
+            if not _place_stalled(log, guess, pending, shots_by_station, meas) and not _place_approximate(log, guess):
                 run = pending[0]
-                raise GraphError(_untied_stop(log, run.station, shots_by_station[run.station], points, meas))
+                untied = _untied_stop(log, run.station, shots_by_station[run.station], points, meas)
+                raise GraphError(untied + _approximate_hint(log))
     _intersect_pending(log, guess, azimuth)
     if not points.keys() >= set(log.points):
         meas = meas or level_measurements(log, azimuth)
         _place_stalled(log, guess, [], shots_by_station, meas)
+        _place_approximate(log, guess)
     for station in log.station_tilt:
         if station not in stations:
             if station in control_position:
@@ -602,3 +604,26 @@ def _unlocated_point(log: CampaignLog, point: str, stations: dict[str, tuple[Flo
         f"by direction and {sights.count([0, 3])} by distance; it needs one complete shot, two crossing "
         "directions, or three distances"
     )
+
+
+def _place_approximate(log: CampaignLog, guess: InitialGuess) -> bool:
+    """Where the sequential procedure stalls, start every point it has not placed from the log's
+    approximate coordinates (approximate.csv; GNU Gama's x, y, z on adjusted points): a stop that sees
+    two located points by direction only cannot be resected (scale-cov-gon), nor a stop whose targets
+    are all unknown (fixed-constrained).  An unknown z starts at the mean height of the located
+    points.  True if anything was placed."""
+    missing = [n for n in log.approximate_xyz_m if n not in guess.point_xyz]
+    if not missing:
+        return False
+    heights = [float(p[2]) for p in guess.point_xyz.values()]
+    z0 = float(np.mean(heights)) if heights else 0.0
+    for name in missing:
+        xyz = np.array(log.approximate_xyz_m[name], float)
+        guess.point_xyz[name] = np.array([xyz[0], xyz[1], z0 if math.isnan(xyz[2]) else xyz[2]])
+    return True
+
+
+def _approximate_hint(log: CampaignLog) -> str:
+    if log.approximate_xyz_m:
+        return "; the log's approximate coordinates (approximate.csv) did not place it either"
+    return "; approximate coordinates of its points (approximate.csv) would start it"
