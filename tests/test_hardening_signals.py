@@ -190,7 +190,9 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
     yield mount
-    subprocess.run(["umount", str(mount)], check=True)
+    if subprocess.run(["umount", str(mount)], capture_output=True).returncode != 0:
+        subprocess.run(["umount", "-l", str(mount)], check=True)  # never leave a mount behind
+        pytest.fail("the small disk was still busy: a file left open after the failed write")
 
 
 PAGE = 4096  # tmpfs allocates whole pages: each file's last page counted in full
@@ -233,3 +235,34 @@ def test_a_full_disk_is_one_line_naming_the_output_and_leaves_nothing(
     assert process.returncode == 2
     assert sorted(p.name for p in small_disk.iterdir()) == ["ballast"]  # no output, no scratch
     assert tree(campaign) == before
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("P0001.ply", r"P0001\.ply: cannot write \(No space left on device\)"),
+        ("P0001.pcd", r"P0001\.pcd: Open3D could not write the scan"),
+        ("P0001.laz", r"P0001\.laz: cannot write \(IoError: Failed to call write\)"),
+        ("P0001.e57", r"P0001\.e57: cannot write scan 'P0001' \(write\(\) failed \(ErrorWriteFailed\)\)"),
+    ],
+)
+def test_a_scan_written_to_a_full_disk_is_refused_not_truncated(
+    small_disk: Path, capfd: pytest.CaptureFixture[str], name: str, message: str
+) -> None:
+    # Open3D's PLY writer reported success here with 1700 of the 10000 vertices written (and printed one
+    # RPly line per failed block); `cpsgraph run` would have mapped the truncated scan.
+    import numpy as np
+
+    from cpsgraph.campaign.scans import Scan
+    from cpsgraph.errors import OutputError
+    from cpsgraph.io.scan_files import write_scan
+
+    (small_disk / "ballast").write_bytes(b"\0" * (shutil.disk_usage(small_disk).free - 10 * PAGE))
+    scan = Scan(np.random.default_rng(0).normal(size=(10_000, 3)), np.ones(10_000, np.float32))
+    capfd.readouterr()
+    with pytest.raises(OutputError, match=message) as info:
+        write_scan(small_disk / name, scan)
+    assert "\n" not in str(info.value)
+    assert sorted(p.name for p in small_disk.iterdir()) == ["ballast"]  # no truncated file, no temporary
+    printed = capfd.readouterr()
+    assert "RPly" not in printed.err + printed.out and "WARNING" not in printed.err + printed.out

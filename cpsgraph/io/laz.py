@@ -57,11 +57,18 @@ class LazWriter:
             raise OutputError(f"{self._target}: cannot write ({getattr(exc, 'strerror', None) or exc})") from None
 
     def close(self) -> None:
-        """Finish the file (laspy writes the header's bounds and count here); errors name the target."""
+        """Finish the file (laspy writes the header's bounds and count here); errors name the target.
+
+        The file descriptor is closed whatever happens: laspy closes it last, after the writes a full
+        disk fails (measured: the tmpfs could not be unmounted, the deleted file's space stayed held)."""
         if self._writer is not None:
             writer, self._writer = self._writer, None
-            with self._write_errors():
-                writer.close()
+            try:
+                with self._write_errors():
+                    writer.close()
+            finally:
+                with contextlib.suppress(Exception):
+                    writer.dest.close()
 
     def abandon(self) -> None:
         """Close after a failure, quietly: the first error (or Ctrl-C) is the one the caller sees."""
