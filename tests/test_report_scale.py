@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -236,6 +237,29 @@ def test_report_opens_in_headless_chromium_in_seconds(networks: dict[int, tuple]
     report_s = min(_browser_s(page, tmp_path) for _ in range(2))
     opened_s = report_s - min(_browser_s(blank, tmp_path) for _ in range(2))
     assert opened_s < 5.0
+
+
+def test_summary_says_what_the_test_could_say(networks: dict[int, tuple]) -> None:
+    """A test that was not possible is not "FAILED", nor one that passes after unverifiable removals
+    "passed" (the words summary.json's status gives)."""
+    _, solution, adjustment = networks[20]
+
+    def verdict(a) -> str:
+        text = report.report_html(solution, a, "log", {})
+        return text.split("global test (χ²", 1)[1].split("</tr>", 1)[0]
+
+    failed = verdict(adjustment)  # the blunder fails it
+    assert adjustment.status == "failed" and '<span class="fail">FAILED</span>' in failed
+    nan = float("nan")
+    no_test = replace(adjustment, global_test=replace(adjustment.global_test, lower=nan, upper=nan, passed=None))
+    text = verdict(no_test)
+    assert "not possible</span> (dof 0" in text and "FAILED" not in text and "nan" not in text
+    passing = replace(adjustment, global_test=replace(adjustment.global_test, passed=True))
+    assert '<span class="pass">passed</span>' in verdict(passing)
+    doubtful = replace(passing, unverifiable=[{"rows": [39], "station": "P0009", "reason": "re-inserted 1.2 < 17"}])
+    text = report.report_html(solution, doubtful, "log", {})
+    assert "unverifiable</span>" in verdict(doubtful) and '<span class="pass">' not in verdict(doubtful)
+    assert "<li>rows 39 (P0009): re-inserted 1.2 &lt; 17</li>" in text
 
 
 def test_bench_reports_a_run_out_of_memory_and_goes_on() -> None:

@@ -387,7 +387,7 @@ def report_html(
     links to its full version there)."""
     ellipse_of = ellipses(solution)
     test = adjustment.global_test
-    verdict = '<span class="pass">passed</span>' if test.passed else '<span class="fail">FAILED</span>'
+    verdict = _VERDICTS[adjustment.status]
     rows = [
         ("campaign log", html.escape(source)),
         ("solver", html.escape(", ".join(f"{k} = {v}" for k, v in settings.items()))),
@@ -398,7 +398,7 @@ def report_html(
         ("a-posteriori σ0 (a priori 1)", f"{adjustment.sigma0:.4f}" if math.isfinite(adjustment.sigma0) else "&ndash;"),
         (
             f"global test (χ², two-sided, α = {test.alpha:g})",
-            f"{test.lower:.3f} ≤ {test.statistic:.3f} ≤ {test.upper:.3f}: {verdict}",
+            f"{_format(test.lower, 1, 3)} ≤ {_format(test.statistic, 1, 3)} ≤ {_format(test.upper, 1, 3)}: {verdict}",
         ),
         ("w-test critical value", f"{adjustment.critical_w:.3f} (α_w = {adjustment.alpha_w:g}, power 0.8 for the MDB)"),
     ]
@@ -421,7 +421,7 @@ def report_html(
         else "<p>None.</p>"
     )
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in adjustment.notes)
-    hypotheses = _hypotheses_list(adjustment.hypotheses)
+    hypotheses = _hypotheses_list(adjustment.hypotheses) + _unverifiable_list(adjustment.unverifiable)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Adjustment report: {html.escape(source)}</title>
 <style>{STYLE}</style></head>
@@ -447,6 +447,29 @@ detectable bias (power 0.8); MDB effect = largest coordinate shift an undetected
 {_observations_section(adjustment, linked)}
 </body></html>
 """
+
+
+# Adjustment.status -> the summary's words (a test that was not possible is not "FAILED", and one that
+# passes only after unverifiable removals is not "passed": summary.json says null for both).
+_VERDICTS = {
+    "passed": '<span class="pass">passed</span>',
+    "failed": '<span class="fail">FAILED</span>',
+    "no test": '<span class="fail">not possible</span> (dof 0: no redundancy, nothing can be checked)',
+    "unverifiable": '<span class="fail">unverifiable</span> (passes only after removals the adapted network '
+    "could not have detected)",
+}
+
+
+def _unverifiable_list(unverifiable: list[dict[str, object]]) -> str:
+    """The removals the DIA's check could not confirm (why the result is not called passed)."""
+    if not unverifiable:
+        return ""
+    items = "".join(
+        f"<li>rows {html.escape(', '.join(str(r) for r in u.get('rows') or []))} "  # type: ignore[attr-defined]
+        f"({html.escape(str(u.get('station', '')))}): {html.escape(str(u.get('reason', '')))}</li>"
+        for u in unverifiable
+    )
+    return f"<p>Not verified:</p><ul>{items}</ul>"
 
 
 _HYPOTHESIS_WORDS = {
