@@ -200,8 +200,11 @@ def check_point_cloud_header(path: Path, size_bytes: int) -> int:
     Refused (one line): a header that is not PLY/PCD, no points declared, a body shorter (truncated) or
     longer than the header's elements.  ASCII bodies are checked by their count of non-empty lines.
     """
-    with path.open("rb") as handle:
-        head = handle.read(min(size_bytes, _HEADER_MAX_BYTES))
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(min(size_bytes, _HEADER_MAX_BYTES))
+    except OSError as exc:  # no read permission, an I/O error on a failing drive
+        raise MappingError(f"{path}: cannot read ({exc.strerror or exc})") from None
     is_ply = path.name.lower().endswith(".ply")
     header_bytes, kind, elements = (_ply_header if is_ply else _pcd_header)(path, head)
     noun = "vertices" if is_ply else "points"
