@@ -208,8 +208,8 @@ def _draw_ellipses(
         autolim=False,
     )
     # The data limits add_patch gave: the unit circle's Bézier end points and axis-aligned extrema
-    # (in the circle's own frame), mapped through each ellipse (the rotated ellipse's true extent is
-    # up to 0.2 a wider and shifted the axes of the 50-cycle plan by a pixel).
+    # (in the circle's own frame), mapped through each ellipse: the rotated ellipse's true extent,
+    # wider, moved the axes of a 50-cycle plan by a pixel.
     u = _unit_circle_limit_points()  # (k, 2)
     cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
     ux, uy = scale * a[:, None] * u[:, 0], scale * b[:, None] * u[:, 1]
