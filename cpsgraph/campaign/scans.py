@@ -211,6 +211,8 @@ def check_point_cloud_header(path: Path, size_bytes: int) -> int:
     points = next((e for e in elements if e.name in ("vertex", "points")), None)
     if points is None or points.count == 0:
         raise MappingError(f"{path}: no points (the header declares no {noun})")
+    if points.row_bytes == 0:
+        raise MappingError(f"{path}: no points (the header's {noun} have no properties)")
     expected, held, holds = _body_sizes(path, size_bytes, header_bytes, kind, elements, points)
     if held < expected:
         raise MappingError(f"{path}: truncated: header says {points.count} {noun}, the file holds {holds}")
@@ -234,6 +236,8 @@ def _body_sizes(
     held = size_bytes - header_bytes
     if kind == "binary_compressed":  # PCD: two uint32 sizes, then the compressed points
         compressed, uncompressed = _compressed_sizes(path, header_bytes)
+        if held < 8:
+            return 8, held, "none of them"
         if uncompressed != points.count * points.row_bytes:
             raise MappingError(
                 f"{path}: header says {points.count} points of {points.row_bytes} bytes, "
@@ -307,7 +311,7 @@ def _pcd_header(path: Path, head: bytes) -> tuple[int, str, list[_Element]]:
 
 
 def _compressed_sizes(path: Path, header_bytes: int) -> tuple[int, int]:
-    """A binary_compressed PCD body's (compressed, uncompressed) sizes in bytes (0, 0 when missing)."""
+    """A binary_compressed PCD body's (compressed, uncompressed) sizes in bytes (0, 0 when cut off)."""
     with path.open("rb") as handle:
         handle.seek(header_bytes)
         sizes = handle.read(8)
