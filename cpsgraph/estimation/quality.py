@@ -47,7 +47,7 @@ DEFAULT_ALPHA = 0.05  # global test
 DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
 # An unknown counts as under-determined when, given the unknowns nearer the datum (far end of the
 # network eliminated first), some direction of it is known to less than this fraction of what one
-# observation tells of it (:func:`_reference_information`).  Measured: see tests/test_quality.py.
+# observation tells of it (:func:`_reference_information`; measured pivots in :func:`_typical_information`).
 RANK_PIVOT = 1e-4
 # Eigenvalues of a reference information below this fraction of its largest: a direction it does
 # not reach (an exact zero comes out of the sums at ~1e-16 of the largest).
@@ -666,7 +666,7 @@ def _reference_information(D: _Design, columns: dict[int, list[int]]) -> dict[in
     out: dict[int, tuple[FloatArray, FloatArray]] = {}
     for key, cols in columns.items():
         n = len(cols)
-        B = np.mean(loose[key], axis=0) if key in loose else np.zeros((n, n))
+        B = _typical_information(loose[key]) if key in loose else np.zeros((n, n))
         null = _null_basis(B)
         if null.shape[1] and key in tight:
             T = null.T @ np.mean(tight[key], axis=0) @ null
@@ -674,6 +674,24 @@ def _reference_information(D: _Design, columns: dict[int, list[int]]) -> dict[in
             null = null @ _null_basis(T)
         out[key] = (B + null @ null.T, null)
     return out
+
+
+def _typical_information(blocks: list[FloatArray]) -> FloatArray:
+    """The mean information of the weaker half of the groups (by trace), widened by the next
+    stronger ones until it reaches every direction the groups reach together: a dominant group
+    (a near-vertical shot's azimuth, 1e5 times the others, that its own point absorbs) does not
+    set the scale.  Measured smallest pivots with this reference: a sound 150-stop chain 1.0,
+    `simulate default` plus a shot at 89.9993 degrees 0.023 (0.98e-9 against the plain mean of the
+    groups), two children at one spot 1.5e-8 (rank-deficient)."""
+    stack = np.asarray(blocks)
+    order = np.argsort(np.trace(stack, axis1=1, axis2=2))
+    reach = _null_basis(stack.sum(axis=0)).shape[1]
+    k = max(1, (len(order) + 1) // 2)
+    while True:
+        B = stack[order[:k]].mean(axis=0)
+        if k == len(order) or _null_basis(B).shape[1] <= reach:
+            return B
+        k += 1
 
 
 def _null_basis(M: FloatArray) -> FloatArray:
@@ -715,6 +733,12 @@ def underdetermined(D: _Design, normal: _Normal, is_station: Callable[[str], boo
             if what not in parts:
                 parts.append(what)
     return out
+
+
+def rank_check(built: BuiltGraph, values: gtsam.Values) -> None:
+    """Raise GraphError naming the unknowns the observations do not determine, if any."""
+    D = design(built, values)
+    check_rank(D, _Normal(D, built.keys), built.is_station)
 
 
 def check_rank(D: _Design, normal: _Normal, is_station: Callable[[str], bool]) -> None:

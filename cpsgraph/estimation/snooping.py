@@ -473,7 +473,8 @@ def _accepted_swap(
     """The best swap, if it explains the data -- it fits better than the linear adaptation, or it
     passes the global test itself (a relabelling spends no observation, where the linear
     adaptation removes some to fit) -- and its exchanged values are consistent with the data:
-    vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j).  Tried even when the linear
+    vᵀPv(swap) - vᵀPv(both shots removed) within χ²_{1-α}(q_i + q_j) (when the two shots are the only
+    ones that place their points, the swap must pass the global test itself).  Tried even when the linear
     adaptation passes the global test: removing the one elevation that shows two exchanged names
     (the paper's two-child formation) passed it with the chain turned by the swap, 313 m off at
     the last stop; with this rule 31 of 31 single swaps of `simulate default` are undone."""
@@ -484,15 +485,18 @@ def _accepted_swap(
     both = state.excluded | {(k, c) for k in (i, j) for c in measured_components(state.built, k)}
     q = len(both) - len(state.excluded)
     try:
-        free, _ = _vtpv(without(state.built, both, state.solution.values), method)
         swapped = _swapped(state.built, i, j)
         adapted = _adapt(state, swapped, set(state.excluded), None, method, alpha, alpha_w)
     except CpsError:
         return None
     limit = float(stats.chi2.ppf(1.0 - alpha, q))
-    if vtpv - free > limit:
+    try:
+        free, _ = _vtpv(without(state.built, both, state.solution.values), method)
+    except CpsError:  # without the two shots the network is not determined: no such comparison
+        free = None
+    if free is not None and vtpv - free > limit:
         return None
-    if vtpv >= linear.adjustment.vtpv and adapted.adjustment.global_test.passed is not True:
+    if (vtpv >= linear.adjustment.vtpv or free is None) and adapted.adjustment.global_test.passed is not True:
         return None
     described = _describe(state, "swap", [i, j], state.adjustment.vtpv - vtpv, q, limit)
     described["vtpv_after"] = float(vtpv)

@@ -227,7 +227,7 @@ def solve_built(built: BuiltGraph, method: Method = "batch") -> Solution:
     else:
         raise GraphError(f"unknown method {method!r}: use batch or isam2")
     _check_finite(built, values, method)
-    values, steps = converge(built.graph, values, method)
+    values, steps = converge(built.graph, values, method, built)
     _check_finite(built, values, method)
     return Solution(built, method, values, time.perf_counter() - start, iterations, isam=isam, newton_steps=steps)
 
@@ -245,7 +245,7 @@ def newton_decrement(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) ->
 
 
 def converge(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, method: str = "batch"
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, method: str = "batch", built: BuiltGraph | None = None
 ) -> tuple[gtsam.Values, int]:
     """Gauss-Newton (QR) steps from ``values`` until the decrement is below CONVERGED_DECREMENT
     (a step that raises the cost is halved); if that stalls, Powell's dogleg from the best point,
@@ -270,6 +270,10 @@ def converge(
     decrement, _ = newton_decrement(graph, values)
     if decrement <= CONVERGED_DECREMENT:
         return values, steps
+    if built is not None:  # a network with a null direction never converges: say which unknowns
+        from cpsgraph.estimation.quality import rank_check
+
+        rank_check(built, values)
     raise GraphError(
         f"{method} solve did not converge: the Gauss-Newton step left is {math.sqrt(decrement):.3g} standard "
         f"deviations after {steps} step(s) and dogleg (converged below {math.sqrt(CONVERGED_DECREMENT):.0e}); "
