@@ -8,6 +8,16 @@ azimuth and elevation become ``s-distance``, ``direction`` and ``z-angle`` with 
 A horizontal distance (``hdist_m``) becomes a ``distance``.  Control with sigma 0 is ``fix``ed, a
 coordinate under a prior of sigma >= 1 km (the importer's stand-in for "adjusted") is ``adj``usted;
 other sigmas (weighted control) and instrument-frame shots have no gama-local counterpart and are refused.
+
+A stop whose yaw the control fixes (every simulated log's first stop) has no orientation unknown, and
+gama-local has no fixed orientation: its directions become ``azimuth`` observations (yaw + direction,
+same sigma; Gama counts an azimuth from north, its y axis here, counter-clockwise: measured, without
+the -90 deg the network came out turned 90 deg about the fixed stop), which is the same equation
+per shot with no unknown, so the same adjustment and the same degrees of freedom.
+A slope distance with an instrument or target height but no zenith angle of the
+same shot is refused: gama-local reduces slope distances to the marks with the zenith angle and drops
+the ones it cannot reduce, silently (measured: 11 mm and dof 151 instead of 153).  Adjusted points
+carry the log's approximate coordinates (approximate.csv), if any, as Gama's.
 """
 
 from __future__ import annotations
@@ -30,8 +40,10 @@ def _check(log: CampaignLog) -> None:
     if log.shot_frame != "levelled":
         raise LogFormatError(f"{log.source}: instrument-frame shots have no gama-local counterpart (levelled only)")
     for entry in log.control.values():
-        if entry.yaw_rad is not None:
-            raise LogFormatError(f"{log.source}: control {entry.name} fixes a yaw; gama-local has no fixed orientation")
+        if entry.yaw_rad is not None and entry.sigma_yaw_rad != 0:
+            raise LogFormatError(
+                f"{log.source}: control {entry.name} weights its yaw (sigma_yaw_rad > 0); gama-local fixes or adjusts"
+            )
         sigma = np.asarray(entry.sigma_xyz_m)
         if np.any((sigma > 0) & (sigma < FREE_SIGMA_M)):
             raise LogFormatError(
@@ -39,11 +51,29 @@ def _check(log: CampaignLog) -> None:
             )
 
 
+def _check_reducible(log: CampaignLog) -> None:
+    """Gama drops a slope distance with heights and no zenith angle to reduce it with: refused."""
+    for i, station in enumerate(log.shot_station):
+        r, _, el = log.shots_rae[i]
+        heights = log.instrument_height_m(station) != 0 or log.shot_target_height_m[i] != 0
+        if heights and not math.isnan(r) and math.isnan(el):
+            raise LogFormatError(
+                f"{log.source}: shots.csv row {log.shot_rows[i]}: slope distance {station} -> {log.shot_target[i]} "
+                "has an instrument or target height but no zenith angle: gama-local would drop it (it reduces "
+                "slope distances to the marks with the zenith angle)"
+            )
+
+
+def fixed_yaws(log: CampaignLog) -> dict[str, float]:
+    """Stops whose yaw the control holds -> that yaw (their directions are exported as azimuths)."""
+    return {e.name: float(e.yaw_rad) for e in log.control.values() if e.yaw_rad is not None and e.sigma_yaw_rad == 0}
+
+
 def _point_of(log: CampaignLog, station: str) -> str:
     return log.station_point.get(station, station)
 
 
-def _points(log: CampaignLog, network: ET.Element) -> None:
+def _points(log: CampaignLog, network: ET.Element, approximate: dict[str, np.ndarray]) -> None:
     names = list(dict.fromkeys([*log.points, *(_point_of(log, s) for s in log.stations)]))
     for name in names:
         attributes = {"id": name}
@@ -56,10 +86,12 @@ def _points(log: CampaignLog, network: ET.Element) -> None:
             attributes.update({k: v for k, v in (("fix", fix), ("adj", adj)) if v})
         else:
             attributes["adj"] = "xyz"
+            if name in approximate:
+                attributes.update({c: repr(float(v)) for c, v in zip("xyz", approximate[name], strict=True)})
         ET.SubElement(network, "point", attributes)
 
 
-def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: ET.Element) -> None:
+def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: ET.Element, yaw: float | None) -> None:
     obs = ET.SubElement(parent, "obs", {"from": _point_of(log, station)})
     hi = repr(float(log.instrument_height_m(station)))
     for i in shots:
@@ -68,8 +100,9 @@ def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: E
         s_r, s_az, s_el = log.shot_sigmas_rae[i]
         heights = {"from_dh": hi, "to_dh": ht}
         if not math.isnan(az):
-            value = float(az * RAD_TO_GON) % 400.0
-            ET.SubElement(obs, "direction", {"to": target, "val": repr(value), "stdev": repr(float(s_az * RAD_TO_CC))})
+            value = float((az if yaw is None else yaw + az - math.pi / 2) * RAD_TO_GON) % 400.0
+            kind = "direction" if yaw is None else "azimuth"
+            ET.SubElement(obs, kind, {"to": target, "val": repr(value), "stdev": repr(float(s_az * RAD_TO_CC))})
         if not math.isnan(r):
             ET.SubElement(
                 obs, "s-distance", {"to": target, "val": repr(float(r)), "stdev": repr(float(s_r * 1e3)), **heights}
@@ -85,10 +118,15 @@ def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: E
             )
 
 
-def export_gama(log: CampaignLog, path: str | Path) -> ET.ElementTree:
+def export_gama(
+    log: CampaignLog, path: str | Path, approximate_xyz_m: dict[str, np.ndarray] | None = None
+) -> ET.ElementTree:
     """The gama-local XML tree of ``log`` (levelled shots, fixed or adjusted points); ``path`` names
-    the network in its description only (writing goes through the caller's atomic writer)."""
+    the network in its description only (writing goes through the caller's atomic writer).
+    ``approximate_xyz_m``: approximate coordinates of adjusted points (default: the log's own)."""
     _check(log)
+    _check_reducible(log)
+    yaws = fixed_yaws(log)
     root = ET.Element("gama-local", {"xmlns": "http://www.gnu.org/software/gama/gama-local"})
     network = ET.SubElement(root, "network", {"axes-xy": "en", "angles": "right-handed"})
     ET.SubElement(network, "description").text = f"cpsgraph campaign log {log.source} -> {Path(path).name}"
@@ -96,7 +134,7 @@ def export_gama(log: CampaignLog, path: str | Path) -> ET.ElementTree:
         network, "parameters", {"sigma-apr": "1", "conf-pr": "0.95", "tol-abs": "1e9", "sigma-act": "apriori"}
     )
     po = ET.SubElement(network, "points-observations")
-    _points(log, po)
+    _points(log, po, log.approximate_xyz_m if approximate_xyz_m is None else approximate_xyz_m)
     runs: list[tuple[str, list[int]]] = []
     for i, station in enumerate(log.shot_station):
         if runs and runs[-1][0] == station:
@@ -104,7 +142,7 @@ def export_gama(log: CampaignLog, path: str | Path) -> ET.ElementTree:
         else:
             runs.append((station, [i]))
     for station, shots in _merge_runs(runs):
-        _observation_set(log, station, shots, po)
+        _observation_set(log, station, shots, po, yaws.get(station))
     ET.indent(root)
     return ET.ElementTree(root)
 

@@ -1,0 +1,124 @@
+"""GNU Gama helpers for the tests: locate (build) the real gama-local, read its XML results, and the
+degrees of freedom and sigma0 of a solved graph.  Gama is GPL: it is run as a separate program,
+never linked or copied; the build script lives outside the repository (../shared/tools), so tests
+that run it skip, with one line, in a clone without it."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import xml.etree.ElementTree as ET
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+NS = "{http://www.gnu.org/software/gama/gama-local-adjustment}"
+AXES = {"n": (0.0, 1.0), "s": (0.0, -1.0), "e": (1.0, 0.0), "w": (-1.0, 0.0)}
+BUILD_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "build-gama.sh"
+# A prior of sigma >= 1 km is no equation (the importer's stand-in for "adjusted"): whitened rows below this.
+VOID_WHITENED = 1e-3
+
+
+@cache
+def gama_local() -> Path | None:
+    """The gama-local binary (built once by the shared script, ~70 s), or None without the script."""
+    if not BUILD_SCRIPT.is_file():
+        return None
+    done = subprocess.run(["bash", str(BUILD_SCRIPT)], capture_output=True, text=True, check=False, env=os.environ)
+    if done.returncode != 0:
+        pytest.fail(f"gama-local build failed: {done.stderr.strip()}")
+    return Path(done.stdout.strip().splitlines()[-1])
+
+
+def require_gama_local() -> Path:
+    binary = gama_local()
+    if binary is None:
+        pytest.skip(f"GNU Gama not available ({BUILD_SCRIPT} not found): the real gama-local is not run")
+    return binary
+
+
+def run_gama_local(network: Path, out_xml: Path) -> dict:
+    """Adjust ``network`` with the real gama-local; its results (:func:`read_results`)."""
+    done = subprocess.run(
+        [str(require_gama_local()), str(network), "--xml", str(out_xml)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=120,
+    )
+    assert out_xml.is_file(), f"gama-local wrote no result (exit {done.returncode}): {done.stderr.strip()}"
+    return read_results(out_xml)
+
+
+def read_results(path: Path) -> dict:
+    """Gama's adjustment: ENU coordinates of adjusted points (x, y: None when Gama adjusts z only;
+    z: None in 2-D), their sigmas (scaled to the a priori sigma0 as cpsgraph's are), dof, sigma0."""
+    root = ET.parse(path).getroot()
+    axes = root.find(f"{NS}network-general-parameters").get("axes-xy")
+    ax, ay = np.array(AXES[axes[0]]), np.array(AXES[axes[1]])
+    summary = root.find(f"{NS}network-processing-summary")
+    sd = summary.find(f"{NS}standard-deviation")
+    apriori, aposteriori = float(sd.find(f"{NS}apriori").text), float(sd.find(f"{NS}aposteriori").text)
+    used = aposteriori if sd.find(f"{NS}used").text == "aposteriori" else apriori
+    scale = apriori / used if used > 0 else 1.0  # Gama prints sigmas with the sigma0 it used
+    coordinates = root.find(f"{NS}coordinates")
+    variances = _cov_diagonal(coordinates.find(f"{NS}cov-mat"))
+    points: dict[str, dict] = {}
+    k = 0
+    for p in coordinates.find(f"{NS}adjusted"):
+        values = {c.tag.replace(NS, "").lower(): float(c.text) for c in p if c.tag != f"{NS}id"}
+        entry: dict = {"xy": None, "z": None, "sigma_xy": None, "sigma_z": None}
+        if "x" in values:
+            entry["xy"] = values["x"] * ax + values["y"] * ay
+            sx, sy = (1e-3 * scale * math.sqrt(v) for v in variances[k : k + 2])
+            entry["sigma_xy"] = np.abs(sx * ax + sy * ay)
+            k += 2
+        if "z" in values:
+            entry["z"], entry["sigma_z"] = values["z"], 1e-3 * scale * math.sqrt(variances[k])
+            k += 1
+        points[p.find(f"{NS}id").text] = entry
+    equations = summary.find(f"{NS}project-equations")
+    return {
+        "points": points,
+        "dof": int(equations.find(f"{NS}degrees-of-freedom").text),
+        "sigma0": aposteriori / apriori,
+    }
+
+
+def _cov_diagonal(cov: ET.Element) -> list[float]:
+    dim, band = int(cov.find(f"{NS}dim").text), int(cov.find(f"{NS}band").text)
+    values = [float(f.text) for f in cov.findall(f"{NS}flt")]
+    diagonal, k = [], 0
+    for i in range(dim):  # upper band by rows: row i holds min(band, dim - 1 - i) + 1 values
+        diagonal.append(values[k])
+        k += min(band, dim - 1 - i) + 1
+    return diagonal
+
+
+def dof_and_sigma0(solution: object) -> tuple[int, float]:
+    """dof = equations - unknowns of the solved graph (ties and pins add as many equations as
+    unknowns; priors of sigma >= 1 km are no equation); sigma0 = sqrt(v'Pv / dof) (0 at dof 0)."""
+    graph, values = solution.built.graph, solution.values
+    A, _ = graph.linearize(values).jacobian()
+    void = int(np.sum(np.abs(A).max(axis=1) < VOID_WHITENED))
+    dof = A.shape[0] - void - A.shape[1]
+    return dof, math.sqrt(2.0 * graph.error(values) / dof) if dof > 0 else 0.0
+
+
+def compare(solution: object, gama: dict, names: list[str] | None = None) -> dict[str, float]:
+    """Largest coordinate difference (m) and relative sigma difference over Gama's adjusted points."""
+    worst_m, worst_sigma = 0.0, 0.0
+    for name in names or list(gama["points"]):
+        g = gama["points"][name]
+        p = solution.position(name)
+        sigma = np.sqrt(np.diag(solution.covariance(name)))[:3]
+        if g["xy"] is not None:
+            worst_m = max(worst_m, float(np.abs(p[:2] - g["xy"]).max()))
+            worst_sigma = max(worst_sigma, float(np.abs(sigma[:2] / g["sigma_xy"] - 1).max()))
+        if g["z"] is not None:
+            worst_m = max(worst_m, abs(float(p[2]) - g["z"]))
+            worst_sigma = max(worst_sigma, abs(float(sigma[2]) / g["sigma_z"] - 1))
+    return {"coordinates_m": worst_m, "sigma_rel": worst_sigma}

@@ -1,0 +1,90 @@
+"""``cpsgraph export gama`` on cpsgraph's own logs, adjusted by the real gama-local (built from the
+shared source when ../shared is there, else skipped): coordinates to 0.1 mm, sigmas to 1 %, the same
+dof and sigma0 as ``cpsgraph solve``.  The simulator's first stop has a fixed yaw, which gama-local
+cannot hold: its directions are exported as azimuths (gama_export's docstring)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gama_tools import compare, dof_and_sigma0, run_gama_local
+
+from cpsgraph import LogFormatError, read_log, solve
+from cpsgraph.campaign.gama_export import export_gama
+from cpsgraph.campaign.log import write_log
+from cpsgraph.sim.simulate import simulate
+
+from helpers import scenario
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cpsgraph.cli", *args], capture_output=True, text=True, check=False)
+
+
+@pytest.fixture(scope="module")
+def default_log(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "default"
+    done = _cli("simulate", "default", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def turning_log(tmp_path_factory) -> Path:
+    """Three children, a right-angle turn, a steeper slope: another formation and geometry."""
+    config = scenario(
+        n_stops=15,
+        children=((6.0, 8.0), (6.0, -8.0), (12.0, 0.0)),
+        slope=(0.08, -0.03),
+        seed=11,
+        waypoints=[(0.0, 0.0), (60.0, 0.0), (60.0, 80.0)],
+    )
+    return write_log(simulate(config).log, tmp_path_factory.mktemp("sim") / "turning")
+
+
+@pytest.mark.parametrize("which", ["default_log", "turning_log"])
+def test_gama_local_adjusts_the_export_to_what_solve_gives(which, request, tmp_path) -> None:
+    log_dir = request.getfixturevalue(which)
+    network = tmp_path / "net.gkf"
+    done = _cli("export", "gama", str(log_dir), "--out", str(network))
+    assert done.returncode == 0, done.stderr
+    gama = run_gama_local(network, tmp_path / "net.xml")
+    solution = solve(read_log(log_dir))
+    dof, sigma0 = dof_and_sigma0(solution)
+    assert dof == gama["dof"] > 0
+    assert sigma0 == pytest.approx(gama["sigma0"], rel=1e-4)
+    worst = compare(solution, gama)
+    # measured: default 0.027 mm, 0.016 % (Gama's linearisation and its printed digits)
+    assert worst["coordinates_m"] < 1e-4
+    assert worst["sigma_rel"] < 0.01
+    stops = [p for p in gama["points"] if p in solution.stations]
+    assert len(stops) == len(solution.stations) - 1  # every stop but the fixed first one is compared
+
+
+def test_a_fixed_yaw_becomes_azimuths_of_that_stop_only(default_log, tmp_path) -> None:
+    log = read_log(default_log)
+    root = export_gama(log, tmp_path / "n.gkf").getroot()
+    first = next(e for e in root.iter() if e.tag.endswith("obs"))
+    kinds = {e.tag for e in first}
+    assert first.get("from") == "P0000" and "azimuth" in kinds and "direction" not in kinds
+    later = [e for e in root.iter() if e.tag.endswith("obs")][1:]
+    assert all(not any(c.tag == "azimuth" for c in obs) for obs in later)
+
+
+def test_a_slope_distance_gama_would_drop_is_refused(default_log) -> None:
+    log = read_log(default_log)
+    rae = log.shots_rae.copy()
+    rae[3, 2] = np.nan  # a slope distance without its zenith angle ...
+    heights = log.shot_target_height_m.copy()
+    heights[3] = 1.5  # ... with a target height: Gama cannot reduce it to the marks and drops it
+    changed = replace(log, shots_rae=rae, shot_target_height_m=heights)
+    with pytest.raises(LogFormatError, match=r"row 5: slope distance .* no zenith angle: gama-local would drop it"):
+        export_gama(changed, "x.gkf")
+    heights[3] = 0.0  # without heights Gama keeps it
+    assert b"s-distance" in ET.tostring(export_gama(replace(changed, shot_target_height_m=heights), "x").getroot())
