@@ -7,6 +7,12 @@ of the last stop.  Ours: ``read_log`` from disk + ``solve`` + ``covariance(last)
 included).  Also the Python ``CustomFactor`` reference model, at the smallest size.
 
     python benchmarks/bench_solve.py [--cycles 250 1000 4000] [--repeats 3] [--clock wall|cpu] [--no-reference]
+        [--qc-cycles 1000 5000 20000] [--qc-reference 1000]
+
+Solve + full quality control (``--qc-cycles``, each size in its own process for its peak RSS): time
+and peak memory per size and their growth (log-log slope: 1 = linear); at ``--qc-reference`` cycles
+the QC figures (redundancy, w, MDB) against an independent sparse-LU reference (scipy SuperLU on
+N = AᵀA: r_i = 1 - a_i N⁻¹ a_iᵀ for every component).
 
 ``--clock cpu`` times with the process's CPU time: on this shared 2-core machine the wall clock of one
 run swung 0.56-0.75 s for the same C++ LM graph (other engineers' jobs), while GTSAM here runs on one
@@ -159,6 +165,95 @@ def bench(cycles: int, repeats: int, with_reference: bool) -> dict:
     return row
 
 
+def qc_one(cycles: int, reference: bool) -> dict:
+    """Solve + adjust (the quality control of every ``cpsgraph solve``) at ``cycles``; this process's
+    peak RSS; with ``reference``, the largest difference of r, w and MDB from a sparse-LU reference."""
+    import resource
+
+    from cpsgraph.estimation.quality import adjust, design
+    from cpsgraph.estimation.solve import solve_built
+
+    log = campaign_for(cycles).log
+    start = time.perf_counter()
+    built = build_graph(log, "fast")
+    solution = solve_built(built, "batch")
+    solved = time.perf_counter()
+    adjustment = adjust(built, solution.values)
+    row = {
+        "cycles": cycles,
+        "components": len(adjustment.components),
+        "solve_s": solved - start,
+        "qc_s": time.perf_counter() - solved,
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+    }
+    if reference:
+        row.update(_qc_reference_differences(design(built, solution.values), adjustment))
+    return row
+
+
+def _qc_reference_differences(D, adjustment) -> dict:  # noqa: ANN001
+    """r_i = 1 - a_i N⁻¹ a_iᵀ from SuperLU (column-scaled N, 256 right-hand sides at a time)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    A = D.A.tocsc()
+    N = (A.T @ A).tocsc()
+    scale = 1.0 / np.sqrt(N.diagonal())
+    lu = splu((sp.diags(scale) @ N @ sp.diags(scale)).tocsc(), permc_spec="MMD_AT_PLUS_A")
+    n_comp = len(adjustment.components)
+    rows = A.tocsr()[:n_comp]
+    r = np.empty(n_comp)
+    for lo in range(0, n_comp, 256):
+        block = rows[lo : lo + 256].toarray().T * scale[:, None]
+        r[lo : lo + 256] = 1.0 - np.einsum("ij,ij->j", block, lu.solve(block))
+    ours = np.array([c.redundancy for c in adjustment.components])
+    w_ref = np.array([c.residual / c.sigma for c in adjustment.components]) / np.sqrt(r)
+    w = np.array([c.w for c in adjustment.components])
+    mdb_ref = np.array([c.sigma for c in adjustment.components]) * np.sqrt(17.0 / r)  # ratio only
+    mdb = np.array([c.mdb for c in adjustment.components])
+    return {
+        "max_abs_r_diff": float(np.abs(ours - r).max()),
+        "max_abs_w_diff": float(np.abs(w - w_ref).max()),
+        "max_rel_mdb_diff": float(np.abs(mdb / mdb_ref / (mdb[0] / mdb_ref[0]) - 1.0).max()),
+        "sum_r_minus_dof": float(ours.sum() - adjustment.dof),
+    }
+
+
+def qc_scaling(sizes: list[int], reference_at: int | None) -> list[dict]:
+    import subprocess
+    import sys
+
+    rows = []
+    for cycles in sizes:
+        args = [sys.executable, __file__, "--qc-one", str(cycles)]
+        if cycles == reference_at:
+            args.append("--qc-with-reference")
+        done = subprocess.run(args, capture_output=True, text=True)
+        if done.returncode != 0:
+            tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+            rows.append({"cycles": cycles, "failed": tail})
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), flush=True)
+    good = [r for r in rows if "failed" not in r]
+    print(f"{'cycles':>7} {'components':>10} {'solve s':>8} {'QC s':>8} {'QC ms/cycle':>11} {'peak GB':>8}")
+    for r in good:
+        print(
+            f"{r['cycles']:7d} {r['components']:10d} {r['solve_s']:8.2f} {r['qc_s']:8.2f} "
+            f"{1000 * r['qc_s'] / r['cycles']:11.2f} {r['peak_rss_gb']:8.2f}"
+        )
+    if len(good) >= 2:
+        a, b = good[0], good[-1]
+        span = np.log(b["cycles"] / a["cycles"])
+        print(
+            f"growth {a['cycles']}->{b['cycles']} cycles: QC time slope {np.log(b['qc_s'] / a['qc_s']) / span:.2f}, "
+            f"solve time slope {np.log(b['solve_s'] / a['solve_s']) / span:.2f}, "
+            f"peak memory slope {np.log(b['peak_rss_gb'] / a['peak_rss_gb']) / span:.2f} (1 = linear)"
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, nargs="+", default=[250, 1000, 4000])
@@ -166,7 +261,14 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
     parser.add_argument("--no-reference", action="store_true", help="skip the slow CustomFactor reference run")
+    parser.add_argument("--qc-cycles", type=int, nargs="*", default=[1000, 5000, 20000])
+    parser.add_argument("--qc-reference", type=int, default=1000, help="cycles where QC meets the reference")
+    parser.add_argument("--qc-one", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--qc-with-reference", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.qc_one is not None:
+        print(json.dumps(qc_one(args.qc_one, args.qc_with_reference)))
+        return
     global clock
     clock = CLOCKS[args.clock]
     rows = []
@@ -196,8 +298,9 @@ def main() -> None:
             f"{small['reference_custom_factor_batch_s']:.2f} s = "
             f"{small['reference_ratio']:.0f}x the C++ graph"
         )
+    qc_rows = qc_scaling(args.qc_cycles, args.qc_reference) if args.qc_cycles else []
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        args.json.write_text(json.dumps({"solve": rows, "quality_control": qc_rows}, indent=2))
 
 
 if __name__ == "__main__":

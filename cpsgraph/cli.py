@@ -384,9 +384,12 @@ def export_gama_command(
     from cpsgraph.io.atomic import atomic_path, prepare_output_file
 
     prepare_output_file(out, overwrite, inputs=command_inputs(log_dir))
-    tree = export_gama(read_log(log_dir), out)
+    warnings: list[str] = []
+    tree = export_gama(read_log(log_dir), out, warnings=warnings)
     with atomic_path(out) as tmp:
         tree.write(tmp, encoding="utf-8", xml_declaration=True)
+    for line in warnings:
+        _print(f"warning: {line}")
     _print(f"wrote {out}")
 
 

@@ -280,6 +280,5 @@ def test_export_refuses_what_gama_cannot_hold(tmp_path) -> None:
 
     from helpers import scenario
 
-    log = simulate(scenario(n_stops=3)).log  # the first stop's control fixes a yaw
-    with pytest.raises(LogFormatError, match="fixes a yaw"):
-        export_gama(log, tmp_path / "x.gkf")
+    log = simulate(scenario(n_stops=3)).log  # the first stop's control fixes a yaw: exported as azimuths
+    assert b"<azimuth" in ET.tostring(export_gama(log, tmp_path / "x.gkf").getroot())

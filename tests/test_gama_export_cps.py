@@ -5,6 +5,7 @@ cannot hold: its directions are exported as azimuths (gama_export's docstring)."
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 from gama_tools import compare, dof_and_sigma0, run_gama_local
 
-from cpsgraph import LogFormatError, read_log, solve
+from cpsgraph import read_log, solve
 from cpsgraph.campaign.gama_export import export_gama
 from cpsgraph.campaign.log import write_log
 from cpsgraph.sim.simulate import simulate
@@ -77,14 +78,18 @@ def test_a_fixed_yaw_becomes_azimuths_of_that_stop_only(default_log, tmp_path) -
     assert all(not any(c.tag == "azimuth" for c in obs) for obs in later)
 
 
-def test_a_slope_distance_gama_would_drop_is_refused(default_log) -> None:
+def test_a_slope_distance_gama_would_drop_is_warned_about(default_log) -> None:
     log = read_log(default_log)
     rae = log.shots_rae.copy()
     rae[3, 2] = np.nan  # a slope distance without its zenith angle ...
     heights = log.shot_target_height_m.copy()
     heights[3] = 1.5  # ... with a target height: Gama cannot reduce it to the marks and drops it
     changed = replace(log, shots_rae=rae, shot_target_height_m=heights)
-    with pytest.raises(LogFormatError, match=r"row 5: slope distance .* no zenith angle: gama-local would drop it"):
-        export_gama(changed, "x.gkf")
-    heights[3] = 0.0  # without heights Gama keeps it
-    assert b"s-distance" in ET.tostring(export_gama(replace(changed, shot_target_height_m=heights), "x").getroot())
+    warnings: list[str] = []
+    export_gama(changed, "x.gkf", warnings=warnings)
+    assert len(warnings) == 1
+    assert re.search(r"row 5: slope distance .* no zenith angle: gama-local will drop it", warnings[0])
+    heights[3] = 0.0  # without heights Gama keeps it, and nothing is said
+    warnings.clear()
+    tree = export_gama(replace(changed, shot_target_height_m=heights), "x", warnings=warnings)
+    assert b"s-distance" in ET.tostring(tree.getroot()) and warnings == []

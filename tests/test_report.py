@@ -86,7 +86,9 @@ def test_clean_log_passes_and_writes_the_contracts(logs: dict[str, Path]) -> Non
     assert rows[0]["row"] == "2" and rows[-1]["row"] == str(n_shots + 1)
     adjustment = json.loads((out / "summary.json").read_text())["adjustment"]
     # the contract keys, and the DIA's adapted hypotheses beside them (empty without --snoop)
-    assert set(adjustment) == {"dof", "sigma0", "global_test", "suspected", "removed", "hypotheses"}
+    contract = {"dof", "sigma0", "global_test", "suspected", "removed", "hypotheses"}
+    assert contract <= set(adjustment) and set(adjustment) - contract == {"status", "unverifiable", "notes"}
+    assert adjustment["status"] == "passed" and adjustment["unverifiable"] == []
     assert adjustment["hypotheses"] == []
     assert set(adjustment["global_test"]) == {"statistic", "lower", "upper", "alpha", "passed"}
     assert adjustment["global_test"]["passed"] is True and adjustment["removed"] == []

@@ -14,9 +14,9 @@ gama-local has no fixed orientation: its directions become ``azimuth`` observati
 same sigma; Gama counts an azimuth from north, its y axis here, counter-clockwise: measured, without
 the -90 deg the network came out turned 90 deg about the fixed stop), which is the same equation
 per shot with no unknown, so the same adjustment and the same degrees of freedom.
-A slope distance with an instrument or target height but no zenith angle of the
-same shot is refused: gama-local reduces slope distances to the marks with the zenith angle and drops
-the ones it cannot reduce, silently (measured: 11 mm and dof 151 instead of 153).  Adjusted points
+A slope distance with an instrument or target height but no zenith angle of the same shot is
+written with a one-line warning: gama-local reduces slope distances to the marks with the zenith
+angle and drops the ones it cannot reduce, silently (measured: 11 mm and dof 151 instead of 153).  Adjusted points
 carry the log's approximate coordinates (approximate.csv), if any, as Gama's.
 """
 
@@ -51,17 +51,19 @@ def _check(log: CampaignLog) -> None:
             )
 
 
-def _check_reducible(log: CampaignLog) -> None:
-    """Gama drops a slope distance with heights and no zenith angle to reduce it with: refused."""
+def _irreducible(log: CampaignLog) -> list[str]:
+    """One line per slope distance Gama will drop (heights and no zenith angle to reduce it with)."""
+    out = []
     for i, station in enumerate(log.shot_station):
         r, _, el = log.shots_rae[i]
         heights = log.instrument_height_m(station) != 0 or log.shot_target_height_m[i] != 0
         if heights and not math.isnan(r) and math.isnan(el):
-            raise LogFormatError(
+            out.append(
                 f"{log.source}: shots.csv row {log.shot_rows[i]}: slope distance {station} -> {log.shot_target[i]} "
-                "has an instrument or target height but no zenith angle: gama-local would drop it (it reduces "
-                "slope distances to the marks with the zenith angle)"
+                "has an instrument or target height but no zenith angle: gama-local will drop it (it reduces "
+                "slope distances to the marks with the zenith angle); its adjustment has one observation less"
             )
+    return out
 
 
 def fixed_yaws(log: CampaignLog) -> dict[str, float]:
@@ -119,13 +121,19 @@ def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: E
 
 
 def export_gama(
-    log: CampaignLog, path: str | Path, approximate_xyz_m: dict[str, np.ndarray] | None = None
+    log: CampaignLog,
+    path: str | Path,
+    approximate_xyz_m: dict[str, np.ndarray] | None = None,
+    warnings: list[str] | None = None,
 ) -> ET.ElementTree:
     """The gama-local XML tree of ``log`` (levelled shots, fixed or adjusted points); ``path`` names
     the network in its description only (writing goes through the caller's atomic writer).
-    ``approximate_xyz_m``: approximate coordinates of adjusted points (default: the log's own)."""
+    ``approximate_xyz_m``: approximate coordinates of adjusted points (default: the log's own).
+    ``warnings`` receives one line per observation gama-local will drop (written all the same, so the
+    file is the log; the caller says so)."""
     _check(log)
-    _check_reducible(log)
+    if warnings is not None:
+        warnings.extend(_irreducible(log))
     yaws = fixed_yaws(log)
     root = ET.Element("gama-local", {"xmlns": "http://www.gnu.org/software/gama/gama-local"})
     network = ET.SubElement(root, "network", {"axes-xy": "en", "angles": "right-handed"})

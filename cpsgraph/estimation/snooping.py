@@ -41,7 +41,7 @@ from cpsgraph.estimation.quality import (
     shot_rows,
     target_heights,
 )
-from cpsgraph.estimation.solve import Solution, lm_params, solve_built
+from cpsgraph.estimation.solve import NotConvergedError, Solution, lm_params, solve_built
 from cpsgraph.geometry import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -281,8 +281,9 @@ def _first_adaptable(
             )
         except GraphError as exc:  # the next hypothesis, as a surveyor would
             logger.info("DIA: removing %s leaves %s", components[0].identity(), exc)
+            reason = "rank-deficient" if "rank-deficient" in str(exc) else "without a converging solve"
             state.adjustment.notes.append(
-                f"not removed (the network would be rank-deficient): row {components[0].row} "
+                f"not removed (the network would be {reason}): row {components[0].row} "
                 + ", ".join(c.component for c in components)
             )
     return None
@@ -374,9 +375,21 @@ def solve_with_quality_control(
     one station whose target names were exchanged -- and adapt (remove the components, or exchange
     the names back), re-adjust, repeat.  Each removed component is in ``removed``, each adapted
     hypothesis in ``hypotheses``.  ``hypotheses=("component",)`` is Baarda's one-at-a-time snooping."""
-    least_squares = solve_built(built, method)  # type: ignore[arg-type]
+    try:
+        least_squares = solve_built(built, method)  # type: ignore[arg-type]
+        unconverged = None
+    except NotConvergedError as exc:
+        if not snoop or robust:
+            raise
+        # Gross errors can keep the least squares from converging at all (two names swapped at a stop
+        # of a 12-stop network: LM and QR Gauss-Newton find no descent from the sequential start):
+        # the DIA screens from where it stopped, and only an adapted network that converges is a result.
+        unconverged = exc
+        least_squares = Solution(built, method, exc.values, 0.0, 0)  # type: ignore[arg-type]
     solution = robust_solve(built, robust, least_squares) if robust else least_squares
     adjustment = adjust(built, solution.values, alpha=alpha, alpha_w=alpha_w)
+    if unconverged is not None:
+        adjustment.global_test.passed = False  # a screening, not a test
     state = _State(built, set(), solution, adjustment)
     removed: list[dict[str, object]] = []
     adapted: list[dict[str, object]] = []
@@ -406,6 +419,8 @@ def solve_with_quality_control(
         adapted.append(described)
         logger.info("DIA adapted %s", described)
         state = next_state
+    if unconverged is not None and state.solution is least_squares:
+        raise unconverged  # nothing adapted: still no answer
     if state.adjustment.global_test.passed and linear_removals:
         _verify_removals(state, linear_removals, method, alpha, alpha_w)
     state.adjustment.removed = removed

@@ -274,11 +274,21 @@ def converge(
         from cpsgraph.estimation.quality import rank_check
 
         rank_check(built, values)
-    raise GraphError(
+    raise NotConvergedError(
         f"{method} solve did not converge: the Gauss-Newton step left is {math.sqrt(decrement):.3g} standard "
         f"deviations after {steps} step(s) and dogleg (converged below {math.sqrt(CONVERGED_DECREMENT):.0e}); "
-        "nothing written. Check the log for gross errors or a poor initial geometry"
+        "nothing written. Check the log for gross errors (--snoop screens them) or a poor initial geometry",
+        values,
     )
+
+
+class NotConvergedError(GraphError):
+    """A solve that did not reach the optimum; ``values`` is where it stopped, for screening only
+    (data snooping ranks its hypotheses there and adapts until a solve converges), never a result."""
+
+    def __init__(self, message: str, values: gtsam.Values) -> None:
+        super().__init__(message)
+        self.values = values
 
 
 def _at_rounding_floor(history: list[float]) -> bool:

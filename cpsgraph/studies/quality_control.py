@@ -22,7 +22,7 @@ from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import COMPONENTS, DEFAULT_ALPHA, adjust, w_correlations
 from cpsgraph.estimation.snooping import robust_solve, robustified, solve_with_quality_control
-from cpsgraph.estimation.solve import Solution, solve_built
+from cpsgraph.estimation.solve import NotConvergedError, Solution, solve_built
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
@@ -196,15 +196,26 @@ def blunder_trial(
     clean = solve_built(build_graph(campaign.log))
     injected = inject(campaign, kind, rng)
     built = build_graph(injected.log)
-    least_squares = solve_built(built)
+    try:
+        least_squares = solve_built(built)
+        converged = True
+    except NotConvergedError as exc:  # detected already: the least squares has no optimum to test
+        least_squares, converged = Solution(built, "batch", exc.values, 0.0, 0), False
     first = adjust(built, least_squares.values)
+    if not converged:
+        first.global_test.passed = False
     wrong = {(s, c) for s in injected.shots for c in injected.components}
     worst = first.suspected[0] if first.suspected else None
     largest = worst is not None and (worst.shot, COMPONENTS.index(worst.component)) in wrong
     snooped = solve_with_quality_control(built, snoop=True)
     hypotheses = snooped.adjustment.hypotheses
     located, located_or_partner = _located(injected, kind, hypotheses[0] if hypotheses else None)
-    one_at_a_time = solve_with_quality_control(built, snoop=True, hypotheses=("component",)) if baseline else None
+    one_at_a_time = None
+    if baseline:
+        try:
+            one_at_a_time = solve_with_quality_control(built, snoop=True, hypotheses=("component",))
+        except NotConvergedError:  # no single removal gives a network that converges: not recovered
+            one_at_a_time = None
     removed = one_at_a_time.adjustment.removed if one_at_a_time else []
     removed_first = bool(removed) and removed[0]["row"] in {injected.log.shot_rows[s] for s in injected.shots}
     distance = _sigmas_from(clean, snooped.solution)
@@ -222,9 +233,11 @@ def blunder_trial(
         "last_stop_sigmas_from_clean": distance,
         "recovered": snooped.adjustment.global_test.passed and distance < 3.0,
     }
-    if one_at_a_time is not None:
-        out["one_at_a_time_recovered"] = (
-            one_at_a_time.adjustment.global_test.passed and _sigmas_from(clean, one_at_a_time.solution) < 3.0
+    if baseline:
+        out["one_at_a_time_recovered"] = bool(
+            one_at_a_time is not None
+            and one_at_a_time.adjustment.global_test.passed
+            and _sigmas_from(clean, one_at_a_time.solution) < 3.0
         )
     logger.info("trial %s", json.dumps(out))
     if robust:
