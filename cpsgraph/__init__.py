@@ -12,7 +12,23 @@ is not among them: a real campaign never loads it.
 from __future__ import annotations
 
 import importlib
+import os
+import signal
+import sys
 from typing import TYPE_CHECKING, Any
+
+
+def _exit_at_once(signum: int, frame: object) -> None:
+    os._exit(128 + signum)  # nothing has started yet: nothing to clean up, no traceback
+
+
+# The `cpsgraph` program, before typer, rich and numpy load (~0.2 s in which Python's default SIGINT
+# handler printed a KeyboardInterrupt traceback): a signal exits 130/143 at once.  The CLI installs its
+# own stop handlers (cpsgraph.progress.stop_on_signals) as soon as it is imported.
+if os.path.basename(sys.argv[0]) == "cpsgraph" or "cpsgraph.cli" in getattr(sys, "orig_argv", [])[1:3]:
+    for _signum in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(_signum) is not signal.SIG_IGN:
+            signal.signal(_signum, _exit_at_once)
 
 if TYPE_CHECKING:
     from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log

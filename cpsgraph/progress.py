@@ -33,7 +33,7 @@ def progress_bar(enabled: bool | None = None) -> Progress:
     if enabled is None:
         enabled = os.isatty(2)
     return Progress(
-        TextColumn("[bold]{task.description}"),
+        TextColumn("{task.description}", style="bold", markup=False),  # a name may hold "[/]": text, not markup
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),

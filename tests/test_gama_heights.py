@@ -103,7 +103,7 @@ def test_lm_at_its_cap_is_polished_by_gauss_newton(solution) -> None:
 
     assert worst(lm_values) > 1e-4  # measured 0.21 mm: LM alone does not get there
     assert worst(solution.values) < 2e-5  # measured 6.5 um
-    assert solution.iterations > lm.iterations()
+    assert solution.iterations == lm.iterations() and solution.newton_steps > 0  # the convergence check's steps
     assert built.graph.error(solution.values) < built.graph.error(lm_values)
 
 

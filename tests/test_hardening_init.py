@@ -193,7 +193,8 @@ def test_a_stop_that_cannot_be_placed_says_what_it_sees_and_needs() -> None:
     assert str(info.value) == (
         "hand-made network: stop S is not tied to the control: it sees 1 located point(s) by direction and 1 by "
         "distance (targets: A, B); it needs three located points by direction, or one complete shot and one more "
-        "direction, or one direction and two distances, and a zenith angle or a slope distance for its height"
+        "direction, or one direction and two distances, and a zenith angle or a slope distance for its height; "
+        "approximate coordinates of its points (approximate.csv) would start it"
     )
 
 

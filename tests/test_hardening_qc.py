@@ -376,3 +376,14 @@ def test_write_log_round_trip_of_a_swapped_case(default_log: Path, tmp_path: Pat
     log = read_log(bad)
     write_log(log, tmp_path / "again")
     assert read_log(tmp_path / "again").shot_target == log.shot_target
+
+
+def test_quality_control_of_a_network_whose_root_clique_holds_a_first_eliminated_variable() -> None:
+    """GNU Gama's alex-2015-05-17: GTSAM merges a clique into its root, so the root holds a variable
+    eliminated first; the selected inversion goes parent by parent, not by position (a KeyError once)."""
+    from cpsgraph.estimation.screening import screened_gama_import
+
+    imported = screened_gama_import(REPO / "tests" / "data" / "gama" / "suite" / "inputs" / "alex-2015-05-17.gkf")
+    built = build_graph(imported.log)
+    a = adjust(built, solve_built(built).values)
+    assert a.dof == 2 and sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-6)

@@ -507,6 +507,30 @@ class _Clique:
         return {k: (int(e - w), int(e)) for k, w, e in zip(self.keys, self.widths, ends, strict=True)}
 
 
+def _top_down(cliques: list[_Clique], position: dict[int, int]) -> list[_Clique]:
+    """Cliques root first, each after its parent: the parent owns (as a frontal) the separator
+    variable eliminated first.  Not by frontal position alone: GTSAM merges a child into its parent,
+    so a root can hold a variable eliminated first (GNU Gama's alex-2015-05-17)."""
+    owner = {k: i for i, c in enumerate(cliques) for k in c.keys[: c.n_frontal]}
+    children: dict[int, list[int]] = {}
+    roots: list[int] = []
+    for i, c in enumerate(cliques):
+        separator = c.keys[c.n_frontal :]
+        if separator:
+            children.setdefault(owner[min(separator, key=lambda k: position[k])], []).append(i)
+        else:
+            roots.append(i)
+    ordered: list[_Clique] = []
+    stack = list(reversed(roots))
+    while stack:
+        i = stack.pop()
+        ordered.append(cliques[i])
+        stack.extend(children.get(i, []))
+    if len(ordered) != len(cliques):
+        raise GraphError("internal: the Bayes tree's cliques do not form a tree")
+    return ordered
+
+
 def _block_of(owner: dict[int, _Clique], keys: list[int], position: dict[int, int]) -> FloatArray:
     """The joint covariance of ``keys`` from the clique that eliminates the first of them (which
     holds all of them when they share a factor, or form a separator)."""
@@ -566,9 +590,7 @@ class _Normal:
                 n_frontal = int(np.searchsorted(np.cumsum(widths), R.shape[0]) + 1)
                 seen.update(keys[:n_frontal])
                 cliques.append(_Clique(keys, widths, n_frontal, R, S))
-            # A parent's frontals are eliminated after its children's: latest first is top-down.
-            cliques.sort(key=lambda c: -self.position[c.keys[0]])
-            self._clique_list = cliques
+            self._clique_list = _top_down(cliques, self.position)
         return self._clique_list
 
     def _clique_covariances(self) -> None:

@@ -24,6 +24,7 @@ mesh scene is the plane the robots stand on (``cpsgraph plan`` fits it to the me
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -93,6 +94,12 @@ class CylinderConfig(StrictModel):
     name: str = ""
 
 
+# Ground cells of one scene: 4e6 cells are 8e6 triangles, ~0.4 GB in Open3D's mesh and raycaster
+# (estimated, not measured: ~100 bytes per cell for vertices, triangles and the BVH); a 1 km x 1 km site
+# at 0.5 m is 4e6.
+GROUND_CELLS_MAX = 4_000_000
+
+
 class GroundConfig(StrictModel):
     """A terrain height-field mesh z = terrain.height(x, y) over [min_xy, max_xy] sampled every ``step_m``."""
 
@@ -104,6 +111,15 @@ class GroundConfig(StrictModel):
     def _ordered(self) -> GroundConfig:
         if not (self.max_xy_m[0] > self.min_xy_m[0] and self.max_xy_m[1] > self.min_xy_m[1]):
             raise ValueError(f"max_xy_m {list(self.max_xy_m)} must exceed min_xy_m {list(self.min_xy_m)}")
+        cells = math.ceil((self.max_xy_m[0] - self.min_xy_m[0]) / self.step_m) * math.ceil(
+            (self.max_xy_m[1] - self.min_xy_m[1]) / self.step_m
+        )
+        if cells > GROUND_CELLS_MAX:
+            raise ValueError(
+                f"step_m {self.step_m:g} over this extent makes {cells:.3g} ground cells "
+                f"(at most {GROUND_CELLS_MAX:.0e}: two triangles each, ~100 bytes per cell in the mesh and "
+                "the raycaster); choose a larger step_m"
+            )
         return self
 
 

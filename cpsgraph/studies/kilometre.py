@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from cpsgraph.config import StrictModel, validate_config
 from cpsgraph.errors import SimulationError
@@ -54,9 +54,24 @@ class FormationCandidate(StrictModel):
     left_m: float = Field(gt=0.0, description="children at +left and -left")
 
 
+# Formations in one sweep: 10 000 campaigns of 1 km each (~0.1 s apiece here, estimated) are a quarter
+# of an hour; a sweep beyond that is refused at validation, before any work.
+SWEEP_MAX_FORMATIONS = 10_000
+
+
 class FormationGrid(StrictModel):
     forward_m: list[float] = Field(min_length=1)
     left_m: list[float] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _bounded(self) -> FormationGrid:
+        n = len(self.forward_m) * len(self.left_m)
+        if n > SWEEP_MAX_FORMATIONS:
+            raise ValueError(
+                f"{len(self.forward_m)} x {len(self.left_m)} = {n} formations (at most {SWEEP_MAX_FORMATIONS}, "
+                "~0.1 s each): sweep fewer"
+            )
+        return self
 
     def candidates(self) -> list[FormationCandidate]:
         return [FormationCandidate(forward_m=f, left_m=left) for f in self.forward_m for left in self.left_m]

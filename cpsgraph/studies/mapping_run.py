@@ -45,7 +45,7 @@ from cpsgraph.io.atomic import atomic_output_dir, atomic_write_json
 from cpsgraph.io.campaign import CampaignWriter
 from cpsgraph.mapping import scan_to_world
 from cpsgraph.mapping.coverage import CoverageAccumulator
-from cpsgraph.pipeline import map_into, map_options
+from cpsgraph.pipeline import map_into, map_options, named_as_output
 from cpsgraph.progress import progress_bar
 from cpsgraph.registration.icp import IcpConfig
 from cpsgraph.sensors.laser_scanner import LaserScannerConfig
@@ -326,8 +326,9 @@ def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | N
         simulate_s = time.perf_counter() - t
         logger.info("%s: %d stops, %d shots, %d scans", config.name, len(campaign.parent_stops), campaign.log.n_shots,
                     len(campaign.scan_stations))
-        folder = read_campaign(scratch)
-        summary = map_into(folder, scratch, map_options(folder), progress)
+        with named_as_output(scratch, Path(out_dir)):  # an error names --out, never the scratch folder
+            folder = read_campaign(scratch)
+            summary = map_into(folder, scratch, map_options(folder), progress)
         results = experiment_results(config, seed, summary, n_rays)
         results["coverage_fraction"] = coverage
         results["campaign_duration_s"] = campaign_duration_s(campaign, scan_duration_s=config.scanner.scan_duration_s)
