@@ -133,6 +133,8 @@ def read_tum(path: str | Path) -> tuple[FloatArray, FloatArray]:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise MappingError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise MappingError(f"{path}: byte {exc.start} is not UTF-8 text (a TUM file is text)") from None
     rows = []
     for line_no, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
