@@ -14,6 +14,12 @@ the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.21 us
 other, and the voxel map behind the reading).  An error in a worker is raised in the caller at the next
 scan (or at the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
 
+Coordinates: everything is double precision from the scan file to the outputs, at any coordinate size
+(docs/scale.md).  ``map.laz``'s offset and scale are chosen before the first scan from where the points
+can lie: the scanned stops' scanner positions widened by the rig's ``max_range_m`` (every point of a
+scan is within it: :func:`cpsgraph.campaign.scans.read_scan` drops the others), so no point can fall
+outside the file's int32 reach, whatever the campaign's coordinates.
+
 The scan id of a stop is its position in ``stops`` (0, 1, ...); ``StreamResult.scan_names[i]`` is
 the station of scan id ``i`` (stored as LAS ``point_source_id`` and E57 scan name).
 
@@ -32,6 +38,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
 
 from cpsgraph.campaign.rig import RigConfig
 from cpsgraph.campaign.scans import read_scan
@@ -68,8 +76,12 @@ def stream_campaign_map(
     laz_path: str | Path | None = None,
     e57_path: str | Path | None = None,
     on_scan: Callable[[str, Any, Any], None] | None = None,
+    crs_wkt: str = "",
 ) -> StreamResult:
-    """Map the scans of ``stops`` (``(station, scan file)``) with the poses ``T_world_body[station]``."""
+    """Map the scans of ``stops`` (``(station, scan file)``) with the poses ``T_world_body[station]``.
+
+    ``crs_wkt``: the coordinate reference system of the world frame (OGC WKT), written into ``map.laz``
+    and ``map.e57``; empty: a local frame (no CRS in the files)."""
     missing = [station for station, _ in stops if station not in T_world_body]
     if missing:
         raise MappingError(f"no pose for scanned station(s) {', '.join(missing[:5])}")
@@ -79,9 +91,11 @@ def stream_campaign_map(
     with contextlib.ExitStack() as stack:
         outputs = []  # the files first: the threads are joined (and raise) before any file is closed
         if laz_path is not None:
-            outputs.append(("laz", _laz_writer(stack.enter_context(open_laz_writer(laz_path)))))
+            bounds = scan_bounds([T_world_body[station] for station, _ in stops], rig)
+            laz = stack.enter_context(open_laz_writer(laz_path, bounds_xyz_m=bounds, crs_wkt=crs_wkt))
+            outputs.append(("laz", _laz_writer(laz)))
         if e57_path is not None:
-            outputs.append(("e57", _e57_writer(stack.enter_context(open_e57_writer(e57_path)))))
+            outputs.append(("e57", _e57_writer(stack.enter_context(open_e57_writer(e57_path, crs_wkt=crs_wkt)))))
         writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
         with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
             for scan_id, (station, path) in enumerate(stops):
@@ -104,6 +118,16 @@ def stream_campaign_map(
                 del scan, points_world, item
         voxels = clock.run("result", voxel_map.result, True)  # release the tiles into the result
     return StreamResult(voxels, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds)
+
+
+def scan_bounds(T_world_body: Sequence[Any], rig: RigConfig) -> tuple[Any, Any] | None:
+    """(low, high) world corners that hold every point of the scans taken at these body poses: the
+    scanner positions widened by the rig's ``max_range_m`` (None: no pose)."""
+    if not T_world_body:
+        return None
+    origins = np.array([(as_pose_matrix(T) @ rig.T_body_scanner)[:3, 3] for T in T_world_body])
+    reach_m = float(rig.scanner.max_range_m)
+    return origins.min(axis=0) - reach_m, origins.max(axis=0) + reach_m
 
 
 class _StageClock:

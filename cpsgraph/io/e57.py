@@ -13,7 +13,12 @@ at most 2^-24 of its range per axis (``|p32 - p| <= 2^-24 |p|``; the rotation pr
 80 m (the LMS200's reach), 24 um at 400 m, against 10-15 mm of LMS200 range noise and the 0.1 mm steps
 of ``map.laz``; it halves the file (4 instead of 8 bytes per coordinate).  World-frame coordinates
 would not fit in single precision (6 cm steps at 1000 km of projected easting), which is why they are
-never written here.  Tested in ``tests/test_map_stream.py``.
+never written here.  Tested in ``tests/test_map_stream.py``; the poses keep full precision at any
+coordinate size (a UTM northing, an ECEF coordinate: ``tests/test_coordinates.py``).
+
+Coordinate reference system: ``open_e57_writer(path, crs_wkt=...)`` stores it as the file's
+``coordinateMetadata`` (E57's root string for "the coordinate system of the data", here OGC WKT);
+empty for a local frame (what pye57 writes by default).  :func:`read_e57_crs` reads it back.
 
 Scans are written one at a time (memory: one scan), into a temporary file renamed into place when the
 writer closes without error (:func:`cpsgraph.io.atomic.atomic_path`).
@@ -22,6 +27,7 @@ writer closes without error (:func:`cpsgraph.io.atomic.atomic_path`).
 from __future__ import annotations
 
 import contextlib
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,16 +85,59 @@ def _e57_call(function: Callable[..., object], *args: object, **kwargs: object) 
     return None
 
 
+def _e57_file(path: str, crs_wkt: str) -> object:
+    """pye57's writer with ``coordinateMetadata`` = ``crs_wkt`` (pye57 sets it to "" in its default
+    header, and a libE57 node cannot be set twice, so the header is written here with the CRS)."""
+    import pye57
+    from pye57 import libe57
+
+    class _E57(pye57.E57):
+        def write_default_header(self) -> None:
+            imf = self.image_file
+            imf.extensionsAdd("", libe57.E57_V1_0_URI)
+            self.root.set("formatName", libe57.StringNode(imf, "ASTM E57 3D Imaging Data File"))
+            self.root.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid4()}}}"))
+            self.root.set("versionMajor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MAJOR))
+            self.root.set("versionMinor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MINOR))
+            self.root.set("e57LibraryVersion", libe57.StringNode(imf, libe57.E57_LIBRARY_ID))
+            self.root.set("coordinateMetadata", libe57.StringNode(imf, crs_wkt))
+            creation_date_time = libe57.StructureNode(imf)
+            creation_date_time.set("dateTimeValue", libe57.FloatNode(imf, 0.0))
+            creation_date_time.set("isAtomicClockReferenced", libe57.IntegerNode(imf, 0))
+            self.root.set("creationDateTime", creation_date_time)
+            self.root.set("data3D", libe57.VectorNode(imf, True))
+            self.root.set("images2D", libe57.VectorNode(imf, True))
+
+    return _E57(path, mode="w") if crs_wkt else pye57.E57(path, mode="w")
+
+
+def read_e57_crs(path: str | Path) -> str:
+    """The file's ``coordinateMetadata`` ("" when absent or empty)."""
+    import pye57
+
+    try:
+        e57 = pye57.E57(str(path))
+    except pye57.libe57.E57Exception as exc:
+        raise MappingError(f"{path}: cannot read E57 ({exc})") from None
+    try:
+        root = e57.root
+        return str(root["coordinateMetadata"].value()) if root.isDefined("coordinateMetadata") else ""
+    finally:
+        e57.close()
+
+
 @contextlib.contextmanager
-def open_e57_writer(path: str | Path) -> Iterator[E57Writer]:
-    """``with open_e57_writer(path) as e57: e57.append(name, points, T_world_scanner)``; atomic."""
+def open_e57_writer(path: str | Path, crs_wkt: str = "") -> Iterator[E57Writer]:
+    """``with open_e57_writer(path) as e57: e57.append(name, points, T_world_scanner)``; atomic.
+
+    ``crs_wkt``: the world frame's coordinate reference system (OGC WKT) as ``coordinateMetadata``."""
     import pye57
 
     target = Path(path)
     with atomic_path(target) as tmp:
         tmp.unlink()  # libE57 creates the file itself
         try:
-            e57 = pye57.E57(str(tmp), mode="w")
+            e57 = _e57_file(str(tmp), crs_wkt)
         except (pye57.libe57.E57Exception, OSError) as exc:
             raise OutputError(f"{target}: cannot write ({str(exc).splitlines()[0]})") from None
         try:

@@ -24,6 +24,29 @@ from cpsgraph.io.atomic import atomic_path
 logger = logging.getLogger(__name__)
 
 LAS_SCALE_M = 1.0e-4  # 0.1 mm integer steps: far below the scanner's 10 mm
+# Coarser steps, only for a cloud wider than 0.1 mm int32 steps reach (+-214 km around its offset).
+LAS_SCALES_M = (1.0e-4, 1.0e-3, 1.0e-2)
+_LAS_MAX_STEPS = 2**31 - 1  # int32 coordinates
+
+
+def las_offset_and_scale(low_xyz_m: FloatArray, high_xyz_m: FloatArray) -> tuple[FloatArray, float]:
+    """A LAS file's offset and scale chosen from its data's bounds: the offset is the bounds' centre
+    rounded to whole metres (the int32 steps then reach equally far each way: +-214 km at 0.1 mm), the
+    scale the finest of :data:`LAS_SCALES_M` whose steps span the bounds.  Precision is then the same
+    at any coordinate size (a UTM northing, an ECEF coordinate): the scale, not the magnitude, sets it."""
+    low, high = np.asarray(low_xyz_m, dtype=np.float64), np.asarray(high_xyz_m, dtype=np.float64)
+    offset = np.round(0.5 * (low + high)) + 0.0
+    half_span_m = float(np.max(np.maximum(high - offset, offset - low)))
+    for scale in LAS_SCALES_M:
+        if half_span_m / scale < 0.9 * _LAS_MAX_STEPS:  # 10 % margin: the streaming writer's bounds are predicted
+            return offset, scale
+    raise MappingError(f"cloud spans {2 * half_span_m / 1000:.0f} km, too large for one LAS file (tile it)")
+
+
+def las_single_returns(record: Any) -> None:
+    """Every point a first return of one (LAS 1.4 point format 6 counts returns 1..15: 0 is invalid)."""
+    record.return_number = np.ones(len(record), np.uint8)
+    record.number_of_returns = np.ones(len(record), np.uint8)
 
 
 def _points(points_xyz: FloatArray) -> FloatArray:
@@ -76,24 +99,42 @@ def write_mesh_ply(path: str | Path, mesh: Any) -> None:
             raise MappingError(f"{path}: Open3D could not write the mesh")
 
 
-def write_las(path: str | Path, points_xyz: FloatArray) -> None:
-    """LAS 1.4, point format 6, scale 1e-4 m, offset at the cloud's floor (metres, world frame)."""
+def write_las(path: str | Path, points_xyz: FloatArray, crs_wkt: str = "") -> None:
+    """LAS 1.4, point format 6, offset and scale from the data (:func:`las_offset_and_scale`: 0.1 mm
+    steps around the cloud's centre), metres, world frame; every point a single return.  ``crs_wkt``:
+    the coordinate reference system as OGC WKT, stored as LAS 1.4 wants it (:func:`set_las_crs`)."""
     import laspy
 
     points = _points(points_xyz)
+    if len(points) and not np.all(np.isfinite(points)):
+        raise MappingError(f"{path}: non-finite point coordinates")
     header = laspy.LasHeader(point_format=6, version="1.4")
-    header.scales = np.full(3, LAS_SCALE_M)
-    header.offsets = np.floor(points.min(axis=0)) if len(points) else np.zeros(3)
-    span_m = np.ptp(points, axis=0) if len(points) else np.zeros(3)
-    if np.any(span_m / LAS_SCALE_M >= 2**31 - 1):
-        raise MappingError(f"{path}: cloud spans {span_m.max():.0f} m, too large for LAS at {LAS_SCALE_M} m scale")
+    offset, scale = np.zeros(3), LAS_SCALE_M
+    if len(points):
+        try:
+            offset, scale = las_offset_and_scale(points.min(axis=0), points.max(axis=0))
+        except MappingError as exc:
+            raise MappingError(f"{path}: {exc}") from None
+    header.offsets, header.scales = offset, np.full(3, scale)
+    if crs_wkt:
+        set_las_crs(header, crs_wkt)
     las = laspy.LasData(header)
     las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las_single_returns(las)
     with atomic_path(path) as tmp, write_errors(path):
         try:
             las.write(str(tmp))
         except RuntimeError as exc:  # lazrs
             raise OutputError(f"{path}: cannot write ({exc})") from None
+
+
+def set_las_crs(header: Any, crs_wkt: str) -> None:
+    """The CRS as a LAS 1.4 OGC WKT record (``LASF_Projection`` 2112) with the header's WKT bit (global
+    encoding bit 4) set, as the LAS 1.4 specification requires for point formats 6-10."""
+    import laspy
+
+    header.global_encoding.wkt = True
+    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs_wkt))
 
 
 def read_las(path: str | Path) -> FloatArray:
@@ -122,7 +163,10 @@ def write_tum(path: str | Path, timestamps_s: Sequence[float] | FloatArray, pose
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for t, T, q in zip(stamps, matrices, quats_xyzw, strict=True):
         values = [*T[:3, 3], *q]
-        lines.append(f"{t:.9f} " + " ".join(f"{v:.12g}" for v in values))
+        # translations in micrometres at any size (a 6.4e6 m ECEF coordinate keeps its 1e-6 m), the
+        # quaternion to 12 significant digits (1e-12 rad)
+        cells = [f"{t:.9f}", *(f"{v:.6f}" for v in values[:3]), *(f"{v:.12g}" for v in values[3:])]
+        lines.append(" ".join(cells))
     with atomic_path(path) as tmp, write_errors(path):
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
 

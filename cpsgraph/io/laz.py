@@ -1,10 +1,15 @@
 """Compressed LAZ written chunk by chunk (laspy's ``LasWriter`` + lazrs): a point cloud of any size in bounded memory.
 
-Layout: LAS 1.4, point format 6, xyz at :data:`~cpsgraph.io.formats.LAS_SCALE_M` (0.1 mm) steps
-around an offset fixed by the first chunk (the floor of its minimum, or the caller's ``offset_xyz_m``);
-per point ``point_source_id`` = the scan id (LAS's own field for "the scan this point came from",
-0..65535, shown by CloudCompare, PDAL, LAStools), ``intensity`` (uint16) and ``gps_time`` (s; 0 when
-unknown).  laspy fills the header's bounds and point count when the writer closes.
+Layout: LAS 1.4, point format 6, xyz in int32 steps of a scale around an offset chosen per file from
+the data (:func:`~cpsgraph.io.formats.las_offset_and_scale`): from the bounds the caller predicts
+(``bounds_xyz_m``: ``cpsgraph map`` gives the scanned stops' positions widened by the scanner's range),
+else the caller's ``offset_xyz_m`` at 0.1 mm, else the centre of the first chunk at 0.1 mm.  The
+precision is the scale's (0.1 mm) at any coordinate size: a UTM northing of 4e6 m or an ECEF
+coordinate of 6.4e6 m is stored as exactly as a local one.  Per point ``point_source_id`` = the scan
+id (LAS's own field for "the scan this point came from", 0..65535, shown by CloudCompare, PDAL,
+LAStools), ``intensity`` (uint16), ``gps_time`` (s; 0 when unknown) and return 1 of 1 (LAS 1.4 counts
+returns from 1).  ``crs_wkt``: the coordinate reference system as a WKT record with the header's WKT
+bit set.  laspy fills the header's bounds and point count when the writer closes.
 
 The file appears only when the writer closes without error (:func:`cpsgraph.io.atomic.atomic_path`).
 """
@@ -22,7 +27,7 @@ from cpsgraph.campaign.scans import quiet_laspy_reader
 from cpsgraph.errors import MappingError, OutputError
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path
-from cpsgraph.io.formats import LAS_SCALE_M
+from cpsgraph.io.formats import LAS_SCALE_M, las_offset_and_scale, las_single_returns, set_las_crs
 
 MAX_SCAN_ID = 2**16 - 1  # point_source_id is uint16
 _MAX_STEPS = 2**31 - 1  # int32 coordinates
@@ -31,18 +36,34 @@ _MAX_STEPS = 2**31 - 1  # int32 coordinates
 class LazWriter:
     """Appends chunks of points to an open LAZ file; use through :func:`open_laz_writer`."""
 
-    def __init__(self, tmp_path: Path, target: Path, offset_xyz_m: FloatArray | None):
+    def __init__(
+        self,
+        tmp_path: Path,
+        target: Path,
+        offset_xyz_m: FloatArray | None,
+        scale_m: float = LAS_SCALE_M,
+        crs_wkt: str = "",
+    ):
         self._tmp, self._target = tmp_path, target
         self._offset = None if offset_xyz_m is None else np.asarray(offset_xyz_m, dtype=np.float64).reshape(3)
+        self._scale_m, self._crs_wkt = float(scale_m), crs_wkt
         self._writer = None
         self.n_points = 0
+
+    @property
+    def scale_m(self) -> float:
+        return self._scale_m
 
     def _open(self, first_points: FloatArray) -> None:
         import laspy
 
         header = laspy.LasHeader(point_format=6, version="1.4")
-        header.scales = np.full(3, LAS_SCALE_M)
-        header.offsets = self._offset if self._offset is not None else np.floor(first_points.min(axis=0))
+        header.scales = np.full(3, self._scale_m)
+        if self._offset is None:
+            self._offset = np.round(0.5 * (first_points.min(axis=0) + first_points.max(axis=0))) + 0.0
+        header.offsets = self._offset
+        if self._crs_wkt:
+            set_las_crs(header, self._crs_wkt)
         self._header = header
         with self._write_errors():
             self._writer = laspy.open(str(self._tmp), mode="w", header=header, do_compress=True)
@@ -98,18 +119,19 @@ class LazWriter:
                 raise MappingError(f"{self._target}: non-finite point coordinates")
             self._open(points)
         steps = points - self._header.offsets  # one temporary, rounded in place
-        steps /= LAS_SCALE_M
+        steps /= self._scale_m
         np.rint(steps, out=steps)
         low, high = steps.min(), steps.max()  # NaN and inf show here: no separate isfinite pass
         if not (np.isfinite(low) and np.isfinite(high)):
             raise MappingError(f"{self._target}: non-finite point coordinates")
         if low <= -_MAX_STEPS or high >= _MAX_STEPS:
             raise MappingError(
-                f"{self._target}: a point lies more than {_MAX_STEPS * LAS_SCALE_M / 1000:.0f} km from the file's "
-                f"offset {self._header.offsets.tolist()} (LAS int32 coordinates at {LAS_SCALE_M} m)"
+                f"{self._target}: a point lies more than {_MAX_STEPS * self._scale_m / 1000:.0f} km from the file's "
+                f"offset {self._header.offsets.tolist()} (LAS int32 coordinates at {self._scale_m} m)"
             )
         record = laspy.ScaleAwarePointRecord.zeros(len(points), header=self._header)
         record.X, record.Y, record.Z = steps[:, 0], steps[:, 1], steps[:, 2]  # laspy casts into the int32 fields
+        las_single_returns(record)
         record.point_source_id = _scan_ids(self._target, scan_id, len(points))
         if intensity is not None:
             record.intensity = _uint16(self._target, intensity, len(points))
@@ -146,14 +168,28 @@ def _uint16(target: Path, intensity: np.ndarray, n: int) -> np.ndarray:
 
 
 @contextlib.contextmanager
-def open_laz_writer(path: str | Path, offset_xyz_m: FloatArray | None = None) -> Iterator[LazWriter]:
+def open_laz_writer(
+    path: str | Path,
+    offset_xyz_m: FloatArray | None = None,
+    *,
+    bounds_xyz_m: tuple[FloatArray, FloatArray] | None = None,
+    crs_wkt: str = "",
+) -> Iterator[LazWriter]:
     """``with open_laz_writer(path) as laz: laz.append(points, scan_id, intensity)``; atomic.
 
-    An empty file (no chunk appended) is still a valid LAZ with zero points.
+    ``bounds_xyz_m`` (low, high): where the points will lie, to choose the offset and scale (module
+    docstring; takes precedence over ``offset_xyz_m``).  An empty file (no chunk appended) is still a
+    valid LAZ with zero points.
     """
     target = Path(path)
+    scale_m = LAS_SCALE_M
+    if bounds_xyz_m is not None:
+        try:
+            offset_xyz_m, scale_m = las_offset_and_scale(*bounds_xyz_m)
+        except MappingError as exc:
+            raise MappingError(f"{target}: {exc}") from None
     with atomic_path(target) as tmp:
-        writer = LazWriter(tmp, target, offset_xyz_m)
+        writer = LazWriter(tmp, target, offset_xyz_m, scale_m, crs_wkt)
         try:
             yield writer
             if writer._writer is None:  # nothing appended: write a valid empty file

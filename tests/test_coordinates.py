@@ -1,0 +1,210 @@
+"""Coordinates a surveyor works in: full precision at any coordinate size (issue 19).
+
+The same simulated campaign is mapped at the origin, at UTM-sized coordinates (E 500 000, N 4 000 000)
+and at ECEF-sized ones (6.4e6 m): its control and truth shifted by a constant (the scans are in the
+scanner frame and the shots relative, so nothing else moves).  Every output must be the origin run's,
+shifted by exactly that constant, to 0.1 mm; the reference is the unshifted run, the shift is exact.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_experiments import EXPERIMENTS, reduced_data
+
+from cpsgraph._open3d import import_open3d
+from cpsgraph.io.e57 import read_e57_scans
+from cpsgraph.io.formats import las_offset_and_scale, read_las, read_ply, read_tum, write_las, write_tum
+from cpsgraph.io.laz import open_laz_writer, read_laz
+from cpsgraph.io.recording import read_recording_origin, write_recording
+from cpsgraph.pipeline import map_campaign
+from cpsgraph.studies.mapping_run import run_mapping
+
+TOLERANCE_M = 1e-4  # the issue's 0.1 mm
+LAS_STEP_M = 1e-4  # map.laz rounds to 0.1 mm steps: two files on the same grid differ by 0 or 1 step
+SHIFTS_M = {
+    "utm": np.array([500_000.0, 4_000_000.0, 250.0]),
+    "ecef": np.array([6_400_000.0, -6_400_000.0, 50_000.0]),  # log.py bounds control z to 1e5 m
+}
+CAMPAIGN_PARTS = ("log", "scans", "truth", "rig.yaml", "campaign.yaml")
+
+
+def _shift_csv(path: Path, shift_m: np.ndarray) -> None:
+    """Add ``shift_m`` to the x_m, y_m, z_m cells of a CSV (floats as repr: exact where the sum is)."""
+    if not path.is_file():
+        return
+    with path.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        fields, rows = list(reader.fieldnames or []), list(reader)
+    for row in rows:
+        for axis, column in enumerate(("x_m", "y_m", "z_m")):
+            if row.get(column):
+                row[column] = repr(float(row[column]) + float(shift_m[axis]))
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def shifted_campaign(source: Path, target: Path, shift_m: np.ndarray) -> Path:
+    """A copy of a campaign folder with its world moved by ``shift_m``: control, approximate
+    coordinates, true poses and the scene mesh."""
+    target.mkdir(parents=True)
+    for part in CAMPAIGN_PARTS:
+        copy = shutil.copytree if (source / part).is_dir() else shutil.copy
+        copy(source / part, target / part)
+    for name in ("log/control.csv", "log/approximate.csv", "truth/poses.csv"):
+        _shift_csv(target / name, shift_m)
+    o3d = import_open3d()
+    mesh = o3d.io.read_triangle_mesh(str(target / "truth/scene.ply"))
+    mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices) + shift_m)
+    assert o3d.io.write_triangle_mesh(str(target / "truth/scene.ply"), mesh)  # Open3D writes doubles
+    return target
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """``cpsgraph map`` of the same 3-stop campaign at the origin and at each shift."""
+    root = tmp_path_factory.mktemp("coordinates")
+    run_mapping(reduced_data("indoor_hall", 3), EXPERIMENTS / "indoor_hall.yaml", root / "run", progress=False)
+    out = {}
+    for name, shift_m in {"origin": np.zeros(3), **SHIFTS_M}.items():
+        campaign = shifted_campaign(root / "run", root / f"campaign_{name}", shift_m)
+        map_campaign(campaign, root / f"map_{name}", progress=False)
+        out[name] = root / f"map_{name}"
+    return out
+
+
+def _vectors(value: object) -> list[list[float]]:
+    """Every 3-vector in a nested list of rerun rows."""
+    if isinstance(value, list) and len(value) == 3 and all(isinstance(v, float) for v in value):
+        return [value]
+    if isinstance(value, list):
+        return [v for item in value for v in _vectors(item)]
+    return []
+
+
+POSITION_COLUMNS = (
+    "Points3D:positions",
+    "Mesh3D:vertex_positions",
+    "Transform3D:translation",
+    "Ellipsoids3D:centers",
+    "LineStrips3D:strips",
+)
+
+
+def recording_positions(path: Path) -> dict[str, np.ndarray]:
+    """World positions per (entity, column) of a recording: stored float32 values + its origin."""
+    import rerun as rr
+
+    origin_xyz_m, _ = read_recording_origin(path)
+    found: dict[str, list[list[float]]] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        for column in POSITION_COLUMNS:
+            if column in batch.schema.names:
+                found[f"{chunk.entity_path} {column}"] += _vectors(batch.column(column).to_pylist())
+    return {key: np.array(values, dtype=np.float64) + origin_xyz_m for key, values in found.items()}
+
+
+@pytest.mark.parametrize("shift", list(SHIFTS_M))
+def test_summary_is_the_origin_runs_shifted(maps: dict[str, Path], shift: str) -> None:
+    reference = json.loads((maps["origin"] / "summary.json").read_text())
+    moved = json.loads((maps[shift] / "summary.json").read_text())
+    np.testing.assert_allclose(
+        np.array(moved["last_position_m"]) - SHIFTS_M[shift], reference["last_position_m"], rtol=0, atol=TOLERANCE_M
+    )
+    for key in ("final_position_error_m", "ate_rmse_m", "map_accuracy_rms_m", "map_accuracy_true_poses_rms_m"):
+        assert moved[key] == pytest.approx(reference[key], abs=TOLERANCE_M), key
+    for key in ("n_map_points", "n_raw_points", "n_shots"):
+        assert moved[key] == reference[key], key
+
+
+@pytest.mark.parametrize("shift", list(SHIFTS_M))
+def test_map_files_are_the_origin_runs_shifted(maps: dict[str, Path], shift: str) -> None:
+    shift_m = SHIFTS_M[shift]
+    reference, moved = maps["origin"], maps[shift]
+    # map.ply: float64 voxel centroids, in the same order (the voxel grid is world-anchored)
+    np.testing.assert_allclose(read_ply(moved / "map.ply") - shift_m, read_ply(reference / "map.ply"), atol=TOLERANCE_M)
+    # map.laz: every raw point, 0.1 mm steps around an offset in whole metres: the same grid
+    laz_ref, laz = read_laz(reference / "map.laz"), read_laz(moved / "map.laz")
+    np.testing.assert_array_equal(laz.scan_id, laz_ref.scan_id)
+    np.testing.assert_allclose(laz.points_xyz - shift_m, laz_ref.points_xyz, rtol=0, atol=LAS_STEP_M * 1.001)
+    # map.e57: scanner-frame points (unchanged) and double poses
+    for scan, scan_ref in zip(read_e57_scans(moved / "map.e57"), read_e57_scans(reference / "map.e57"), strict=True):
+        np.testing.assert_array_equal(scan.points_scanner_xyz, scan_ref.points_scanner_xyz)
+        np.testing.assert_allclose(scan.T_world_scanner[:3, 3] - shift_m, scan_ref.T_world_scanner[:3, 3], atol=1e-6)
+        np.testing.assert_allclose(scan.T_world_scanner[:3, :3], scan_ref.T_world_scanner[:3, :3], atol=1e-9)
+    for name in ("trajectory_estimate.tum", "trajectory_truth.tum"):
+        stamps, poses = read_tum(moved / name)
+        stamps_ref, poses_ref = read_tum(reference / name)
+        np.testing.assert_array_equal(stamps, stamps_ref)
+        np.testing.assert_allclose(poses[:, :3, 3] - shift_m, poses_ref[:, :3, 3], rtol=0, atol=2e-6)  # 1 um digits
+        np.testing.assert_allclose(poses[:, :3, :3], poses_ref[:, :3, :3], atol=1e-9)
+
+
+@pytest.mark.parametrize("shift", list(SHIFTS_M))
+def test_recording_is_the_origin_runs_shifted(maps: dict[str, Path], shift: str) -> None:
+    """Every position in recording.rrd (stops, ellipsoids, trajectories, shots, scans, map, scene)."""
+    reference = recording_positions(maps["origin"] / "recording.rrd")
+    moved = recording_positions(maps[shift] / "recording.rrd")
+    assert set(moved) == set(reference) and len(reference) >= 6
+    for key, values in reference.items():
+        np.testing.assert_allclose(moved[key] - SHIFTS_M[shift], values, rtol=0, atol=TOLERANCE_M, err_msg=key)
+    origin_xyz_m, crs = read_recording_origin(maps[shift] / "recording.rrd")
+    assert crs == ""
+    # the origin is the campaign's centre rounded to 100 m: moved with the shift, to the nearest 100 m
+    reference_origin_xyz_m, _ = read_recording_origin(maps["origin"] / "recording.rrd")
+    np.testing.assert_array_equal(np.mod(origin_xyz_m, 100.0), 0.0)
+    assert np.all(np.abs(origin_xyz_m - SHIFTS_M[shift] - reference_origin_xyz_m) <= 50.0)
+
+
+def test_recording_without_the_origin_shift_would_lose_the_northing(tmp_path: Path) -> None:
+    """The reason for the shift, measured: float32 at N 4 000 000 m steps by 0.25 m; shifted, 0.1 mm holds."""
+    northing_m = 4_000_000.1
+    assert abs(float(np.float32(northing_m)) - northing_m) > 0.09
+    p_world = np.array([[500_000.123, northing_m, 250.0456]])
+    T = np.eye(4)
+    T[:3, 3] = p_world[0]
+    path = tmp_path / "r.rrd"
+    write_recording(path, None, [{"name": "parent/0", "step": 0, "T_world_body": T}], [], [(0, p_world)], p_world)
+    origin_xyz_m, _ = read_recording_origin(path)
+    np.testing.assert_array_equal(origin_xyz_m, [500_000.0, 4_000_000.0, 300.0])
+    for key, values in recording_positions(path).items():
+        np.testing.assert_allclose(values, np.repeat(p_world, len(values), axis=0), rtol=0, atol=1e-5, err_msg=key)
+
+
+def test_las_offset_and_scale_follow_the_data(tmp_path: Path) -> None:
+    low, high = np.array([6_399_990.2, -10.0, 49_990.0]), np.array([6_400_010.7, 10.0, 50_010.0])
+    offset, scale = las_offset_and_scale(low, high)
+    assert scale == 1e-4 and np.array_equal(offset, [6_400_000.0, 0.0, 50_000.0])
+    assert las_offset_and_scale(np.zeros(3), np.full(3, 600e3))[1] == 1e-3  # wider than 0.1 mm int32 steps
+    points = np.random.default_rng(1).uniform(low, high, size=(1000, 3))
+    write_las(tmp_path / "a.las", points)
+    np.testing.assert_allclose(read_las(tmp_path / "a.las"), points, rtol=0, atol=0.5001 * scale)
+
+
+def test_map_laz_is_valid_las_1_4_single_returns(tmp_path: Path) -> None:
+    import laspy
+
+    points = np.array([[500_000.0, 4_000_000.0, 12.0], [500_001.0, 4_000_002.0, 13.0]])
+    with open_laz_writer(tmp_path / "m.laz", bounds_xyz_m=(points.min(0), points.max(0))) as laz:
+        laz.append(points, 3)
+    las = laspy.read(tmp_path / "m.laz")
+    assert str(las.header.version) == "1.4" and las.header.point_format.id == 6
+    assert np.all(np.asarray(las.return_number) == 1) and np.all(np.asarray(las.number_of_returns) == 1)
+    np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), points, atol=1e-9)
+    assert not las.header.global_encoding.wkt  # no CRS given: a local frame
+
+
+def test_tum_keeps_micrometres_at_ecef_size(tmp_path: Path) -> None:
+    T = np.eye(4)
+    T[:3, 3] = [6_378_137.123456, -4_000_000.000001, 12_345.678901]
+    write_tum(tmp_path / "t.tum", [0.0], [T])
+    np.testing.assert_allclose(read_tum(tmp_path / "t.tum")[1][0, :3, 3], T[:3, 3], rtol=0, atol=1e-6)
