@@ -1,5 +1,8 @@
 """The ``cpsgraph`` command: a thin typer layer over library functions (parse -> call -> print).
 
+Results (the lines and tables a command ends with) go to stdout, diagnostics (errors, warnings, notes,
+progress) to stderr: ``cpsgraph solve LOG --out DIR > result.txt`` keeps the result and shows the rest.
+Progress is rich's bar on a terminal and plain lines otherwise (:func:`cpsgraph.progress.progress_lines`).
 Every ``CpsError`` becomes one line on stderr and exit code 2, a file-system error one line and exit 1,
 Ctrl-C (or SIGTERM) exit 130 (143) with no partial output left.  Every ``--out`` is checked before
 any work (:func:`cpsgraph.io.atomic.prepare_output`): a non-empty folder or a file is refused unless
@@ -25,7 +28,7 @@ from rich.table import Table
 from rich.text import Text
 
 from cpsgraph.errors import CpsError
-from cpsgraph.progress import restore_signals, stop_on_signals, stop_signal
+from cpsgraph.progress import progress_lines, restore_signals, stop_on_signals, stop_signal
 
 stop_on_signals(program_only=True)  # before numpy, pydantic load (0.2 + 0.5 s): a signal then exits 130/143 too
 
@@ -35,15 +38,35 @@ from cpsgraph.studies.config import command_inputs  # noqa: E402
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="CPS factor-graph estimation: simulate, solve, run experiments."
 )
-console = Console(stderr=True)
+console = Console(stderr=True)  # diagnostics: errors, warnings, notes, progress
+results_console = Console()  # results: a command's final lines and tables (stdout)
 
 
 def _print(*objects: object, **options: Any) -> None:
-    """``console.print`` with user text never read as markup: a name or path may hold ``[/]`` or
-    ``[bold]`` (rich tags: a MarkupError, or a path printed without its brackets, naming no real folder).
-    A line of text is never wrapped either: piped, rich wraps at 80 columns, splitting a long path in two."""
+    """A result on stdout: ``console.print`` with user text never read as markup: a name or path may hold
+    ``[/]`` or ``[bold]`` (rich tags: a MarkupError, or a path printed without its brackets, naming no real
+    folder).  A line of text is never wrapped either: piped, rich wraps at 80 columns, splitting a long path
+    in two; a table is printed at its natural width (piped at 80 columns, rich cut compare's headers to
+    "final_e…")."""
+    _print_to(results_console, *objects, **options)
+
+
+def _warn(*objects: object, **options: Any) -> None:
+    """A diagnostic (warning, note) on stderr, printed as :func:`_print` prints."""
+    _print_to(console, *objects, **options)
+
+
+def _print_to(target: Console, *objects: object, **options: Any) -> None:
+    from rich.measure import Measurement
+
     options.setdefault("soft_wrap", all(isinstance(o, str) for o in objects))
-    console.print(*objects, markup=False, **options)
+    tables = [o for o in objects if isinstance(o, Table)]
+    if tables and "width" not in options:
+        unbounded = target.options.update_width(10_000)
+        natural = max(Measurement.get(target, unbounded, t).maximum for t in tables)
+        if natural > target.width:  # print's width= only narrows: a console of the table's width
+            target = Console(file=target.file, width=natural, force_terminal=target.is_terminal)
+    target.print(*objects, markup=False, **options)
 
 
 def _add_row(table: Table, *cells: str) -> None:
@@ -54,12 +77,18 @@ Overwrite = Annotated[bool, typer.Option("--overwrite", help="replace an existin
 
 
 def _scenario_path(path_or_name: str) -> Path:
-    """A scenario YAML as given, else the built-in scenario of that name (else as given: not found)."""
-    from cpsgraph.sim.scenarios import builtin_scenario_path
+    """A scenario YAML as given, else the built-in scenario of that name; neither: one line listing the
+    built-in scenarios."""
+    from cpsgraph.sim.scenarios import SCENARIO_DIR, builtin_scenario_path
 
     path = Path(path_or_name)
     builtin = None if path.exists() else builtin_scenario_path(path_or_name)
-    return Path(builtin) if builtin is not None else path
+    if builtin is not None:
+        return Path(builtin)
+    if not path.exists():
+        names = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml") if not p.stem.endswith("_scene")))
+        raise CpsError(f"unknown scenario {path_or_name!r}: built-in scenarios are {names} (or give a scenario YAML)")
+    return path
 
 
 def _scenario(path: Path):
@@ -76,17 +105,24 @@ def simulate(
     seed: Annotated[int | None, typer.Option(min=0, help="override the scenario's seed (>= 0)")] = None,
     overwrite: Overwrite = False,
 ) -> None:
-    """Simulate a campaign: write the campaign log and the ground truth."""
+    """Simulate a campaign: write the campaign log and the ground truth (truth.csv, trajectory_truth.tum)."""
     from cpsgraph.campaign.log import write_log
+    from cpsgraph.io.formats import write_tum
     from cpsgraph.sim.simulate import simulate as run_simulation
-    from cpsgraph.sim.truth import TRUTH_COLUMNS, truth_rows
+    from cpsgraph.sim.truth import TRUTH_COLUMNS, TRUTH_TUM, truth_rows, truth_trajectory
+    from cpsgraph.studies.schedule import stop_times_s
 
     scenario_path = _scenario_path(scenario)
     prepare_output(out, overwrite, inputs=command_inputs(scenario_path))
     config = _scenario(scenario_path)
     campaign = run_simulation(config, seed=seed)
     truth = {"truth.csv": (TRUTH_COLUMNS, truth_rows(campaign))}
+    stops, poses = truth_trajectory(campaign)
+    times_s = stop_times_s(campaign)  # seconds of the planner's schedule (0.5 m/s, 37.8 s per scan)
     write_log(campaign.log, out, extra_files=truth, overwrite=overwrite)
+    # Beside truth.csv, atomically (write_log's extra files are CSV tables; a scratch folder inside
+    # another's cannot be renamed into place: "cannot write"): interrupted here, the log has no TUM yet.
+    write_tum(out / TRUTH_TUM, [times_s[s] for s in stops], poses)
     _print(
         f"wrote {out}: {len(campaign.parent_stops)} parent stops, {campaign.log.n_shots} shots, "
         f"{campaign.distance_traveled_m:.1f} m travelled"
@@ -362,9 +398,9 @@ def import_gama_command(
     imported = screened_gama_import(network, heights)
     write_log(imported.log, out, overwrite=overwrite)
     for note in imported.notes:
-        _print(f"note: {note}", highlight=False, soft_wrap=True)
+        _warn(f"note: {note}", highlight=False, soft_wrap=True)
     log = imported.log
-    n_observations = int(log.measured.sum())
+    n_observations = log.n_observations  # every kind: gama-local counts its distances too
     _print(f"wrote {out}: {len(log.stations)} setups, {len(log.points)} points, {n_observations} observations")
 
 
@@ -389,7 +425,7 @@ def export_gama_command(
     with atomic_path(out) as tmp:
         tree.write(tmp, encoding="utf-8", xml_declaration=True)
     for line in warnings:
-        _print(f"warning: {line}")
+        _warn(f"warning: {line}")
     _print(f"wrote {out}")
 
 
@@ -408,6 +444,7 @@ def _terminated(signum: int, frame: object) -> None:
 
 def main() -> None:
     previous = stop_on_signals()  # again for in-process callers: forget the signals of an earlier run
+    lines_before = progress_lines(True)  # progress as plain lines when stderr is not a terminal (rich: only on one)
     logging.basicConfig(level=os.environ.get("CPSGRAPH_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     try:
         code = _run_command()
@@ -422,6 +459,7 @@ def main() -> None:
         console.print("interrupted" if signum == signal.SIGINT else "terminated")
         _terminated(signum, None)
     restore_signals(previous)  # the program: the import-time handlers again; an in-process caller: its own
+    progress_lines(lines_before)
     if code:
         sys.exit(code)
 

@@ -19,7 +19,7 @@ import errno
 import logging
 import os
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -237,6 +237,7 @@ class PlacedScans:
     n_raw_points: int
     accuracy: dict[str, float] = field(default_factory=dict)
     stage_seconds: dict[str, float] = field(default_factory=dict)  # of the streaming (read, voxelise, laz...)
+    n_beyond_max_range: int = 0  # scan points beyond the rig's max_range_m, dropped on reading
 
     @property
     def map_points(self) -> FloatArray:
@@ -264,8 +265,10 @@ def place_scans(
     T_body_scanner = folder.rig.T_body_scanner
     accuracy = MapAccuracy(truth) if truth is not None and truth.scene_mesh is not None else None
     recording: list[tuple[int, FloatArray]] = []
+    beyond = [0]
 
     def on_scan(stop: str, scan: Scan, points_world: FloatArray) -> None:
+        beyond[0] += scan.n_beyond_max_range
         if accuracy is not None:
             T_true = truth.T_world_station[stop]  # type: ignore[union-attr]
             accuracy.add(points_world, scan_to_world(scan.points_scanner_xyz, T_true, T_body_scanner))
@@ -287,7 +290,7 @@ def place_scans(
     if accuracy is not None:
         voxel = map_accuracy(streamed.voxel_map.points_xyz, truth)  # type: ignore[arg-type]
         figures.update({"map_voxel_accuracy_rms_m": voxel["rms_m"], "map_voxel_accuracy_p95_m": voxel["p95_m"]})
-    return PlacedScans(streamed.voxel_map, recording, streamed.n_points, figures, streamed.stage_seconds)
+    return PlacedScans(streamed.voxel_map, recording, streamed.n_points, figures, streamed.stage_seconds, beyond[0])
 
 
 def write_recording_stage(
@@ -346,17 +349,92 @@ def campaign_figures(folder: CampaignFolder, solution: Solution) -> dict[str, An
     }
 
 
+STEP_STAMPS_NOTE = "timestamps are CPS step numbers, not seconds: the log holds no times (docs/campaign.md, CPS steps)"
+SECONDS_NOTE = "timestamps in seconds from the campaign's start (stop_times.csv)"
+
+
+def tum_stamps(
+    stops: list[str], first_step: Mapping[str, int], stop_times_s: Mapping[str, float] | None
+) -> tuple[list[float], str]:
+    """The TUM timestamps of ``stops`` and the header note saying what they are: seconds when the times
+    are known, else each stop's first CPS step (evo then reads steps as seconds: 14 km/h for 0.5 m/s)."""
+    if stop_times_s is None:
+        return [float(first_step[s]) for s in stops], STEP_STAMPS_NOTE
+    missing = [s for s in stops if s not in stop_times_s]
+    if missing:
+        raise MappingError(f"no time for scanned stop(s) {', '.join(missing[:5])}")
+    return [float(stop_times_s[s]) for s in stops], SECONDS_NOTE
+
+
+STOP_TIMES_FILE = "stop_times.csv"  # optional, in a campaign folder's root: station,time_s
+STOP_TIMES_COLUMNS = ("station", "time_s")
+
+
+def write_stop_times(path: Path, times_s: Mapping[str, float]) -> None:
+    """``stop_times.csv``: when each stop happened, s from the campaign's start (TUM timestamps)."""
+    from cpsgraph.io.atomic import atomic_write_text
+
+    rows = [",".join(STOP_TIMES_COLUMNS), *(f"{name},{t:.6f}" for name, t in times_s.items())]
+    atomic_write_text(path, "\n".join(rows) + "\n")
+
+
+def read_stop_times(path: Path) -> dict[str, float] | None:
+    """A campaign's ``stop_times.csv`` (None when absent); a bad row is one line naming it."""
+    import csv
+
+    if not path.is_file():
+        return None
+    times: dict[str, float] = {}
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.DictReader(handle)
+            missing = [c for c in STOP_TIMES_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise MappingError(f"{path}: missing column(s) {', '.join(missing)} (expected station,time_s)")
+            for row_number, row in enumerate(reader, start=2):
+                try:
+                    t_s = float(row["time_s"])
+                except (TypeError, ValueError):
+                    raise MappingError(f"{path}: row {row_number}: time_s is not a number: {row['time_s']!r}") from None
+                if not np.isfinite(t_s):
+                    raise MappingError(f"{path}: row {row_number}: time_s is not finite")
+                times[row["station"]] = t_s
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise MappingError(f"{path}: cannot read ({exc})") from None
+    return times
+
+
+def note_in_tum_header(path: Path, note: str) -> None:
+    """Add ``# note`` under a TUM file's header line (evo, like :func:`cpsgraph.mapping.read_tum`,
+    skips ``#`` lines).  Rewritten through the atomic writer: ``write_tum`` writes one fixed header."""
+    from cpsgraph.io.atomic import atomic_path
+
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join([*lines[:1], f"# {note}\n", *lines[1:]]), encoding="utf-8")
+
+
 # ----------------------------------------------------------------------------- the command
 
 
 def map_into(
-    folder: CampaignFolder, out_dir: Path, options: MapOptions, progress: bool | None = None
+    folder: CampaignFolder,
+    out_dir: Path,
+    options: MapOptions,
+    progress: bool | None = None,
+    stop_times_s: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """Run every stage on a read campaign and write the outputs into ``out_dir`` (an existing folder).
 
+    ``stop_times_s``: when each stop happened (s; default: the folder's ``stop_times.csv``, which
+    ``cpsgraph run`` writes from the simulated schedule, :func:`cpsgraph.studies.schedule.stop_times_s`)
+    for the TUM timestamps; without any (a real log holds no times) they are CPS steps, and each TUM
+    file's header says so.
     Returns the summary (also written as ``summary.json``)."""
     start = time.perf_counter()
     timings: dict[str, float] = {}
+    if stop_times_s is None:
+        stop_times_s = read_stop_times(folder.root / STOP_TIMES_FILE)
 
     def lap(stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -401,8 +479,9 @@ def map_into(
         check_stop()
         bar.update(task, description=f"{name}: outputs")
         write_ply(out_dir / "map.ply", placed.map_points)
-        stamps = [float(first[s]) for s in scan_stations]
+        stamps, stamp_note = tum_stamps(scan_stations, first, stop_times_s)
         write_tum(out_dir / "trajectory_estimate.tum", stamps, [solution.pose(s) for s in scan_stations])
+        note_in_tum_header(out_dir / "trajectory_estimate.tum", stamp_note)
         summary: dict[str, Any] = {
             "name": name,
             "campaign": str(folder.root),
@@ -412,11 +491,13 @@ def map_into(
             **landmark_figures,
             **campaign_figures(folder, solution),
             "n_raw_points": placed.n_raw_points,
+            "points_beyond_max_range": placed.n_beyond_max_range,
             "n_map_points": int(len(placed.map_points)),
             "map_voxel_m": options.voxel_m,
         }
         if truth is not None:
             write_tum(out_dir / "trajectory_truth.tum", stamps, [truth.T_world_station[s] for s in scan_stations])
+            note_in_tum_header(out_dir / "trajectory_truth.tum", stamp_note)
             summary.update(positioning_metrics(solution, stations, scan_stations, truth))
             summary.update(placed.accuracy)
             plot_error_growth(

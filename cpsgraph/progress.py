@@ -1,4 +1,5 @@
-"""The progress of long runs: the bar (rich, on stderr; disabled bars cost nothing) and stop requests.
+"""The progress of long runs: the bar (rich, on stderr; disabled bars cost nothing), plain lines when
+stderr is not a terminal (:class:`LineProgress`, turned on by the CLI) and stop requests.
 
 Stop requests: the CLI's handlers (:func:`stop_on_signals`) record SIGINT and SIGTERM, then raise
 ``SystemExit(128 + signal)`` (130, 143), which unwinds every writer (scratch folders and
@@ -14,9 +15,11 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 if TYPE_CHECKING:
     from rich.progress import Progress
@@ -25,13 +28,29 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _received: list[int] = []  # signals received since stop_on_signals(), in order
 
 
-def progress_bar(enabled: bool | None = None) -> Progress:
-    """A transient bar on stderr; ``None`` = only when stderr is a terminal (never in tests or CI logs)."""
+_lines_on: list[bool] = [False]  # plain progress lines on stderr when it is not a terminal (the CLI's choice)
+LINES_PER_TASK = 10  # a task of known length prints a line at each tenth of it (and at its end)
+LINE_INTERVAL_S = 10.0  # ... and whenever this long has passed since its last line (a task of unknown length)
+
+
+def progress_lines(enabled: bool) -> bool:
+    """Whether :func:`progress_bar` writes plain lines to stderr when it is not a terminal (piped, logged,
+    run from Jupyter's ``!``: rich's bar is drawn only on a terminal, and ``run indoor_hall`` was silent
+    for 30-54 s); off by default (a library never prints unasked).  Returns the previous setting."""
+    previous, _lines_on[0] = _lines_on[0], enabled
+    return previous
+
+
+def progress_bar(enabled: bool | None = None) -> Progress | LineProgress:
+    """A transient bar on stderr; ``None`` = only when stderr is a terminal (never in tests or CI logs),
+    else plain lines to the stream :func:`progress_lines` set (the ``cpsgraph`` program: stderr)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     if enabled is None:
         enabled = os.isatty(2)
+        if not enabled and _lines_on[0]:
+            return LineProgress()
     return Progress(
         TextColumn("{task.description}", style="bold", markup=False),  # a name may hold "[/]": text, not markup
         BarColumn(),
@@ -41,6 +60,66 @@ def progress_bar(enabled: bool | None = None) -> Progress:
         transient=True,
         disable=not enabled,
     )
+
+
+@dataclass
+class _LineTask:
+    description: str
+    total: float | None
+    completed: float = 0.0
+    started_s: float = field(default_factory=time.monotonic)
+    last_line_s: float = field(default_factory=time.monotonic)
+    last_tenth: int = 0
+
+
+class LineProgress:
+    """The part of rich's ``Progress`` the runs use (``add_task``, ``update``, ``advance``), as plain
+    lines: one when a task starts or changes its description (a stage), one at each tenth of a task of
+    known length (every N scans or trials) or every :data:`LINE_INTERVAL_S`, each flushed at once."""
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self._stream = stream  # None: sys.stderr at the time of each line (a test's capture included)
+        self._tasks: list[_LineTask] = []
+
+    def __enter__(self) -> LineProgress:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        return None
+
+    def add_task(self, description: str, total: float | None = 100.0, **_: Any) -> int:
+        self._tasks.append(_LineTask(description, total))
+        self._line(self._tasks[-1])
+        return len(self._tasks) - 1
+
+    def update(self, task_id: int, description: str | None = None, advance: float | None = None, **_: Any) -> None:
+        task = self._tasks[task_id]
+        if description is not None and description != task.description:
+            task.description = description
+            self._line(task)
+        if advance:
+            self.advance(task_id, advance)
+
+    def advance(self, task_id: int, advance: float = 1.0) -> None:
+        task = self._tasks[task_id]
+        task.completed += advance
+        now = time.monotonic()
+        if task.total:
+            tenth = int(LINES_PER_TASK * task.completed // task.total)
+            if tenth > task.last_tenth:
+                task.last_tenth = tenth
+                self._line(task)
+                return
+        if now - task.last_line_s >= LINE_INTERVAL_S:
+            self._line(task)
+
+    def _line(self, task: _LineTask) -> None:
+        now = time.monotonic()
+        task.last_line_s = now
+        done = f"{task.completed:g}" + (f"/{task.total:g}" if task.total else "")
+        stream = self._stream or sys.stderr
+        stream.write(f"{task.description}: {done} ({now - task.started_s:.0f} s)\n")
+        stream.flush()
 
 
 def stop_on_signals(program_only: bool = False) -> dict[int, Any]:

@@ -466,7 +466,8 @@ def test_a_long_path_is_printed_on_one_line_when_piped(tmp_path: Path) -> None:
         env=env,
     )
     assert result.returncode == 0, result.stderr
-    assert result.stderr.splitlines() == [f"wrote {out}: 31 parent stops, 120 shots, 300.2 m travelled"]
+    assert result.stdout.splitlines() == [f"wrote {out}: 31 parent stops, 120 shots, 300.2 m travelled"]
+    assert result.stderr == ""  # the result is on stdout: `simulate ... > log.txt` captures it
 
 
 @pytest.mark.parametrize(

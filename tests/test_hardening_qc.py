@@ -82,7 +82,7 @@ def test_no_redundancy_is_no_test_not_a_pass(default_log: Path, tmp_path: Path, 
     _set_cell(log / "shots.csv", 0, "range_m", repr(float(rows[0][header.index("range_m")]) + 1.0))
     result = cli("solve", str(log), "--out", str(tmp_path / "out"), *extra)
     assert result.returncode == 4, result.stderr
-    assert "no global test possible (dof 0" in result.stderr and "passed" not in result.stderr
+    assert "no global test possible (dof 0" in result.stdout and "passed" not in result.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())["adjustment"]
     assert summary["dof"] == 0 and summary["status"] == "no test"
     assert summary["global_test"]["passed"] is None and summary["sigma0"] is None

@@ -118,7 +118,7 @@ def test_run_of_a_compare_config_is_compare(tmp_path: Path) -> None:
             env={**os.environ, "COLUMNS": "200"},  # rich truncates the method column to fit 80 columns
         )
         assert result.returncode == 0, result.stderr
-        assert "cps" in result.stderr and "dead_reckoning" in result.stderr  # the comparison table is printed
+        assert "cps" in result.stdout and "dead_reckoning" in result.stdout  # the comparison table is printed
         comparison = json.loads((tmp_path / command / "comparison.json").read_text())
         rows = {m: row for m, row in comparison.items() if not m.startswith("_")}
         tables[command] = {m: {k: v for k, v in row.items() if k != "runtime_s"} for m, row in rows.items()}

@@ -43,7 +43,9 @@ import errno
 import logging
 import os
 import re
+import shutil
 import stat
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +76,7 @@ class Scan:
     points_scanner_xyz: FloatArray  # (N, 3) float64, m
     intensity: np.ndarray | None = None  # (N,) float32, as stored in the file
     time_s: np.ndarray | None = None  # (N,) float64
+    n_beyond_max_range: int = 0  # points farther than the rig's max_range_m from the scanner, dropped on reading
 
     def __len__(self) -> int:
         return len(self.points_scanner_xyz)
@@ -122,6 +125,8 @@ def read_scan(path: str | Path, rig: RigConfig | None = None) -> Scan:
         scan = _read_e57(path)
     if not np.all(np.isfinite(scan.points_scanner_xyz)):
         raise MappingError(f"{path}: non-finite point coordinates")
+    if rig is not None and suffix != SLIT_SUFFIX:  # a slit scan is range-gated row by row on reading
+        scan = within_max_range(scan, rig.scanner.max_range_m, str(path))
     logger.debug("%s: %d points", path, len(scan))
     return scan
 
@@ -153,6 +158,34 @@ def regular_file_size(path: Path) -> int:
     return info.st_size
 
 
+def within_max_range(scan: Scan, max_range_m: float, source: str) -> Scan:
+    """``scan`` without its points farther than ``max_range_m`` from the scanner origin (counted in
+    ``n_beyond_max_range``): the rig's range applies to every format, not only to raw slit scans.
+
+    A scan with no point within range is not in the scanner frame (a georeferenced export, UTM or a
+    site grid: its points are kilometres from the origin); that is one line saying so."""
+    range_m = np.linalg.norm(scan.points_scanner_xyz, axis=1)
+    beyond = range_m > max_range_m
+    n_beyond = int(np.count_nonzero(beyond))
+    if n_beyond == 0:
+        return scan
+    if n_beyond == len(scan):
+        centre = ", ".join(f"{v:.6g}" for v in scan.points_scanner_xyz.mean(axis=0))
+        raise MappingError(
+            f"{source}: not in the scanner frame: every point lies beyond the rig's max_range_m "
+            f"{max_range_m:g} m (nearest {range_m.min():.6g} m, centroid ({centre}) m: a georeferenced scan?); "
+            "scans/ holds each scan in its own scanner frame (docs/scan-formats.md)"
+        )
+    keep = ~beyond
+    logger.debug("%s: %d points beyond max_range_m %g m dropped", source, n_beyond, max_range_m)
+    return Scan(
+        scan.points_scanner_xyz[keep],
+        None if scan.intensity is None else scan.intensity[keep],
+        None if scan.time_s is None else scan.time_s[keep],
+        scan.n_beyond_max_range + n_beyond,
+    )
+
+
 def _column(values: np.ndarray | None, n: int, dtype: type) -> np.ndarray | None:
     return None if values is None else np.ascontiguousarray(np.asarray(values).reshape(n), dtype=dtype)
 
@@ -160,8 +193,11 @@ def _column(values: np.ndarray | None, n: int, dtype: type) -> np.ndarray | None
 def _read_open3d(path: Path, size_bytes: int) -> Scan:
     n_declared = check_point_cloud_header(path, size_bytes)
     o3d = import_open3d()
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.t.io.read_point_cloud(str(path))
+    with (
+        _lower_case_pcd_fields(path) as readable,
+        o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error),
+    ):
+        cloud = o3d.t.io.read_point_cloud(str(readable))
     attributes = {name: cloud.point[name].numpy() for name in cloud.point}
     if "positions" not in attributes or len(attributes["positions"]) == 0:
         raise MappingError(f"{path}: no points (empty or not a point cloud Open3D can read)")
@@ -171,6 +207,33 @@ def _read_open3d(path: Path, size_bytes: int) -> Scan:
         raise MappingError(f"{path}: Open3D read {n} points but the header declares {n_declared}")
     time = attributes.get("time", attributes.get("timestamp"))
     return Scan(points, _column(attributes.get("intensity"), n, np.float32), _column(time, n, np.float64))
+
+
+@contextlib.contextmanager
+def _lower_case_pcd_fields(path: Path) -> Iterator[Path]:
+    """``path``, or for a PCD whose FIELDS are not all lower case (PDAL writes ``X Y Z``, Open3D then
+    fails to parse the header and reads no points) a temporary copy with its FIELDS line lower-cased.
+    Lower-casing keeps every byte offset: the binary body is copied unchanged."""
+    if not path.name.lower().endswith(".pcd"):
+        yield path
+        return
+    with path.open("rb") as handle:
+        head = handle.read(_HEADER_MAX_BYTES)
+    found = re.search(rb"^FIELDS[ \t][^\n]*", head, flags=re.MULTILINE | re.IGNORECASE)
+    if found is None or found.group(0)[6:] == found.group(0)[6:].lower():
+        yield path
+        return
+    start, end = found.span()
+    with tempfile.TemporaryDirectory(prefix="cpsgraph-pcd-") as folder:
+        copy = Path(folder) / "scan.pcd"
+        try:
+            with path.open("rb") as source, copy.open("wb") as target:
+                source.seek(end)
+                target.write(head[:start] + b"FIELDS" + found.group(0)[6:].lower())
+                shutil.copyfileobj(source, target, 1 << 20)
+        except OSError as exc:  # the temporary copy (a full /tmp) is named by what it was for
+            raise MappingError(f"{path}: cannot read its upper-case FIELDS ({exc.strerror or exc})") from None
+        yield copy
 
 
 # ----------------------------------------------------------------------------- PLY / PCD headers
@@ -461,6 +524,7 @@ def slit_samples_to_scan(rig: RigConfig, columns: dict[str, np.ndarray], source:
     scanner = rig.scanner
     range_m = np.asarray(columns["range_m"], dtype=np.float64)
     keep = (range_m >= scanner.min_range_m) & (range_m <= scanner.max_range_m)
+    n_beyond = int(np.count_nonzero(range_m > scanner.max_range_m))  # the LMS200's overflow code included
     points = rig.yaw_table.points_scanner(
         np.asarray(columns["table_angle_deg"])[keep], np.asarray(columns["beam_angle_deg"])[keep], range_m[keep]
     )
@@ -480,6 +544,7 @@ def slit_samples_to_scan(rig: RigConfig, columns: dict[str, np.ndarray], source:
         points,
         _column(optional["intensity"], len(points), np.float32),
         _column(optional["time_s"], len(points), np.float64),
+        n_beyond,
     )
 
 

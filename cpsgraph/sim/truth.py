@@ -11,6 +11,12 @@ from cpsgraph.errors import LogFormatError
 from cpsgraph.sim.simulate import SimulatedCampaign
 
 TRUTH_COLUMNS = ["name", "kind", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"]
+TRUTH_TUM = "trajectory_truth.tum"  # beside truth.csv: the true parent stops, for evo (stamps: the schedule's s)
+
+
+def truth_trajectory(campaign: SimulatedCampaign) -> tuple[list[str], list[np.ndarray]]:
+    """(parent stops in order, their true ``T_world_body`` 4x4) for :data:`TRUTH_TUM`."""
+    return list(campaign.parent_stops), [campaign.T_world_station[s].matrix() for s in campaign.parent_stops]
 
 
 def truth_rows(campaign: SimulatedCampaign) -> list[list[object]]:

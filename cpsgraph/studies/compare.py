@@ -76,14 +76,18 @@ class CompareConfig(StrictModel):
     calibration_train_pairs: int = Field(30, ge=4)
     calibration_test_pairs: int = Field(20, ge=4)
     calibration_pairs: Literal["route", "scene"] = Field(
-        "route", description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
-        "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)")
+        "route",
+        description="route: consecutive scan stops of noise-free campaigns, jittered (the pairs the "
+        "methods will meet); scene: random pairs anywhere in the scene (icp_calibration.sample_pose_pairs)",
+    )
     trials: int = Field(20, ge=1, le=MAX_TRIALS)
     workers: int = Field(2, ge=1, le=MAX_WORKERS)
     seed: int = 1000
     map_accuracy_points: int | None = Field(
-        30000, ge=100, description="raw map points measured for accuracy (the same sample for every method of a "
-        "trial); null: every point, as `cpsgraph map`"
+        30000,
+        ge=100,
+        description="raw map points measured for accuracy (the same sample for every method of a "
+        "trial); null: every point, as `cpsgraph map`",
     )
     methods: list[str] = Field(default_factory=lambda: [*METHODS, *EXTRA_METHODS])
 
@@ -208,6 +212,7 @@ def _plots(trials: list[dict], summary: dict, out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     methods = list(summary)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
@@ -226,15 +231,70 @@ def _plots(trials: list[dict], summary: dict, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, method in enumerate(methods):
         errors = np.array([t["methods"][method]["errors_m"] for t in trials if method in t["methods"]])
-        ax.plot(np.arange(errors.shape[1]), errors.mean(axis=0), "o-", ms=3, color=f"C{i}", label=method)
-    ax.set_yscale("log")
-    ax.set_xlabel("scan stop")
+        stops, mean_m = growth_points(errors.mean(axis=0))
+        ax.plot(stops, mean_m, "o-", ms=3, color=f"C{i}", label=method)
+    ax.set_yscale("log")  # stop 0 (the control: zero error, 1e-24 on a log axis) is not drawn
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.set_xlabel("scan stop (stop 0, the control, has no error)")
     ax.set_ylabel("mean position error (m)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "error_growth_by_method.png", dpi=110)
     plt.close(fig)
+
+
+def growth_points(mean_error_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(scan stop index, mean error) for a log axis: stops with a positive error only.  Stop 0 is where
+    the control fixes the world frame: its error is 0 (or 1e-24 of rounding), which pulled the axis
+    down 20 decades and flattened every curve."""
+    mean_error_m = np.asarray(mean_error_m, dtype=np.float64)
+    stops = np.arange(len(mean_error_m))
+    shown = (stops > 0) & (mean_error_m > 0)
+    return stops[shown], mean_error_m[shown]
+
+
+KISS_REJECTED_KEY = "icp_kiss_rejected_scans"
+
+
+class _KissRejections(logging.Filter):
+    """Counts (and hides) KISS-ICP's one warning per rejected scan (14 lines for 3 trials); the
+    comparison says it once, with the total (:func:`run_trial_quietly`)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.getMessage().startswith("KISS-ICP scan"):
+            self.count += 1
+            return False
+        return True
+
+
+def run_trial_quietly(job: TrialJob) -> dict:
+    """:func:`run_trial` with KISS-ICP's per-scan rejections counted into ``icp_kiss_rejected_scans``
+    instead of logged (in the worker process that runs it: a filter in the parent does not reach a
+    spawned worker, a count in the result does)."""
+    icp_logger = logging.getLogger("cpsgraph.registration.icp")
+    counter = _KissRejections()
+    icp_logger.addFilter(counter)
+    try:
+        result = run_trial(job)
+    finally:
+        icp_logger.removeFilter(counter)
+    return {**result, KISS_REJECTED_KEY: counter.count}
+
+
+def kiss_rejection_line(results: list[dict]) -> str | None:
+    """One warning for all KISS-ICP rejections of a comparison, or None when there were none."""
+    counts = [int(t.get(KISS_REJECTED_KEY, 0)) for t in results]
+    if not sum(counts):
+        return None
+    return (
+        f"KISS-ICP rejected {sum(counts)} scan registration(s) in {sum(c > 0 for c in counts)} of "
+        f"{len(counts)} trial(s), keeping the odometry prior for them (trials.json: {KISS_REJECTED_KEY})"
+    )
 
 
 def calibrate(loaded: LoadedCompare, rng: np.random.Generator) -> tuple[IcpNoiseCalibration | None, str]:
@@ -326,7 +386,10 @@ def run_compare(
     ]
     with progress_bar(progress) as bar:
         task = bar.add_task(f"compare {config.name}", total=len(jobs))
-        results = run_trials(run_trial, jobs, executor, config.workers, on_result=lambda _: bar.advance(task))
+        results = run_trials(run_trial_quietly, jobs, executor, config.workers, on_result=lambda _: bar.advance(task))
+    kiss_line = kiss_rejection_line(results)
+    if kiss_line is not None:
+        logger.warning("%s", kiss_line)
     summary = summarise(results, config.methods)
     timings = {"wall_time_s": time.perf_counter() - start, "calibration_s": calibration_s}
     meta = _meta(config, results, summary, timings)

@@ -90,7 +90,19 @@ def command_inputs(*given: str | os.PathLike[str] | None) -> list[Path]:
     return inputs
 
 
+# Keys only a planner config (cpsgraph/studies/planner/config.py: PlanConfig) has: such a file given to
+# ``cpsgraph run`` was told "scene_file: Field required (and 4 more)".
+_PLANNER_KEYS = frozenset(
+    {"like_experiment", "start", "objective", "robots", "surfaces", "target_spacing_m", "station_grid_m"}
+)
+
+
 def experiment_kind(data: dict[str, Any], source: str) -> str:
+    if "kind" not in data and "scene_file" not in data and _PLANNER_KEYS & set(data):
+        raise ConfigError(
+            f"{source}: a planner config (PLAN.yaml): run it with `cpsgraph plan SCENE --config {source}` "
+            "(then `cpsgraph run OUT/plan.yaml` runs the plan)"
+        )
     kind = data.get("kind", DEFAULT_KIND)
     if kind not in KINDS:
         raise ConfigError(f"{source}: kind: unknown experiment kind {kind!r} ({' | '.join(KINDS)})")

@@ -45,7 +45,7 @@ from cpsgraph.io.atomic import atomic_output_dir, atomic_write_json
 from cpsgraph.io.campaign import CampaignWriter
 from cpsgraph.mapping import scan_to_world
 from cpsgraph.mapping.coverage import CoverageAccumulator
-from cpsgraph.pipeline import map_into, map_options, named_as_output
+from cpsgraph.pipeline import STOP_TIMES_FILE, map_into, map_options, named_as_output, write_stop_times
 from cpsgraph.progress import progress_bar
 from cpsgraph.registration.icp import IcpConfig
 from cpsgraph.sensors.laser_scanner import LaserScannerConfig
@@ -57,6 +57,7 @@ from cpsgraph.sim.terrain import TerrainConfig
 from cpsgraph.studies.config import command_inputs, resolve_config_path
 from cpsgraph.studies.planner.duration import campaign_duration_s
 from cpsgraph.studies.planner.surfaces import scene_target_samples
+from cpsgraph.studies.schedule import stop_times_s
 
 logger = logging.getLogger(__name__)
 
@@ -328,6 +329,8 @@ def run_mapping(data: dict, config_path: Path, out_dir: Path, progress: bool | N
                     len(campaign.scan_stations))
         with named_as_output(scratch, Path(out_dir)):  # an error names --out, never the scratch folder
             folder = read_campaign(scratch)
+            times_s = stop_times_s(campaign, scan_duration_s=config.scanner.scan_duration_s)  # TUM stamps in s
+            write_stop_times(scratch / STOP_TIMES_FILE, times_s)
             summary = map_into(folder, scratch, map_options(folder), progress)
         results = experiment_results(config, seed, summary, n_rays)
         results["coverage_fraction"] = coverage
