@@ -145,7 +145,7 @@ def test_map_files_are_the_origin_runs_shifted(maps: dict[str, Path], shift: str
         stamps, poses = read_tum(moved / name)
         stamps_ref, poses_ref = read_tum(reference / name)
         np.testing.assert_array_equal(stamps, stamps_ref)
-        np.testing.assert_allclose(poses[:, :3, 3] - shift_m, poses_ref[:, :3, 3], rtol=0, atol=2e-6)  # 1 um digits
+        np.testing.assert_allclose(poses[:, :3, 3] - shift_m, poses_ref[:, :3, 3], rtol=0, atol=1e-6)
         np.testing.assert_allclose(poses[:, :3, :3], poses_ref[:, :3, :3], atol=1e-9)
 
 
@@ -203,8 +203,8 @@ def test_map_laz_is_valid_las_1_4_single_returns(tmp_path: Path) -> None:
     assert not las.header.global_encoding.wkt  # no CRS given: a local frame
 
 
-def test_tum_keeps_micrometres_at_ecef_size(tmp_path: Path) -> None:
+def test_tum_keeps_every_digit_at_ecef_size(tmp_path: Path) -> None:
     T = np.eye(4)
-    T[:3, 3] = [6_378_137.123456, -4_000_000.000001, 12_345.678901]
+    T[:3, 3] = [6_378_137.123456789, -4_000_000.000001, 12_345.678901]
     write_tum(tmp_path / "t.tum", [0.0], [T])
-    np.testing.assert_allclose(read_tum(tmp_path / "t.tum")[1][0, :3, 3], T[:3, 3], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(read_tum(tmp_path / "t.tum")[1][0, :3, 3], T[:3, 3])

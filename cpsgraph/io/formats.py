@@ -163,10 +163,9 @@ def write_tum(path: str | Path, timestamps_s: Sequence[float] | FloatArray, pose
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for t, T, q in zip(stamps, matrices, quats_xyzw, strict=True):
         values = [*T[:3, 3], *q]
-        # translations in micrometres at any size (a 6.4e6 m ECEF coordinate keeps its 1e-6 m), the
-        # quaternion to 12 significant digits (1e-12 rad)
-        cells = [f"{t:.9f}", *(f"{v:.6f}" for v in values[:3]), *(f"{v:.12g}" for v in values[3:])]
-        lines.append(" ".join(cells))
+        # every value as its shortest exact decimal (repr): full double precision at any coordinate size
+        # (12 significant digits kept only 1e-5 m of a 6.4e6 m ECEF coordinate)
+        lines.append(f"{t:.9f} " + " ".join(repr(float(v)) for v in values))
     with atomic_path(path) as tmp, write_errors(path):
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
