@@ -13,6 +13,7 @@ the run, and the CLI's exit code follows :func:`stop_signal` whatever exception 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sys
 import time
@@ -31,6 +32,15 @@ _received: list[int] = []  # signals received since stop_on_signals(), in order
 _lines_on: list[bool] = [False]  # plain progress lines on stderr when it is not a terminal (the CLI's choice)
 LINES_PER_TASK = 10  # a task of known length prints a line at each tenth of it (and at its end)
 LINE_INTERVAL_S = 10.0  # ... and whenever this long has passed since its last line (a task of unknown length)
+
+
+_PROGRESS_LINE = re.compile(r".*: \d+(?:/\d+)? \(\d+ s\)")
+
+
+def is_progress_line(line: str) -> bool:
+    """Whether ``line`` is one of :class:`LineProgress`'s (``stage: done/total (elapsed s)``): an error
+    is still one line after them."""
+    return _PROGRESS_LINE.fullmatch(line.strip()) is not None
 
 
 def progress_lines(enabled: bool) -> bool:

@@ -16,6 +16,7 @@ import pytest
 
 from cpsgraph.config import read_yaml
 from cpsgraph.errors import ConfigError, SimulationError
+from cpsgraph.progress import is_progress_line
 from cpsgraph.sim.error_sources import ErrorSourcesConfig
 from cpsgraph.studies.mapping_run import (
     OUTPUT_FILES,
@@ -157,7 +158,7 @@ def test_broken_config_one_line_naming_the_field(tmp_path: Path, change: dict, f
         timeout=120,
     )
     assert proc.returncode != 0
-    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1, proc.stderr
     assert field in lines[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "out").exists()

@@ -24,6 +24,7 @@ from cpsgraph.campaign.log import read_log, write_log
 from cpsgraph.cli import main
 from cpsgraph.io.atomic import atomic_write_rows, neutralise_cell, restore_cell
 from cpsgraph.io.estimates import ESTIMATE_COLUMNS
+from cpsgraph.progress import is_progress_line
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_HALL = REPO / "tests" / "data" / "plan_small_hall.yaml"
@@ -54,7 +55,7 @@ def wide_console(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def one_line_error(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert "Traceback" not in err
     return lines[0]

@@ -25,6 +25,7 @@ from cpsgraph.errors import MappingError
 from cpsgraph.io.formats import read_ply, write_ply
 from cpsgraph.io.laz import read_laz
 from cpsgraph.io.scan_files import write_scan
+from cpsgraph.progress import is_progress_line
 from cpsgraph.studies.mapping_run import run_mapping
 
 CAMPAIGN_FILES = ("log", "scans", "rig.yaml", "campaign.yaml")
@@ -63,7 +64,7 @@ def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
 
 
 def one_line_error(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1 and lines[0].startswith("error:"), err
     assert "Traceback" not in err
     return lines[0]

@@ -24,6 +24,7 @@ import pytest
 from test_experiments import EXPERIMENTS, reduced_data
 
 from cpsgraph.pipeline import MAP_OUTPUT_FILES
+from cpsgraph.progress import is_progress_line
 from cpsgraph.studies.mapping_run import run_mapping
 
 CAMPAIGN_FILES = ("log", "scans", "rig.yaml", "campaign.yaml")
@@ -106,7 +107,7 @@ def test_a_signal_at_any_moment_exits_cleanly(campaign: Path, tmp_path: Path, si
         return
     assert process.returncode == 128 + signum, err
     assert not out.exists()
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines() if line.strip() and not is_progress_line(line)]
     assert lines in ([], [STOP_LINE[signum]]), err  # [] while the CLI's own modules still load
 
 
@@ -164,7 +165,7 @@ def test_a_signal_turned_into_another_error_still_stops_the_run(
     process = start(["map", str(campaign), "--out", str(out)], code.replace("{signal}", signal.Signals(signum).name))
     err = finish(process)
     assert process.returncode == 128 + signum, err
-    assert [line for line in err.splitlines() if line.strip()] == [STOP_LINE[signum]]
+    assert [line for line in err.splitlines() if line.strip() and not is_progress_line(line)] == [STOP_LINE[signum]]
     assert list(out.parent.iterdir()) == []  # no output, no scratch
 
 
@@ -228,7 +229,7 @@ def test_a_full_disk_is_one_line_naming_the_output_and_leaves_nothing(
     out = small_disk / "map"
     process = start(["map", str(campaign), "--out", str(out)])
     err = finish(process, timeout_s=60.0)  # rerun's file sink hung here for good
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1, err
     # "map.e57: cannot write scan 'P0003' (write() failed (ErrorWriteFailed))" or "...: cannot write (No space ...)"
     assert re.fullmatch(rf"error: {re.escape(str(out))}/{failing}: cannot write( scan '\w+')? \(.+\)", lines[0]), err

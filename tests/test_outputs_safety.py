@@ -28,6 +28,7 @@ from cpsgraph.io.atomic import (
     prepare_output,
     prepare_output_file,
 )
+from cpsgraph.progress import is_progress_line
 
 REPO = Path(__file__).resolve().parents[1]
 KILOMETRE = REPO / "experiments" / "kilometre.yaml"
@@ -48,7 +49,7 @@ def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
 
 
 def one_line_error(err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1 and lines[0].startswith("error:"), err
     assert "Traceback" not in err
     return lines[0]

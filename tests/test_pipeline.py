@@ -17,6 +17,7 @@ from test_experiments import EXPERIMENTS, reduced_data
 from cpsgraph.campaign.folder import read_campaign
 from cpsgraph.campaign.log import read_log
 from cpsgraph.pipeline import cps_steps
+from cpsgraph.progress import is_progress_line
 from cpsgraph.studies.mapping_run import run_mapping
 
 VOLATILE = {"timings", "runtime_s", "campaign"}
@@ -169,7 +170,7 @@ def test_bad_campaign_one_line(
     breakage(campaign)
     code, err = cli_here(capsys, monkeypatch, "map", str(campaign), "--out", str(tmp_path / "out"))
     assert code == 2
-    lines = [line for line in err.strip().splitlines() if line.strip()]
+    lines = [line for line in err.strip().splitlines() if line.strip() and not is_progress_line(line)]
     assert len(lines) == 1 and message in lines[0], err
     assert not (tmp_path / "out").exists()
 

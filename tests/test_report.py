@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from cpsgraph.campaign.log import write_log
+from cpsgraph.progress import is_progress_line
 from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.quality_control import THREE_CHILDREN
 
@@ -166,7 +167,7 @@ def test_rank_deficient_log_is_refused_before_any_output(logs: dict[str, Path]) 
         out = logs["root"] / f"out_deficient_{method}"
         result = run("solve", str(logs["deficient"]), "--out", str(out), "--method", method)
         assert result.returncode == 2
-        lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+        lines = [line for line in result.stderr.strip().splitlines() if line.strip() and not is_progress_line(line)]
         assert "Traceback" not in result.stderr
         assert "rank-deficient" in result.stderr or "failed" in result.stderr
         assert not out.exists()

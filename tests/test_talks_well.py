@@ -58,6 +58,10 @@ def test_progress_is_plain_lines_when_stderr_is_no_terminal(capsys: pytest.Captu
     assert lines[0].startswith("hall: solve: 0/20") and lines[1].startswith("hall: scans to world: 0/20")
     assert [line.split(":")[2].split()[0] for line in lines[2:]] == [f"{k}/20" for k in range(2, 21, 2)]
     assert not isinstance(progress_bar(), LineProgress)  # a library caller: silent unless the CLI asks
+    from cpsgraph.progress import is_progress_line
+
+    assert all(is_progress_line(line) for line in lines)
+    assert not is_progress_line("error: scans/P0003.ply: truncated: header says 4140 vertices, the file holds 2070")
 
 
 # ----------------------------------------------------------------------------- stdout and stderr
