@@ -223,9 +223,9 @@ def test_markup_in_an_output_path_is_printed_as_written(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
 ) -> None:
     out = tmp_path / name
-    code, _, err = cli(capsys, "simulate", "default", "--out", str(out))
+    code, stdout, err = cli(capsys, "simulate", "default", "--out", str(out))
     assert code == 0, err
-    assert "Traceback" not in err and f"wrote {out}: 31 parent stops" in err  # the real folder, brackets and all
+    assert "Traceback" not in err and f"wrote {out}: 31 parent stops" in stdout  # the real folder, brackets and all
     assert (out / "shots.csv").is_file()
 
 
@@ -241,9 +241,9 @@ def test_markup_in_station_names_is_printed_as_written(
     tmp_path: Path, log_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     log = renamed_log(log_dir, tmp_path / "log", "P00", "[/]P00")
-    code, _, err = cli(capsys, "solve", str(log), "--out", str(tmp_path / "sol"))
+    code, stdout, err = cli(capsys, "solve", str(log), "--out", str(tmp_path / "sol"))
     assert code == 0, err
-    assert "Traceback" not in err and "last stop [/]P0030 sigma_xy" in err
+    assert "Traceback" not in err and "last stop [/]P0030 sigma_xy" in stdout
     assert json.loads((tmp_path / "sol" / "summary.json").read_text())["last_station"] == "[/]P0030"
 
 
@@ -357,9 +357,9 @@ def test_solve_writes_formula_names_neutralised(
     log = write_log(read_log(given), tmp_path / "log", extra_files={"truth.csv": (truth[0], truth[1:])})
     assert "\n'@P0030,station," in (log / "truth.csv").read_text(encoding="utf-8")
     before = snapshot(log)
-    code, _, err = cli(capsys, "solve", str(log), "--out", str(tmp_path / "sol"))
+    code, stdout, err = cli(capsys, "solve", str(log), "--out", str(tmp_path / "sol"))
     assert code == 0, err
-    assert "last stop @P0030" in err
+    assert "last stop @P0030" in stdout
     for name in ("estimates.csv", "observations.csv"):
         lines = (tmp_path / "sol" / name).read_text(encoding="utf-8").splitlines()[1:]
         assert lines and not any(line[0] in "=+-@\t\r" for line in lines), name
@@ -440,9 +440,9 @@ def test_a_route_of_sixteen_million_stops_is_refused(tmp_path: Path, capsys: pyt
     experiment.unlink()
     # n_stops caps the count: the same route with n_stops 31 is a small campaign
     scenario.write_text("name: long\nroute: {waypoints_xy_m: [[0, 0], [160000000, 0]], step_m: 10.0, n_stops: 31}\n")
-    code, _, err = cli(capsys, "simulate", str(scenario), "--out", str(tmp_path / "out"))
+    code, stdout, err = cli(capsys, "simulate", str(scenario), "--out", str(tmp_path / "out"))
     assert code == 0, err
-    assert "31 parent stops" in err
+    assert "31 parent stops" in stdout
 
 
 def test_a_progress_description_is_not_markup() -> None:
