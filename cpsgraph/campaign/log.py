@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.csvtable import (
     bulk_floats,
     fail,
@@ -55,7 +56,7 @@ CONTROL_COLUMNS = ["name", "x_m", "y_m", "z_m", "yaw_rad"]
 CONTROL_SIGMA_COLUMNS = ["sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_yaw_rad"]
 ODOMETRY_COLUMNS = ["from_station", "to_station", "forward_m", "left_m", "dyaw_rad"]
 APPROXIMATE_COLUMNS = ["name", "x_m", "y_m", "z_m"]
-COMPONENTS = ("range", "azimuth", "elevation")
+COMPONENTS = tuple(k.name for k in kinds.SHOT_RAE)  # the columns of shots_rae
 
 # Plausibility bounds: a value no instrument or survey produces is refused when read, naming the file,
 # row and field, instead of being solved into a wrong answer (a 1e9 m prism height once went through and
@@ -145,8 +146,20 @@ class CampaignLog:
 
     @property
     def measured(self) -> np.ndarray:
-        """(N, 3) bool: which of range, azimuth, elevation each shot measured."""
+        """(N, 3) bool: which of range, azimuth, elevation each shot measured (the polar shot only:
+        every kind, the horizontal distance too, is :attr:`measured_by_kind`)."""
         return ~np.isnan(self.shots_rae)
+
+    @property
+    def measured_by_kind(self) -> np.ndarray:
+        """(N, len(kinds.KINDS)) bool: which observation kinds each shot measured (registry order:
+        range, azimuth, elevation, hdistance)."""
+        return kinds.measured_mask(self)
+
+    @property
+    def n_observations(self) -> int:
+        """Number of measured components over every kind (what Gama's summary counts)."""
+        return int(self.measured_by_kind.sum())
 
     @property
     def stations(self) -> list[str]:

@@ -9,15 +9,17 @@ d_pitch_rad)`` per campaign joins every shot factor:
 
     h(T_level, p, c) = shot_from_offset(Ry(c2) Rx(c1) T_level^-1 p) + (c0, 0, 0)
 
-The graph is the fast model's (level poses held level, control priors) with these shot factors
-(``gtsam.CustomFactor``, Jacobians by central differences: a few hundred shots, so speed is not the
-point here) and a weak prior on ``c`` (``prior_sigmas``) so that an unobservable direction stays
-finite instead of singular: its marginal then comes back at the prior sigma, which is how the study
-reports what the network cannot see.
+The graph is ``build_graph``'s fast model (level poses held level, control priors, setups, prisms at
+target heights) with these shot factors over the components each shot measured, and horizontal
+distances joined by the prism constant (``gtsam.CustomFactor``, Jacobians by central differences: a
+few hundred shots, so speed is not the point here) and a weak prior on ``c`` (``prior_sigmas``) so
+that an unobservable direction stays finite instead of singular: its marginal then comes back at
+the prior sigma, which is how the study reports what the network cannot see.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
@@ -25,8 +27,8 @@ import gtsam
 import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
-from cpsgraph.estimation import factors
-from cpsgraph.estimation.build import point_key, station_key
+from cpsgraph.errors import GraphError
+from cpsgraph.estimation.build import BuiltGraph
 from cpsgraph.estimation.solve import lm_params, solve
 from cpsgraph.geometry import FloatArray, shot_from_offset, wrap_angle
 
@@ -50,25 +52,53 @@ def _error(measured: FloatArray, T: gtsam.Pose3, p: FloatArray, c: FloatArray) -
     return e
 
 
-def _callback(measured: FloatArray, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> FloatArray:
+def predict_calibrated_hdist(T_level: gtsam.Pose3, p_world: FloatArray, c: FloatArray) -> float:
+    """The horizontal distance the instrument reports: reduced from its slope distance, so the prism
+    constant enters as ``k cos(el) = k hd / r``; the inclinometer offset only turns the reduction's
+    elevation (second order in the offset: not modelled)."""
+    d = np.asarray(p_world, float) - T_level.translation()
+    hd = float(np.hypot(d[0], d[1]))
+    return hd + float(c[0]) * hd / float(np.linalg.norm(d))
+
+
+def _hdist_error(measured: FloatArray, T: gtsam.Pose3, p: FloatArray, c: FloatArray) -> FloatArray:
+    return np.array([predict_calibrated_hdist(T, p, c) - float(measured[0])])
+
+
+ErrorFunction = Callable[[FloatArray, gtsam.Pose3, FloatArray, FloatArray], FloatArray]
+
+
+def _callback(
+    error_fn: ErrorFunction,
+    measured: FloatArray,
+    rows: tuple[int, ...],
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list | None,
+) -> FloatArray:
     keys = this.keys()
     T, p, c = values.atPose3(keys[0]), values.atPoint3(keys[1]), values.atVector(keys[2])
-    error = _error(measured, T, p, c)
+    index = list(rows)
+
+    def err(T: gtsam.Pose3, p: FloatArray, c: FloatArray) -> FloatArray:
+        return error_fn(measured, T, p, c)[index]
+
+    error = err(T, p, c)
     if H is not None:
-        H_pose = np.empty((3, 6))
+        m = len(index)
+        H_pose = np.empty((m, 6))
         for i in range(6):
             d = np.zeros(6)
             d[i] = _STEP[1] if i < 3 else _STEP[0]
-            plus, minus = _error(measured, T.retract(d), p, c), _error(measured, T.retract(-d), p, c)
-            H_pose[:, i] = (plus - minus) / (2 * d[i])
-        H_point, H_c = np.empty((3, 3)), np.empty((3, 3))
+            H_pose[:, i] = (err(T.retract(d), p, c) - err(T.retract(-d), p, c)) / (2 * d[i])
+        H_point, H_c = np.empty((m, 3)), np.empty((m, 3))
         for i in range(3):
             d = np.zeros(3)
             d[i] = _STEP[0]
-            H_point[:, i] = (_error(measured, T, p + d, c) - _error(measured, T, p - d, c)) / (2 * d[i])
+            H_point[:, i] = (err(T, p + d, c) - err(T, p - d, c)) / (2 * d[i])
             d = np.zeros(3)
             d[i] = _STEP[i]
-            H_c[:, i] = (_error(measured, T, p, c + d) - _error(measured, T, p, c - d)) / (2 * d[i])
+            H_c[:, i] = (err(T, p, c + d) - err(T, p, c - d)) / (2 * d[i])
         H[0], H[1], H[2] = np.ascontiguousarray(H_pose), np.ascontiguousarray(H_point), np.ascontiguousarray(H_c)
     return error
 
@@ -76,9 +106,19 @@ def _callback(measured: FloatArray, this: gtsam.CustomFactor, values: gtsam.Valu
 def calibrated_shot_factor(
     level_key: int, target_key: int, measured_rae: FloatArray, sigmas_rae: FloatArray
 ) -> gtsam.CustomFactor:
-    noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_rae, float))
+    """The measured components of a polar shot (NaN: not measured) joined by the calibration."""
     measured = np.array(measured_rae, dtype=float)
-    return gtsam.CustomFactor(noise, [level_key, target_key, CALIBRATION_KEY], partial(_callback, measured))
+    rows = tuple(int(j) for j in np.flatnonzero(~np.isnan(measured)))
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_rae, float)[list(rows)])
+    callback = partial(_callback, _error, np.nan_to_num(measured), rows)
+    return gtsam.CustomFactor(noise, [level_key, target_key, CALIBRATION_KEY], callback)
+
+
+def calibrated_hdist_factor(level_key: int, target_key: int, hdist_m: float, sigma_m: float) -> gtsam.CustomFactor:
+    """A horizontal distance joined by the calibration's prism constant."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
+    callback = partial(_callback, _hdist_error, np.array([float(hdist_m)]), (0,))
+    return gtsam.CustomFactor(noise, [level_key, target_key, CALIBRATION_KEY], callback)
 
 
 @dataclass
@@ -120,32 +160,46 @@ class CalibratedSolution:
 def solve_with_calibration(
     log: CampaignLog, prior_sigmas: tuple[float, float, float] = DEFAULT_PRIOR_SIGMAS
 ) -> CalibratedSolution:
-    """Batch LM over the stops, the points and the calibration vector, started from the plain solution."""
+    """Batch LM over the stops, the points and the calibration vector, started from the plain solution.
+
+    The graph is ``build_graph``'s fast model (level poses, control, setups over marks, prisms at
+    target heights) with every shot's factors replaced by calibrated ones over the kinds it measured:
+    nothing of the log is left out.  Levelled logs only: the inclinometer offset is an error of the
+    levelling, which an instrument-frame log does not do."""
+    if log.shot_frame != "levelled":
+        raise GraphError(
+            f"{log.source}: calibration states need levelled shots (shot_frame {log.shot_frame!r}): "
+            "the inclinometer offset is an error of the levelling"
+        )
     start = solve(log, "batch")
-    keys = {name: station_key(i) for i, name in enumerate(log.stations)}
-    keys.update({name: point_key(i) for i, name in enumerate(log.points)})
+    built = start.built
     graph = gtsam.NonlinearFactorGraph()
-    initial = gtsam.Values()
-    for name in log.stations:
-        key = keys[name]
-        initial.insert(key, gtsam.Pose3(gtsam.Rot3.Yaw(start.yaw(name)), start.position(name)))
-        control = log.control.get(name)
-        if control is not None and control.yaw_rad is not None:
-            graph.add(factors.level_yaw_prior_factor(key, control.yaw_rad, control.sigma_yaw_rad))
-        else:
-            graph.add(factors.level_pin_factor(key))
-        if control is not None:
-            graph.add(factors.position_prior_factor(key, control.xyz_m, control.sigma_xyz_m))
-    for name in log.points:
-        initial.insert(keys[name], start.position(name))
-        control = log.control.get(name)
-        if control is not None:
-            graph.add(factors.point_prior_factor(keys[name], control.xyz_m, control.sigma_xyz_m))
+    for f in range(built.graph.size()):
+        graph.add(built.graph.at(f))
+    for i in range(log.n_shots):
+        for f, factor in _calibrated_factors(built, i).items():
+            graph.replace(f, factor)
+    initial = gtsam.Values(start.values)
     initial.insert(CALIBRATION_KEY, np.zeros(3))
     graph.add(
         gtsam.PriorFactorVector(CALIBRATION_KEY, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(np.array(prior_sigmas)))
     )
-    for i, (station, target) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
-        graph.add(calibrated_shot_factor(keys[station], keys[target], log.shots_rae[i], log.shot_sigmas_rae[i]))
     values = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm_params()).optimize()
-    return CalibratedSolution(values, gtsam.Marginals(graph, values), keys)
+    return CalibratedSolution(values, gtsam.Marginals(graph, values), dict(built.keys))
+
+
+def _calibrated_factors(built: BuiltGraph, shot: int) -> dict[int, gtsam.NonlinearFactor]:
+    """Shot ``shot``'s factors (index in ``built.graph`` -> replacement) with the calibration joined:
+    its polar shot's factor (on the prism variable when it has a target height) and its horizontal
+    distance (the shot's own slot when it measured nothing else)."""
+    log = built.log
+    station, end = built.keys[log.shot_station[shot]], built.keys[built.shot_end[shot]]
+    out: dict[int, gtsam.NonlinearFactor] = {}
+    rae = np.asarray(log.shots_rae[shot], float)
+    if not np.isnan(rae).all():
+        out[built.shot_factor_index[shot]] = calibrated_shot_factor(station, end, rae, log.shot_sigmas_rae[shot])
+    f = built.hdist_factor_index.get(shot)
+    if f is not None:
+        hd, sigma = float(log.shot_hdist_m[shot]), float(log.shot_sigma_hdist_m[shot])
+        out[f] = calibrated_hdist_factor(station, end, hd, sigma)
+    return out

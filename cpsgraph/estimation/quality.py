@@ -17,9 +17,9 @@ pins, odometry, ICP) contributes the rows GTSAM's own linearisation gives.  From
   an unknown whose pivot falls below ``RANK_PIVOT`` (its precision given the unknowns nearer the
   datum, relative to its precision with all others known) is named as under-determined.
 
-New observation kinds plug in through :data:`SHOT_MODELS`: a function that, given the station
-pose, the target point and the measured (range, azimuth, elevation), returns the error
-(predicted - measured, azimuth wrapped) and its Jacobians wrt the two tangent spaces.
+Observation kinds (what each is, its unit, whether it depends on heights) and their measurement
+functions come from the registry, :mod:`cpsgraph.estimation.kinds`; :data:`SHOT_MODELS` is its
+polar-shot model per frame.
 """
 
 from __future__ import annotations
@@ -36,12 +36,13 @@ import scipy.sparse as sp
 from scipy import stats
 
 from cpsgraph.errors import GraphError
+from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph
-from cpsgraph.estimation.factors import hdist_error_and_jacobians, shot_error_and_jacobians
-from cpsgraph.geometry import FloatArray, shot_jacobians, wrap_angle
+from cpsgraph.estimation.factors import body_shot_error_and_jacobians, hdist_error_and_jacobians
+from cpsgraph.geometry import FloatArray
 
-COMPONENTS = ("range", "azimuth", "elevation", "hdistance")  # hdistance: the horizontal distance (format 2)
-HDISTANCE = 3
+COMPONENTS = kinds.NAMES  # the registry's kinds: range, azimuth, elevation, hdistance (format 2)
+HDISTANCE = kinds.HDISTANCE.index
 POWER_BETA = 0.8  # Baarda's usual power of the w-test (the issue's β = 0.8)
 DEFAULT_ALPHA = 0.05  # global test
 DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
@@ -64,31 +65,13 @@ TIGHT_WHITENED = 1e5
 VOID_WHITENED = 1e-3
 _CHUNK = 256  # right-hand sides per sparse solve batch (external reliability)
 
-ShotModel = Callable[[gtsam.Pose3, FloatArray, FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
+ShotModel = kinds.ShotModel
 
 
-def instrument_shot_error_and_jacobians(
-    T_world_body: gtsam.Pose3, p_world_target: FloatArray, measured_rae: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """A shot measured in the stop's tilted body frame: h = shot of R^T (p - t).
+# The one instrument-frame shot model (the graph's factors use it too); kept under this name.
+instrument_shot_error_and_jacobians = body_shot_error_and_jacobians
 
-    Tangent [ω, v] of T·Exp(ξ): d_body' ≈ d_body + [d_body]× ω - v, so ∂d/∂ω = [d]×, ∂d/∂v = -I."""
-    R = T_world_body.rotation().matrix()
-    d = R.T @ (np.asarray(p_world_target, float) - T_world_body.translation())
-    r = float(np.linalg.norm(d))
-    predicted = np.array([r, math.atan2(d[1], d[0]), math.atan2(d[2], math.hypot(d[0], d[1]))])
-    error = predicted - np.asarray(measured_rae, float)
-    error[1] = wrap_angle(error[1])
-    _, _, H_d = shot_jacobians(np.zeros(3), d)
-    skew = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
-    H_pose = np.hstack([H_d @ skew, -H_d])
-    return error, H_pose, H_d @ R.T
-
-
-SHOT_MODELS: dict[str, ShotModel] = {
-    "levelled": shot_error_and_jacobians,  # depends on position and yaw only (level or body pose)
-    "instrument": instrument_shot_error_and_jacobians,
-}
+SHOT_MODELS: dict[str, ShotModel] = kinds.RAE_MODELS  # levelled: position and yaw only; instrument: body pose
 
 
 def shot_frame(built: BuiltGraph) -> str:
@@ -445,7 +428,7 @@ def _shot_rows(
             [0.0, 0.0, _height_to_add(built, i, keys, heights)]
         )
         error, H_pose, H_point = model(values.atPose3(keys[0]), p_prism, np.nan_to_num(observed))
-        kept = [c for c in range(3) if (i, c) not in excluded and math.isfinite(observed[c])]
+        kept = [k.index for k in kinds.SHOT_RAE if (i, k.index) not in excluded and math.isfinite(observed[k.index])]
         s = np.asarray(sigmas, float)[kept]
         H_pose, H_point, e = H_pose[kept] / s[:, None], H_point[kept] / s[:, None], error[kept] / s
         for c in kept:

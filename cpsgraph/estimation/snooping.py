@@ -20,6 +20,7 @@ import numpy as np
 from scipy import stats
 
 from cpsgraph.errors import CpsError, GraphError
+from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.factors import hdist_factor, void_factor
 from cpsgraph.estimation.quality import (
@@ -120,7 +121,14 @@ def _copy(built: BuiltGraph, values: gtsam.Values) -> BuiltGraph:
 
 
 def measured_components(built: BuiltGraph, shot: int) -> list[int]:
-    return [c for c in range(3) if np.isfinite(built.log.shots_rae[shot][c])]
+    """The polar-shot components (range, azimuth, elevation) shot ``shot`` measured: the rows of its
+    shot factor.  Every kind it measured (the horizontal distance too) is :func:`measured_kinds`."""
+    return [k.index for k in kinds.SHOT_RAE if np.isfinite(k.values(built.log)[shot])]
+
+
+def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:
+    """Every kind shot ``shot`` measured (registry indices): what removing the whole shot removes."""
+    return kinds.measured_kinds(built.log, shot)
 
 
 def without(built: BuiltGraph, excluded: set[tuple[int, int]], values: gtsam.Values) -> BuiltGraph:
@@ -203,8 +211,14 @@ def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> 
     return Solution(solving, "batch", best[1], time.perf_counter() - start, best[2])
 
 
+def observation_factor_ids(built: BuiltGraph) -> set[int]:
+    """Index in ``built.graph`` of every factor that carries observations of a shot: the shot's own
+    factor and its separate horizontal-distance factor (every other factor is a prior, tie or pin)."""
+    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+
+
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
-    shots = set(shot_factor_ids(built))
+    shots = observation_factor_ids(built)  # GNC may reject these; the rest are known inliers
     params = gtsam.GncLMParams(lm_params())
     params.setLossType(gtsam.GncLossType.TLS)
     params.setKnownInliers([f for f in range(built.graph.size()) if f not in shots])
@@ -217,7 +231,11 @@ def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Soluti
             f"--robust gnc failed ({str(exc).strip().splitlines()[0]}); it needs the fast model's C++ factors"
         ) from None
     weights = np.asarray(optimizer.getWeights())
-    logger.info("GNC: %d of %d shots rejected (weight < 0.5)", int((weights[list(shots)] < 0.5).sum()), len(shots))
+    logger.info(
+        "GNC: %d of %d observation factors rejected (weight < 0.5)",
+        int((weights[sorted(shots)] < 0.5).sum()),
+        len(shots),
+    )
     return Solution(built, "batch", values, time.perf_counter() - start, 0)
 
 
@@ -497,7 +515,7 @@ def _accepted_swap(
     if not swaps:
         return None
     vtpv, i, j = swaps[0]
-    both = state.excluded | {(k, c) for k in (i, j) for c in measured_components(state.built, k)}
+    both = state.excluded | {(k, c) for k in (i, j) for c in measured_kinds(state.built, k)}
     q = len(both) - len(state.excluded)
     try:
         swapped = _swapped(state.built, i, j)

@@ -13,11 +13,13 @@ import copy
 import json
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import COMPONENTS, DEFAULT_ALPHA, adjust, w_correlations
@@ -252,21 +254,33 @@ def blunder_trial(
     return out
 
 
-def mdb_trial(seed: int, size_in_mdb: float, n_stops: int = 12) -> dict[str, object]:
+def with_bias(log: CampaignLog, shot: int, component: str, bias: float) -> CampaignLog:
+    """A copy of ``log`` with ``bias`` (the component's unit) added to one shot's component, any
+    observation kind (the registry says where the log keeps it)."""
+    entry = kinds.kind(component)
+    return entry.with_value(log, shot, float(entry.values(log)[shot]) + bias)
+
+
+def mdb_trial(
+    seed: int,
+    size_in_mdb: float,
+    n_stops: int = 12,
+    prepare: Callable[[SimulatedCampaign], CampaignLog] | None = None,
+) -> dict[str, object]:
     """A bias of ``size_in_mdb`` times its own MDB on one random component (of redundancy > 0.05).
     detected: the global test fails; found: the DIA's first adapted hypothesis is that component
     (a one-component hypothesis); in_hypothesis: or a whole-shot hypothesis containing it;
-    found_or_inseparable: or a component whose w the tests cannot tell from it (|ρ| >= 0.99)."""
+    found_or_inseparable: or a component whose w the tests cannot tell from it (|ρ| >= 0.99).
+    ``prepare``: the log to test made from the simulated campaign (e.g. with horizontal distances)."""
     campaign = simulate(qc_scenario(seed, n_stops))
+    clean_log = campaign.log if prepare is None else prepare(campaign)
     rng = np.random.default_rng(seed + 7)
-    built = build_graph(campaign.log)
+    built = build_graph(clean_log)
     values = solve_built(built).values
     clean = adjust(built, values)
     eligible = [c for c in clean.components if c.redundancy > 0.05]
     target = eligible[int(rng.integers(len(eligible)))]
-    c_index = COMPONENTS.index(target.component)
-    log = copy.deepcopy(campaign.log)
-    log.shots_rae[target.shot, c_index] += float(rng.choice([-1.0, 1.0])) * size_in_mdb * target.mdb
+    log = with_bias(clean_log, target.shot, target.component, float(rng.choice([-1.0, 1.0])) * size_in_mdb * target.mdb)
     biased = build_graph(log)
     first = adjust(biased, solve_built(biased).values)
     snooped = solve_with_quality_control(biased, snoop=True)

@@ -1,0 +1,166 @@
+"""The observation kinds a shot can measure: one entry per kind, every fact about it in one place.
+
+A shot of the log measures some of range, azimuth, elevation and horizontal distance (NaN: not
+measured).  Everything that used to be repeated per kind -- its name in observations.csv, its unit,
+whether it is a length, whether it depends on the instrument/target heights, its shots.csv columns,
+where its default sigma comes from, its gama-local element -- is read from :data:`KINDS`.  The
+measurement functions (a GTSAM pose, hence the estimation layer) are in
+``cpsgraph.estimation.kinds``, keyed by the same names.
+
+Adding a kind: an entry here (``field`` / ``sigma_field`` name the log's arrays) and its
+measurement function in ``cpsgraph.estimation.kinds``; ``tests/test_kinds.py`` runs its checks
+over every entry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from cpsgraph.geometry import FloatArray
+
+if TYPE_CHECKING:  # the log imports this module for its facts; only type hints go the other way
+    from cpsgraph.campaign.log import CampaignLog
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One observation kind of a shot."""
+
+    name: str  # the component's name in observations.csv, report.html and summary.json
+    index: int  # its column in :func:`measured_values` / :func:`measured_mask` (registry order)
+    unit: str  # SI unit of the log's value: "m" or "rad"
+    is_length: bool  # a distance (reported in mm; a prism constant or an EDM scale acts on it)
+    depends_on_heights: bool  # changes with the instrument height above a mark or the target height
+    log_column: str  # shots.csv column of the measured value
+    sigma_column: str  # shots.csv column of its sigma
+    default_sigma: str  # where an empty sigma cell takes its value (log.yaml total_station / datasheet)
+    gama_elements: tuple[str, ...]  # gama-local element(s) it is read from and exported as
+    field: str  # the CampaignLog array holding its values (NaN: not measured) ...
+    sigma_field: str  # ... and its sigmas
+    column: int | None  # the column in those arrays when they hold several kinds ((N, 3) shots_rae)
+
+    @property
+    def report_scale(self) -> tuple[float, str]:
+        """Factor and unit the report shows residuals, sigmas and MDBs in (mm for a length, mrad for
+        an angle: both 1e-3 of the SI unit)."""
+        return (1000.0, "mm") if self.is_length else (1000.0, "mrad")
+
+    def _read(self, log: CampaignLog, name: str) -> FloatArray:
+        array = np.asarray(getattr(log, name), float)
+        return array if self.column is None else array.reshape(log.n_shots, -1)[:, self.column]
+
+    def values(self, log: CampaignLog) -> FloatArray:
+        """(N,) the measured value of every shot, NaN where not measured."""
+        return self._read(log, self.field)
+
+    def sigmas(self, log: CampaignLog) -> FloatArray:
+        """(N,) its sigma (NaN where not measured)."""
+        return self._read(log, self.sigma_field)
+
+    def with_value(self, log: CampaignLog, shot: int, value: float) -> CampaignLog:
+        """A copy of ``log`` whose shot ``shot`` measured ``value`` of this kind (a bias, a blunder)."""
+        array = np.array(getattr(log, self.field), float)
+        if self.column is None:
+            array[shot] = value
+        else:
+            array[shot, self.column] = value
+        return replace(log, **{self.field: array})
+
+
+KINDS: tuple[Kind, ...] = (
+    Kind(
+        "range",
+        0,
+        "m",
+        True,
+        True,  # a slope distance between the instrument's axis and the prism: both heights enter
+        "range_m",
+        "sigma_range_m",
+        "total_station sigma_range_constant_m + sigma_range_ppm x range",
+        ("s-distance",),
+        "shots_rae",
+        "shot_sigmas_rae",
+        0,
+    ),
+    Kind(
+        "azimuth",
+        1,
+        "rad",
+        False,
+        False,  # a horizontal angle: the same at any height on the vertical through a point
+        "azimuth_rad",
+        "sigma_azimuth_rad",
+        "total_station sigma_azimuth_arcsec",
+        ("direction", "azimuth"),
+        "shots_rae",
+        "shot_sigmas_rae",
+        1,
+    ),
+    Kind(
+        "elevation",
+        2,
+        "rad",
+        False,
+        True,  # up from the instrument's horizon to the prism: both heights enter
+        "elevation_rad",
+        "sigma_elevation_rad",
+        "total_station sigma_elevation_arcsec",
+        ("z-angle",),
+        "shots_rae",
+        "shot_sigmas_rae",
+        2,
+    ),
+    Kind(
+        "hdistance",
+        3,
+        "m",
+        True,
+        False,  # the world-horizontal length of the offset: the heights move along the vertical
+        "hdist_m",
+        "sigma_hdist_m",
+        "total_station sigma of a range of that length",
+        ("distance",),
+        "shot_hdist_m",
+        "shot_sigma_hdist_m",
+        None,
+    ),
+)
+NAMES: tuple[str, ...] = tuple(k.name for k in KINDS)
+BY_NAME: dict[str, Kind] = {k.name: k for k in KINDS}
+# The three components of the instrument's polar shot, in the order of ``CampaignLog.shots_rae``.
+SHOT_RAE: tuple[Kind, ...] = KINDS[:3]
+HDISTANCE = BY_NAME["hdistance"]
+assert all(k.index == i for i, k in enumerate(KINDS)), "a kind's index is its place in KINDS"
+
+
+def kind(name: str) -> Kind:
+    """The entry of a component name (observations.csv); KeyError for a name no kind has."""
+    return BY_NAME[name]
+
+
+def index_of(name: str) -> int:
+    """Column of a component name in :func:`measured_values` (the ``(shot, component)`` pairs of the QC)."""
+    return BY_NAME[name].index
+
+
+def measured_values(log: CampaignLog) -> FloatArray:
+    """(N, len(KINDS)) every kind's measured value, NaN where the shot did not measure it."""
+    return np.column_stack([k.values(log) for k in KINDS]) if log.n_shots else np.zeros((0, len(KINDS)))
+
+
+def measured_sigmas(log: CampaignLog) -> FloatArray:
+    """(N, len(KINDS)) every kind's sigma, in the order of :func:`measured_values`."""
+    return np.column_stack([k.sigmas(log) for k in KINDS]) if log.n_shots else np.zeros((0, len(KINDS)))
+
+
+def measured_mask(log: CampaignLog) -> np.ndarray:
+    """(N, len(KINDS)) bool: which kinds each shot measured."""
+    return ~np.isnan(measured_values(log))
+
+
+def measured_kinds(log: CampaignLog, shot: int) -> list[int]:
+    """Indices of the kinds shot ``shot`` measured."""
+    return [k.index for k in KINDS if np.isfinite(k.values(log)[shot])]

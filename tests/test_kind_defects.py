@@ -1,0 +1,138 @@
+"""Five places that knew only range, azimuth and elevation and went wrong for the horizontal
+distance (issue 22), each checked against an independent count or the simulation's truth."""
+
+from __future__ import annotations
+
+import copy
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.cli import main
+from cpsgraph.errors import GraphError
+from cpsgraph.estimation.build import build_graph
+from cpsgraph.estimation.calibration import solve_with_calibration
+from cpsgraph.estimation.snooping import robust_solve, solve_with_quality_control
+from cpsgraph.estimation.solve import solve_built
+from cpsgraph.geometry import predict_shot
+from cpsgraph.sim.simulate import SimulatedCampaign, simulate
+from cpsgraph.studies.quality_control import inject, mdb_trial, qc_scenario
+
+NETWORK = Path(__file__).parent / "data" / "gama" / "gama-local.gkf"
+SIGMA_HDIST_M = 0.003
+
+
+def with_hdist(campaign: SimulatedCampaign, seed: int = 3) -> CampaignLog:
+    """The campaign's log with every shot's horizontal distance, from the simulation's truth plus
+    noise of SIGMA_HDIST_M (an observation independent of the range the log already has)."""
+    log = copy.deepcopy(campaign.log)
+    rng = np.random.default_rng(seed)
+    true = [
+        float(np.hypot(*(campaign.p_world_point[t] - campaign.T_world_station[s].translation())[:2]))
+        for s, t in zip(log.shot_station, log.shot_target, strict=True)
+    ]
+    log.shot_hdist_m = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
+    log.shot_sigma_hdist_m = np.full(log.n_shots, SIGMA_HDIST_M)
+    return log
+
+
+@pytest.fixture(scope="module")
+def campaign() -> SimulatedCampaign:
+    return simulate(qc_scenario(11, n_stops=8))
+
+
+def test_import_gama_counts_the_horizontal_distances(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Gama's own summary of gama-local: 46 directions + 23 distances = 69 observations (46 before)."""
+    argv = sys.argv
+    sys.argv = ["cpsgraph", "import", "gama", str(NETWORK), "--out", str(tmp_path / "log")]
+    try:
+        main()
+    except SystemExit as exc:
+        assert exc.code in (0, None)
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr().out
+    assert "12 points, 69 observations" in " ".join(out.split()), out
+
+
+def test_swap_acceptance_removes_both_shots_horizontal_distances(campaign) -> None:
+    """ "Both shots removed" means every observation of the two shots: q = 2 x 4 (range, azimuth,
+    elevation, horizontal distance), not 6; the undone swap gives the clean log's solution."""
+    log = with_hdist(campaign)
+    clean = solve_built(build_graph(log))
+    injected = inject(campaign, "swap", np.random.default_rng(5))
+    swapped = copy.deepcopy(log)
+    swapped.shot_target = list(injected.log.shot_target)  # the same two names exchanged
+    snooped = solve_with_quality_control(build_graph(swapped), snoop=True)
+    (hypothesis,) = snooped.adjustment.hypotheses
+    assert hypothesis["kind"] == "swap"
+    assert hypothesis["q"] == 8
+    assert snooped.adjustment.global_test.passed
+    for name in clean.stations:
+        np.testing.assert_allclose(snooped.solution.position(name), clean.position(name), atol=1e-6)
+
+
+def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign, monkeypatch) -> None:
+    """GNC's known inliers are the priors, ties and pins only: a horizontal distance of a complete
+    shot (its own factor beside the shot's) is an observation GNC may down-weight."""
+    built = build_graph(with_hdist(campaign))
+    separate = [i for i, f in built.hdist_factor_index.items() if built.shot_factor_index[i] != f]
+    assert len(separate) == built.log.n_shots  # every shot complete: each hd is a factor of its own
+    seen: list[list[int]] = []
+
+    def capture(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: gtsam.GncLMParams) -> None:
+        seen.append(list(params.knownInliers))
+        raise RuntimeError("captured")
+
+    monkeypatch.setattr(gtsam, "GncLMOptimizer", capture)
+    least_squares = solve_built(built)
+    with pytest.raises(GraphError, match="captured"):
+        robust_solve(built, "gnc", least_squares)
+    (inliers,) = seen
+    observations = set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
+    assert observations.isdisjoint(inliers)
+    assert set(inliers) | observations == set(range(built.graph.size()))
+
+
+def test_mdb_trial_biases_a_horizontal_distance() -> None:
+    """A bias of 4 MDB on a horizontal distance (the trial's random pick at seed 4, format 2 log):
+    detected, and the component it names is the horizontal distance (an index past shots_rae before)."""
+    result = mdb_trial(4, 4.0, n_stops=6, prepare=with_hdist)
+    assert result["component"] == "hdistance"
+    assert result["detected"]
+
+
+def test_calibration_keeps_horizontal_distances_and_target_heights(campaign) -> None:
+    """The calibrated solve is build_graph's graph: the horizontal distances see the prism constant
+    too (its sigma shrinks with them: they were left out before), and a target height is a prism
+    above the point, not the point (1.5 m off before)."""
+    k_true = 0.004  # a prism constant: + k on every slope distance, + k cos(el) on every reduced hd
+    plain = copy.deepcopy(campaign.log)
+    plain.shots_rae[:, 0] += k_true
+    log = with_hdist(campaign)
+    log.shots_rae[:, 0] += k_true
+    log.shot_hdist_m = log.shot_hdist_m + k_true * np.cos(log.shots_rae[:, 2])
+    cal, without_hd = solve_with_calibration(log), solve_with_calibration(plain)
+    sigma_k = float(np.sqrt(cal.calibration_covariance[0, 0]))
+    assert abs(cal.calibration[0] - k_true) < 4 * sigma_k
+    assert sigma_k < 0.9 * float(np.sqrt(without_hd.calibration_covariance[0, 0]))
+    # target heights: 1.5 m prisms, the shots simulated to them (the log's own noise kept)
+    tall = copy.deepcopy(campaign.log)
+    tall.shot_target_height_m = np.full(tall.n_shots, 1.5)
+    up = np.array([0.0, 0.0, 1.5])
+    for i, (s, t) in enumerate(zip(tall.shot_station, tall.shot_target, strict=True)):
+        T, p = campaign.T_world_station[s], campaign.p_world_point[t]
+        noise = tall.shots_rae[i] - _level_shot(T, p)
+        tall.shots_rae[i] = _level_shot(T, p + up) + noise
+    cal = solve_with_calibration(tall)
+    for t in set(tall.shot_target):
+        error_m = np.asarray(cal.values.atPoint3(cal.keys[t])) - campaign.p_world_point[t]
+        assert np.linalg.norm(error_m) < 0.05, t
+
+
+def _level_shot(T: gtsam.Pose3, p: np.ndarray) -> np.ndarray:
+    return predict_shot(T.translation(), T.rotation().yaw(), p)
