@@ -7,7 +7,8 @@ One thin orchestrator over the stages (each a small function, named as in the da
 ``cpsgraph run`` writes its simulated campaign as a folder and calls :func:`map_into` on it: a real
 campaign and a simulated one go through exactly this code.
 
-CPS steps (the TUM timestamps and the recording's timeline): the log's own definition — consecutive
+TUM timestamps: seconds from the folder's optional ``stop_times.csv``, else CPS steps (said in the
+file's header).  CPS steps (the recording's timeline): the log's own definition — consecutive
 ``shots.csv`` rows with the same station form one step, numbered from 0.  A stop is stamped with
 its first step, a prism with the step that first shoots it, a scan with its stop's last step.
 """
@@ -285,6 +286,8 @@ def place_scans(
         out_dir / "map.laz",
         out_dir / "map.e57",
         on_scan,
+        crs_wkt=folder.grid.wkt if folder.grid is not None else "",
+        horizontal_scale=folder.grid.scale_factor if folder.grid is not None else 1.0,
     )
     figures = accuracy.figures() if accuracy is not None else {}
     if accuracy is not None:
@@ -327,7 +330,13 @@ def write_recording_stage(
     ]
     mesh = truth.scene_mesh if truth is not None else None
     write_recording(
-        path, mesh, stops, shots, placed.recording_clouds, _stride(placed.map_points, options.recording_max_map_points)
+        path,
+        mesh,
+        stops,
+        shots,
+        placed.recording_clouds,
+        _stride(placed.map_points, options.recording_max_map_points),
+        crs=folder.grid.crs if folder.grid is not None else "",
     )
 
 
@@ -495,6 +504,8 @@ def map_into(
             "n_map_points": int(len(placed.map_points)),
             "map_voxel_m": options.voxel_m,
         }
+        if folder.grid is not None:  # campaign.yaml crs: every coordinate is the CRS's (campaign/crs.py)
+            summary["crs"] = folder.grid.summary()
         if truth is not None:
             write_tum(out_dir / "trajectory_truth.tum", stamps, [truth.T_world_station[s] for s in scan_stations])
             note_in_tum_header(out_dir / "trajectory_truth.tum", stamp_note)

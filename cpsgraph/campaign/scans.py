@@ -28,6 +28,10 @@ return, comma-separated with this header (``intensity`` and ``time_s`` may be le
 the rig's ``[min_range_m, max_range_m]`` (no echo: the LMS200 reports 0 or its overflow code) and points
 inside the rig's body mask (the robot itself) are dropped.
 
+With a rig, points farther than its ``max_range_m`` are dropped from every format and counted
+(``Scan.n_beyond_max_range``; a scan with none within range is not in the scanner frame and refused
+saying so); PCD field names are read in any case (PDAL writes ``X Y Z``).
+
 Every scan is read completely or refused: :class:`~cpsgraph.errors.MappingError`, one line naming the
 file.  Refused by name: anything but a regular file (a folder, a device such as ``/dev/zero``, a fifo), a
 dangling symlink (a drive not mounted) and a symlink loop; a PLY or PCD whose header declares more (or
