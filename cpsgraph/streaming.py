@@ -77,11 +77,16 @@ def stream_campaign_map(
     e57_path: str | Path | None = None,
     on_scan: Callable[[str, Any, Any], None] | None = None,
     crs_wkt: str = "",
+    horizontal_scale: float = 1.0,
 ) -> StreamResult:
     """Map the scans of ``stops`` (``(station, scan file)``) with the poses ``T_world_body[station]``.
 
     ``crs_wkt``: the coordinate reference system of the world frame (OGC WKT), written into ``map.laz``
-    and ``map.e57``; empty: a local frame (no CRS in the files)."""
+    and ``map.e57``; empty: a local frame (no CRS in the files).  ``horizontal_scale``: the grid's point
+    scale factor ``k`` of a campaign in a projected CRS (:mod:`cpsgraph.campaign.crs`): a scan measures
+    ground distances, so its points go to the world as ``t + diag(k, k, 1) R p`` (world axes; the poses
+    are already on the grid), and ``map.e57`` stores ``R^T diag(k, k, 1) R p`` in the scanner frame so
+    that its rigid pose puts them at the same grid coordinates.  1: a local frame, points unchanged."""
     missing = [station for station, _ in stops if station not in T_world_body]
     if missing:
         raise MappingError(f"no pose for scanned station(s) {', '.join(missing[:5])}")
@@ -95,7 +100,8 @@ def stream_campaign_map(
             laz = stack.enter_context(open_laz_writer(laz_path, bounds_xyz_m=bounds, crs_wkt=crs_wkt))
             outputs.append(("laz", _laz_writer(laz)))
         if e57_path is not None:
-            outputs.append(("e57", _e57_writer(stack.enter_context(open_e57_writer(e57_path, crs_wkt=crs_wkt)))))
+            e57 = stack.enter_context(open_e57_writer(e57_path, crs_wkt=crs_wkt))
+            outputs.append(("e57", _e57_writer(e57, horizontal_scale)))
         writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
         with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
             for scan_id, (station, path) in enumerate(stops):
@@ -106,7 +112,7 @@ def stream_campaign_map(
                     "transform",
                     transform_points,
                     scan.points_scanner_xyz,
-                    T_world_scanner[:3, :3],
+                    _grid_scaled(horizontal_scale) @ T_world_scanner[:3, :3],
                     T_world_scanner[:3, 3],
                 )
                 item = (scan_id, station, scan, points_world, T_world_scanner)
@@ -168,11 +174,20 @@ def _voxeliser(voxel_map: StreamingVoxelMap) -> Callable[[Item], None]:
     return add
 
 
-def _e57_writer(e57: Any) -> Callable[[Item], None]:
+def _grid_scaled(horizontal_scale: float) -> np.ndarray:
+    """``diag(k, k, 1)``: ground to grid in world axes."""
+    return np.diag([horizontal_scale, horizontal_scale, 1.0])
+
+
+def _e57_writer(e57: Any, horizontal_scale: float = 1.0) -> Callable[[Item], None]:
     def write(item: Item) -> None:
         _, station, scan, _, T_world_scanner = item
         if len(scan):  # E57 holds no empty scan: a stop that saw nothing is left out
-            e57.append(station, scan.points_scanner_xyz, T_world_scanner, scan.intensity)
+            points = scan.points_scanner_xyz
+            if horizontal_scale != 1.0:  # R^T diag(k, k, 1) R p: the rigid pose then gives the grid points
+                R = T_world_scanner[:3, :3]
+                points = points @ (R.T @ _grid_scaled(horizontal_scale) @ R).T
+            e57.append(station, points, T_world_scanner, scan.intensity)
 
     return write
 

@@ -131,7 +131,9 @@ def test_map_files_are_the_origin_runs_shifted(maps: dict[str, Path], shift: str
     shift_m = SHIFTS_M[shift]
     reference, moved = maps["origin"], maps[shift]
     # map.ply: float64 voxel centroids, in the same order (the voxel grid is world-anchored)
-    np.testing.assert_allclose(read_ply(moved / "map.ply") - shift_m, read_ply(reference / "map.ply"), atol=TOLERANCE_M)
+    np.testing.assert_allclose(
+        read_ply(moved / "map.ply") - shift_m, read_ply(reference / "map.ply"), rtol=0, atol=TOLERANCE_M
+    )
     # map.laz: every raw point, 0.1 mm steps around an offset in whole metres: the same grid
     laz_ref, laz = read_laz(reference / "map.laz"), read_laz(moved / "map.laz")
     np.testing.assert_array_equal(laz.scan_id, laz_ref.scan_id)
@@ -139,14 +141,16 @@ def test_map_files_are_the_origin_runs_shifted(maps: dict[str, Path], shift: str
     # map.e57: scanner-frame points (unchanged) and double poses
     for scan, scan_ref in zip(read_e57_scans(moved / "map.e57"), read_e57_scans(reference / "map.e57"), strict=True):
         np.testing.assert_array_equal(scan.points_scanner_xyz, scan_ref.points_scanner_xyz)
-        np.testing.assert_allclose(scan.T_world_scanner[:3, 3] - shift_m, scan_ref.T_world_scanner[:3, 3], atol=1e-6)
-        np.testing.assert_allclose(scan.T_world_scanner[:3, :3], scan_ref.T_world_scanner[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(
+            scan.T_world_scanner[:3, 3] - shift_m, scan_ref.T_world_scanner[:3, 3], rtol=0, atol=1e-6
+        )
+        np.testing.assert_allclose(scan.T_world_scanner[:3, :3], scan_ref.T_world_scanner[:3, :3], rtol=0, atol=1e-9)
     for name in ("trajectory_estimate.tum", "trajectory_truth.tum"):
         stamps, poses = read_tum(moved / name)
         stamps_ref, poses_ref = read_tum(reference / name)
         np.testing.assert_array_equal(stamps, stamps_ref)
         np.testing.assert_allclose(poses[:, :3, 3] - shift_m, poses_ref[:, :3, 3], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(poses[:, :3, :3], poses_ref[:, :3, :3], atol=1e-9)
+        np.testing.assert_allclose(poses[:, :3, :3], poses_ref[:, :3, :3], rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("shift", list(SHIFTS_M))
@@ -199,7 +203,7 @@ def test_map_laz_is_valid_las_1_4_single_returns(tmp_path: Path) -> None:
     las = laspy.read(tmp_path / "m.laz")
     assert str(las.header.version) == "1.4" and las.header.point_format.id == 6
     assert np.all(np.asarray(las.return_number) == 1) and np.all(np.asarray(las.number_of_returns) == 1)
-    np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), points, atol=1e-9)
+    np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), points, rtol=0, atol=1e-9)
     assert not las.header.global_encoding.wkt  # no CRS given: a local frame
 
 
@@ -208,3 +212,209 @@ def test_tum_keeps_every_digit_at_ecef_size(tmp_path: Path) -> None:
     T[:3, 3] = [6_378_137.123456789, -4_000_000.000001, 12_345.678901]
     write_tum(tmp_path / "t.tum", [0.0], [T])
     np.testing.assert_array_equal(read_tum(tmp_path / "t.tum")[1][0, :3, 3], T[:3, 3])
+
+
+# ----------------------------------------------------------------------------- (2) the CRS
+
+ZONE_33N = "EPSG:32633"  # WGS 84 / UTM zone 33N: central meridian 15 deg E, k0 0.9996, false easting 500 km
+WGS84_A_M, WGS84_F = 6_378_137.0, 1.0 / 298.257223563
+
+
+def snyder_utm_factors(lon_deg: float, lat_deg: float, lon0_deg: float = 15.0) -> tuple[float, float]:
+    """Point scale factor and convergence of a transverse Mercator on WGS 84 from the series in Snyder,
+    "Map Projections: A Working Manual" (USGS PP 1395, 1987), p. 61 (k, eq. 8-11), and the convergence
+    series gamma = dlam sin(phi) [1 + (dlam cos phi)^2 / 3 (1 + 3 eta^2 + 2 eta^4) + (dlam cos phi)^4 / 15
+    (2 - tan^2 phi)] (Bowring's form): independent of PROJ."""
+    k0 = 0.9996
+    e2 = WGS84_F * (2.0 - WGS84_F)
+    ep2 = e2 / (1.0 - e2)
+    phi, dlam = np.radians(lat_deg), np.radians(lon_deg - lon0_deg)
+    T, C, A = np.tan(phi) ** 2, ep2 * np.cos(phi) ** 2, dlam * np.cos(phi)
+    k = k0 * (
+        1
+        + (1 + C) * A**2 / 2
+        + (5 - 4 * T + 42 * C + 13 * C**2 - 28 * ep2) * A**4 / 24
+        + (61 - 148 * T + 16 * T**2) * A**6 / 720
+    )
+    gamma = dlam * np.sin(phi) * (1 + A**2 / 3 * (1 + 3 * C + 2 * C**2) + A**4 / 15 * (2 - T))
+    return float(k), float(gamma)
+
+
+def finite_difference_factors(easting_m: float, northing_m: float) -> tuple[float, float]:
+    """k and gamma from the projection itself: geodesic steps of 10 m north, south, east and west
+    (pyproj.Geod, the ellipsoid's own distance) projected to the grid (pyproj.Transformer): grid length /
+    geodesic length (central differences: k's change along a step cancels), and the grid direction of
+    true north (counter-clockwise from grid north)."""
+    import pyproj
+
+    to_geographic = pyproj.Transformer.from_crs(ZONE_33N, "EPSG:4326", always_xy=True)
+    to_grid = pyproj.Transformer.from_crs("EPSG:4326", ZONE_33N, always_xy=True)
+    geod = pyproj.Geod(ellps="WGS84")
+    lon, lat = to_geographic.transform(easting_m, northing_m)
+    step_m = 10.0
+
+    def grid_step(azimuth_deg: float) -> np.ndarray:
+        ends = [geod.fwd(lon, lat, azimuth_deg + turn, step_m / 2)[:2] for turn in (0.0, 180.0)]
+        (e1, n1), (e0, n0) = (to_grid.transform(*end) for end in ends)
+        return np.array([e1 - e0, n1 - n0])
+
+    north, east = grid_step(0.0), grid_step(90.0)
+    k = 0.5 * (np.linalg.norm(north) + np.linalg.norm(east)) / step_m
+    return float(k), float(np.arctan2(-north[0], north[1]))
+
+
+@pytest.mark.parametrize(
+    "easting_m, northing_m", [(500_000.0, 4_000_000.0), (300_000.0, 5_000_000.0), (750_000.0, 6_500_000.0)]
+)
+def test_scale_factor_and_convergence_against_the_projection(easting_m: float, northing_m: float) -> None:
+    from cpsgraph.campaign.crs import grid_factors, resolve_crs
+
+    k, gamma_rad, lon_deg, lat_deg = grid_factors(resolve_crs(ZONE_33N, "test"), easting_m, northing_m)
+    k_fd, gamma_fd = finite_difference_factors(easting_m, northing_m)
+    k_snyder, gamma_snyder = snyder_utm_factors(lon_deg, lat_deg)
+    # measured: within 4e-11 of the finite differences, 1e-10 of Snyder's series (truncated at A^6)
+    assert k == pytest.approx(k_fd, abs=3e-10) and k == pytest.approx(k_snyder, abs=3e-10)
+    assert gamma_rad == pytest.approx(gamma_fd, abs=1e-9) and gamma_rad == pytest.approx(gamma_snyder, abs=1e-9)
+    if easting_m == 500_000.0:  # on the central meridian: k0 and no convergence
+        assert k == pytest.approx(0.9996, abs=1e-10) and abs(gamma_rad) < 1e-12
+
+
+def set_crs(campaign: Path, crs: str) -> Path:
+    """``campaign.yaml`` with ``crs`` set."""
+    import yaml
+
+    path = campaign / "campaign.yaml"
+    info = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    path.write_text(yaml.safe_dump({**info, "crs": crs}, sort_keys=False), encoding="utf-8")
+    return campaign
+
+
+GRID_SHIFT_M = np.array([700_000.0, 4_000_000.0, 250.0])  # 200 km east of the central meridian, ~36 deg N
+
+
+@pytest.fixture(scope="module")
+def grid_maps(maps: dict[str, Path]) -> tuple[Path, Path]:
+    """The campaign at E 700 000, N 4 000 000 mapped as local ENU (ground) and as a zone 33N campaign."""
+    root = maps["origin"].parent
+    ground = shifted_campaign(root / "run", root / "campaign_ground", GRID_SHIFT_M)
+    grid = set_crs(shifted_campaign(root / "run", root / "campaign_grid", GRID_SHIFT_M), ZONE_33N)
+    map_campaign(ground, root / "map_ground", progress=False)
+    map_campaign(grid, root / "map_grid", progress=False)
+    return root / "map_ground", root / "map_grid"
+
+
+def hand_reduced(points_xyz: np.ndarray, centre_xy: np.ndarray, k: float, gamma_rad: float) -> np.ndarray:
+    """Ground positions to the grid by hand: scaled by k and turned by gamma about the control."""
+    c, s = np.cos(gamma_rad), np.sin(gamma_rad)
+    out = np.array(points_xyz, dtype=np.float64, copy=True)
+    d = out[:, :2] - centre_xy
+    out[:, :2] = centre_xy + k * d @ np.array([[c, -s], [s, c]]).T
+    return out
+
+
+def test_a_crs_campaign_is_the_ground_campaign_reduced_by_hand(grid_maps: tuple[Path, Path]) -> None:
+    ground, grid = grid_maps
+    import pyproj
+
+    lon, lat = pyproj.Transformer.from_crs(ZONE_33N, "EPSG:4326", always_xy=True).transform(*GRID_SHIFT_M[:2])
+    k, gamma = snyder_utm_factors(lon, lat)
+    assert (k - 1.0) * 1e6 == pytest.approx(92.9, abs=0.1)  # 200 km off the central meridian
+    centre = GRID_SHIFT_M[:2]  # the control: the first stop
+    summary = json.loads((grid / "summary.json").read_text())
+    assert summary["crs"]["crs"] == ZONE_33N and summary["crs"]["scale_factor"] == pytest.approx(k, abs=1e-9)
+    assert "crs" not in json.loads((ground / "summary.json").read_text())
+    last_ground = np.array([json.loads((ground / "summary.json").read_text())["last_position_m"]])
+    np.testing.assert_allclose(
+        summary["last_position_m"], hand_reduced(last_ground, centre, k, gamma)[0], rtol=0, atol=TOLERANCE_M
+    )
+    # the trajectory: positions scaled and turned, orientations turned by the convergence
+    _, poses_ground = read_tum(ground / "trajectory_estimate.tum")
+    _, poses_grid = read_tum(grid / "trajectory_estimate.tum")
+    np.testing.assert_allclose(
+        poses_grid[:, :3, 3], hand_reduced(poses_ground[:, :3, 3], centre, k, gamma), rtol=0, atol=TOLERANCE_M
+    )
+    Rz = np.array([[np.cos(gamma), -np.sin(gamma), 0.0], [np.sin(gamma), np.cos(gamma), 0.0], [0.0, 0.0, 1.0]])
+    # measured: 1.9e-8 rad apart (the weights of a reduced shot differ by ~k - 1: 0.2 um at 10 m)
+    np.testing.assert_allclose(poses_grid[:, :3, :3], Rz @ poses_ground[:, :3, :3], rtol=0, atol=1e-7)
+    # every raw point of the map (the scans measure ground distances too)
+    laz_ground, laz_grid = read_laz(ground / "map.laz"), read_laz(grid / "map.laz")
+    np.testing.assert_allclose(
+        laz_grid.points_xyz, hand_reduced(laz_ground.points_xyz, centre, k, gamma), rtol=0, atol=2 * LAS_STEP_M
+    )
+    # map.e57: rigid poses on the grid, points scaled so that the pose places them where map.laz has them
+    placed = [
+        s.points_scanner_xyz @ s.T_world_scanner[:3, :3].T + s.T_world_scanner[:3, 3]
+        for s in read_e57_scans(grid / "map.e57")
+    ]
+    np.testing.assert_allclose(
+        np.vstack(placed), laz_grid.points_xyz, rtol=0, atol=LAS_STEP_M
+    )  # e57 float32: ~1 um at 10 m
+
+
+def test_crs_is_in_the_las_e57_and_recording(grid_maps: tuple[Path, Path]) -> None:
+    import laspy
+    import pyproj
+
+    from cpsgraph.io.e57 import read_e57_crs
+
+    ground, grid = grid_maps
+    las = laspy.read(grid / "map.laz")
+    assert las.header.global_encoding.wkt and str(las.header.version) == "1.4"
+    assert las.header.parse_crs() == pyproj.CRS(ZONE_33N)
+    assert np.all(np.asarray(las.return_number) >= 1)
+    assert pyproj.CRS.from_wkt(read_e57_crs(grid / "map.e57")) == pyproj.CRS(ZONE_33N)
+    assert read_recording_origin(grid / "recording.rrd")[1] == ZONE_33N
+    # without a CRS: nothing claimed
+    assert not laspy.read(ground / "map.laz").header.global_encoding.wkt
+    assert read_e57_crs(ground / "map.e57") == "" and read_recording_origin(ground / "recording.rrd")[1] == ""
+
+
+def test_a_campaign_without_crs_reads_the_log_unchanged(maps: dict[str, Path]) -> None:
+    from cpsgraph.campaign.folder import read_campaign
+    from cpsgraph.campaign.log import read_log
+
+    campaign = maps["origin"].parent / "campaign_origin"
+    folder = read_campaign(campaign)
+    log = read_log(campaign / "log")
+    assert folder.grid is None
+    np.testing.assert_array_equal(folder.log.shots_rae, log.shots_rae)
+    assert folder.log.odometry == log.odometry
+    assert {n: e.yaw_rad for n, e in folder.log.control.items()} == {n: e.yaw_rad for n, e in log.control.items()}
+
+
+@pytest.mark.parametrize(
+    "crs, says",
+    [
+        ("EPSG:4326", "is not a projected CRS"),
+        ("EPSG:99999999", "is not a coordinate reference system"),
+        ("EPSG:3857", "scale factor"),
+    ],
+)
+def test_a_bad_crs_is_one_line_naming_campaign_yaml(maps: dict[str, Path], tmp_path: Path, crs: str, says: str) -> None:
+    from cpsgraph.campaign.folder import read_campaign
+    from cpsgraph.errors import ConfigError
+
+    campaign = shutil.copytree(maps["origin"].parent / "campaign_utm", tmp_path / "campaign")
+    set_crs(campaign, crs)
+    with pytest.raises(ConfigError) as error:
+        read_campaign(campaign)
+    message = str(error.value)
+    assert message.startswith(f"{campaign / 'campaign.yaml'}: crs '{crs}'") and says in message and "\n" not in message
+
+
+def test_a_georeferenced_scan_is_named_never_a_scratch_output(maps: dict[str, Path], tmp_path: Path) -> None:
+    """A scan exported in UTM (E 500 000, N 4 000 000) instead of its scanner frame: the message names
+    that input file; no output appears."""
+    from cpsgraph.errors import MappingError
+
+    campaign = shutil.copytree(maps["origin"].parent / "campaign_utm", tmp_path / "campaign")
+    scan = campaign / "scans" / "P0001.ply"
+    write_las(campaign / "scans" / "P0001.las", read_ply(scan) + SHIFTS_M["utm"])
+    scan.unlink()
+    with pytest.raises(MappingError) as error:
+        map_campaign(campaign, tmp_path / "out", progress=False)
+    message = str(error.value)
+    assert (
+        message.startswith(f"{campaign / 'scans' / 'P0001.las'}: not in the scanner frame") and "partial" not in message
+    )
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -6,7 +6,7 @@
       log/                 the campaign log (docs/campaign_log.md)
       scans/<stop>.<ext>   one 3-D scan per parent stop that scanned, points in the SCANNER frame
       rig.yaml             the scanner's mounting T_body_scanner, model and noise (campaign/rig.py)
-      campaign.yaml        optional: name, landmark names, the map's default settings
+      campaign.yaml        optional: name, landmark names, the CRS, the map's default settings
       truth/               optional, simulation only: poses.csv, scene.ply (evaluation.py); never
                            read by the estimator
 
@@ -23,8 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import Field
 
+from cpsgraph.campaign.crs import GridReduction, grid_reduction, reduce_log_to_grid
 from cpsgraph.campaign.log import CampaignLog, read_log
 from cpsgraph.campaign.rig import RIG_FILE, RigConfig, read_rig
 from cpsgraph.campaign.scans import SCAN_SUFFIXES, find_scans, scan_suffix
@@ -63,6 +65,14 @@ class CampaignInfo(StrictModel):
         default_factory=list, description="shot targets that are fixed landmarks, not child stops"
     )
     map: MapDefaults = Field(default_factory=MapDefaults)
+    crs: str = Field(
+        "",
+        description="the control's projected coordinate reference system (EPSG:32633, a PROJ string, WKT); "
+        "empty: a local ENU frame (cpsgraph.campaign.crs)",
+    )
+    control_yaw_north: Literal["true", "grid"] = Field(
+        "true", description="with a crs: control yaws counted from true east (turned by the convergence) or grid east"
+    )
 
 
 @dataclass
@@ -75,6 +85,7 @@ class CampaignFolder:
     rig: RigConfig
     scan_files: dict[str, Path]  # stop -> file, in the log's stop order
     truth_dir: Path | None
+    grid: GridReduction | None = None  # campaign.yaml crs: the log above is reduced to the grid (campaign/crs.py)
 
     @property
     def name(self) -> str:
@@ -92,6 +103,18 @@ def read_campaign(root: str | os.PathLike[str]) -> CampaignFolder:
         raise LogFormatError(f"{root}: campaign folder not found")
     info = read_campaign_info(root / CAMPAIGN_FILE)
     log = read_log(root / LOG_DIR)
+    grid = None
+    if info.crs:
+        grid = grid_reduction(info.crs, log, f"{root / CAMPAIGN_FILE}: crs")
+        log = reduce_log_to_grid(log, grid, info.control_yaw_north)
+        logger.info(
+            "%s: %s, scale factor %.8f (%+.1f ppm), convergence %.6f deg at the control",
+            root,
+            grid.crs_name,
+            grid.scale_factor,
+            (grid.scale_factor - 1.0) * 1e6,
+            np.degrees(grid.convergence_rad),
+        )
     if not (root / RIG_FILE).is_file():
         raise LogFormatError(
             f"{root / RIG_FILE}: not found (the scanner's mounting T_body_scanner and model; docs/campaign.md)"
@@ -102,7 +125,7 @@ def read_campaign(root: str | os.PathLike[str]) -> CampaignFolder:
         logger.info("%s: landmark(s) never shot: %s", root / CAMPAIGN_FILE, ", ".join(unknown))
     scan_files = _scan_files(root / SCANS_DIR, log)
     truth_dir = root / TRUTH_DIR
-    return CampaignFolder(root, info, log, rig, scan_files, truth_dir if truth_dir.is_dir() else None)
+    return CampaignFolder(root, info, log, rig, scan_files, truth_dir if truth_dir.is_dir() else None, grid)
 
 
 def read_campaign_info(path: Path) -> CampaignInfo:

@@ -1,0 +1,170 @@
+"""A campaign in a projected coordinate reference system (``campaign.yaml`` ``crs: EPSG:32633``).
+
+What the instruments measure is on the ground: slope and horizontal distances, odometry, and (when the
+control gives a stop's yaw) an orientation counted from true east, the network's north.  A projected
+grid (UTM, a national grid) is conformal but not true to scale: at a point a ground distance becomes
+``k`` times longer on the grid (the *point scale factor*: 0.9996 on a UTM zone's central meridian, 400
+ppm short, 12 cm over 300 m; 1.0004 at its edges) and true north is turned from grid north by the
+*meridian convergence* ``gamma`` (up to 3 degrees in UTM).  So a campaign whose control is given in a
+CRS is reduced to the grid before the solve, and everything downstream (the solve, the poses, the map,
+every output) is in the CRS's coordinates:
+
+* horizontal components of every shot (range x cos(elevation)), horizontal distances, odometry and
+  the scans' horizontal extent (:func:`cpsgraph.streaming.stream_campaign_map` ``horizontal_scale``) are
+  multiplied by ``k``; vertical components (heights, range x sin(elevation)) are kept;
+* a control yaw (counted from true east: ``campaign.yaml`` ``control_yaw_north: true``, the default) is
+  turned by ``gamma`` to be counted from grid east (``control_yaw_north: grid``: already counted from
+  grid east, kept); shot azimuths are relative to their stop's yaw and odometry's yaw change is
+  relative, so they are kept;
+* control coordinates, approximate coordinates and sigmas are the CRS's and kept (sigmas of distances
+  are scaled with them).
+
+``k`` and ``gamma`` are evaluated once, at the control's centroid, with pyproj
+(``Proj(crs).get_factors(lon, lat)``: ``k`` = the square root of its areal scale, exact for a conformal
+projection; ``gamma`` = its ``meridian_convergence``, the angle from grid north to true north,
+counter-clockwise positive: measured against the projection's own finite differences in
+``tests/test_coordinates.py``).  One factor for the whole campaign is what a surveyor's "combined
+factor" does; its error grows with the distance from the centroid: the scale factor changes by
+``x / R^2`` per metre at ``x`` metres from a transverse Mercator's central meridian (estimated: 8 ppm
+per km at a UTM zone's edge, 0.4 mm over a 300 m campaign centred on its control), negligible near the
+centre.  Not applied: the height reduction (ground to ellipsoid, ``R / (R + h)``: 16 ppm per 100 m of
+height, so the ground distances are taken as they are at the ellipsoid) and the curvature of the
+Earth's level surfaces (the estimator's world is flat).  A campaign without ``crs`` keeps today's
+local ENU frame exactly (no factor, no rotation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class GridReduction:
+    """How a campaign's ground measurements are reduced to its CRS's grid (module docstring)."""
+
+    crs: str  # as the campaign names it, e.g. "EPSG:32633"
+    crs_name: str  # pyproj's name, e.g. "WGS 84 / UTM zone 33N"
+    wkt: str  # OGC WKT 2 of the CRS (stored in map.laz and map.e57)
+    easting_m: float  # where k and gamma were evaluated: the control's centroid (grid x, y)
+    northing_m: float
+    lon_deg: float
+    lat_deg: float
+    scale_factor: float  # k: grid distance / ground distance
+    convergence_rad: float  # gamma: from grid north to true north, counter-clockwise positive
+
+    def summary(self) -> dict[str, Any]:
+        """The figures ``summary.json`` reports under ``crs``."""
+        return {
+            "crs": self.crs,
+            "name": self.crs_name,
+            "evaluated_at_xy_m": [self.easting_m, self.northing_m],
+            "lon_lat_deg": [self.lon_deg, self.lat_deg],
+            "scale_factor": self.scale_factor,
+            "scale_ppm": (self.scale_factor - 1.0) * 1e6,
+            "convergence_rad": self.convergence_rad,
+        }
+
+
+def resolve_crs(text: str, source: str) -> Any:
+    """``text`` (``EPSG:32633``, a PROJ string, WKT) as a projected ``pyproj.CRS``; anything else is one
+    :class:`ConfigError` line naming ``source``."""
+    try:
+        import pyproj
+    except ImportError:  # pragma: no cover - pyproj is a dependency
+        raise ConfigError(f"{source} {text!r} needs pyproj (pip install pyproj)") from None
+    try:
+        crs = pyproj.CRS.from_user_input(text)
+    except pyproj.exceptions.CRSError as exc:
+        raise ConfigError(f"{source} {text!r} is not a coordinate reference system pyproj knows ({exc})") from None
+    if not crs.is_projected:
+        raise ConfigError(
+            f"{source} {text!r} ({crs.name}) is not a projected CRS: campaign coordinates are metres "
+            "east, north, up (a UTM zone, a national grid)"
+        )
+    axis_units = {axis.unit_name for axis in crs.axis_info[:2]}
+    if axis_units - {"metre"}:
+        raise ConfigError(f"{source} {text!r} ({crs.name}) has axes in {', '.join(sorted(axis_units))}, not metres")
+    return crs
+
+
+def grid_factors(crs: Any, easting_m: float, northing_m: float) -> tuple[float, float, float, float]:
+    """``(k, gamma_rad, lon_deg, lat_deg)`` at a grid point: point scale factor and meridian convergence
+    (pyproj ``Proj.get_factors``, see the module docstring)."""
+    import pyproj
+
+    proj = pyproj.Proj(crs)
+    lon_deg, lat_deg = proj(easting_m, northing_m, inverse=True)
+    factors = proj.get_factors(lon_deg, lat_deg)
+    k = math.sqrt(factors.areal_scale)
+    gamma_rad = math.radians(factors.meridian_convergence)
+    if not (math.isfinite(k) and math.isfinite(gamma_rad) and k > 0.0):
+        raise ConfigError(f"{crs.name}: no scale factor at E {easting_m:.3f}, N {northing_m:.3f} (outside the CRS?)")
+    return k, gamma_rad, float(lon_deg), float(lat_deg)
+
+
+def grid_reduction(crs_text: str, log: CampaignLog, source: str) -> GridReduction:
+    """The reduction of ``log`` to ``crs_text``'s grid, evaluated at the control's centroid."""
+    crs = resolve_crs(crs_text, source)
+    if not log.control:
+        raise ConfigError(f"{source} {crs_text!r} needs control coordinates in it ({log.source}/control.csv)")
+    centre = np.mean([entry.xyz_m[:2] for entry in log.control.values()], axis=0)
+    k, gamma_rad, lon_deg, lat_deg = grid_factors(crs, float(centre[0]), float(centre[1]))
+    if abs(k - 1.0) > 0.01:  # 1 %: no surveying grid is that far from true scale
+        raise ConfigError(
+            f"{source} {crs_text!r}: scale factor {k:.6f} at the control (E {centre[0]:.3f}, N {centre[1]:.3f}): "
+            "is the control in this CRS?"
+        )
+    return GridReduction(
+        crs_text, crs.name, crs.to_wkt(), float(centre[0]), float(centre[1]), lon_deg, lat_deg, k, gamma_rad
+    )
+
+
+def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw_north: str = "true") -> CampaignLog:
+    """``log`` with its ground measurements reduced to the grid (module docstring).
+
+    ``control_yaw_north``: ``"true"`` (the control's yaws are counted from true east: turned by the
+    convergence) or ``"grid"`` (already counted from grid east, e.g. from a backsight on grid control:
+    kept)."""
+    turn_rad = reduction.convergence_rad if control_yaw_north == "true" else 0.0
+    k = reduction.scale_factor
+    rae = np.array(log.shots_rae, dtype=np.float64, copy=True)
+    sigmas = np.array(log.shot_sigmas_rae, dtype=np.float64, copy=True)
+    r, el = rae[:, 0], rae[:, 2]
+    both = np.isfinite(r) & np.isfinite(el)
+    horizontal, vertical = k * r[both] * np.cos(el[both]), r[both] * np.sin(el[both])
+    rae[both, 0] = np.hypot(horizontal, vertical)
+    rae[both, 2] = np.arctan2(vertical, horizontal)
+    # a slope distance without an elevation: its split is unknown, it is scaled whole (an error of
+    # (k - 1) sin^2(elevation) of it: 4e-4 x 0.03 at 10 degrees, 0.01 mm at 100 m)
+    alone = np.isfinite(r) & ~np.isfinite(el)
+    rae[alone, 0] = k * r[alone]
+    sigmas[:, 0] = k * sigmas[:, 0]
+    control = {
+        name: entry if entry.yaw_rad is None else replace(entry, yaw_rad=_wrap(entry.yaw_rad + turn_rad))
+        for name, entry in log.control.items()
+    }
+    odometry = [(a, b, k * forward_m, k * left_m, dyaw) for a, b, forward_m, left_m, dyaw in log.odometry]
+    hdist = None if log.shot_hdist_m is None else k * np.asarray(log.shot_hdist_m, dtype=np.float64)
+    sigma_hdist = None if log.shot_sigma_hdist_m is None else k * np.asarray(log.shot_sigma_hdist_m, dtype=np.float64)
+    return replace(
+        log,
+        shots_rae=rae,
+        shot_sigmas_rae=sigmas,
+        control=control,
+        odometry=odometry,
+        shot_hdist_m=hdist,
+        shot_sigma_hdist_m=sigma_hdist,
+    )
+
+
+def _wrap(angle_rad: float) -> float:
+    """An angle in (-pi, pi]."""
+    wrapped = math.remainder(angle_rad, 2.0 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
