@@ -3,6 +3,7 @@
     log = cpsgraph.read_log("campaign/")
     sol = cpsgraph.solve(log, method="batch")      # or "isam2"
     sol.position("P0010"), sol.covariance("P0010")  # (3,) world metres, 4x4 over (x, y, z, yaw)
+    adjusted = cpsgraph.solve(log, quality=True)    # + .adjustment, .variance_components, .relative_precision()
 
 The names below load on first use (PEP 562): ``import cpsgraph.cli`` paid 0.86 s for them (GTSAM,
 NumPy, the log reader) before a command had even been parsed.  The simulated world (``cpsgraph.sim``)
@@ -34,7 +35,8 @@ if TYPE_CHECKING:
     from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log
     from cpsgraph.errors import ConfigError, CpsError, GraphError, LogFormatError, MappingError, SimulationError
     from cpsgraph.estimation.analytic import analytic_covariances, sequential_information_covariances
-    from cpsgraph.estimation.solve import Solution, solve
+    from cpsgraph.estimation.adjusted import AdjustedSolution, adjust_solution, solve
+    from cpsgraph.estimation.solve import Solution
 
 __version__ = "0.1.0"
 
@@ -52,10 +54,13 @@ _HOME = {
     "analytic_covariances": "cpsgraph.estimation.analytic",
     "sequential_information_covariances": "cpsgraph.estimation.analytic",
     "Solution": "cpsgraph.estimation.solve",
-    "solve": "cpsgraph.estimation.solve",
+    "solve": "cpsgraph.estimation.adjusted",  # solve(log, quality=True): the Solution carries its adjustment
+    "AdjustedSolution": "cpsgraph.estimation.adjusted",
+    "adjust_solution": "cpsgraph.estimation.adjusted",
 }
 
 __all__ = [
+    "AdjustedSolution",
     "CampaignLog",
     "ConfigError",
     "ControlEntry",
@@ -65,6 +70,7 @@ __all__ = [
     "MappingError",
     "SimulationError",
     "Solution",
+    "adjust_solution",
     "analytic_covariances",
     "sequential_information_covariances",
     "read_log",

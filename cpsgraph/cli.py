@@ -183,17 +183,31 @@ def solve(
     robust: Annotated[
         str | None, typer.Option("--robust", help="huber | cauchy | gnc: down-weight shot components instead")
     ] = None,
+    vce: Annotated[
+        bool,
+        typer.Option("--vce", help="estimate each observation group's variance factor (Förstner) and re-weight"),
+    ] = False,
+    pair: Annotated[
+        list[str] | None,
+        typer.Option("--pair", help="A,B: a pair of stops or points for the relative precision (repeatable)"),
+    ] = None,
+    tolerance: Annotated[
+        str, typer.Option("--tolerance", help="relative precision allowed, A,B = A metres + B ppm (ALTA/NSPS)")
+    ] = "0.02,50",
     overwrite: Overwrite = False,
 ) -> None:
     """Solve a campaign log with quality control; write estimates.csv (world-frame sigmas),
-    observations.csv, trajectory.tum, summary.json and report.html.  Exit 0: the global test
+    observations.csv, relative_precision.csv, trajectory.tum, summary.json and report.html (variance
+    components of the observation groups, 95 % relative ellipses of consecutive stops, every stop to
+    the first and each --pair, against --tolerance).  Exit 0: the global test
     passes; 3: it fails (results written); 4: no test possible (dof 0) or unverifiable after
     --snoop (results written); 2: bad input, a rank-deficient network or a solve that did not converge."""
     from cpsgraph.campaign.log import read_log
-    from cpsgraph.estimation.build import build_graph
+    from cpsgraph.estimation.adjusted import solve_adjusted
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
-    from cpsgraph.estimation.snooping import ROBUST_K, solve_with_quality_control
-    from cpsgraph.io.estimates import solution_summary, write_solution
+    from cpsgraph.estimation.relative_precision import Tolerance, parse_pair
+    from cpsgraph.estimation.snooping import ROBUST_K
+    from cpsgraph.io.estimates import add_deliverables, solution_summary, write_solution
 
     if method not in ("batch", "isam2"):
         raise CpsError(f"--method must be batch or isam2, not {method!r}")
@@ -203,21 +217,66 @@ def solve(
         raise CpsError(f"--robust must be huber, cauchy or gnc, not {robust!r}")
     if snoop and robust:
         raise CpsError("--snoop and --robust are alternatives: give one")
+    if vce and robust:
+        raise CpsError("--vce and --robust are alternatives: variance components need least squares")
+    named_pairs = [parse_pair(p) for p in pair or []]
+    allowed = Tolerance.parse(tolerance)
     for name, value in (("--alpha", alpha), ("--alpha-w", alpha_w)):
         if value is not None and not 0.0 < value < 1.0:
             raise CpsError(f"{name} must be in (0, 1), not {value}")
     inputs = command_inputs(log_dir, *_truth_files(log_dir))  # the truth outside the log is read too
     prepare_output(out, overwrite, inputs=inputs)
     log = read_log(log_dir)
+    known = set(log.stations) | set(log.points)
+    for a, b in named_pairs:
+        for name in (a, b):
+            if name not in known:
+                raise CpsError(f"--pair {a},{b}: {name!r} is no stop or point of {log_dir}")
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
-    built = build_graph(log, model)  # type: ignore[arg-type]
     # Raises on a rank-deficient network before anything is written.
-    qc = solve_with_quality_control(built, method, alpha=alpha, alpha_w=alpha_w, snoop=snoop, robust=robust)  # type: ignore[arg-type]
-    solution, adjustment = qc.solution, qc.adjustment
+    solution = solve_adjusted(
+        log,
+        method,
+        model,
+        alpha=alpha,
+        alpha_w=alpha_w,
+        snoop=snoop,
+        robust=robust,
+        vce=vce,  # type: ignore[arg-type]
+    )
+    adjustment = solution.adjustment
+    assert adjustment is not None
+    relative = solution.relative_precision(named_pairs, allowed)
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
     summary.update(robust=robust, adjustment=adjustment.summary())
-    settings = {"method": method, "model": model, "alpha_w": alpha_w, "snoop": snoop, "robust": robust or "none"}
-    write_solution(out, solution, summary, adjustment, settings, overwrite=overwrite, inputs=inputs)
+    add_deliverables(summary, solution.variance_components, relative)
+    settings = {
+        "method": method,
+        "model": model,
+        "alpha_w": alpha_w,
+        "snoop": snoop,
+        "robust": robust or "none",
+        "vce": vce,
+    }
+    write_solution(
+        out,
+        solution,
+        summary,
+        adjustment,
+        settings,
+        overwrite=overwrite,
+        inputs=inputs,
+        components=solution.variance_components,
+        relative=relative,
+    )
+    if solution.variance_components is not None:
+        factors = ", ".join(f"{g.group} {g.sigma_factor:.2f}" for g in solution.variance_components.groups)
+        _print(f"sigma factors ({'re-weighted' if vce else 'one step; --vce iterates and re-weights'}): {factors}")
+    exceeding = int(len(relative) - int(relative.passed.sum()))
+    _print(
+        f"relative precision: {len(relative)} pairs, {exceeding} exceed {allowed.a_m * 1000:g} mm + "
+        f"{allowed.b_ppm:g} ppm (relative_precision.csv)"
+    )
     _print(
         f"wrote {out}/estimates.csv, observations.csv, trajectory.tum, summary.json, report.html ({method}): "
         f"last stop {summary['last_station']} "

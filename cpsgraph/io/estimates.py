@@ -16,7 +16,14 @@ from cpsgraph.io.formats import write_tum
 
 if TYPE_CHECKING:
     from cpsgraph.estimation.quality import Adjustment
+    from cpsgraph.estimation.relative_precision import RelativePrecisions
     from cpsgraph.estimation.solve import Solution
+    from cpsgraph.estimation.variance_components import VarianceComponents
+
+RELATIVE_PRECISION_FILE = "relative_precision.csv"
+# Pairs listed in summary.json's "relative_precision" block; every pair is in relative_precision.csv
+# (a 20 000-stop chain has 40 000 standard pairs: 10 MB of JSON listed whole).
+MAX_SUMMARY_PAIRS = 1000
 
 ESTIMATE_COLUMNS = [
     "name",
@@ -76,6 +83,18 @@ def solution_summary(
     return summary
 
 
+def add_deliverables(summary: dict, components: VarianceComponents | None, relative: RelativePrecisions | None) -> dict:
+    """summary.json's ``"variance_components"`` and ``"relative_precision"`` blocks (None: not computed)."""
+    summary["variance_components"] = components.summary() if components is not None else None
+    if relative is not None:
+        block = relative.summary(MAX_SUMMARY_PAIRS)
+        block["file"] = RELATIVE_PRECISION_FILE
+        summary["relative_precision"] = block
+    else:
+        summary["relative_precision"] = None
+    return summary
+
+
 def write_solution(
     out_dir: str | os.PathLike[str],
     solution: Solution,
@@ -84,19 +103,33 @@ def write_solution(
     report_settings: dict[str, object] | None = None,
     overwrite: bool = False,
     inputs: Iterable[str | os.PathLike[str]] = (),
+    components: VarianceComponents | None = None,
+    relative: RelativePrecisions | None = None,
 ) -> Path:
     """One folder, renamed into place only when every file is written: estimates.csv, trajectory.tum
     (the parent's stops, t = stop index) and summary.json; with the quality-control ``adjustment`` also
-    observations.csv and report.html."""
+    observations.csv and report.html; with ``relative`` precisions relative_precision.csv (every pair)."""
     from cpsgraph.io.report import write_observations, write_report
 
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as scratch:
         write_estimates(solution, scratch / "estimates.csv")
         if adjustment is not None:
             write_observations(adjustment, scratch / "observations.csv")
+        if relative is not None:
+            from cpsgraph.estimation.relative_precision import PAIR_COLUMNS
+
+            atomic_write_rows(scratch / RELATIVE_PRECISION_FILE, PAIR_COLUMNS, relative.rows())
         poses = [solution.pose(s) for s in solution.stations]
         write_tum(scratch / "trajectory.tum", list(range(len(poses))), poses)
         atomic_write_json(scratch / "summary.json", summary)
         if adjustment is not None:
-            write_report(solution, adjustment, scratch / "report.html", str(summary["log"]), report_settings or {})
+            write_report(
+                solution,
+                adjustment,
+                scratch / "report.html",
+                str(summary["log"]),
+                report_settings or {},
+                components=components,
+                relative=relative,
+            )
     return Path(out_dir)

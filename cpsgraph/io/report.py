@@ -14,6 +14,7 @@ import io
 import math
 from collections.abc import Collection, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,10 @@ from cpsgraph.estimation.quality import Adjustment, Component
 from cpsgraph.estimation.solve import Solution
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path, atomic_write_rows
+
+if TYPE_CHECKING:
+    from cpsgraph.estimation.relative_precision import RelativePrecisions
+    from cpsgraph.estimation.variance_components import VarianceComponents
 
 OBSERVATION_COLUMNS = [
     "row",
@@ -41,7 +46,8 @@ MAX_REPORT_ROWS = 2000  # observations listed in each HTML table (all of them ar
 MAX_COORDINATE_ROWS = 1000  # stops and points listed in the HTML (all of them are in estimates.csv)
 MAX_PLOT_ELLIPSES = 2000  # error ellipses drawn in the plan; beyond, every k-th and the ones that matter
 MAX_PLOT_SHOTS = 8000  # sight lines drawn in the plan; beyond, every k-th and the flagged ones
-LINKABLE = ("observations.csv", "estimates.csv")  # full tables the report links to when beside it
+# Full tables the report links to when beside it.
+LINKABLE = ("observations.csv", "estimates.csv", "relative_precision.csv")
 
 Ellipse = tuple[float, float, float]  # semi-major a (m), semi-minor b (m), direction (rad from east)
 
@@ -382,9 +388,14 @@ def report_html(
     source: str,
     settings: dict[str, object],
     linked: Collection[str] = (),
+    components: VarianceComponents | None = None,
+    relative: RelativePrecisions | None = None,
 ) -> str:
     """The report's text; ``linked``: the files of :data:`LINKABLE` beside it (a summarised table
-    links to its full version there)."""
+    links to its full version there); ``components`` (VarianceComponents) and ``relative``
+    (RelativePrecisions) add their sections (:mod:`cpsgraph.io.report_deliverables`)."""
+    from cpsgraph.io.report_deliverables import relative_precision_section, variance_components_section
+
     ellipse_of = ellipses(solution)
     test = adjustment.global_test
     verdict = _VERDICTS[adjustment.status]
@@ -435,6 +446,10 @@ def report_html(
 {hypotheses}
 <h2>Removed by data snooping</h2>
 {removed}{notes}
+<h2>Variance components of the observation groups</h2>
+{variance_components_section(components)}
+<h2>Relative precision</h2>
+{relative_precision_section(relative, linked)}
 <h2>Network plan</h2>
 <img alt="network plan with error ellipses" src="data:image/png;base64,{plan}">
 <h2>Coordinates, a-priori σ and 95 % error ellipses</h2>
@@ -499,9 +514,15 @@ def _hypotheses_list(hypotheses: list[dict[str, object]]) -> str:
 
 
 def write_report(
-    solution: Solution, adjustment: Adjustment, path: Path, source: str, settings: dict[str, object]
+    solution: Solution,
+    adjustment: Adjustment,
+    path: Path,
+    source: str,
+    settings: dict[str, object],
+    components: VarianceComponents | None = None,
+    relative: RelativePrecisions | None = None,
 ) -> None:
     linked = [name for name in LINKABLE if (path.parent / name).is_file()]  # written before the report
-    text = report_html(solution, adjustment, source, settings, linked)
+    text = report_html(solution, adjustment, source, settings, linked, components, relative)
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
