@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.campaign.settings import LogSettings
 from cpsgraph.errors import LogFormatError
@@ -298,7 +299,7 @@ class _Reader:
             if kind == "angle":
                 self._read_angle(index, origin, set_dh, element)
                 continue
-            if kind not in ("direction", "s-distance", "z-angle", "distance"):
+            if kind not in kinds.BY_GAMA_ELEMENT:
                 raise LogFormatError(f"{self.path}: obs set {index}: <{kind}> is not supported by the importer")
             target = element.get("to")
             source = element.get("from", origin)
@@ -312,7 +313,7 @@ class _Reader:
             dh = _float(self.path, element, "from_dh", what, set_dh)
             if station is None:
                 station = self._new_station(origin, None)
-            if kind not in ("direction", "distance"):  # horizontal: independent of the instrument height
+            if kinds.BY_GAMA_ELEMENT[kind].depends_on_heights:  # else horizontal: no instrument height
                 height = self.setups[station][1]
                 if height is None:
                     self.setups[station] = (origin, dh or 0.0)
@@ -331,7 +332,7 @@ class _Reader:
             r = _float(self.path, element, "val", what)
             if r <= 0:
                 raise LogFormatError(f"{self.path}: {what}: val={r} is not a positive distance")
-            k = 0 if kind == "s-distance" else 3
+            k = kinds.BY_GAMA_ELEMENT[kind].index
             row = self._slot(station, target, k, (to_dh or 0.0) if k == 0 else None, what, first_row)
             row.rae[k], row.sigma[k] = r, self._distance_sigma(element, r, what)
         elif kind == "direction":
@@ -345,7 +346,7 @@ class _Reader:
             z, dms = _angle_rad(self.path, value, what)
             row = self._slot(station, target, 2, to_dh or 0.0, what, first_row)
             row.rae[2], row.sigma[2] = math.pi / 2 - z, self._angle_sigma(element, "zenith-angle-stdev", dms, what)
-        row.labels[{"s-distance": 0, "direction": 1, "z-angle": 2, "distance": 3}[kind]] = what
+        row.labels[kinds.BY_GAMA_ELEMENT[kind].index] = what
 
     def _read_angle(self, index: int, origin: str | None, set_dh: float | None, element: ET.Element) -> None:
         source = element.get("from", origin)

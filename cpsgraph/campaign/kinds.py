@@ -94,7 +94,7 @@ KINDS: tuple[Kind, ...] = (
         "azimuth_rad",
         "sigma_azimuth_rad",
         "total_station sigma_azimuth_arcsec",
-        ("direction", "azimuth"),
+        ("direction",),  # exported as <azimuth> from a stop whose yaw is fixed (gama_export.py)
         "shots_rae",
         "shot_sigmas_rae",
         1,
@@ -133,6 +133,8 @@ BY_NAME: dict[str, Kind] = {k.name: k for k in KINDS}
 # The three components of the instrument's polar shot, in the order of ``CampaignLog.shots_rae``.
 SHOT_RAE: tuple[Kind, ...] = KINDS[:3]
 HDISTANCE = BY_NAME["hdistance"]
+# gama-local element -> the kind it is read as (cpsgraph/campaign/gama.py)
+BY_GAMA_ELEMENT: dict[str, Kind] = {e: k for k in KINDS for e in k.gama_elements}
 assert all(k.index == i for i, k in enumerate(KINDS)), "a kind's index is its place in KINDS"
 
 

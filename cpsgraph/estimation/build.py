@@ -10,6 +10,7 @@ from typing import Literal
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation import factors
@@ -256,16 +257,15 @@ def build_graph(
 
 def _is_common_case(built: BuiltGraph) -> bool:
     """C++ factors, complete shots, no prisms, no setups: the log most campaigns write (either frame).
-    The straight-line path adds one factor per shot: a log with any other per-shot observation (a new
-    shot component) must be excluded here, or it would lose it."""
+    The straight-line path adds one factor per shot, its polar shot: every shot measured exactly the
+    registry's polar-shot kinds (range, azimuth, elevation) and no other kind, whatever kinds exist."""
     log = built.log
-    return (
-        built.model == "fast"
-        and not built.prisms
-        and not log.station_point
-        and not np.isnan(log.shots_rae).any()
-        and not np.isfinite(log.shot_hdist_m).any()
-    )
+    if built.model != "fast" or built.prisms or log.station_point:
+        return False
+    measured = log.measured_by_kind
+    polar = [k.index for k in kinds.SHOT_RAE]
+    others = [k.index for k in kinds.KINDS if k not in kinds.SHOT_RAE]
+    return bool(measured[:, polar].all() and not measured[:, others].any())
 
 
 def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> bool:

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.estimation.quality import Adjustment, Component
 from cpsgraph.estimation.solve import Solution
 from cpsgraph.geometry import FloatArray
@@ -276,7 +277,7 @@ def _format(x: float, unit_scale: float = 1.0, digits: int = 4) -> str:
 
 
 def _component_unit(c: Component) -> tuple[float, str]:
-    return (1000.0, "mm") if c.component in ("range", "hdistance") else (1000.0, "mrad")
+    return kinds.kind(c.component).report_scale  # mm for a length, mrad for an angle
 
 
 def _observation_table(components: list[Component]) -> str:
