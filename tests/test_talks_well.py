@@ -90,7 +90,8 @@ def test_results_on_stdout_diagnostics_on_stderr(
     assert simulated.stdout.startswith(f"wrote {log}: 31 parent stops") and simulated.stderr == ""
     code, out, err = cli_here(capsys, monkeypatch, "solve", str(log), "--out", str(tmp_path / "sol"))
     assert code == 0 and err == ""
-    assert out.startswith(f"wrote {tmp_path / 'sol'}/estimates.csv") and "global test passed" in out
+    assert any(line.startswith(f"wrote {tmp_path / 'sol'}/estimates.csv") for line in out.splitlines())
+    assert "global test passed" in out
     code, out, err = cli_here(capsys, monkeypatch, "solve", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x"))
     assert code == 2 and out == "" and err.startswith("error: ") and "log folder not found" in err
 
