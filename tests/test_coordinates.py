@@ -272,7 +272,7 @@ def test_scale_factor_and_convergence_against_the_projection(easting_m: float, n
     k, gamma_rad, lon_deg, lat_deg = grid_factors(resolve_crs(ZONE_33N, "test"), easting_m, northing_m)
     k_fd, gamma_fd = finite_difference_factors(easting_m, northing_m)
     k_snyder, gamma_snyder = snyder_utm_factors(lon_deg, lat_deg)
-    # measured: within 4e-11 of the finite differences, 1e-10 of Snyder's series (truncated at A^6)
+    # measured: k within 1.1e-10 of both; gamma 1.2e-11 rad of the differences, 5e-10 of the series (truncated)
     assert k == pytest.approx(k_fd, abs=3e-10) and k == pytest.approx(k_snyder, abs=3e-10)
     assert gamma_rad == pytest.approx(gamma_fd, abs=1e-9) and gamma_rad == pytest.approx(gamma_snyder, abs=1e-9)
     if easting_m == 500_000.0:  # on the central meridian: k0 and no convergence
@@ -418,3 +418,33 @@ def test_a_georeferenced_scan_is_named_never_a_scratch_output(maps: dict[str, Pa
         message.startswith(f"{campaign / 'scans' / 'P0001.las'}: not in the scanner frame") and "partial" not in message
     )
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+@pytest.mark.parametrize("control_yaw", ["true_north", "grid_north"])
+def test_the_log_reduced_to_the_grid_by_hand(maps: dict[str, Path], control_yaw: str) -> None:
+    """Each shot's horizontal component times k, its vertical one kept; odometry times k; the control
+    yaw turned by gamma (true_north) or kept (grid_north)."""
+    from cpsgraph.campaign.crs import grid_reduction, reduce_log_to_grid
+    from cpsgraph.campaign.log import read_log
+
+    log = read_log(maps["origin"].parent / "campaign_utm" / "log")
+    reduction = replace_factors(grid_reduction(ZONE_33N, log, "campaign.yaml: crs"), 1.0004, 0.02)
+    grid = reduce_log_to_grid(log, reduction, control_yaw)
+    r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
+    r_grid, el_grid = grid.shots_rae[:, 0], grid.shots_rae[:, 2]
+    np.testing.assert_allclose(r_grid * np.cos(el_grid), 1.0004 * r * np.cos(el), rtol=1e-15, atol=0)
+    np.testing.assert_allclose(r_grid * np.sin(el_grid), r * np.sin(el), rtol=1e-15, atol=1e-15)
+    np.testing.assert_array_equal(grid.shots_rae[:, 1], log.shots_rae[:, 1])
+    assert [o[2:4] for o in grid.odometry] == [(1.0004 * o[2], 1.0004 * o[3]) for o in log.odometry]
+    for name, entry in log.control.items():
+        np.testing.assert_array_equal(grid.control[name].xyz_m, entry.xyz_m)
+        if entry.yaw_rad is not None:
+            turned = entry.yaw_rad + (0.02 if control_yaw == "true_north" else 0.0)
+            assert grid.control[name].yaw_rad == pytest.approx(turned, abs=1e-15)
+
+
+def replace_factors(reduction: object, k: float, gamma_rad: float) -> object:
+    """A reduction with round factors (to check the arithmetic by hand)."""
+    from dataclasses import replace
+
+    return replace(reduction, scale_factor=k, convergence_rad=gamma_rad)

@@ -12,8 +12,8 @@ every output) is in the CRS's coordinates:
 * horizontal components of every shot (range x cos(elevation)), horizontal distances, odometry and
   the scans' horizontal extent (:func:`cpsgraph.streaming.stream_campaign_map` ``horizontal_scale``) are
   multiplied by ``k``; vertical components (heights, range x sin(elevation)) are kept;
-* a control yaw (counted from true east: ``campaign.yaml`` ``control_yaw_north: true``, the default) is
-  turned by ``gamma`` to be counted from grid east (``control_yaw_north: grid``: already counted from
+* a control yaw (counted from true east: ``campaign.yaml`` ``control_yaw: true_north``, the default) is
+  turned by ``gamma`` to be counted from grid east (``control_yaw: grid_north``: already counted from
   grid east, kept); shot azimuths are relative to their stop's yaw and odometry's yaw change is
   relative, so they are kept;
 * control coordinates, approximate coordinates and sigmas are the CRS's and kept (sigmas of distances
@@ -126,13 +126,13 @@ def grid_reduction(crs_text: str, log: CampaignLog, source: str) -> GridReductio
     )
 
 
-def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw_north: str = "true") -> CampaignLog:
+def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: str = "true_north") -> CampaignLog:
     """``log`` with its ground measurements reduced to the grid (module docstring).
 
-    ``control_yaw_north``: ``"true"`` (the control's yaws are counted from true east: turned by the
-    convergence) or ``"grid"`` (already counted from grid east, e.g. from a backsight on grid control:
-    kept)."""
-    turn_rad = reduction.convergence_rad if control_yaw_north == "true" else 0.0
+    ``control_yaw``: ``"true_north"`` (the control's yaws are counted from true east: turned by the
+    convergence) or ``"grid_north"`` (already counted from grid east, e.g. from a backsight on grid
+    control: kept)."""
+    turn_rad = reduction.convergence_rad if control_yaw == "true_north" else 0.0
     k = reduction.scale_factor
     rae = np.array(log.shots_rae, dtype=np.float64, copy=True)
     sigmas = np.array(log.shot_sigmas_rae, dtype=np.float64, copy=True)

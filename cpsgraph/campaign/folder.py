@@ -70,8 +70,10 @@ class CampaignInfo(StrictModel):
         description="the control's projected coordinate reference system (EPSG:32633, a PROJ string, WKT); "
         "empty: a local ENU frame (cpsgraph.campaign.crs)",
     )
-    control_yaw_north: Literal["true", "grid"] = Field(
-        "true", description="with a crs: control yaws counted from true east (turned by the convergence) or grid east"
+    control_yaw: Literal["true_north", "grid_north"] = Field(
+        "true_north",
+        description="with a crs: control yaws counted from true east (true_north: turned by the convergence) "
+        "or from grid east (grid_north: kept)",
     )
 
 
@@ -106,7 +108,7 @@ def read_campaign(root: str | os.PathLike[str]) -> CampaignFolder:
     grid = None
     if info.crs:
         grid = grid_reduction(info.crs, log, f"{root / CAMPAIGN_FILE}: crs")
-        log = reduce_log_to_grid(log, grid, info.control_yaw_north)
+        log = reduce_log_to_grid(log, grid, info.control_yaw)
         logger.info(
             "%s: %s, scale factor %.8f (%+.1f ppm), convergence %.6f deg at the control",
             root,
