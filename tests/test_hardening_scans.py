@@ -260,3 +260,31 @@ def test_a_ply_longer_than_its_header_is_refused(tmp_path: Path) -> None:
     path.write_bytes(path.read_bytes() + b"\0" * 48)
     with pytest.raises(MappingError, match=r"long\.ply: 48 bytes after the header's 300 vertices"):
         read_scan(path)
+
+
+@pytest.mark.parametrize(
+    ("suffix", "text", "message"),
+    [
+        (
+            ".pcd",
+            b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
+            b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 \xff\n",
+            r"data line 1 holds b'\\xff', not a number",
+        ),
+        (
+            ".ply",
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+            b"end_header\n1 2 3\n4 abc 6\n",
+            r"data line 2 holds b'a', not a number",
+        ),
+    ],
+)
+def test_an_ascii_body_that_is_not_numbers_is_refused(tmp_path, suffix: str, text: bytes, message: str) -> None:
+    """Open3D read "1 2 \\xff" as (1, 2, 0) and a word as 0: a point invented; now one line naming the file."""
+    from cpsgraph.campaign.scans import read_scan
+    from cpsgraph.errors import MappingError
+
+    path = tmp_path / f"P0003{suffix}"
+    path.write_bytes(text)
+    with pytest.raises(MappingError, match=rf"P0003\{suffix}: {message}"):
+        read_scan(path)

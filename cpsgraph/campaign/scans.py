@@ -388,10 +388,22 @@ def _compressed_sizes(path: Path, header_bytes: int) -> tuple[int, int]:
     return int(compressed), int(uncompressed)
 
 
+_NOT_A_NUMBER_BYTE = re.compile(rb"[^0-9eE+\-.\s]")
+
+
 def _count_data_lines(path: Path, header_bytes: int) -> int:
+    """Non-empty lines of an ASCII body, every byte of which must belong to a decimal number: Open3D
+    read "1 2 \xff" as the point (1, 2, 0) and a word as 0 (a point invented, not refused)."""
     with path.open("rb") as handle:
         handle.seek(header_bytes)
-        return sum(1 for line in handle if line.strip())
+        body = handle.read()
+    bad = _NOT_A_NUMBER_BYTE.search(body)
+    if bad is not None:
+        line = body.count(b"\n", 0, bad.start()) + 1
+        raise MappingError(
+            f"{path}: data line {line} holds {bad.group()!r}, not a number (an ASCII body is decimal numbers only)"
+        )
+    return sum(1 for line in body.splitlines() if line.strip())
 
 
 def _read_las(path: Path, size_bytes: int) -> Scan:
