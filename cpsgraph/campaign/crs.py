@@ -103,7 +103,7 @@ def grid_factors(crs: Any, easting_m: float, northing_m: float) -> tuple[float, 
     lon_deg, lat_deg = proj(easting_m, northing_m, inverse=True)
     factors = proj.get_factors(lon_deg, lat_deg)
     k = math.sqrt(factors.areal_scale)
-    gamma_rad = math.radians(factors.meridian_convergence)
+    gamma_rad = math.radians(factors.meridian_convergence) + 0.0  # + 0.0: no -0.0 on a central meridian
     if not (math.isfinite(k) and math.isfinite(gamma_rad) and k > 0.0):
         raise ConfigError(f"{crs.name}: no scale factor at E {easting_m:.3f}, N {northing_m:.3f} (outside the CRS?)")
     return k, gamma_rad, float(lon_deg), float(lat_deg)
