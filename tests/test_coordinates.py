@@ -424,16 +424,24 @@ def test_a_georeferenced_scan_is_named_never_a_scratch_output(maps: dict[str, Pa
 def test_the_log_reduced_to_the_grid_by_hand(maps: dict[str, Path], control_yaw: str) -> None:
     """Each shot's horizontal component times k, its vertical one kept; odometry times k; the control
     yaw turned by gamma (true_north) or kept (grid_north)."""
+    from dataclasses import replace
+
     from cpsgraph.campaign.crs import grid_reduction, reduce_log_to_grid
     from cpsgraph.campaign.log import read_log
 
     log = read_log(maps["origin"].parent / "campaign_utm" / "log")
+    rae = log.shots_rae.copy()
+    rae[0, 0] = np.nan  # a direction without its distance
+    rae[1, 2] = np.nan  # a slope distance without its elevation
+    log = replace(log, shots_rae=rae)
     reduction = replace_factors(grid_reduction(ZONE_33N, log, "campaign.yaml: crs"), 1.0004, 0.02)
     grid = reduce_log_to_grid(log, reduction, control_yaw)
     r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
     r_grid, el_grid = grid.shots_rae[:, 0], grid.shots_rae[:, 2]
     np.testing.assert_allclose(r_grid * np.cos(el_grid), 1.0004 * r * np.cos(el), rtol=1e-15, atol=0)
     np.testing.assert_allclose(r_grid * np.sin(el_grid), r * np.sin(el), rtol=1e-15, atol=1e-15)
+    assert np.isnan(r_grid[0]) and np.tan(el_grid[0]) == pytest.approx(np.tan(el[0]) / 1.0004, rel=1e-14)
+    assert np.isnan(el_grid[1]) and r_grid[1] == pytest.approx(1.0004 * r[1], rel=1e-15)
     np.testing.assert_array_equal(grid.shots_rae[:, 1], log.shots_rae[:, 1])
     assert [o[2:4] for o in grid.odometry] == [(1.0004 * o[2], 1.0004 * o[3]) for o in log.odometry]
     for name, entry in log.control.items():

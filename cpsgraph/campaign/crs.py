@@ -9,7 +9,8 @@ ppm short, 12 cm over 300 m; 1.0004 at its edges) and true north is turned from 
 CRS is reduced to the grid before the solve, and everything downstream (the solve, the poses, the map,
 every output) is in the CRS's coordinates:
 
-* horizontal components of every shot (range x cos(elevation)), horizontal distances, odometry and
+* horizontal components of every shot (range x cos(elevation); a shot's elevation accordingly, with
+  or without its range: tan(el_grid) = tan(el) / k), horizontal distances, odometry and
   the scans' horizontal extent (:func:`cpsgraph.streaming.stream_campaign_map` ``horizontal_scale``) are
   multiplied by ``k``; vertical components (heights, range x sin(elevation)) are kept;
 * a control yaw (counted from true east: ``campaign.yaml`` ``control_yaw: true_north``, the default) is
@@ -17,7 +18,10 @@ every output) is in the CRS's coordinates:
   grid east, kept); shot azimuths are relative to their stop's yaw and odometry's yaw change is
   relative, so they are kept;
 * control coordinates, approximate coordinates and sigmas are the CRS's and kept (sigmas of distances
-  are scaled with them).
+  are scaled with them);
+* shots in the instrument frame (``shot_frame: instrument``) are reduced the same way in their stop's
+  body frame, whose "horizontal" is tilted by the stop's roll and pitch: an error of (k - 1) x tilt^2,
+  estimated 0.1 ppm of a shot at 400 ppm and 1 degree of tilt.
 
 ``k`` and ``gamma`` are evaluated once, at the control's centroid, with pyproj
 (``Proj(crs).get_factors(lon, lat)``: ``k`` = the square root of its areal scale, exact for a conformal
@@ -136,11 +140,12 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
     k = reduction.scale_factor
     rae = np.array(log.shots_rae, dtype=np.float64, copy=True)
     sigmas = np.array(log.shot_sigmas_rae, dtype=np.float64, copy=True)
-    r, el = rae[:, 0], rae[:, 2]
-    both = np.isfinite(r) & np.isfinite(el)
-    horizontal, vertical = k * r[both] * np.cos(el[both]), r[both] * np.sin(el[both])
-    rae[both, 0] = np.hypot(horizontal, vertical)
-    rae[both, 2] = np.arctan2(vertical, horizontal)
+    r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
+    # an elevation (with or without its range) is the grid's: tan(el_grid) = tan(el) / k
+    has_el = np.isfinite(el)
+    rae[has_el, 2] = np.arctan2(np.sin(el[has_el]), k * np.cos(el[has_el]))
+    both = np.isfinite(r) & has_el
+    rae[both, 0] = r[both] * np.hypot(k * np.cos(el[both]), np.sin(el[both]))
     # a slope distance without an elevation: its split is unknown, it is scaled whole (an error of
     # (k - 1) sin^2(elevation) of it: 4e-4 x 0.03 at 10 degrees, 0.01 mm at 100 m)
     alone = np.isfinite(r) & ~np.isfinite(el)
