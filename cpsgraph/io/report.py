@@ -447,14 +447,14 @@ def report_html(
 {hypotheses}
 <h2>Removed by data snooping</h2>
 {removed}{notes}
-<h2>Variance components of the observation groups</h2>
-{variance_components_section(components)}
-<h2>Relative precision</h2>
-{relative_precision_section(relative, linked)}
 <h2>Network plan</h2>
 <img alt="network plan with error ellipses" src="data:image/png;base64,{plan}">
 <h2>Coordinates, a-priori σ and 95 % error ellipses</h2>
 {_coordinates_section(solution, ellipse_of, linked)}
+<h2>Variance components of the observation groups</h2>
+{variance_components_section(components)}
+<h2>Relative precision</h2>
+{relative_precision_section(relative, linked)}
 <h2>Standardized residuals</h2>
 <img alt="histogram of standardized residuals" src="data:image/png;base64,{residual_histogram(adjustment)}">
 <h2>All observations</h2>
