@@ -71,13 +71,20 @@ def test_refine_without_or_with_a_bad_icp_file(
     shutil.copytree(refined[0], campaign, ignore=shutil.ignore_patterns("recording.rrd", "map.*"))
     (campaign / "icp.yaml").unlink()
     code, err = cli_here(capsys, monkeypatch, "map", str(campaign), "--out", str(tmp_path / "a"), "--refine", "icp")
-    assert code == 2 and "icp.yaml: not found" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and "icp.yaml: not found" in err and len(_error_lines(err)) == 1
     shutil.copy(refined[0] / "icp.yaml", campaign / "icp.yaml")
     data = yaml.safe_load((campaign / "icp.yaml").read_text())
     data["noise"]["covariance_6x6"][0][0] = -1.0
     (campaign / "icp.yaml").write_text(yaml.safe_dump(data))
     code, err = cli_here(capsys, monkeypatch, "map", str(campaign), "--out", str(tmp_path / "b"))
-    assert code == 2 and "noise.covariance_6x6" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and "noise.covariance_6x6" in err and len(_error_lines(err)) == 1
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     summary = json.loads((refined[0] / "summary.json").read_text())
     assert summary["icp"]["accepted"] == refined[1]["icp"]["accepted"]
+
+
+def _error_lines(err: str) -> list[str]:
+    """stderr without the progress lines a piped run prints before its one error line."""
+    from cpsgraph.progress import is_progress_line
+
+    return [line for line in err.strip().splitlines() if line.strip() and not is_progress_line(line)]
