@@ -183,7 +183,14 @@ def test_overflowing_control_is_blamed_on_the_log_and_keeps_the_previous_output(
     code, err = cli(capsys, "solve", str(log_dir), "--out", str(out))
     assert code == 0, err
     previous = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert sorted(previous) == ["estimates.csv", "observations.csv", "report.html", "summary.json", "trajectory.tum"]
+    assert sorted(previous) == [
+        "estimates.csv",
+        "observations.csv",
+        "relative_precision.csv",
+        "report.html",
+        "summary.json",
+        "trajectory.tum",
+    ]
     bad = tmp_path / "bad_log"
     bad.mkdir()
     for f in log_dir.iterdir():
