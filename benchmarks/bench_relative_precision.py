@@ -2,7 +2,8 @@
 
     python benchmarks/bench_relative_precision.py [--cycles 1000] [--pairs 100000] [--check 30]
 
-Pairs: every consecutive stop, every stop to the first, then random pairs of stops and points up to
+Timed first: the standard pairs alone (every consecutive stop, every stop to the first: what
+``cpsgraph solve`` always computes).  Then pairs: the standard ones, then random pairs of stops and points up to
 ``--pairs`` (seeded).  Timed: :func:`cpsgraph.estimation.relative_precision.relative_precision`
 (design, GTSAM multifrontal QR, selected inversion, the sparse solves, the ellipses).  Checked:
 ``--check`` pairs (consecutive, to the first, random) against ``gtsam.Marginals.jointMarginalCovariance``
@@ -40,6 +41,9 @@ def main() -> None:
     built = build_graph(campaign.log)
     solution = solve_built(built)
     pairs = standard_pairs(solution.stations)
+    start = time.perf_counter()
+    relative_precision(built, solution.values, pairs)
+    standard_s = time.perf_counter() - start
     names = solution.stations + solution.points
     rng = np.random.default_rng(7)
     while len(pairs) < args.pairs:
@@ -66,6 +70,8 @@ def main() -> None:
             {
                 "cycles": args.cycles,
                 "unknowns": len(names),
+                "standard_pairs": 2 * args.cycles - 1,
+                "standard_pairs_s": round(standard_s, 3),
                 "pairs": len(pairs),
                 "relative_precision_s": round(elapsed, 3),
                 "checked_pairs": len(check),

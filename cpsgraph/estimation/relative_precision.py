@@ -12,7 +12,9 @@ The relative covariance of the horizontal positions of A and B is
   two, by two triangular solves with the Bayes tree's R (N = RᵀR; the LU of N in
   ``_Normal.solve`` was 12x slower at 1000 cycles); pairs are grouped so one solve serves every
   pair of that variable ("every stop to the first" is one solve of the first stop's six columns).
-  On the CPS chain consecutive stops share no clique (measured: 0 of 1000): they take this path.
+  On the CPS chain consecutive stops share no clique (measured: 0 of 1000), so each consecutive
+  pair is linked by a zero row before the elimination (:func:`_with_links`): N is unchanged, the
+  two share a clique, and every consecutive pair comes from the selected inversion.
 
 Covariances are a priori (the logged sigmas, as estimates.csv): after ``--vce`` the sigmas are
 the re-estimated ones.  Tangent blocks go to world positions as the marginals do
@@ -21,6 +23,7 @@ the re-estimated ones.  Tangent blocks go to world positions as the marginals do
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -33,7 +36,7 @@ from scipy import stats
 
 from cpsgraph.errors import ConfigError, GraphError
 from cpsgraph.estimation.build import BuiltGraph
-from cpsgraph.estimation.quality import _Design, _Normal, design
+from cpsgraph.estimation.quality import _Design, _Group, _Normal, design
 from cpsgraph.geometry import FloatArray
 
 DEFAULT_PROBABILITY = 0.95
@@ -258,9 +261,10 @@ def relative_precision(
             if name not in built.keys or not values.exists(built.keys[name]):
                 raise GraphError(f"relative precision {a},{b}: unknown station or point {name!r}")
     D = design(built, values, excluded)
-    normal = _Normal(D, built.keys)
-    blocks = _WorldBlocks(built, values, D, normal)
     keys = [(built.keys[a], built.keys[b]) for a, b, _ in pairs]
+    linked = [k for k, (_, _, kind) in zip(keys, pairs, strict=True) if "consecutive" in kind]
+    normal = _Normal(_with_links(D, linked, built), built.keys)
+    blocks = _WorldBlocks(built, values, D, normal)
     cross: list[FloatArray | None] = [blocks.cross_in_clique(a, b) for a, b in keys]
     missing = [i for i, c in enumerate(cross) if c is None]
     for i, block in _cross_by_solves(blocks, [keys[i] for i in missing]).items():
@@ -285,6 +289,21 @@ def relative_precision(
         tolerance,
         probability,
     )
+
+
+def _with_links(D: _Design, links: list[tuple[int, int]], built: BuiltGraph) -> _Design:
+    """The design's factor groups plus one zero row on each linked pair: the same normal equations,
+    but the elimination keeps the two in one clique, so the selected inversion holds their joint
+    covariance (consecutive stops: without it none of 1000 shared a clique, and each took a solve)."""
+    if not links:
+        return D
+    width = {built.keys[name]: n for name, n in Counter(D.names).items()}
+    m = len(D.e)
+    groups = [
+        _Group(m + i, m + i + 1, [a, b], [np.zeros((1, width[a])), np.zeros((1, width[b]))])
+        for i, (a, b) in enumerate(links)
+    ]
+    return dataclasses.replace(D, e=np.concatenate([D.e, np.zeros(len(links))]), groups=D.groups + groups)
 
 
 def _position(built: BuiltGraph, values: gtsam.Values, name: str) -> FloatArray:
