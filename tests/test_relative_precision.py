@@ -23,6 +23,7 @@ from cpsgraph.estimation.relative_precision import (
     PAIR_COLUMNS,
     Tolerance,
     _Normal,
+    _with_links,
     _WorldBlocks,
     ellipse_axes,
     parse_pair,
@@ -103,6 +104,12 @@ def test_both_paths_are_used_and_agree(solved) -> None:
         (built.keys[s], built.keys[t]) for s, t in zip(solution.stations[:-1], solution.stations[1:], strict=True)
     ]
     assert sum(blocks.cross_in_clique(s, t) is not None for s, t in consecutive) < len(consecutive)
+    # linked by a zero row (the same N), every consecutive pair is in one clique, with the same Σ_ab
+    linked = _WorldBlocks(built, solution.values, D, _Normal(_with_links(D, consecutive, built), built.keys))
+    for s, t in consecutive:
+        block = linked.cross_in_clique(s, t)
+        assert block is not None
+        assert np.abs(block - _cross_by_solves(blocks, [(s, t)])[0]).max() < 1e-13
 
 
 def test_ellipse_axes_match_the_eigen_decomposition() -> None:
