@@ -34,8 +34,8 @@ if os.path.basename(sys.argv[0]) == "cpsgraph" or "cpsgraph.cli" in getattr(sys,
 if TYPE_CHECKING:
     from cpsgraph.campaign.log import CampaignLog, ControlEntry, read_log, write_log
     from cpsgraph.errors import ConfigError, CpsError, GraphError, LogFormatError, MappingError, SimulationError
-    from cpsgraph.estimation.analytic import analytic_covariances, sequential_information_covariances
     from cpsgraph.estimation.adjusted import AdjustedSolution, adjust_solution, solve
+    from cpsgraph.estimation.analytic import analytic_covariances, sequential_information_covariances
     from cpsgraph.estimation.solve import Solution
 
 __version__ = "0.1.0"
