@@ -1,12 +1,14 @@
 """GNU Gama helpers for the tests: locate (build) the real gama-local, read its XML results, and the
 degrees of freedom and sigma0 of a solved graph.  Gama is GPL: it is run as a separate program,
-never linked or copied; the build script lives outside the repository (../shared/tools), so tests
-that run it skip, with one line, in a clone without it."""
+never linked or copied.  The tests that run it take the binary from ``GAMA_LOCAL`` (a path) or from
+``gama-local`` on PATH (GNU Gama 2.03 built from its source: ``./configure && make``), and skip with
+one line where there is none."""
 
 from __future__ import annotations
 
 import math
 import os
+import shutil
 import subprocess
 import xml.etree.ElementTree as ET
 from functools import cache
@@ -17,26 +19,26 @@ import pytest
 
 NS = "{http://www.gnu.org/software/gama/gama-local-adjustment}"
 AXES = {"n": (0.0, 1.0), "s": (0.0, -1.0), "e": (1.0, 0.0), "w": (-1.0, 0.0)}
-BUILD_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "build-gama.sh"
 # A prior of sigma >= 1 km is no equation (the importer's stand-in for "adjusted"): whitened rows below this.
 VOID_WHITENED = 1e-3
 
 
 @cache
 def gama_local() -> Path | None:
-    """The gama-local binary (built once by the shared script, ~70 s), or None without the script."""
-    if not BUILD_SCRIPT.is_file():
-        return None
-    done = subprocess.run(["bash", str(BUILD_SCRIPT)], capture_output=True, text=True, check=False, env=os.environ)
-    if done.returncode != 0:
-        pytest.fail(f"gama-local build failed: {done.stderr.strip()}")
-    return Path(done.stdout.strip().splitlines()[-1])
+    """The gama-local binary: ``GAMA_LOCAL``, else ``gama-local`` on PATH, else None."""
+    given = os.environ.get("GAMA_LOCAL")
+    if given:
+        if not Path(given).is_file():
+            pytest.fail(f"GAMA_LOCAL={given}: no such file")
+        return Path(given)
+    found = shutil.which("gama-local")
+    return Path(found) if found else None
 
 
 def require_gama_local() -> Path:
     binary = gama_local()
     if binary is None:
-        pytest.skip(f"GNU Gama not available ({BUILD_SCRIPT} not found): the real gama-local is not run")
+        pytest.skip("GNU Gama not available (set GAMA_LOCAL or put gama-local on PATH): the real gama-local is not run")
     return binary
 
 

@@ -1,5 +1,5 @@
-"""``cpsgraph export gama`` on cpsgraph's own logs, adjusted by the real gama-local (built from the
-shared source when ../shared is there, else skipped): coordinates to 0.1 mm, sigmas to 1 %, the same
+"""``cpsgraph export gama`` on cpsgraph's own logs, adjusted by the real gama-local (``GAMA_LOCAL``
+or ``gama-local`` on PATH, else skipped): coordinates to 0.1 mm, sigmas to 1 %, the same
 dof and sigma0 as ``cpsgraph solve``.  The simulator's first stop has a fixed yaw, which gama-local
 cannot hold: its directions are exported as azimuths (gama_export's docstring)."""
 
