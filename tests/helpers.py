@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from cpsgraph.sim.scenario import ScenarioConfig
@@ -39,3 +41,20 @@ def scenario(
 
 def truth_geometry(campaign: SimulatedCampaign) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     return campaign.truth_geometry()
+
+
+SIGMA_HDIST_M = 0.003  # horizontal distances added to simulated logs: an EDM's 3 mm class
+
+
+def with_hdist(campaign: SimulatedCampaign, seed: int = 3):  # noqa: ANN201 (a CampaignLog)
+    """The campaign's log with every shot's horizontal distance, from the simulation's truth plus
+    noise of SIGMA_HDIST_M (an observation independent of the range the log already has)."""
+    log = copy.deepcopy(campaign.log)
+    rng = np.random.default_rng(seed)
+    true = [
+        float(np.hypot(*(campaign.p_world_point[t] - campaign.T_world_station[s].translation())[:2]))
+        for s, t in zip(log.shot_station, log.shot_target, strict=True)
+    ]
+    log.shot_hdist_m = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
+    log.shot_sigma_hdist_m = np.full(log.n_shots, SIGMA_HDIST_M)
+    return log

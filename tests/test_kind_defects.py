@@ -11,7 +11,6 @@ import gtsam
 import numpy as np
 import pytest
 
-from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.cli import main
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import build_graph
@@ -22,22 +21,9 @@ from cpsgraph.geometry import predict_shot
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 from cpsgraph.studies.quality_control import inject, mdb_trial, qc_scenario
 
+from helpers import with_hdist
+
 NETWORK = Path(__file__).parent / "data" / "gama" / "gama-local.gkf"
-SIGMA_HDIST_M = 0.003
-
-
-def with_hdist(campaign: SimulatedCampaign, seed: int = 3) -> CampaignLog:
-    """The campaign's log with every shot's horizontal distance, from the simulation's truth plus
-    noise of SIGMA_HDIST_M (an observation independent of the range the log already has)."""
-    log = copy.deepcopy(campaign.log)
-    rng = np.random.default_rng(seed)
-    true = [
-        float(np.hypot(*(campaign.p_world_point[t] - campaign.T_world_station[s].translation())[:2]))
-        for s, t in zip(log.shot_station, log.shot_target, strict=True)
-    ]
-    log.shot_hdist_m = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
-    log.shot_sigma_hdist_m = np.full(log.n_shots, SIGMA_HDIST_M)
-    return log
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ exactly one row of it.  A new kind added to KINDS is checked here without a new 
 
 from __future__ import annotations
 
-import copy
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -27,6 +26,8 @@ from cpsgraph.geometry import wrap_angle
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 from cpsgraph.studies.quality_control import qc_scenario
 
+from helpers import with_hdist
+
 KINDS = kinds.KINDS
 IDS = [k.name for k in KINDS]
 FRAMES = ("levelled", "instrument")
@@ -34,20 +35,6 @@ GAMA = Path(__file__).parent / "data" / "gama"
 # the network holding each kind: zoltan's slope distances, directions and zenith angles; gama-local's
 # horizontal distances (and directions)
 GAMA_NETWORK = {"range": "zoltan-test_3d_dms.gkf", "elevation": "zoltan-test_3d_dms.gkf"}
-SIGMA_HDIST_M = 0.003
-
-
-def with_hdist(campaign: SimulatedCampaign, seed: int = 3) -> CampaignLog:
-    """The campaign's log with every shot's horizontal distance (truth + SIGMA_HDIST_M noise)."""
-    log = copy.deepcopy(campaign.log)
-    rng = np.random.default_rng(seed)
-    true = [
-        float(np.hypot(*(campaign.p_world_point[t] - campaign.T_world_station[s].translation())[:2]))
-        for s, t in zip(log.shot_station, log.shot_target, strict=True)
-    ]
-    log.shot_hdist_m = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
-    log.shot_sigma_hdist_m = np.full(log.n_shots, SIGMA_HDIST_M)
-    return log
 
 
 @pytest.fixture(scope="module")
