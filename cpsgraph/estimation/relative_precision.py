@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-import scipy.sparse as sp
 from scipy import stats
 
 from cpsgraph.errors import ConfigError, GraphError
@@ -200,7 +199,6 @@ class _WorldBlocks:
         self.built, self.values, self.D, self.normal = built, values, D, normal
         self._J: dict[int, FloatArray] = {}
         self._marginal: dict[int, FloatArray] = {}
-        self._R: sp.csr_matrix | None = None
 
     def J(self, key: int) -> FloatArray:
         """d(world position) / d(tangent): [0 | R] for a pose (T·Exp([ω, v]) moves t by R v), I for a point."""
@@ -231,16 +229,8 @@ class _WorldBlocks:
         return self.J(a) @ S[:w, w:] @ self.J(b).T
 
     def solve(self, E: FloatArray) -> FloatArray:
-        """N⁻¹ E = R⁻¹ R⁻ᵀ E with the Bayes tree's square-root information R (QR: its condition is the
-        square root of N's).  Measured on a 1000-cycle chain, 256 right-hand sides: 0.85 s here against
-        10.3 s for the sparse LU of N (``_Normal.solve``), the two agreeing to 3e-8 of the largest entry
-        (at 300 cycles both agree with a dense QR of A to 4e-10 of it)."""
-        if self._R is None:
-            self._R = _square_root_information(self.normal, self.D.A.shape[1])
-        from scipy.sparse.linalg import spsolve_triangular
-
-        Y = spsolve_triangular(self._R.T.tocsr(), E, lower=True)
-        return spsolve_triangular(self._R, Y, lower=False)
+        """N⁻¹ E (the quality control's triangular solves with the Bayes tree's R)."""
+        return self.normal.solve(E)
 
 
 def relative_precision(
@@ -348,23 +338,6 @@ def _cross_by_solves(blocks: _WorldBlocks, pairs: list[tuple[int, int]]) -> dict
             offset += w
         batch = []
     return out
-
-
-def _square_root_information(normal: _Normal, n: int) -> sp.csr_matrix:
-    """The Bayes tree's R (upper triangular in the elimination order, which is the design's column
-    order): each clique's conditional R (frontal rows and columns) and S (its separator's columns)."""
-    rows: list[FloatArray] = []
-    cols: list[FloatArray] = []
-    data: list[FloatArray] = []
-    for clique in normal._cliques():  # noqa: SLF001
-        index = np.concatenate([np.asarray(normal.columns[k]) for k in clique.keys])
-        n_f = sum(clique.widths[: clique.n_frontal])
-        block = np.hstack([clique.R, clique.S]) if clique.S.size else clique.R
-        r, c = np.nonzero(block)
-        rows.append(index[:n_f][r])
-        cols.append(index[c])
-        data.append(block[r, c])
-    return sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
 def ellipse_axes(
