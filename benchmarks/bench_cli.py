@@ -3,12 +3,15 @@
 Whole command: the installed ``cpsgraph`` in a fresh process (imports, reading, quality control,
 estimates.csv, observations.csv, report.html), wall clock from start to exit.  Core: ``read_log`` +
 ``solve`` + the last stop's covariance in a fresh process, as ``bench_solve.py`` times it (imports not
-timed).  Each run's peak RSS comes from ``wait4``; each runs under an address-space limit so that a size
-the quality control cannot hold fails with MemoryError (reported, and the next size runs) instead of
-the kernel's OOM killer taking a neighbour's process.  Campaigns: ``bench_solve.campaign_for``.
+timed).  Floor: the interpreter alone, and with the imports the core needs, each in a fresh process:
+what no whole command can go below (printed beside "5 x core").  ``--repeats N``: each timed N times,
+the fastest kept (the machine is shared; the spread is the neighbours').  Each run's peak RSS comes
+from ``wait4``; each runs under an address-space limit so that a size the quality control cannot hold
+fails with MemoryError (reported, and the next size runs) instead of the kernel's OOM killer taking a
+neighbour's process.  Campaigns: ``bench_solve.campaign_for``.
 
     python benchmarks/bench_cli.py [--sizes 250 1000 5000 20000] [--quick] [--memory-gb 8] [--timeout 1800]
-                                   [--no-browser] [--json out.json]
+                                   [--repeats 1] [--no-browser] [--json out.json]
 
 With Chromium on the PATH the report is also opened headless and timed (less a blank page's time:
 the browser's own start-up, 1-2 s on this machine).
@@ -33,6 +36,7 @@ from bench_solve import campaign_for
 DEFAULT_SIZES = [250, 1000, 5000, 20000]
 QUICK_SIZES = [50, 200]
 LOAD_BEFORE = "?"
+CORE_IMPORTS = "from cpsgraph import read_log, solve; read_log, solve"  # what core() imports (cpsgraph loads lazily)
 
 
 def _limited(memory_gb: float):
@@ -124,12 +128,28 @@ def bench(cycles: int, args: argparse.Namespace, scratch: Path) -> dict:
     log_dir = write_log(campaign.log, scratch / f"log{cycles}")
     last = campaign.parent_stops[-1]
     row: dict = {"cycles": cycles, "shots": campaign.log.n_shots}
-    core_run = timed_run([sys.executable, __file__, "--core", str(log_dir), last], args.memory_gb, args.timeout)
+    core_runs = [
+        timed_run([sys.executable, __file__, "--core", str(log_dir), last], args.memory_gb, args.timeout)
+        for _ in range(args.repeats)
+    ]
+    core_run = min(core_runs, key=lambda run: (run["code"] != 0, _core_s(run)))
     row["core"] = _outcome(core_run, ok_codes=(0,))
     if row["core"]["ok"]:
-        row["core"]["solve_s"] = json.loads(core_run["stdout"].strip().splitlines()[-1])["core_s"]
+        row["core"]["solve_s"] = _core_s(core_run)
+    # The floor under any whole command: the interpreter and the imports the core itself needs (the
+    # core's figure excludes them), each in a fresh process.
+    row["floor"] = {
+        "python_s": _fastest([sys.executable, "-c", "pass"], args),
+        "core_imports_s": _fastest([sys.executable, "-c", CORE_IMPORTS], args),
+    }
     out = scratch / f"out{cycles}"
-    cli_run = timed_run([*cli_command(), "solve", str(log_dir), "--out", str(out)], args.memory_gb, args.timeout)
+    cli_runs = []
+    for _ in range(args.repeats):
+        shutil.rmtree(out, ignore_errors=True)
+        cli_runs.append(
+            timed_run([*cli_command(), "solve", str(log_dir), "--out", str(out)], args.memory_gb, args.timeout)
+        )
+    cli_run = min(cli_runs, key=lambda run: (run["code"] not in (0, 3), run["wall_s"]))
     row["cli"] = _outcome(cli_run, ok_codes=(0, 3))  # 3: the global test failed, everything written
     report = out / "report.html"
     if row["cli"]["ok"] and report.is_file():
@@ -144,6 +164,18 @@ def bench(cycles: int, args: argparse.Namespace, scratch: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     shutil.rmtree(log_dir, ignore_errors=True)
     return row
+
+
+def _core_s(run: dict) -> float:
+    """The core's own seconds, as its child printed them (infinite if it failed)."""
+    try:
+        return float(json.loads(run["stdout"].strip().splitlines()[-1])["core_s"])
+    except (IndexError, KeyError, ValueError):
+        return math.inf
+
+
+def _fastest(command: list[str], args: argparse.Namespace) -> float:
+    return min(timed_run(command, args.memory_gb, args.timeout)["wall_s"] for _ in range(args.repeats))
 
 
 def _outcome(run: dict, ok_codes: tuple[int, ...]) -> dict:
@@ -188,7 +220,14 @@ def print_table(rows: list[dict]) -> None:
         if r["core"]["ok"] and r["cli"]["ok"]:
             print(
                 f"{'':15}whole / core = {r['cli']['wall_s'] / r['core']['solve_s']:.1f}x; "
-                f"CPU: whole {r['cli']['cpu_s']:.2f} s, core process {r['core']['cpu_s']:.2f} s (imports included)"
+                f"CPU: whole {r['cli']['cpu_s']:.2f} s (its figure worker included), "
+                f"core process {r['core']['cpu_s']:.2f} s (imports included)"
+            )
+        if "floor" in r and r["core"]["ok"]:
+            floor = r["floor"]
+            print(
+                f"{'':15}floor: python {floor['python_s']:.2f} s, python + the core's imports "
+                f"{floor['core_imports_s']:.2f} s; 5 x core = {5 * r['core']['solve_s']:.2f} s"
             )
     lines = slopes(rows, "core", "solve_s") + slopes(rows, "cli", "wall_s") + slopes(rows, "cli", "peak_rss_mb")
     lines += [line.replace("cli:", "cli CPU:") for line in slopes(rows, "cli", "cpu_s")]
@@ -202,6 +241,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help=f"sizes {QUICK_SIZES}")
     parser.add_argument("--memory-gb", type=float, default=8.0, help="address-space limit of each run")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds allowed to each run")
+    parser.add_argument("--repeats", type=int, default=1, help="runs of each, the fastest kept")
     parser.add_argument("--no-browser", dest="browser", action="store_false", help="do not time the report")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--core", nargs=2, metavar=("LOG", "LAST"), help=argparse.SUPPRESS)

@@ -243,6 +243,7 @@ def solve(
     from cpsgraph.estimation.relative_precision import Tolerance, parse_pair
     from cpsgraph.estimation.snooping import ROBUST_K
     from cpsgraph.io.estimates import add_deliverables, solution_summary, write_solution
+    from cpsgraph.io.report_worker import FigureWorker
 
     if method not in ("batch", "isam2"):
         raise CpsError(f"--method must be batch or isam2, not {method!r}")
@@ -271,6 +272,7 @@ def solve(
         for name in (a, b):
             if name not in known:
                 raise CpsError(f"--pair {a},{b}: {name!r} is no stop or point of {log_dir}")
+    figures = FigureWorker.start()  # report.html's figures: a forked process imports matplotlib meanwhile
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
     # Raises on a rank-deficient network before anything is written.
     solution = solve_adjusted(
@@ -286,6 +288,7 @@ def solve(
     adjustment = solution.adjustment
     assert adjustment is not None
     relative = solution.relative_precision(named_pairs, allowed)
+    solution.keep_marginals()  # estimates.csv's sigmas from the same elimination (no second factorisation)
     adjustment.linear = None  # its last user: the elimination freed before the outputs (peak memory)
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
     summary.update(robust=robust, adjustment=adjustment.summary())
@@ -311,6 +314,7 @@ def solve(
         inputs=inputs,
         components=solution.variance_components,
         relative=relative,
+        figures=figures,
     )
     if solution.variance_components is not None:
         factors = ", ".join(f"{g.group} {g.sigma_factor:.2f}" for g in solution.variance_components.groups)

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.budget import BudgetResult, apply_budget, budget_of, solve_with_budget
 from cpsgraph.estimation.build import ExtraFactor, Model, build_graph
-from cpsgraph.estimation.quality import DEFAULT_ALPHA, DEFAULT_ALPHA_W, Adjustment, adjust, log_alpha
+from cpsgraph.estimation.quality import DEFAULT_ALPHA, DEFAULT_ALPHA_W, Adjustment, _Normal, adjust, log_alpha
 from cpsgraph.estimation.relative_precision import (
     DEFAULT_PROBABILITY,
     RelativePrecisions,
@@ -50,6 +52,13 @@ class AdjustedSolution(Solution):
     adjustment: Adjustment | None = None
     variance_components: VarianceComponents | None = None
     budget: BudgetResult | None = None  # the log's error budget: corrections, consider covariance, tests
+    # True when the adjustment was computed on this solution's own least-squares graph (less the
+    # components it removed) at these values: its elimination then holds the marginals, and
+    # :meth:`covariance` reads them there instead of factorising the graph a second time with GTSAM
+    # (0.3 s of a 1000-cycle ``cpsgraph solve``).  False for a robust solve (its graph weighs the
+    # shots by the M-estimator, the adjustment's does not).
+    marginals_from_adjustment: bool = False
+    _tangent: dict[int, FloatArray] | None = field(default=None, repr=False, compare=False)
 
     def consider_covariance(self, name: str) -> FloatArray:
         """World-frame consider covariance (white marginal + the budget's systematic part; as
@@ -57,6 +66,26 @@ class AdjustedSolution(Solution):
         if self.budget is None or name not in self.budget.consider:
             return self.covariance(name)
         return self.budget.consider[name]
+
+    def _marginal(self, key: int) -> FloatArray:
+        """The tangent marginal of ``key``: from the adjustment's elimination when it serves
+        (:attr:`marginals_from_adjustment`), else GTSAM's (:meth:`Solution._marginal`)."""
+        linear = self.adjustment.linear if self.adjustment is not None else None
+        if self._tangent is None and self.marginals_from_adjustment and linear is not None:
+            if linear.values is self.values:
+                self._tangent = _tangent_marginals(linear.normal)
+        if self._tangent is None or key not in self._tangent:
+            return super()._marginal(key)
+        S = self._tangent[key]
+        if not (np.all(np.isfinite(S)) and np.all(np.diag(S) >= 0.0)):
+            raise GraphError(f"marginal covariance of {self._name_of(key)} is not finite and non-negative")
+        return S
+
+    def keep_marginals(self) -> None:
+        """Every stop's and point's world covariance computed now (cached), so that the adjustment's
+        elimination can be freed (``adjustment.linear = None``) before the outputs are written."""
+        for name in self.stations + self.points:
+            self.covariance(name)
 
     def relative_precision(
         self,
@@ -68,9 +97,27 @@ class AdjustedSolution(Solution):
         """95 % relative ellipses of consecutive stops and every stop to the first (``standard``)
         and of ``pairs``, checked against ``tolerance`` (ALTA/NSPS 2 cm + 50 ppm)."""
         listed = with_named(standard_pairs(self.stations) if standard else [], list(pairs))
-        excluded = excluded_of(self.built, self.adjustment) if self.adjustment is not None else frozenset()
         linear = self.adjustment.linear if self.adjustment is not None else None
+        if self.marginals_from_adjustment and linear is not None and linear.values is self.values:
+            # The adjustment's own graph and exclusions: after --snoop this solution's graph is the
+            # adapted copy, the same rows, and the final adjustment's elimination serves as it is.
+            built, excluded = linear.built, linear.excluded
+            return relative_precision(built, self.values, listed, tolerance, probability, excluded, linear)
+        excluded = excluded_of(self.built, self.adjustment) if self.adjustment is not None else frozenset()
         return relative_precision(self.built, self.values, listed, tolerance, probability, excluded, linear)
+
+
+def _tangent_marginals(normal: _Normal) -> dict[int, FloatArray]:
+    """Every variable's tangent marginal from a :class:`~cpsgraph.estimation.quality._Normal`'s
+    selected inversion, variables of one width gathered at once."""
+    by_width: dict[int, list[int]] = {}
+    for key, columns in normal.columns.items():
+        by_width.setdefault(len(columns), []).append(key)
+    out: dict[int, FloatArray] = {}
+    for width, keys in by_width.items():
+        blocks = normal.joints([[k] for k in keys], (width,))
+        out.update(zip(keys, blocks, strict=True))
+    return out
 
 
 def _with(solution: Solution, **extra: object) -> AdjustedSolution:
@@ -118,7 +165,13 @@ def solve_adjusted(
     solution, adjustment = qc.solution, qc.adjustment
     if not vce:
         components = None if robust else one_step_from_adjustment(adjustment, solution.log)
-        return _with(solution, adjustment=adjustment, variance_components=components, budget=budget)
+        return _with(
+            solution,
+            adjustment=adjustment,
+            variance_components=components,
+            budget=budget,
+            marginals_from_adjustment=robust is None,
+        )
     components = variance_components_of(solution.built, solution.values, adjustment)
     reweighted = build_graph(reweighted_log(solution.built.log, components), model)
     qc = solve_with_quality_control(reweighted, method, alpha=alpha, alpha_w=alpha_w, snoop=snoop)
@@ -126,7 +179,13 @@ def solve_adjusted(
     components.reweighted = True
     components.after = after.groups
     budget = apply_budget(qc.solution, qc.adjustment, budget_of(log)) if budget_of(log) is not None else None
-    return _with(qc.solution, adjustment=qc.adjustment, variance_components=components, budget=budget)
+    return _with(
+        qc.solution,
+        adjustment=qc.adjustment,
+        variance_components=components,
+        budget=budget,
+        marginals_from_adjustment=True,
+    )
 
 
 def solve(

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     from cpsgraph.estimation.relative_precision import RelativePrecisions
     from cpsgraph.estimation.solve import Solution
     from cpsgraph.estimation.variance_components import VarianceComponents
+    from cpsgraph.io.report_worker import FigureWorker
 
 RELATIVE_PRECISION_FILE = "relative_precision.csv"
 # Pairs listed in summary.json's "relative_precision" block; every pair is in relative_precision.csv
@@ -124,13 +125,41 @@ def write_solution(
     inputs: Iterable[str | os.PathLike[str]] = (),
     components: VarianceComponents | None = None,
     relative: RelativePrecisions | None = None,
+    figures: FigureWorker | None = None,
 ) -> Path:
     """One folder, renamed into place only when every file is written: estimates.csv, trajectory.tum
     (the parent's stops, t = stop index) and summary.json; with the quality-control ``adjustment`` also
-    observations.csv and report.html; with ``relative`` precisions relative_precision.csv (every pair)."""
-    from cpsgraph.io.report import write_observations, write_report
+    observations.csv and report.html; with ``relative`` precisions relative_precision.csv (every pair).
+    ``figures``: a worker process (:mod:`cpsgraph.io.report_worker`) that draws the report's figures
+    while the other files are written (closed here, whatever happens)."""
+    try:
+        return _write_solution(
+            out_dir, solution, summary, adjustment, report_settings, overwrite, inputs, components, relative, figures
+        )
+    finally:
+        if figures is not None:
+            figures.close()
+
+
+def _write_solution(
+    out_dir: str | os.PathLike[str],
+    solution: Solution,
+    summary: dict,
+    adjustment: Adjustment | None,
+    report_settings: dict[str, object] | None,
+    overwrite: bool,
+    inputs: Iterable[str | os.PathLike[str]],
+    components: VarianceComponents | None,
+    relative: RelativePrecisions | None,
+    figures: FigureWorker | None,
+) -> Path:
+    from cpsgraph.io.report import figures_of, write_observations, write_report
 
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as scratch:
+        drawn = None
+        if adjustment is not None and figures is not None:
+            figures.submit(figures_of(solution, adjustment))  # drawn there while the files below are written
+            drawn = figures.result
         write_estimates(solution, scratch / "estimates.csv")
         if adjustment is not None:
             write_observations(adjustment, scratch / "observations.csv")
@@ -150,5 +179,6 @@ def write_solution(
                 report_settings or {},
                 components=components,
                 relative=relative,
+                figures=drawn,
             )
     return Path(out_dir)

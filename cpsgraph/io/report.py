@@ -8,11 +8,9 @@ lists its worst rows first, the full table one click away (the CSV beside the re
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -23,7 +21,16 @@ from cpsgraph.estimation.quality import Adjustment, Component
 from cpsgraph.estimation.solve import Solution
 from cpsgraph.geometry import FloatArray
 from cpsgraph.io.atomic import atomic_path, atomic_write_rows
-from cpsgraph.io.report_survey import annotate_plan, header_rows
+from cpsgraph.io.report_figures import (  # noqa: F401 (_figure, _png: the drawing's, named here as before)
+    HistogramFigure,
+    PlanFigure,
+    _figure,
+    _png,
+    _unit_circle_limit_points,
+    histogram_png,
+    plan_png,
+)
+from cpsgraph.io.report_survey import annotate_plan, header_rows, plan_labels  # noqa: F401 (annotate_plan)
 
 if TYPE_CHECKING:
     from cpsgraph.estimation.relative_precision import RelativePrecisions
@@ -107,21 +114,6 @@ def ellipses(solution: Solution) -> dict[str, Ellipse]:
     return {name: (float(a[i]), float(b[i]), float(angle[i])) for i, name in enumerate(names)}
 
 
-def _figure(width_in: float, height_in: float):
-    """A figure and its axes without pyplot: no global figure manager to close, no backend switch
-    for the process that called."""
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(width_in, height_in))
-    return figure, figure.subplots()
-
-
-def _png(figure) -> str:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    return base64.b64encode(buffer.getvalue()).decode("ascii")
-
-
 def decimated(n: int, limit: int, keep: Collection[int] = ()) -> np.ndarray:
     """Indices of ``n`` items to draw: all of them up to ``limit``, else every k-th (k = ⌈n/limit⌉),
     the last, and the ``keep`` ones, in order."""
@@ -137,9 +129,11 @@ def plan_plot(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots:
     :data:`MAX_PLOT_SHOTS` sight lines and :data:`MAX_PLOT_ELLIPSES` ellipses every k-th is drawn, with
     the ``flagged_shots`` (indices into the log's shots), their ends, the largest ellipse and the last
     stop; the title says how many."""
-    from matplotlib.collections import LineCollection
+    return plan_png(plan_figure(solution, ellipse_of, flagged_shots))
 
-    figure, axes = _figure(8, 6)
+
+def plan_figure(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots: Collection[int] = ()) -> PlanFigure:
+    """What :func:`plan_plot` draws, chosen here (the decimation, the ellipses' scale, the labels)."""
     log = solution.log
     names = solution.stations + solution.points
     index = {name: i for i, name in enumerate(names)}
@@ -148,91 +142,62 @@ def plan_plot(solution: Solution, ellipse_of: dict[str, Ellipse], flagged_shots:
         [[index[s], index[t]] for s, t in zip(log.shot_station, log.shot_target, strict=True)], dtype=int
     ).reshape(-1, 2)
     shots = decimated(len(shot_ends), MAX_PLOT_SHOTS, flagged_shots)
-    if len(shots):
-        segments = xy[shot_ends[shots]]  # (shots, 2 ends, 2)
-        axes.add_collection(LineCollection(segments, colors="0.75", linewidths=0.5, zorder=1))
+    segments = xy[shot_ends[shots]] if len(shots) else np.zeros((0, 2, 2))  # (shots, 2 ends, 2)
     flagged_ends = shot_ends[[i for i in flagged_shots if 0 <= i < len(shot_ends)]]
-    drawn = _draw_ellipses(axes, solution, ellipse_of, xy, index, flagged_ends)
+    drawn = _chosen_ellipses(solution, ellipse_of, xy, index, flagged_ends)
     n_stations = len(solution.stations)
-    axes.plot(xy[:n_stations, 0], xy[:n_stations, 1], "^", color="tab:red", markersize=4, label="stops", zorder=4)
-    axes.plot(xy[n_stations:, 0], xy[n_stations:, 1], "o", color="tab:blue", markersize=3, label="points", zorder=4)
-    axes.set_aspect("equal", adjustable="datalim")
-    axes.set_xlabel("east x (m)")
-    axes.set_ylabel("north y (m)")
     title = f"Network plan; 95 % error ellipses x{drawn['scale']:g}"
-    if len(shots) < len(shot_ends) or drawn["ellipses"] < len(ellipse_of):
-        title += (
-            f"\n{drawn['ellipses']} of {len(ellipse_of)} ellipses, {len(shots)} of {len(shot_ends)} sight lines drawn"
-        )
-    axes.set_title(title)
-    annotate_plan(axes, solution, drawn["scale"])  # labels, control, the ellipses' scale bar
-    axes.legend(loc="best")
-    axes.grid(alpha=0.3)
-    return _png(figure)
+    if len(shots) < len(shot_ends) or drawn["n"] < len(ellipse_of):
+        title += f"\n{drawn['n']} of {len(ellipse_of)} ellipses, {len(shots)} of {len(shot_ends)} sight lines drawn"
+    return PlanFigure(
+        segments,
+        drawn["centres"],
+        drawn["a"],
+        drawn["b"],
+        drawn["angle"],
+        drawn["colours"],
+        drawn["scale"],
+        xy[:n_stations],
+        xy[n_stations:],
+        title,
+        plan_labels(solution, drawn["scale"]),  # labels, control, the ellipses' scale bar
+    )
 
 
-def _draw_ellipses(
-    axes,
+def _chosen_ellipses(
     solution: Solution,
     ellipse_of: dict[str, Ellipse],
     xy: FloatArray,
     index: dict[str, int],
     keep_ends: np.ndarray,
-) -> dict[str, float]:
-    """The ellipses as one EllipseCollection (one draw call instead of one patch each: 1516 patches
-    cost 9.3 s of a 500-cycle report), the data limits they span as their patches did, so a plan with
-    nothing decimated looks the same.  Returns the exaggeration and how many were drawn."""
-    from matplotlib.collections import EllipseCollection
-
+) -> dict:
+    """The ellipses drawn (every one up to :data:`MAX_PLOT_ELLIPSES`; beyond, every k-th, those at
+    the ``keep_ends``, the largest and the last stop's) and the exaggeration that shows them."""
     extent = max(np.ptp(xy, axis=0).max(), 1.0) if len(xy) else 1.0
     names = list(ellipse_of)
     abt = np.array([ellipse_of[name] for name in names], float).reshape(-1, 3)
     largest = float(abt[:, 0].max()) if len(abt) else 0.0
     scale = _round_scale(0.04 * extent / largest) if largest > 0 else 1.0
     if not names:
-        return {"scale": scale, "ellipses": 0}
+        empty = np.zeros(0)
+        return {
+            "scale": scale,
+            "n": 0,
+            "centres": np.zeros((0, 2)),
+            "a": empty,
+            "b": empty,
+            "angle": empty,
+            "colours": [],
+        }
     at = np.array([index[name] for name in names], dtype=int)
     position = {int(i): k for k, i in enumerate(at)}
     keep = [position[int(i)] for i in keep_ends.ravel() if int(i) in position]
     keep += [int(np.argmax(abt[:, 0]))] + ([position[index[solution.stations[-1]]]] if solution.stations else [])
     chosen = decimated(len(names), MAX_PLOT_ELLIPSES, keep)
     a, b, angle = (abt[chosen, j] for j in range(3))
-    centres = xy[at[chosen]]
     colours = ["tab:red" if solution.is_station(names[k]) else "tab:blue" for k in chosen]
-    axes.add_collection(
-        EllipseCollection(
-            2 * a * scale,
-            2 * b * scale,
-            np.degrees(angle),
-            units="xy",
-            offsets=centres,
-            offset_transform=axes.transData,
-            facecolors="none",
-            edgecolors=colours,
-            linewidths=0.8,
-            joinstyle="miter",  # an Ellipse patch's, so a plan drawn whole is the one add_patch drew
-            capstyle="butt",
-            zorder=3,
-        ),
-        autolim=False,
-    )
-    # The data limits add_patch gave: the unit circle's Bézier end points and axis-aligned extrema
-    # (in the circle's own frame), mapped through each ellipse: the rotated ellipse's true extent,
-    # wider, moved the axes of a 50-cycle plan by a pixel.
-    u = _unit_circle_limit_points()  # (k, 2)
-    cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    ux, uy = scale * a[:, None] * u[:, 0], scale * b[:, None] * u[:, 1]
-    corners = np.stack([centres[:, :1] + cos * ux - sin * uy, centres[:, 1:] + sin * ux + cos * uy], axis=-1)
-    axes.update_datalim(corners.reshape(-1, 2))
-    return {"scale": scale, "ellipses": len(chosen)}
-
-
-def _unit_circle_limit_points() -> FloatArray:
-    """The points of matplotlib's unit circle its ``Axes._update_patch_limits`` takes for a patch."""
-    from matplotlib.path import Path as MplPath
-
-    points = [curve([0, *curve.axis_aligned_extrema()[1], 1]) for curve, _ in MplPath.unit_circle().iter_bezier()]
-    return np.vstack(points)
+    centres = xy[at[chosen]]
+    return {"scale": scale, "n": len(chosen), "centres": centres, "a": a, "b": b, "angle": angle, "colours": colours}
 
 
 def _round_scale(x: float) -> float:
@@ -247,31 +212,19 @@ def _round_scale(x: float) -> float:
 def residual_histogram(adjustment: Adjustment) -> str:
     """Histogram of the standardized residuals w with the N(0, 1) density they follow if the data
     are as good as stated, and the critical values of the w-test."""
+    return histogram_png(histogram_figure(adjustment))
+
+
+def histogram_figure(adjustment: Adjustment) -> HistogramFigure:
+    """What :func:`residual_histogram` draws: the finite w, the critical value and its level."""
     w = np.array([c.w for c in adjustment.components if math.isfinite(c.w)])
-    figure, axes = _figure(7, 3.6)
-    if len(w):
-        limit = max(4.0, float(np.abs(w).max()) + 0.5) if len(w) else 4.0
-        limit = min(limit, 50.0)
-        bins = np.linspace(-limit, limit, int(min(80, max(10, 4 * limit))))
-        axes.hist(
-            np.clip(w, -limit, limit),
-            bins=bins,
-            density=True,
-            color="tab:blue",
-            alpha=0.6,
-            label=f"w ({len(w)} components)",
-        )
-        x = np.linspace(-limit, limit, 400)
-        axes.plot(x, np.exp(-(x**2) / 2) / math.sqrt(2 * math.pi), "k-", label="N(0, 1)")
-    for sign in (-1, 1):
-        axes.axvline(sign * adjustment.critical_w, color="tab:red", linestyle="--", linewidth=1)
-    axes.set_xlabel("standardized residual w")
-    axes.set_ylabel("density")
-    axes.set_title(
-        f"Standardized residuals; critical |w| = {adjustment.critical_w:.2f} (alpha_w = {adjustment.alpha_w:g})"
-    )
-    axes.legend(loc="upper right")
-    return _png(figure)
+    return HistogramFigure(w, float(adjustment.critical_w), float(adjustment.alpha_w))
+
+
+def figures_of(solution: Solution, adjustment: Adjustment) -> tuple[PlanFigure, HistogramFigure]:
+    """The report's two figures as data (:mod:`cpsgraph.io.report_worker` draws them beside the rest)."""
+    plan = plan_figure(solution, ellipses(solution), {c.shot for c in adjustment.suspected})
+    return plan, histogram_figure(adjustment)
 
 
 def _format(x: float, unit_scale: float = 1.0, digits: int = 4) -> str:
@@ -393,10 +346,13 @@ def report_html(
     linked: Collection[str] = (),
     components: VarianceComponents | None = None,
     relative: RelativePrecisions | None = None,
+    figures: Callable[[], tuple[str, str]] | None = None,
 ) -> str:
     """The report's text; ``linked``: the files of :data:`LINKABLE` beside it (a summarised table
     links to its full version there); ``components`` (VarianceComponents) and ``relative``
-    (RelativePrecisions) add their sections (:mod:`cpsgraph.io.report_deliverables`)."""
+    (RelativePrecisions) add their sections (:mod:`cpsgraph.io.report_deliverables`).  ``figures``:
+    gives the plan's and the histogram's base64 PNGs when the text is ready (a worker drew them
+    meanwhile, :mod:`cpsgraph.io.report_worker`); without it they are drawn here."""
     from cpsgraph.io.report_deliverables import relative_precision_section, variance_components_section
     from cpsgraph.io.report_survey import budget_section, stops_section, survey_observations_section
 
@@ -425,7 +381,6 @@ def report_html(
         + "</table>"
     )
     flagged = _flagged_section(adjustment, linked)
-    plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected})
     removed = (
         "<ul>"
         + "".join(
@@ -439,6 +394,20 @@ def report_html(
     )
     notes = "".join(f"<p>{html.escape(n)}</p>" for n in adjustment.notes)
     hypotheses = _hypotheses_list(adjustment.hypotheses) + _unverifiable_list(adjustment.unverifiable)
+    sections = {
+        "budget": budget_section(solution),
+        "coordinates": _coordinates_section(solution, ellipse_of, linked),
+        "stops": stops_section(solution, settings, adjustment, MAX_COORDINATE_ROWS),
+        "components": variance_components_section(components),
+        "relative": relative_precision_section(relative, linked),
+        "survey": survey_observations_section(adjustment, linked, settings, MAX_REPORT_ROWS),
+        "reliability": _observations_section(adjustment, linked),
+    }
+    if figures is not None:
+        plan, histogram = figures()
+    else:
+        plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected})
+        histogram = residual_histogram(adjustment)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Adjustment report: {html.escape(source)}</title>
 <style>{STYLE}</style></head>
@@ -453,25 +422,25 @@ def report_html(
 <h2>Removed by data snooping</h2>
 {removed}{notes}
 <h2>Error budget: systematic effects (log.yaml)</h2>
-{budget_section(solution)}
+{sections["budget"]}
 <h2>Network plan</h2>
 <img alt="network plan with error ellipses" src="data:image/png;base64,{plan}">
 <h2>Coordinates, a-priori σ and 95 % error ellipses</h2>
-{_coordinates_section(solution, ellipse_of, linked)}
+{sections["coordinates"]}
 <h2>Stops: orientation (yaw) and sigmas</h2>
-{stops_section(solution, settings, adjustment, MAX_COORDINATE_ROWS)}
+{sections["stops"]}
 <h2>Variance components of the observation groups</h2>
-{variance_components_section(components)}
+{sections["components"]}
 <h2>Relative precision</h2>
-{relative_precision_section(relative, linked)}
+{sections["relative"]}
 <h2>Standardized residuals</h2>
-<img alt="histogram of standardized residuals" src="data:image/png;base64,{residual_histogram(adjustment)}">
+<img alt="histogram of standardized residuals" src="data:image/png;base64,{histogram}">
 <h2>All observations: observed and adjusted</h2>
-{survey_observations_section(adjustment, linked, settings, MAX_REPORT_ROWS)}
+{sections["survey"]}
 <h2>Reliability of the observations</h2>
 <p>Residual = adjusted &minus; observed; r = redundancy number; w = Baarda's standardized residual; MDB = minimal
 detectable bias (power 0.8); MDB effect = largest coordinate shift an undetected bias of one MDB causes.</p>
-{_observations_section(adjustment, linked)}
+{sections["reliability"]}
 </body></html>
 """
 
@@ -547,8 +516,9 @@ def write_report(
     settings: dict[str, object],
     components: VarianceComponents | None = None,
     relative: RelativePrecisions | None = None,
+    figures: Callable[[], tuple[str, str]] | None = None,
 ) -> None:
     linked = [name for name in LINKABLE if (path.parent / name).is_file()]  # written before the report
-    text = report_html(solution, adjustment, source, settings, linked, components, relative)
+    text = report_html(solution, adjustment, source, settings, linked, components, relative, figures)
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")

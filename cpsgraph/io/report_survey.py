@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cpsgraph.estimation.quality import Adjustment, Component
+from cpsgraph.io.report_figures import PlanLabels
 
 if TYPE_CHECKING:
     from cpsgraph.estimation.solve import Solution
@@ -265,33 +266,30 @@ def budget_section(solution: Solution) -> str:
 def annotate_plan(axes, solution: Solution, ellipse_scale: float) -> None:  # noqa: ANN001 (matplotlib Axes)
     """Point labels (every stop and point up to :data:`MAX_LABELS`, then every k-th stop), control
     drawn apart (black squares), and a scale bar for the exaggerated ellipses."""
-    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+    from cpsgraph.io.report_figures import draw_plan_labels
 
+    draw_plan_labels(axes, plan_labels(solution, ellipse_scale))
+
+
+def plan_labels(solution: Solution, ellipse_scale: float) -> PlanLabels:
+    """What :func:`annotate_plan` draws, as numbers and names (the worker process draws them)."""
     names = solution.stations + solution.points
     if len(names) > MAX_LABELS:
         step = math.ceil(len(solution.stations) / MAX_LABELS)
         names = solution.stations[::step]
-    for name in names:
-        x, y = solution.position(name)[:2]
-        axes.annotate(name, (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6, color="0.25", zorder=5)
+    names_xy = np.array([solution.position(name)[:2] for name in names]).reshape(-1, 2)
     control = [n for n in solution.log.control if n in set(solution.stations) | set(solution.points)]
-    if control:
-        xy = np.array([solution.position(n)[:2] for n in control])
-        axes.plot(xy[:, 0], xy[:, 1], "s", mfc="none", mec="k", ms=8, mew=1.2, label="control", zorder=5)
+    control_xy = np.array([solution.position(n)[:2] for n in control]) if control else None
     xy_all = np.array([solution.position(n)[:2] for n in solution.stations + solution.points])
     extent = max(float(np.ptp(xy_all, axis=0).max()), 1.0) if len(xy_all) else 1.0
     length_m = _nice(0.15 * extent / ellipse_scale)  # an ellipse axis this long (true size) spans the bar
-    axes.add_artist(
-        AnchoredSizeBar(
-            axes.transData,
-            length_m * ellipse_scale,
-            f"ellipse scale: {_length_text(length_m)}",
-            "lower right",
-            pad=0.4,
-            frameon=True,
-            size_vertical=extent * 0.004,
-            fontproperties={"size": 7},
-        )
+    return PlanLabels(
+        names,
+        names_xy,
+        control_xy,
+        length_m * ellipse_scale,
+        f"ellipse scale: {_length_text(length_m)}",
+        extent * 0.004,
     )
 
 

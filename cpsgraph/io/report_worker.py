@@ -1,0 +1,142 @@
+"""report.html's two figures drawn in a worker process while ``cpsgraph solve`` does the rest.
+
+Measured on a 1000-cycle chain (load ~1): matplotlib's import 0.4 s, the plan 0.6 s and the
+histogram 0.2 s, all on the command's critical path when drawn in line.  The worker is forked early
+(:meth:`FigureWorker.start`, after the log is read): it imports matplotlib while this process solves,
+then draws the figures from plain data (:mod:`cpsgraph.io.report_figures`) while this process writes
+estimates.csv, observations.csv and the report's text.  The machine's second core does it.
+
+The outputs stay atomic and all-or-nothing: the worker only returns the PNGs; report.html is written
+here, inside the command's scratch folder, after them.  A worker that fails or dies is the command's
+error, one line (:class:`~cpsgraph.errors.OutputError`).  Where ``fork`` is not available (not Linux)
+the figures are drawn in this process, as before: the same bytes (tests/test_report_worker.py).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import signal
+import sys
+import threading
+from typing import Any
+
+from cpsgraph.errors import OutputError
+
+
+class FigureWorker:
+    """One forked child that draws one report's figures (:meth:`submit`, then :meth:`result`)."""
+
+    def __init__(self, pid: int, to_child: Any, from_child: Any) -> None:
+        self.pid: int | None = pid
+        self._to_child, self._from_child = to_child, from_child
+        self._sender: threading.Thread | None = None
+
+    @classmethod
+    def start(cls) -> FigureWorker | None:
+        """Fork the worker (it imports matplotlib at once); None where ``fork`` is not available."""
+        if not sys.platform.startswith("linux") or os.environ.get("CPSGRAPH_FIGURE_WORKER", "1") == "0":
+            return None
+        task_read, task_write = os.pipe()
+        result_read, result_write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns
+            os.close(task_write)
+            os.close(result_read)
+            _serve(task_read, result_write)
+        os.close(task_read)
+        os.close(result_write)
+        return cls(pid, os.fdopen(task_write, "wb"), os.fdopen(result_read, "rb"))
+
+    def submit(self, figures: tuple[Any, Any]) -> None:
+        """Hand the worker the figures' data (:func:`cpsgraph.io.report.figures_of`).  Sent from a
+        thread: the pipe holds 64 kB and a large network's data is megabytes, which a worker still
+        importing would make this process wait for."""
+        payload = pickle.dumps(figures, protocol=pickle.HIGHEST_PROTOCOL)
+
+        def send() -> None:
+            with contextlib.suppress(OSError):  # a dead worker: result() says so
+                self._to_child.write(payload)
+            with contextlib.suppress(OSError):
+                self._to_child.close()
+
+        self._sender = threading.Thread(target=send, name="report figures", daemon=True)
+        self._sender.start()
+
+    def result(self) -> tuple[str, str]:
+        """The plan's and the histogram's base64 PNGs; an OutputError (one line) if the worker failed."""
+        try:
+            status, value = pickle.load(self._from_child)
+        except (EOFError, OSError, pickle.UnpicklingError):
+            status, value = "died", self._exit_status()
+        else:
+            self._exit_status()  # it exits once it has answered: reaped here
+        finally:
+            self.close()
+        if status != "ok":
+            raise OutputError(f"report.html: drawing its figures failed in the worker process: {value}")
+        return value
+
+    def _exit_status(self) -> str:
+        if self.pid is None:
+            return "no worker"
+        _, status = os.waitpid(self.pid, 0)
+        self.pid = None
+        if os.WIFSIGNALED(status):
+            return f"killed by {signal.Signals(os.WTERMSIG(status)).name}"
+        return f"exited with {os.waitstatus_to_exitcode(status)} before answering"
+
+    def close(self) -> None:
+        """End the worker (killed if it is still running: the command failed before the report)."""
+        if self._sender is not None:
+            self._sender.join(timeout=5.0)
+        for stream in (self._to_child, self._from_child):
+            with contextlib.suppress(OSError):
+                stream.close()
+        if self.pid is not None:
+            pid, self.pid = self.pid, None
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
+
+    def __del__(self) -> None:  # a command that failed before its report leaves no worker behind
+        self.close()
+
+
+def _serve(task_fd: int, result_fd: int) -> None:
+    """The child: import and warm matplotlib, read the figures' data, draw, answer, exit (never
+    returns; ``os._exit``: none of the parent's exit handlers or buffered output run twice)."""
+    for signum in (signal.SIGINT, signal.SIGTERM):  # ends with the command, whose handlers report it
+        signal.signal(signum, signal.SIG_DFL)
+    _close_other_descriptors(task_fd, result_fd)
+    answer: tuple[str, object]
+    try:
+        from cpsgraph.io.report_figures import render, warm_up
+
+        warm_up()
+        with os.fdopen(task_fd, "rb") as tasks:
+            plan, histogram = pickle.load(tasks)
+        answer = ("ok", render(plan, histogram))
+    except EOFError:  # the command ended (an error) before asking
+        os._exit(0)
+    except BaseException as exc:  # noqa: BLE001 (any failure is the command's, in one line)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        answer = ("error", f"{type(exc).__name__}: {first}" if first else type(exc).__name__)
+    try:
+        with os.fdopen(result_fd, "wb") as results:
+            pickle.dump(answer, results, protocol=pickle.HIGHEST_PROTOCOL)
+    finally:
+        os._exit(0)
+
+
+def _close_other_descriptors(*keep: int) -> None:
+    """Close what the child inherited beyond stdio and its two pipes: another worker's pipe end held
+    here would keep that worker from ever seeing its command end."""
+    with contextlib.suppress(OSError):
+        for name in os.listdir("/proc/self/fd"):
+            fd = int(name)
+            if fd > 2 and fd not in keep:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
