@@ -237,6 +237,7 @@ def solve(
     the first and each --pair, against --tolerance).  Exit 0: the global test
     passes; 3: it fails (results written); 4: no test possible (dof 0) or unverifiable after
     --snoop (results written); 2: bad input, a rank-deficient network or a solve that did not converge."""
+    from cpsgraph.campaign.crs import reduce_to_crs
     from cpsgraph.campaign.log import read_log
     from cpsgraph.estimation.adjusted import solve_adjusted
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
@@ -265,7 +266,7 @@ def solve(
             raise CpsError(f"{name} must be in (0, 1), not {value}")
     inputs = command_inputs(log_dir, *_truth_files(log_dir))  # the truth outside the log is read too
     prepare_output(out, overwrite, inputs=inputs)
-    log = read_log(log_dir)
+    log, grid = reduce_to_crs(read_log(log_dir))  # log.yaml crs: reduced to its grid (campaign/crs.py)
     known = set(log.stations) | set(log.points)
     for a, b in named_pairs:
         for name in (a, b):
@@ -289,6 +290,8 @@ def solve(
     adjustment.linear = None  # its last user: the elimination freed before the outputs (peak memory)
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
     summary.update(robust=robust, adjustment=adjustment.summary())
+    if grid is not None:  # every coordinate written is the CRS's
+        summary["crs"] = grid.summary()
     summary["error_budget"] = solution.budget.summary(solution) if solution.budget is not None else None
     add_deliverables(summary, solution.variance_components, relative)
     settings = {

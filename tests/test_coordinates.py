@@ -369,6 +369,149 @@ def test_crs_is_in_the_las_e57_and_recording(grid_maps: tuple[Path, Path]) -> No
     assert read_e57_crs(ground / "map.e57") == "" and read_recording_origin(ground / "recording.rrd")[1] == ""
 
 
+def set_log_crs(log_dir: Path, crs: str, **extra: str) -> Path:
+    """``log.yaml`` with ``crs`` (and ``extra``) set; a format-1 log (no log.yaml) stays format 1."""
+    import yaml
+
+    path = log_dir / "log.yaml"
+    settings = yaml.safe_load(path.read_text(encoding="utf-8")) if path.is_file() else {"format_version": 1}
+    path.write_text(yaml.safe_dump({**settings, "crs": crs, **extra}, sort_keys=False), encoding="utf-8")
+    return log_dir
+
+
+def read_estimates(path: Path) -> dict[str, tuple[np.ndarray, float | None]]:
+    """estimates.csv: name -> (x, y, z, m), yaw (rad; None for a point)."""
+    with path.open(newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    return {
+        row["name"]: (
+            np.array([float(row["x_m"]), float(row["y_m"]), float(row["z_m"])]),
+            float(row["yaw_rad"]) if row["yaw_rad"] else None,
+        )
+        for row in rows
+    }
+
+
+@pytest.fixture(scope="module")
+def solved_logs(maps: dict[str, Path]) -> tuple[Path, Path]:
+    """``cpsgraph solve LOG`` of the campaign's log at E 700 000, N 4 000 000 as local ENU (ground)
+    and with ``log.yaml`` ``crs: EPSG:32633`` (grid): the log alone, no campaign.yaml."""
+    from helpers import run_cli
+
+    root = maps["origin"].parent
+    out = []
+    for name, crs in (("solve_ground", ""), ("solve_grid", ZONE_33N)):
+        campaign = shifted_campaign(root / "run", root / name, GRID_SHIFT_M)
+        if crs:
+            set_log_crs(campaign / "log", crs)
+        assert run_cli("solve", str(campaign / "log"), "--out", str(campaign / "solved")) == 0
+        out.append(campaign / "solved")
+    return out[0], out[1]
+
+
+def test_solve_reduces_a_log_yaml_crs_as_by_hand(solved_logs: tuple[Path, Path]) -> None:
+    """The same reduction by hand as the campaign's (test above), on ``cpsgraph solve``'s estimates.csv:
+    every stop and point scaled by k and turned by gamma about the control, yaws plus gamma."""
+    import pyproj
+
+    ground, grid = solved_logs
+    lon, lat = pyproj.Transformer.from_crs(ZONE_33N, "EPSG:4326", always_xy=True).transform(*GRID_SHIFT_M[:2])
+    k, gamma = snyder_utm_factors(lon, lat)
+    summary = json.loads((grid / "summary.json").read_text())
+    assert summary["crs"]["crs"] == ZONE_33N and summary["crs"]["scale_factor"] == pytest.approx(k, abs=1e-9)
+    assert summary["crs"]["convergence_rad"] == pytest.approx(gamma, abs=1e-9)
+    assert "crs" not in json.loads((ground / "summary.json").read_text())
+    estimates_ground, estimates_grid = read_estimates(ground / "estimates.csv"), read_estimates(grid / "estimates.csv")
+    assert list(estimates_grid) == list(estimates_ground) and len(estimates_grid) > 3
+    names = list(estimates_ground)
+    xyz_ground = np.array([estimates_ground[n][0] for n in names])
+    xyz_grid = np.array([estimates_grid[n][0] for n in names])
+    np.testing.assert_allclose(xyz_grid, hand_reduced(xyz_ground, GRID_SHIFT_M[:2], k, gamma), rtol=0, atol=TOLERANCE_M)
+    assert np.max(np.abs(xyz_grid - xyz_ground)) > 10 * TOLERANCE_M  # the reduction is there to see
+    for name in names:
+        yaw_ground, yaw_grid = estimates_ground[name][1], estimates_grid[name][1]
+        if yaw_ground is not None:
+            assert np.remainder(yaw_grid - yaw_ground - gamma + np.pi, 2 * np.pi) - np.pi == pytest.approx(0, abs=1e-7)
+
+
+def test_log_yaml_crs_is_the_campaign_yaml_crs(maps: dict[str, Path], tmp_path: Path) -> None:
+    """One code path: a campaign whose CRS is in log.yaml reads exactly as one with it in campaign.yaml,
+    and naming it in both (spelled differently) is the same."""
+    import pyproj
+
+    from cpsgraph.campaign.folder import read_campaign
+
+    source = maps["origin"].parent / "run"
+    by_campaign = set_crs(shifted_campaign(source, tmp_path / "a", GRID_SHIFT_M), ZONE_33N)
+    by_log = shifted_campaign(source, tmp_path / "b", GRID_SHIFT_M)
+    set_log_crs(by_log / "log", ZONE_33N)
+    both = set_crs(shifted_campaign(source, tmp_path / "c", GRID_SHIFT_M), pyproj.CRS(ZONE_33N).to_wkt())
+    set_log_crs(both / "log", ZONE_33N)
+    reference = read_campaign(by_campaign)
+    for folder in (read_campaign(by_log), read_campaign(both)):
+        assert folder.grid is not None and reference.grid is not None
+        assert folder.grid.scale_factor == reference.grid.scale_factor
+        assert folder.grid.convergence_rad == reference.grid.convergence_rad
+        np.testing.assert_array_equal(folder.log.shots_rae, reference.log.shots_rae)
+        assert folder.log.odometry == reference.log.odometry
+        assert {n: e.yaw_rad for n, e in folder.log.control.items()} == {
+            n: e.yaw_rad for n, e in reference.log.control.items()
+        }
+        assert folder.log.settings.crs == ""  # reduced: a log written from it is not reduced twice
+
+
+@pytest.mark.parametrize(
+    "campaign_yaml, log_yaml, says",
+    [
+        ({"crs": ZONE_33N}, {"crs": "EPSG:32634"}, "name different coordinate reference systems"),
+        ({"crs": ZONE_33N, "control_yaw": "true_north"}, {"crs": ZONE_33N, "control_yaw": "grid_north"}, "differ"),
+    ],
+)
+def test_campaign_yaml_and_log_yaml_disagreeing_is_one_line(
+    maps: dict[str, Path], tmp_path: Path, campaign_yaml: dict, log_yaml: dict, says: str
+) -> None:
+    import yaml
+
+    from cpsgraph.campaign.folder import read_campaign
+    from cpsgraph.errors import ConfigError
+
+    campaign = shifted_campaign(maps["origin"].parent / "run", tmp_path / "campaign", GRID_SHIFT_M)
+    path = campaign / "campaign.yaml"
+    info = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    path.write_text(yaml.safe_dump({**info, **campaign_yaml}, sort_keys=False), encoding="utf-8")
+    set_log_crs(campaign / "log", **log_yaml)
+    with pytest.raises(ConfigError) as error:
+        read_campaign(campaign)
+    message = str(error.value)
+    assert message.startswith(f"{path}: ") and f"{campaign / 'log' / 'log.yaml'}: " in message
+    assert says in message and "\n" not in message
+
+
+def test_a_bad_log_yaml_crs_is_one_line_naming_log_yaml(maps: dict[str, Path], tmp_path: Path) -> None:
+    from cpsgraph.campaign.crs import reduce_to_crs
+    from cpsgraph.campaign.log import read_log
+    from cpsgraph.errors import ConfigError
+
+    log_dir = shutil.copytree(maps["origin"].parent / "campaign_utm" / "log", tmp_path / "log")
+    set_log_crs(log_dir, "EPSG:4326")
+    with pytest.raises(ConfigError) as error:
+        reduce_to_crs(read_log(log_dir))
+    assert str(error.value).startswith(f"{log_dir / 'log.yaml'}: crs 'EPSG:4326'") and "not a projected" in str(
+        error.value
+    )
+
+
+def test_export_gama_ignores_the_log_yaml_crs(solved_logs: tuple[Path, Path], tmp_path: Path) -> None:
+    """``cpsgraph export gama`` writes the log as measured (ground), with or without a CRS."""
+    from helpers import run_cli
+
+    ground, grid = (solved.parent / "log" for solved in solved_logs)
+    assert run_cli("export", "gama", str(ground), "--out", str(tmp_path / "ground.gkf")) == 0
+    assert run_cli("export", "gama", str(grid), "--out", str(tmp_path / "grid.gkf")) == 0
+    named_as_ground = (tmp_path / "grid.gkf").read_text().replace("grid", "ground")
+    assert named_as_ground == (tmp_path / "ground.gkf").read_text()  # the <description> names the log and file
+
+
 def test_a_campaign_without_crs_reads_the_log_unchanged(maps: dict[str, Path]) -> None:
     from cpsgraph.campaign.folder import read_campaign
     from cpsgraph.campaign.log import read_log

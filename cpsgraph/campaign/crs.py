@@ -1,4 +1,4 @@
-"""A campaign in a projected coordinate reference system (``campaign.yaml`` ``crs: EPSG:32633``).
+"""A campaign in a projected coordinate reference system (``campaign.yaml`` or ``log.yaml`` ``crs: EPSG:32633``).
 
 What the instruments measure is on the ground: slope and horizontal distances, odometry, and (when the
 control gives a stop's yaw) an orientation counted from true east, the network's north.  A projected
@@ -35,18 +35,28 @@ centre.  Not applied: the height reduction (ground to ellipsoid, ``R / (R + h)``
 height, so the ground distances are taken as they are at the ellipsoid) and the curvature of the
 Earth's level surfaces (the estimator's world is flat).  A campaign without ``crs`` keeps today's
 local ENU frame exactly (no factor, no rotation).
+
+The CRS may be named in ``campaign.yaml`` (``cpsgraph map``) or in the log's ``log.yaml`` (``cpsgraph
+solve LOG`` and ``cpsgraph map``): :func:`reduce_to_crs` is the one path for both, and two files naming
+different CRSs (or different ``control_yaw``) are one error.  :func:`cpsgraph.campaign.log.read_log`
+itself never reduces: what it returns is the log as measured (``cpsgraph export gama`` writes that).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.campaign.settings import SETTINGS_FILE
 from cpsgraph.errors import ConfigError
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -130,6 +140,53 @@ def grid_reduction(crs_text: str, log: CampaignLog, source: str) -> GridReductio
     )
 
 
+def reduce_to_crs(
+    log: CampaignLog,
+    campaign_crs: str = "",
+    campaign_control_yaw: str | None = None,
+    campaign_source: str = "campaign.yaml",
+) -> tuple[CampaignLog, GridReduction | None]:
+    """``log`` reduced to the grid of the CRS that ``campaign.yaml`` (``campaign_crs``, named by
+    ``campaign_source``) or the log's own ``log.yaml`` names, with the reduction; ``(log, None)`` when
+    neither names one.  ``campaign_control_yaw``: None when ``campaign.yaml`` does not give it."""
+    settings = log.settings
+    log_source = str(Path(log.source) / SETTINGS_FILE)
+    log_yaw = settings.control_yaw if "control_yaw" in settings.model_fields_set else None
+    given = ((campaign_crs, campaign_control_yaw, campaign_source), (settings.crs, log_yaw, log_source))
+    named = [(text, yaw, source) for text, yaw, source in given if text]
+    if not named:
+        return log, None
+    if len(named) == 2:
+        _same_crs(named[0], named[1])
+    crs_text, _, source = named[0]
+    control_yaw = next((yaw for _, yaw, _ in named if yaw is not None), "true_north")
+    grid = grid_reduction(crs_text, log, f"{source}: crs")
+    logger.info(
+        "%s: %s, scale factor %.8f (%+.1f ppm), convergence %.6f deg at the control",
+        source,
+        grid.crs_name,
+        grid.scale_factor,
+        (grid.scale_factor - 1.0) * 1e6,
+        math.degrees(grid.convergence_rad),
+    )
+    return reduce_log_to_grid(log, grid, control_yaw), grid
+
+
+def _same_crs(campaign: tuple[str, str | None, str], log: tuple[str, str | None, str]) -> None:
+    """``campaign.yaml`` and ``log.yaml`` both name a CRS: the same one, with the same control yaw."""
+    (text_a, yaw_a, source_a), (text_b, yaw_b, source_b) = campaign, log
+    crs_a, crs_b = resolve_crs(text_a, f"{source_a}: crs"), resolve_crs(text_b, f"{source_b}: crs")
+    if crs_a != crs_b:
+        raise ConfigError(
+            f"{source_a}: crs {text_a!r} ({crs_a.name}) and {source_b}: crs {text_b!r} ({crs_b.name}) name different "
+            "coordinate reference systems: name the control's CRS in one of them (or the same in both)"
+        )
+    if yaw_a is not None and yaw_b is not None and yaw_a != yaw_b:
+        raise ConfigError(
+            f"{source_a}: control_yaw {yaw_a} and {source_b}: control_yaw {yaw_b} differ: give it in one of them"
+        )
+
+
 def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: str = "true_north") -> CampaignLog:
     """``log`` with its ground measurements reduced to the grid (module docstring).
 
@@ -166,6 +223,7 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
         odometry=odometry,
         shot_hdist_m=hdist,
         shot_sigma_hdist_m=sigma_hdist,
+        settings=log.settings.model_copy(update={"crs": ""}),  # reduced: written out, it is not reduced again
     )
 
 

@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from cpsgraph.campaign.crs import GridReduction, grid_reduction, reduce_log_to_grid
+from cpsgraph.campaign.crs import GridReduction, reduce_to_crs
 from cpsgraph.campaign.log import CampaignLog, read_log
 from cpsgraph.campaign.rig import RIG_FILE, RigConfig, read_rig
 from cpsgraph.campaign.scans import SCAN_SUFFIXES, ScanSource, find_scans, scan_suffix
@@ -119,7 +119,7 @@ class CampaignFolder:
     rig: RigConfig
     scan_files: dict[str, Path | ScanSource]  # stop -> file (or a project E57's setup), in the log's stop order
     truth_dir: Path | None
-    grid: GridReduction | None = None  # campaign.yaml crs: the log above is reduced to the grid (campaign/crs.py)
+    grid: GridReduction | None = None  # campaign.yaml/log.yaml crs: the log above is reduced to it (campaign/crs.py)
 
     @property
     def name(self) -> str:
@@ -137,18 +137,8 @@ def read_campaign(root: str | os.PathLike[str]) -> CampaignFolder:
         raise LogFormatError(f"{root}: campaign folder not found")
     info = read_campaign_info(root / CAMPAIGN_FILE)
     log = read_log(root / LOG_DIR)
-    grid = None
-    if info.crs:
-        grid = grid_reduction(info.crs, log, f"{root / CAMPAIGN_FILE}: crs")
-        log = reduce_log_to_grid(log, grid, info.control_yaw)
-        logger.info(
-            "%s: %s, scale factor %.8f (%+.1f ppm), convergence %.6f deg at the control",
-            root,
-            grid.crs_name,
-            grid.scale_factor,
-            (grid.scale_factor - 1.0) * 1e6,
-            np.degrees(grid.convergence_rad),
-        )
+    control_yaw = info.control_yaw if "control_yaw" in info.model_fields_set else None
+    log, grid = reduce_to_crs(log, info.crs, control_yaw, str(root / CAMPAIGN_FILE))
     if not (root / RIG_FILE).is_file():
         raise LogFormatError(
             f"{root / RIG_FILE}: not found (the scanner's mounting T_body_scanner and model; docs/campaign.md)"

@@ -17,6 +17,7 @@ from cpsgraph.sensors.attitude import AttitudeSensorConfig
 from cpsgraph.sensors.total_station import TotalStationConfig
 
 ShotFrame = Literal["levelled", "instrument"]
+ControlYaw = Literal["true_north", "grid_north"]
 SETTINGS_FILE = "log.yaml"
 
 
@@ -87,6 +88,17 @@ class LogSettings(StrictModel):
     attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
     tests: TestSettings = Field(default_factory=TestSettings)
     error_budget: ErrorBudget | None = None
+    crs: str = Field(
+        "",
+        description="the control's projected coordinate reference system (EPSG:32633, a PROJ string, WKT): "
+        "the log's ground measurements are reduced to its grid by cpsgraph solve and map (cpsgraph.campaign.crs); "
+        "empty: a local ENU frame",
+    )
+    control_yaw: ControlYaw = Field(
+        "true_north",
+        description="with a crs: control yaws counted from true east (true_north: turned by the convergence) "
+        "or from grid east (grid_north: kept)",
+    )
 
 
 def version_1_settings() -> LogSettings:
