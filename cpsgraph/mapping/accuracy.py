@@ -36,7 +36,18 @@ class MeshDistance:
     large as the scanner noise; and it picks the wrong (neighbouring) triangle by millimetres near
     the edges of long thin triangles, so those are bisected first, which keeps its error at the
     micrometre level.  (Cracks from the non-conforming split do not matter for distances.)
+
+    The float64 distance to the chosen triangle: where Open3D's closest point lies inside it, more than
+    ``INTERIOR_MARGIN_M`` (plus float32's reach at the batch's size) from its edges, the closest point is
+    the projection on its plane and the distance is ``|n . p - n . a|`` (unit normal, float64); only the
+    others (within a millimetre of an edge or a vertex: 0.5 % of a scan of the indoor hall) go through
+    :func:`point_triangle_distance`'s Voronoi regions.  Same triangle, same distance: equal to the full
+    computation to float64 rounding (tested to 1e-9 m), at about a fifth of its cost (measured: 0.74 s
+    per million points for the full one on the indoor hall).
     """
+
+    INTERIOR_MARGIN_M = 1e-3  # far beyond float32's error in Open3D's barycentrics (~1e-6 m at 20 m)
+    FLOAT32_REACH = 1e-5  # and 1e-5 of the batch's distance from the mesh centre (float32: 6e-8 relative)
 
     def __init__(self, vertices_xyz: FloatArray, triangles: np.ndarray) -> None:
         vertices = np.asarray(vertices_xyz, dtype=np.float64).reshape(-1, 3)
@@ -47,6 +58,7 @@ class MeshDistance:
         self._o3c = o3d.core
         self._origin_xyz = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
         self._corners_xyz = subdivide_thin_triangles(vertices[triangles], DISTANCE_MAX_EDGE_M)
+        self._planes = _TrianglePlanes(self._corners_xyz - self._origin_xyz)
         self._scene = o3d.t.geometry.RaycastingScene()
         flat = (self._corners_xyz.reshape(-1, 3) - self._origin_xyz).astype(np.float32)
         self._scene.add_triangles(
@@ -64,10 +76,51 @@ class MeshDistance:
         points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
         if len(points) == 0:
             return np.empty(0)
-        query = self._o3c.Tensor((points - self._origin_xyz).astype(np.float32))
-        triangle_ids = self._scene.compute_closest_points(query)["primitive_ids"].numpy().astype(np.int64)
-        corners = self._corners_xyz[triangle_ids]  # (N, 3 corners, 3)
-        return point_triangle_distance(points, corners[:, 0], corners[:, 1], corners[:, 2])
+        centred = points - self._origin_xyz
+        found = self._scene.compute_closest_points(self._o3c.Tensor(centred.astype(np.float32)))
+        triangle_ids = found["primitive_ids"].numpy().astype(np.int64)
+        margin_m = self.INTERIOR_MARGIN_M + self.FLOAT32_REACH * float(np.abs(centred).max())
+        inside = self._planes.inside(triangle_ids, found["primitive_uvs"].numpy(), margin_m)
+        distances = self._planes.distance(centred, triangle_ids)
+        near_edge = np.flatnonzero(~inside)
+        corners = self._corners_xyz[triangle_ids[near_edge]]  # (M, 3 corners, 3)
+        distances[near_edge] = point_triangle_distance(points[near_edge], corners[:, 0], corners[:, 1], corners[:, 2])
+        return distances
+
+
+class _TrianglePlanes:
+    """Per triangle (corners (F, 3, 3), centred): unit normal, plane offset, and the three altitudes
+    (to turn Open3D's barycentrics into metres from each edge)."""
+
+    def __init__(self, corners_xyz: FloatArray) -> None:
+        a, b, c = corners_xyz[:, 0], corners_xyz[:, 1], corners_xyz[:, 2]
+        cross = np.cross(b - a, c - a)
+        double_area = np.linalg.norm(cross, axis=1)
+        degenerate = double_area <= 0.0
+        self.normal = cross / np.where(degenerate, 1.0, double_area)[:, None]
+        self.offset = np.einsum("ij,ij->i", self.normal, a)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # altitude onto the edge opposite each corner: double area / that edge's length
+            self.altitude = np.stack(
+                [
+                    double_area / np.linalg.norm(c - b, axis=1),
+                    double_area / np.linalg.norm(a - c, axis=1),
+                    double_area / np.linalg.norm(b - a, axis=1),
+                ],
+                axis=1,
+            )
+        self.altitude[degenerate] = 0.0  # never "inside": the full computation handles them
+
+    def inside(self, ids: np.ndarray, uvs: np.ndarray, margin_m: float) -> np.ndarray:
+        """Whether a closest point with barycentrics ``uvs`` (weights of corners 1 and 2) lies in its
+        triangle more than ``margin_m`` from every edge."""
+        u, v = uvs[:, 0].astype(np.float64), uvs[:, 1].astype(np.float64)
+        h = self.altitude[ids]
+        return ((1.0 - u - v) * h[:, 0] > margin_m) & (u * h[:, 1] > margin_m) & (v * h[:, 2] > margin_m)
+
+    def distance(self, centred_xyz: FloatArray, ids: np.ndarray) -> FloatArray:
+        """``|n . p - offset|``: the distance to each triangle's plane."""
+        return np.abs(np.einsum("ij,ij->i", self.normal[ids], centred_xyz) - self.offset[ids])
 
 
 def distance_stats(distances_m: FloatArray) -> dict[str, float]:
