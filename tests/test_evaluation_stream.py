@@ -89,3 +89,51 @@ def test_map_accuracy_streamed_scan_by_scan_equals_the_figures_of_all_distances_
     np.testing.assert_allclose(figures["map_accuracy_p95_m"], reference["p95_m"], rtol=TOL, atol=5e-7)
     np.testing.assert_allclose(figures["map_accuracy_true_poses_p95_m"], floor["p95_m"], rtol=TOL, atol=5e-7)
     assert figures["map_accuracy_rms_m"] > 1.5 * figures["map_accuracy_true_poses_rms_m"]  # the shift shows
+
+
+def _brute_force_distance(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """The exact distance to the nearest of ALL triangles (no search structure): the independent reference."""
+    from cpsgraph.mapping.accuracy import point_triangle_distance
+
+    best = np.full(len(points), np.inf)
+    for a, b, c in corners:
+        n = len(points)
+        tiled = [np.tile(corner, (n, 1)) for corner in (a, b, c)]
+        best = np.minimum(best, point_triangle_distance(points, *tiled))
+    return best
+
+
+def test_mesh_distance_equals_the_full_computation_and_the_brute_force() -> None:
+    """The plane shortcut (Open3D's closest point inside its triangle) against today's full Voronoi
+    computation on the same triangles (float64 rounding: 1e-9 m) and against the brute-force minimum
+    over every triangle (Open3D's float32 choice of triangle: micrometres); points on faces, along
+    edges and at corners, inside and outside a long thin box, at UTM-sized coordinates."""
+    from cpsgraph.mapping.accuracy import point_triangle_distance
+
+    o3d = import_open3d()
+    offset = np.array([500_000.0, 4_000_000.0, 250.0])
+    mesh = o3d.geometry.TriangleMesh.create_box(48.0, 0.6, 3.0)  # the thin faces that need bisecting
+    mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices) + offset)
+    rng = np.random.default_rng(4)
+    corners_box = np.asarray(mesh.vertices)[np.asarray(mesh.triangles)]
+    on_faces = corners_box[rng.integers(0, 12, 4000)]
+    u, v = rng.random((2, 4000))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = on_faces[:, 0], on_faces[:, 1], on_faces[:, 2]
+    points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
+    points = points + rng.normal(0.0, 0.02, points.shape)  # scanner-like noise both sides of the surfaces
+    edges = corners_box[rng.integers(0, 12, 1000), 0] + rng.normal(0.0, 0.003, (1000, 3))  # at the corners
+    points = np.vstack([points, edges, offset + rng.uniform([-5, -5, -5], [53, 5, 8], (1000, 3))])
+
+    distance = MeshDistance.from_mesh(mesh)
+    got = distance.distance_to_surface(points)
+    centred = points - distance._origin_xyz
+    found = distance._scene.compute_closest_points(distance._o3c.Tensor(centred.astype(np.float32)))
+    ids = found["primitive_ids"].numpy().astype(np.int64)
+    inside = distance._planes.inside(ids, found["primitive_uvs"].numpy(), MeshDistance.INTERIOR_MARGIN_M)
+    assert 0.5 < inside.mean() < 0.99  # both paths taken
+    tri = distance._corners_xyz[ids]
+    full = point_triangle_distance(points, tri[:, 0], tri[:, 1], tri[:, 2])  # today's computation
+    np.testing.assert_allclose(got, full, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got, _brute_force_distance(points, corners_box), rtol=0, atol=2e-5)
