@@ -35,7 +35,7 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
         if plan.site.scene is None:
             (scratch / SCENE_YAML).write_text(yaml.safe_dump(mesh_scene_file(plan, Path(out_dir)), sort_keys=False))
         (scratch / "plan.yaml").write_text(
-            header + yaml.safe_dump(plan.experiment, sort_keys=False, width=200, default_flow_style=None)
+            header + yaml.safe_dump(plan.chosen.experiment, sort_keys=False, width=200, default_flow_style=None)
         )
         atomic_write_json(
             scratch / "plan.json",
@@ -52,18 +52,18 @@ def write_plan(plan: Plan, out_dir: Path, overwrite: bool = False) -> None:
         plot_front(plan.front, scratch / "plan_front.png")
         details = {
             "scene": str(plan.site.source),
-            "stations_xy_m": plan.stations.xy_m.round(3).tolist(),
-            "station_model_coverage_fraction": plan.stations.predicted_fraction,
-            "target_area_m2": plan.coverage.area_m2,
+            "stations_xy_m": plan.chosen.stations.xy_m.round(3).tolist(),
+            "station_model_coverage_fraction": plan.chosen.stations.predicted_fraction,
+            "target_area_m2": plan.chosen.coverage.area_m2,
             "predicted_sigma_xy_per_stop_m": [
-                float(np.sqrt(C[0, 0] + C[1, 1])) for C in plan.formation.stop_covariances
+                float(np.sqrt(C[0, 0] + C[1, 1])) for C in plan.chosen.formation.stop_covariances
             ],
             "predicted_sigma_yaw_per_stop_deg": [
-                float(np.degrees(np.sqrt(max(C[3, 3], 0.0)))) for C in plan.formation.stop_covariances
+                float(np.degrees(np.sqrt(max(C[3, 3], 0.0)))) for C in plan.chosen.formation.stop_covariances
             ],
             "formation_ranking": plan.formation_ranking,
-            "n_shots": plan.campaign.log.n_shots,
-            "shot_range_min_m": float(plan.campaign.log.shots_rae[:, 0].min()),
+            "n_shots": plan.chosen.campaign.log.n_shots,
+            "shot_range_min_m": float(plan.chosen.campaign.log.shots_rae[:, 0].min()),
             "config": plan.config.model_dump(mode="json"),
         }
         atomic_write_json(scratch / "plan_details.json", details)
@@ -137,11 +137,11 @@ def plot_plan(plan: Plan, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    site, campaign = plan.site, plan.campaign
+    site, campaign = plan.site, plan.chosen.campaign
     fig, ax = plt.subplots(figsize=(10, 7))
     blocked = site.cells_xy[~site.free]
     ax.scatter(blocked[:, 0], blocked[:, 1], s=2, c="0.85", marker="s", label="not drivable")
-    cov = plan.coverage
+    cov = plan.chosen.coverage
     # Plan view of the walls: samples up to 2.5 m above the ground (ceilings and roofs would hide them).
     low = cov.samples_xyz[:, 2] <= site.ground_z(cov.samples_xyz[:, :2]) + PLOT_MAX_HEIGHT_M
     s, hit = cov.samples_xyz[low], cov.covered[low]
@@ -184,11 +184,11 @@ def write_plan_recording(plan: Plan, path: Path) -> None:
     """plan.rrd: the mesh, every planned stop (parents with their predicted 3-sigma ellipsoid), the shots."""
     from cpsgraph.io.recording import write_recording
 
-    campaign = plan.campaign
+    campaign = plan.chosen.campaign
     positions, _yaws = campaign.truth_geometry()
     stops = []
     for k, name in enumerate(campaign.parent_stops):
-        C = plan.formation.stop_covariances[k] if k < len(plan.formation.stop_covariances) else None
+        C = plan.chosen.formation.stop_covariances[k] if k < len(plan.chosen.formation.stop_covariances) else None
         stops.append(
             {
                 "name": f"parent/{name}",

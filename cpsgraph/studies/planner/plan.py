@@ -57,21 +57,26 @@ SCENE_YAML = "scene.yaml"  # the scene file a plan of a bare mesh writes (its me
 
 @dataclass
 class Plan:
-    config: PlanConfig
+    """The budgets' choice among the candidates (``chosen``: its stations, route, children, replay and consider
+    budget) and what was found on the way to it."""
+
+    config: PlanConfig  # the user's PLAN.yaml (``chosen.config`` is the candidate's variant of its objective)
     site: Site
-    stations: StationChoice
-    stops_xy: FloatArray
-    scan_stops: set[int]
-    formation: FormationPlan
-    experiment: dict[str, Any]
-    campaign: SimulatedCampaign
-    coverage: CoverageAccumulator
-    summary: dict[str, float | int]
-    consider: ConsiderBudget
+    chosen: Candidate
     formation_ranking: list[dict[str, float]]  # candidates by consider sigma (empty: chosen by the white score)
     front: dict[str, Any]  # plan_front.json
     reliability: dict[str, Any]  # plan.json's "reliability": the chosen plan's, and the one without constraints
     restart: dict[str, Any] | None = None  # plan.json's "restart" (plan --from CAMPAIGN)
+
+    @property
+    def consider(self) -> ConsiderBudget:
+        assert self.chosen.consider is not None  # the choice is made among evaluated candidates only
+        return self.chosen.consider
+
+    @property
+    def summary(self) -> dict[str, float | int]:
+        """The chosen candidate's replay figures and its consider sigma."""
+        return dict(self.chosen.summary, predicted_final_sigma_xy_consider_m=self.chosen.sigma_m)
 
 
 def load_plan_config(path: Path | None) -> PlanConfig:
@@ -156,19 +161,10 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path, restart: Rest
     chosen = choose(candidates, budgets, floor)
     chosen, ranking = rank_formations(chosen, site, config, Path(scene_path), scene_file, budgets, floor)
     chosen, reliability = meet_reliability(chosen, site, config, Path(scene_path), scene_file)
-    summary = dict(chosen.summary, predicted_final_sigma_xy_consider_m=chosen.sigma_m)
     return Plan(
         config,
         site,
-        chosen.stations,
-        chosen.stops_xy,
-        chosen.scan_stops,
-        chosen.formation,
-        chosen.experiment,
-        chosen.campaign,
-        chosen.coverage,
-        summary,
-        chosen.consider,
+        chosen,
         ranking,
         front_record(candidates, chosen, budgets, floor),
         reliability,
