@@ -1,9 +1,11 @@
-"""cpsgraph plan --from CAMPAIGN: a planned run stopped at its middle cycle is planned on from its solved last stop."""
+"""cpsgraph plan --from CAMPAIGN: a planned run stopped at its middle cycle is planned on from its solved last stop,
+and the completed campaign (run with 40 seeds, solved whole) meets the sigma predicted at the restart."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,10 +13,12 @@ import yaml
 
 from cpsgraph.config import read_yaml
 from cpsgraph.errors import ConfigError
+from cpsgraph.estimation.solve import solve
 from cpsgraph.sim.scene import SceneRaycaster
+from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.mapping_run import load_mapping_experiment, simulate_campaign_folder
 from cpsgraph.studies.planner import run_plan
-from cpsgraph.studies.planner.replan import read_restart
+from cpsgraph.studies.planner.replan import completed_experiment, dance_cycles, read_restart
 
 from helpers import small_plan_config
 
@@ -62,17 +66,64 @@ def test_the_rest_starts_at_the_campaigns_last_stop(replanned):
     true_xy = campaign.T_world_station[last].translation()[:2]
     assert np.allclose(rest[0], restart["first_stop_xy_m"], atol=1e-3)
     assert np.linalg.norm(np.asarray(rest[0]) - true_xy) <= 5 * restart["first_stop_sigma_xy_m"] + 1e-3
-    # the restart's own error is a term of the consider budget, and it adds in quadrature
-    budget = plan["consider_budget_m"]
-    assert budget["restart_state"] == pytest.approx(restart["restart_term_at_last_stop_m"])
-    # independent of the first-order J: the rest moved rigidly with draws of the restart stop's error
+    # the measured part was read back as a dance: the consider sigma is the completed campaign's
+    assert restart["consider_of"] == "completed_campaign" and "restart_state" not in plan["consider_budget_m"]
+    assert np.hypot.reduce(list(plan["consider_budget_m"].values())) == pytest.approx(
+        summary["predicted_final_sigma_xy_consider_m"]
+    )
+    # the restart term (J C J^T, first order), independent of J: the rest moved rigidly with draws of the
+    # restart stop's error
     state = read_restart(root / "campaign")
     lever = np.asarray(rest[-1]) - state.xy_m
     draws = np.random.default_rng(0).multivariate_normal(np.zeros(4), state.cov_xyz_yaw, 40_000)
     c, s = np.cos(draws[:, 3]), np.sin(draws[:, 3])
     moved = draws[:, :2] + np.column_stack([c * lever[0] - s * lever[1], s * lever[0] + c * lever[1]]) - lever
-    assert np.sqrt(np.trace(np.cov(moved.T))) == pytest.approx(budget["restart_state"], rel=0.02)
-    assert np.hypot.reduce(list(budget.values())) == pytest.approx(summary["predicted_final_sigma_xy_consider_m"])
+    assert np.sqrt(np.trace(np.cov(moved.T))) == pytest.approx(restart["restart_term_at_last_stop_m"], rel=0.02)
+
+
+def completed_runs(root: Path, seeds: int) -> tuple[list[np.ndarray], float, dict]:
+    """The completed campaign (the measured half, then the rest as planned) run with ``seeds`` seeds (white noise
+    and every systematic draw), each log solved whole: the last stop's errors, its solved sigma, the rest's plan."""
+    data, _ = stopped_half_way(root / "plan" / "plan.yaml")
+    whole = completed_experiment(data, read_yaml(root / "rest" / "plan.yaml"))
+    config, scene, terrain = load_mapping_experiment(whole, root / "plan" / "plan.yaml")
+    raycaster = SceneRaycaster.from_scene(scene, terrain)
+    errors = []
+    for seed in range(seeds):
+        campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=100 + seed)
+        solution = solve(campaign.log, method=config.method)
+        last = campaign.parent_stops[-1]
+        errors.append(solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2])
+    return errors, solution.sigma_xy_m(last), json.loads((root / "rest" / "plan.json").read_text())
+
+
+def test_the_completed_campaign_meets_the_sigma_predicted_at_the_restart(replanned):
+    """Issue 21: the completed campaign's sigma is within 10 % of the consider sigma predicted at the restart.
+    Independent of the prediction: 40 seeded runs of the completed campaign (the simulator's white noise and
+    systematic draws), each log solved whole; their RMS error of the last stop against the prediction. The
+    solver's own (white) sigma of the whole log is the rest's white sigma and the restart term in quadrature."""
+    root, _, _ = replanned
+    errors, solved_sigma, rest = completed_runs(root, 40)
+    rms = float(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))
+    assert rms == pytest.approx(rest["predicted_final_sigma_xy_consider_m"], rel=0.10)
+    white = np.hypot(rest["predicted_final_sigma_xy_m"], rest["restart"]["restart_term_at_last_stop_m"])
+    assert solved_sigma == pytest.approx(white, rel=0.02)
+
+
+def test_a_log_that_is_no_cps_dance_is_recognised(replanned):
+    """A child point shot from three stops (a backsight) is no planned dance: the restart falls back to the white
+    restart term (None here); the measured half of the run is read back cycle by cycle."""
+    _, campaign, _ = replanned
+    stations = campaign.parent_stops
+    shots = list(zip(campaign.log.shot_station, campaign.log.shot_target, strict=True))
+    cycles = dance_cycles(
+        SimpleNamespace(shot_station=[a for a, _ in shots], shot_target=[b for _, b in shots]), stations
+    )
+    assert cycles is not None and len(cycles) == len(stations) - 1
+    assert all(len(c) == 2 for c in cycles)
+    backsight = [*shots, (stations[-1], cycles[0][0])]
+    fake = SimpleNamespace(shot_station=[a for a, _ in backsight], shot_target=[b for _, b in backsight])
+    assert dance_cycles(fake, stations) is None
 
 
 def test_the_scans_already_taken_count_as_covered(replanned):

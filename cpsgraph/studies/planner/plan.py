@@ -43,7 +43,7 @@ from cpsgraph.studies.planner.front import (
     variants,
 )
 from cpsgraph.studies.planner.reliability import MAX_EXTRA_CHILDREN, constraint_text, predicted_reliability
-from cpsgraph.studies.planner.replan import RESTART, Restart
+from cpsgraph.studies.planner.replan import RESTART, Restart, completed_experiment
 from cpsgraph.studies.planner.route import nearest_free_cell, plan_route
 from cpsgraph.studies.planner.site import Site, load_site
 from cpsgraph.studies.planner.stations import StationChoice, choose_stations, station_order
@@ -275,11 +275,27 @@ def meet_reliability(
 
 
 def candidate_consider(candidate: Candidate, site: Site, config: PlanConfig) -> ConsiderBudget:
-    scenario, _ = scenario_and_scanner(dict(candidate.experiment, scene_file=str(site.source.resolve())), site)
+    """The consider budget of the candidate's last stop; with ``--from``, of the completed campaign (the measured
+    dance, then the candidate's), or where the log is no CPS dance the rest's plus the restart stop's white error."""
+    experiment = dict(candidate.experiment, scene_file=str(site.source.resolve()))
+    restart = candidate.restart
+    done = None if restart is None else measured_experiment(restart, config, experiment["scene_file"])
+    if done is not None:
+        experiment = completed_experiment(done, experiment)
+    scenario, _ = scenario_and_scanner(experiment, site)
     budget = consider_budget(scenario, site.raycaster.line_of_sight, config.method)
-    if candidate.restart is not None:  # the restart stop's own error, carried to the rest's last stop
-        budget.source_cov[RESTART] = candidate.restart.cov_xy_at(candidate.stops_xy[-1])
+    if restart is not None and done is None:  # the restart stop's own error, carried to the rest's last stop
+        budget.source_cov[RESTART] = restart.cov_xy_at(candidate.stops_xy[-1])
     return budget
+
+
+def measured_experiment(restart: Restart, config: PlanConfig, scene_file: str) -> dict[str, Any] | None:
+    """The measured part of a campaign as a planned experiment (its solved stops), None when it is no CPS dance
+    of ``robots.n_children`` children."""
+    children = restart.done_children_xy_m
+    if children is None or len(children[0]) != config.robots.n_children:
+        return None
+    return experiment_config(config, scene_file, restart.done_stops_xy_m, children, set())
 
 
 def restart_record(restart: Restart, chosen: Candidate) -> dict[str, Any]:
@@ -292,6 +308,9 @@ def restart_record(restart: Restart, chosen: Candidate) -> dict[str, Any]:
         "first_stop_sigma_xy_m": float(np.sqrt(C[0, 0] + C[1, 1])),
         "n_scans_done": len(restart.T_world_scans),
         "restart_term_at_last_stop_m": float(np.sqrt(np.trace(restart.cov_xy_at(chosen.stops_xy[-1])))),
+        # the consider sigma is the completed campaign's (the measured dance read back), or the rest's plus the
+        # restart term when the log is no CPS dance (replan.py)
+        "consider_of": "completed_campaign" if RESTART not in chosen.consider.source_cov else "rest_and_restart_term",
     }
 
 

@@ -8,17 +8,31 @@ as one more term: the restart stop's position error plus its heading error lever
 rest's last stop, ``J C Jᵀ`` with ``J = [I₂ | 0 | perp(lever)]`` over (x, y, z, yaw) - the same first
 order as the cycle objective (``objective.cycle_score``).  The rest is planned from zero
 covariance by the simulator, so the two add (independent: the rest's shots are new).
+
+That is the white part only.  The measured part's systematic errors (corner-cube geometry, EDM and prism
+constants: the same instruments and prisms in both parts) do not add in quadrature: a deterministic or
+shared error moves the restart stop and the rest's last stop the same way (measured on the small hall:
+the quadrature sum 11.5 mm against 25.4 mm for the completed campaign).  So when the log is a CPS dance
+(every child point shot from two consecutive parent stops, as ``plan`` and ``simulate`` dance) its
+stops are read back as a dance (``Restart.done_stops_xy_m`` / ``done_children_xy_m``, solved xy) and a
+candidate's consider sigma is that of the completed campaign, the measured dance followed by the
+candidate's (``completed_experiment``), one consider analysis of the whole.
 """
 
 from __future__ import annotations
 
+import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from cpsgraph.errors import ConfigError
 from cpsgraph.geometry import FloatArray
+
+logger = logging.getLogger(__name__)
 
 RESTART = "restart_state"  # the consider budget's term for the restart stop's own error
 
@@ -31,6 +45,8 @@ class Restart:
     yaw_rad: float
     cov_xyz_yaw: FloatArray  # 4x4 world-frame marginal of the last stop (the solver's)
     T_world_scans: list[FloatArray]  # solved body poses of the stops that scanned
+    done_stops_xy_m: FloatArray | None = None  # (K + 1, 2) the measured parent stops, solved; None: not a CPS dance
+    done_children_xy_m: list[FloatArray] | None = None  # per measured cycle: (n_children, 2), solved
 
     def cov_xy_at(self, final_xy_m: FloatArray) -> FloatArray:
         """2x2: what the restart's error does to a stop at ``final_xy_m`` (first order)."""
@@ -59,6 +75,13 @@ def read_restart(path: Path, method: str = "batch") -> Restart:
         raise ConfigError(f"{path}: --from: the campaign has no parent stop")
     last = stations[-1]
     p = solution.position(last)
+    cycles = dance_cycles(log, stations)
+    if cycles is None:
+        logger.warning(
+            "%s: the log is not a CPS dance of children shot from two consecutive stops: the measured part's "
+            "systematic errors enter the rest's consider sigma through the restart stop's white marginal only",
+            path,
+        )
     return Restart(
         path,
         last,
@@ -66,4 +89,63 @@ def read_restart(path: Path, method: str = "batch") -> Restart:
         float(solution.yaw(last)),
         np.asarray(solution.covariance(last), float),
         [solution.pose(s).matrix() for s in scans if s in set(stations)],
+        np.array([solution.position(s)[:2] for s in stations]),
+        None if cycles is None else [np.array([solution.position(c)[:2] for c in cycle]) for cycle in cycles],
     )
+
+
+_CHILD_STOP = re.compile(r"^(.+)_\d+$")  # a child's stops are CHILD_NNNN (the simulator's and the planner's names)
+
+
+def dance_cycles(log: Any, stations: list[str]) -> list[list[str]] | None:
+    """The child points of every cycle, children in first-shot order, when every child point is shot from
+    exactly the two consecutive parent stops of its cycle (the planned dance, paper Fig. 1); else None."""
+    shooters: dict[str, list[int]] = {}
+    index = {s: k for k, s in enumerate(stations)}
+    for station, target in zip(log.shot_station, log.shot_target, strict=True):
+        if station in index and target not in index:
+            k = shooters.setdefault(target, [])
+            if index[station] not in k:
+                k.append(index[station])
+    children = list(dict.fromkeys(m.group(1) for t in shooters if (m := _CHILD_STOP.match(t))))
+    cycles: list[list[str]] = [[] for _ in range(len(stations) - 1)]
+    if not cycles:
+        return None
+    for target, ks in shooters.items():
+        if sorted(ks) != [min(ks), min(ks) + 1] or _CHILD_STOP.match(target) is None:
+            return None
+        cycles[min(ks)].append(target)
+    order = {c: i for i, c in enumerate(children)}
+    for cycle in cycles:
+        cycle.sort(key=lambda t: order[_child(t)])
+        if [_child(t) for t in cycle] != children:  # every child once in every cycle
+            return None
+    return cycles
+
+
+def _child(point: str) -> str:
+    match = _CHILD_STOP.match(point)
+    return "" if match is None else match.group(1)
+
+
+def completed_experiment(done: dict, rest: dict) -> dict:
+    """One experiment config of a campaign stopped and planned on: ``done``'s stops, children's stops and dance
+    (a plan.yaml cut after a cycle), then ``rest``'s (``plan --from``'s plan.yaml) after its first stop, which is
+    ``done``'s last (the rest's first stop is where the parent stands, its solved xy within the restart's
+    sigma of the planned one)."""
+    a, b = done["scenario"], rest["scenario"]
+    names_a = [c["name"] for c in a["formation"]["children"]]
+    names_b = [c["name"] for c in b["formation"]["children"]]
+    if names_a != names_b:
+        raise ConfigError(f"completed campaign: the rest's children {names_b} are not the campaign's {names_a}")
+    children = [
+        dict(ca, stops_xy_m=[*ca["stops_xy_m"], *cb["stops_xy_m"]])
+        for ca, cb in zip(a["formation"]["children"], b["formation"]["children"], strict=True)
+    ]
+    scenario = dict(
+        a,
+        route={"stops_xy_m": [*a["route"]["stops_xy_m"], *b["route"]["stops_xy_m"][1:]]},
+        formation=dict(a["formation"], children=children),
+        dance=[*a["dance"], *b["dance"]],
+    )
+    return dict(done, scenario=scenario)
