@@ -187,7 +187,9 @@ def test_reliability_is_the_quality_controls_on_the_planned_log(budget_plan):
 
 def test_a_reliability_constraint_no_crew_addition_meets_is_one_line(tmp_path):
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(PLAN_CONFIG))
-    with pytest.raises(ConfigError, match=r"no plan with up to 4 children meets --min-redundancy 0.9"):
+    with pytest.raises(
+        ConfigError, match=r"no addition \(4 landmark prisms, 4 children, or both\) meets --min-redundancy 0.9"
+    ):
         run_plan(
             SCENE, tmp_path / "out", tmp_path / "c.yaml", budgets={"max_duration_s": "7min", "min_redundancy": 0.9}
         )

@@ -18,7 +18,7 @@ from cpsgraph.sim.scene import SceneRaycaster
 from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.mapping_run import load_mapping_experiment, simulate_campaign_folder
 from cpsgraph.studies.planner import run_plan
-from cpsgraph.studies.planner.replan import completed_experiment, dance_cycles, read_restart
+from cpsgraph.studies.planner.replan import completed_experiment, dance_cycles, read_restart, stopped_experiment
 
 from helpers import small_plan_config
 
@@ -29,16 +29,10 @@ PLAN_CONFIG = small_plan_config(front_points=2, select_by="white")
 
 
 def stopped_half_way(plan_yaml: Path) -> tuple[dict, int]:
-    """plan.yaml cut at its middle cycle: stops, children's stops and the dance (4 steps per cycle)."""
+    """plan.yaml cut at its middle cycle: stops, children's stops and the dance."""
     data = read_yaml(plan_yaml)
-    scenario = data["scenario"]
-    n_cycles = len(scenario["route"]["stops_xy_m"]) - 1
-    mid = max(1, n_cycles // 2)
-    scenario["route"]["stops_xy_m"] = scenario["route"]["stops_xy_m"][: mid + 1]
-    for child in scenario["formation"]["children"]:
-        child["stops_xy_m"] = child["stops_xy_m"][:mid]
-    scenario["dance"] = scenario["dance"][: 4 * mid]
-    return data, mid
+    mid = max(1, (len(data["scenario"]["route"]["stops_xy_m"]) - 1) // 2)
+    return stopped_experiment(data, mid), mid
 
 
 @pytest.fixture(scope="module")

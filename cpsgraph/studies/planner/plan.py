@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ from cpsgraph.mapping.coverage import CoverageAccumulator
 from cpsgraph.sim.scan import simulate_scan
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
 from cpsgraph.studies.mapping_run import deep_update, load_mapping_experiment
+from cpsgraph.studies.planner.additions import LANDMARK_SETUP_S, MAX_LANDMARKS, landmark_sites, with_landmarks
 from cpsgraph.studies.planner.budgets import BudgetsConfig
 from cpsgraph.studies.planner.config import REMOVED_OBJECTIVE_KEYS, PlanConfig, StartConfig
 from cpsgraph.studies.planner.consider import ConsiderBudget, consider_budget
@@ -42,7 +43,12 @@ from cpsgraph.studies.planner.front import (
     unique,
     variants,
 )
-from cpsgraph.studies.planner.reliability import MAX_EXTRA_CHILDREN, constraint_text, predicted_reliability
+from cpsgraph.studies.planner.reliability import (
+    MAX_EXTRA_CHILDREN,
+    Reliability,
+    constraint_text,
+    predicted_reliability,
+)
 from cpsgraph.studies.planner.replan import RESTART, Restart, completed_experiment
 from cpsgraph.studies.planner.route import nearest_free_cell, plan_route
 from cpsgraph.studies.planner.site import Site, load_site
@@ -160,7 +166,7 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path, restart: Rest
     )
     chosen = choose(candidates, budgets, floor)
     chosen, ranking = rank_formations(chosen, site, config, Path(scene_path), scene_file, budgets, floor)
-    chosen, reliability = meet_reliability(chosen, site, config, Path(scene_path), scene_file)
+    chosen, reliability = meet_reliability(chosen, site, config)
     return Plan(
         config,
         site,
@@ -231,47 +237,101 @@ def plan_candidate(
     )
 
 
-def meet_reliability(
-    chosen: Candidate, site: Site, config: PlanConfig, scene_path: Path, scene_file: str
-) -> tuple[Candidate, dict[str, Any]]:
-    """The chosen plan's reliability; with constraints, the same route with a third (fourth) child when it
-    needs one - the least extra duration first - or one ConfigError line when none meets them."""
+def meet_reliability(chosen: Candidate, site: Site, config: PlanConfig) -> tuple[Candidate, dict[str, Any]]:
+    """The chosen plan's reliability; with constraints, the crew's addition (``additions.py``: landmark prisms,
+    a third or fourth child, both) that meets them at the least extra duration, or one ConfigError line
+    saying the best reached when none does."""
     b = config.budgets
     own = predicted_reliability(chosen.campaign, config.method)
-    record: dict[str, Any] = {"predicted": own.summary(), "n_children": config.robots.n_children}
+    record: dict[str, Any] = {"predicted": own.summary(), "n_children": config.robots.n_children, "n_landmarks": 0}
     if b.min_redundancy is None and b.max_mdb_effect_m is None:
         return chosen, record
     record["constraints"] = {"min_redundancy": b.min_redundancy, "max_mdb_effect_m": b.max_mdb_effect_m}
     if own.meets(b.min_redundancy, b.max_mdb_effect_m):
         return chosen, record | {"met": True, "extra_duration_s": 0.0}
-    tried = [own.summary()]
+    tried = [(c, predicted_reliability(c.campaign, config.method)) for c in reliability_options(chosen, site, config)]
+    options = [addition_record(c, r) for c, r in tried]
+    meeting = [(c, r) for c, r in tried if r.meets(b.min_redundancy, b.max_mdb_effect_m)]
+    if not meeting:
+        raise ConfigError(
+            f"plan: no addition ({MAX_LANDMARKS} landmark prisms, {config.robots.n_children + MAX_EXTRA_CHILDREN} "
+            f"children, or both) meets {constraint_text(b.min_redundancy, b.max_mdb_effect_m)}: {_best_reached(tried)}"
+        )
+    other, reliability = min(meeting, key=lambda t: t[0].duration_s)
+    other.consider = candidate_consider(other, site, config)
+    unconstrained = chosen.point() | {"predicted_final_sigma_xy_consider_m": chosen.sigma_m}
+    return other, {
+        "predicted": reliability.summary(),
+        "n_children": other.config.robots.n_children,
+        "n_landmarks": len(_landmarks(other)),
+        "landmarks_xy_m": [lm["xy_m"] for lm in _landmarks(other)],
+        "constraints": record["constraints"],
+        "met": True,
+        "extra_duration_s": other.duration_s - chosen.duration_s,
+        "without_constraints": unconstrained | {"reliability": own.summary()},
+        "options": options,
+    }
+
+
+def reliability_options(chosen: Candidate, site: Site, config: PlanConfig) -> list[Candidate]:
+    """The crew's additions to the chosen plan, each replayed: 1..MAX_LANDMARKS landmark prisms, a third and a
+    fourth child (the same stations, its children planned again), and each of those with the landmarks too."""
+    bases = [chosen]
     for extra in range(1, MAX_EXTRA_CHILDREN + 1):
         robots = config.robots.model_copy(update={"n_children": config.robots.n_children + extra})
         more = chosen.config.model_copy(update={"robots": robots})
+        scene_file = chosen.experiment["scene_file"]
         other = plan_candidate(
-            site, more, chosen.stations, chosen.n_stations, scene_path, scene_file, None, chosen.restart
+            site, more, chosen.stations, chosen.n_stations, site.source, scene_file, None, chosen.restart
         )
-        if other is None:
-            continue
-        reliability = predicted_reliability(other.campaign, config.method)
-        tried.append(reliability.summary())
-        if reliability.meets(b.min_redundancy, b.max_mdb_effect_m):
-            other.consider = candidate_consider(other, site, config)
-            unconstrained = chosen.point() | {"predicted_final_sigma_xy_consider_m": chosen.sigma_m}
-            return other, {
-                "predicted": reliability.summary(),
-                "n_children": robots.n_children,
-                "constraints": record["constraints"],
-                "met": True,
-                "extra_duration_s": other.duration_s - chosen.duration_s,
-                "without_constraints": unconstrained | {"reliability": own.summary()},
-            }
-    best = max(t["min_redundancy"] for t in tried)
-    raise ConfigError(
-        f"plan: no plan with up to {config.robots.n_children + MAX_EXTRA_CHILDREN} children meets "
-        f"{constraint_text(b.min_redundancy, b.max_mdb_effect_m)} (best min redundancy {best:.3f}, "
-        f"largest MDB effect {min(t['max_mdb_effect_m'] or np.inf for t in tried) * 1000:.1f} mm)"
+        if other is not None:
+            bases.append(other)
+    options = [c for c in bases if c is not chosen]
+    for base in bases:
+        taken = np.vstack([base.stops_xy, *base.formation.children_xy])
+        cells = child_candidates(site)
+        cells = cells[np.min(np.linalg.norm(cells[:, None] - taken[None], axis=2), axis=1) >= 2 * CHILD_GRID_M]
+        sites = landmark_sites(site, base.stops_xy, cells, config, MAX_LANDMARKS)
+        options += [with_landmark_prisms(base, sites[:k], site, config) for k in range(1, len(sites) + 1)]
+    return options
+
+
+def with_landmark_prisms(base: Candidate, landmarks_xy: FloatArray, site: Site, config: PlanConfig) -> Candidate:
+    """The candidate with landmark prisms at ``landmarks_xy``, replayed; their setup time is in its duration."""
+    experiment = with_landmarks(base.experiment, landmarks_xy)
+    done = [] if base.restart is None else base.restart.T_world_scans
+    campaign, coverage, summary = replay(dict(experiment, scene_file=str(site.source.resolve())), site, config, done)
+    summary["campaign_duration_s"] += len(landmarks_xy) * LANDMARK_SETUP_S
+    return replace(base, experiment=experiment, campaign=campaign, coverage=coverage, summary=summary, consider=None)
+
+
+def _best_reached(tried: list[tuple[Candidate, Reliability]]) -> str:
+    by_r = max(tried, key=lambda t: t[1].summary()["min_redundancy"])
+    by_mdb = min(tried, key=lambda t: t[1].summary()["max_mdb_effect_m"] or np.inf)
+    mdb = by_mdb[1].summary()["max_mdb_effect_m"] or np.inf
+    return (
+        f"best min redundancy {by_r[1].summary()['min_redundancy']:.3f} ({_addition_text(by_r[0])}), "
+        f"largest MDB effect {mdb * 1000:.1f} mm ({_addition_text(by_mdb[0])})"
     )
+
+
+def _landmarks(candidate: Candidate) -> list[dict[str, Any]]:
+    return list(candidate.experiment["scenario"].get("landmarks", []))
+
+
+def _addition_text(candidate: Candidate) -> str:
+    return f"{candidate.config.robots.n_children} children, {len(_landmarks(candidate))} landmarks"
+
+
+def addition_record(candidate: Candidate, reliability: Reliability) -> dict[str, Any]:
+    """One addition tried: what it adds, its duration and reliability (plan.json ``reliability.options``)."""
+    return {
+        "n_children": candidate.config.robots.n_children,
+        "n_landmarks": len(_landmarks(candidate)),
+        "campaign_duration_s": candidate.duration_s,
+        "predicted_final_sigma_xy_m": candidate.white_sigma_m,
+        "reliability": reliability.summary(),
+    }
 
 
 def candidate_consider(candidate: Candidate, site: Site, config: PlanConfig) -> ConsiderBudget:

@@ -128,6 +128,19 @@ def _child(point: str) -> str:
     return "" if match is None else match.group(1)
 
 
+def stopped_experiment(experiment: dict, n_cycles: int) -> dict:
+    """A planned experiment (plan.yaml) stopped after ``n_cycles`` cycles: its stops, children's stops, dance."""
+    scenario = experiment["scenario"]
+    children = [dict(c, stops_xy_m=c["stops_xy_m"][:n_cycles]) for c in scenario["formation"]["children"]]
+    stopped = dict(
+        scenario,
+        route={"stops_xy_m": scenario["route"]["stops_xy_m"][: n_cycles + 1]},
+        formation=dict(scenario["formation"], children=children),
+        dance=scenario["dance"][: 4 * n_cycles],  # planned_dance: four steps a cycle
+    )
+    return dict(experiment, scenario=stopped)
+
+
 def completed_experiment(done: dict, rest: dict) -> dict:
     """One experiment config of a campaign stopped and planned on: ``done``'s stops, children's stops and dance
     (a plan.yaml cut after a cycle), then ``rest``'s (``plan --from``'s plan.yaml) after its first stop, which is
