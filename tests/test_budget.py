@@ -15,6 +15,7 @@ import yaml
 from scipy.stats import chi2
 
 from cpsgraph.campaign.log import read_log, write_log
+from cpsgraph.errors import LogFormatError
 from cpsgraph.estimation.budget import budget_global_test, solve_with_budget
 from cpsgraph.estimation.quality import global_test
 from cpsgraph.estimation.solve import solve
@@ -206,3 +207,68 @@ def test_map_exits_3_on_a_failed_global_test_with_its_outputs_written(
     assert (tmp_path / "map" / "summary.json").is_file() and (tmp_path / "map" / "report.html").is_file()
     code, out, err = cli(capsys, "map", str(hall), "--out", str(tmp_path / "again"))
     assert code in (0, 3) and "global test" in out
+
+
+def turning(errors: dict) -> ScenarioConfig:
+    """child1 4.4 m beside a straight route, its prism aimed at the first stop that shoots it: the
+    next stop, 8 m on, sees it 61.2 deg off its axis (within 3 aiming sigmas of the 60 deg limit)."""
+    return ScenarioConfig.model_validate(
+        {
+            "name": "turns",
+            "route": {"waypoints_xy_m": [[0, 0], [64, 0]], "step_m": 8.0},
+            "formation": {
+                "children": [
+                    {"name": "child1", "forward_m": 0, "left_m": 4.4},
+                    {"name": "child2", "forward_m": 0, "left_m": -9},
+                ]
+            },
+            "errors": errors,
+        }
+    )
+
+
+def test_recorded_prism_turns_give_the_exact_correction_and_the_record_is_what_decides(tmp_path: Path) -> None:
+    """The crew's record of its turns (shots.csv prism_turned, written by the simulator from what its
+    crew did) corrects a noise-free campaign exactly, also read back from disk; without the record the
+    turns near the limit are guessed from the data (today's behaviour, right on noise-free data);
+    a record that lies about one turn is followed and leaves a centimetre-level error."""
+    errors = {"prism": {"tilt_effects": True, "aim_sigma_deg": 2.0, "aim": "first_shooter"}}
+    campaign = simulate(turning(errors), ALWAYS_VISIBLE, generators=(ScriptedDraws(), ScriptedDraws()))
+    record = campaign.log.shot_prism_turned
+    assert set(np.unique(record)) == {0.0, 1.0}  # every shot recorded; child1 turned at each second shot
+    assert np.linalg.norm(last_error(campaign, solve(campaign.log))) > 0.05  # uncorrected: decimetres
+    back = read_log(write_log(campaign.log, tmp_path / "log"))
+    np.testing.assert_array_equal(back.shot_prism_turned, record)
+    qc, budget = solve_with_budget(back)
+    assert np.linalg.norm(last_error(campaign, qc.solution)) < 1e-5
+    assert budget.recorded_turns == [back.shot_rows[i] for i in np.flatnonzero(record == 1)]
+    assert budget.turned == [] and budget.unrecorded == 0  # nothing left for the data to decide
+    unrecorded = replace(campaign.log, shot_prism_turned=None)
+    qc, budget = solve_with_budget(unrecorded)
+    assert budget.unrecorded == campaign.log.n_shots and budget.recorded_turns == []
+    assert budget.turned == [unrecorded.shot_rows[i] for i in np.flatnonzero(record == 1)]  # decided by the data
+    assert np.linalg.norm(last_error(campaign, qc.solution)) < 1e-5
+    wrong = record.copy()
+    wrong[np.flatnonzero(record == 1)[0]] = 0.0
+    qc, budget = solve_with_budget(replace(campaign.log, shot_prism_turned=wrong))
+    assert np.linalg.norm(last_error(campaign, qc.solution)) > 0.01 and qc.adjustment.vtpv > 1.0
+
+
+def test_a_prism_turn_record_that_is_not_0_1_or_empty_is_one_line(tmp_path: Path) -> None:
+    campaign = simulate(turning({"prism": {"tilt_effects": True}}), ALWAYS_VISIBLE)
+    log_dir = write_log(campaign.log, tmp_path / "log")
+    shots = log_dir / "shots.csv"
+    lines = shots.read_text().splitlines()
+    assert lines[0].endswith(",prism_turned")
+    lines[3] = lines[3].rsplit(",", 1)[0] + ",yes"
+    lines[4] = lines[4].rsplit(",", 1)[0] + ","  # empty: not recorded
+    shots.write_text("\n".join(lines) + "\n")
+    with pytest.raises(LogFormatError, match=r"shots\.csv: row 4: prism_turned"):
+        read_log(log_dir)
+    lines[3] = lines[3].rsplit(",", 1)[0] + ",2"
+    shots.write_text("\n".join(lines) + "\n")
+    with pytest.raises(LogFormatError, match=r"shots\.csv: row 4: prism_turned 2 is not 1 \(turned\)"):
+        read_log(log_dir)
+    lines[3] = lines[3].rsplit(",", 1)[0] + ",1"
+    shots.write_text("\n".join(lines) + "\n")
+    assert np.isnan(read_log(log_dir).shot_prism_turned[3])

@@ -2,7 +2,7 @@
 
 * ``log.yaml``     (optional, format 2) settings: shot frame, instrument defaults, test settings
 * ``shots.csv``    station,target,range_m,azimuth_rad,elevation_rad[,sigma_range_m,sigma_azimuth_rad,
-  sigma_elevation_rad][,target_height_m][,hdist_m[,sigma_hdist_m]]
+  sigma_elevation_rad][,target_height_m][,hdist_m[,sigma_hdist_m]][,prism_turned]
 * ``stations.csv`` station,roll_rad,pitch_rad[,sigma_roll_rad,sigma_pitch_rad][,point,instrument_height_m]
 * ``control.csv``  name,x_m,y_m,z_m,yaw_rad[,sigma_x_m,sigma_y_m,sigma_z_m,sigma_yaw_rad]
 * ``odometry.csv`` (optional) from_station,to_station,forward_m,left_m,dyaw_rad
@@ -53,6 +53,9 @@ SHOT_SIGMA_COLUMNS = ["sigma_range_m", "sigma_azimuth_rad", "sigma_elevation_rad
 SHOT_HEIGHT_COLUMNS = ["target_height_m"]
 # Format 2: a fourth measured component, the horizontal distance (empty = not measured)
 SHOT_HDIST_COLUMNS = ["hdist_m", "sigma_hdist_m"]
+# Format 2: the crew's record that it turned the target prism to this station before the shot
+# (1 turned, 0 not, empty not recorded; the error budget's corner-cube correction reads it)
+SHOT_TURN_COLUMNS = ["prism_turned"]
 STATION_COLUMNS = ["station", "roll_rad", "pitch_rad"]
 STATION_SIGMA_COLUMNS = ["sigma_roll_rad", "sigma_pitch_rad"]
 STATION_SETUP_COLUMNS = ["point", "instrument_height_m"]
@@ -123,6 +126,7 @@ class CampaignLog:
     shot_rows: list[int] | None = None  # shots.csv row of each shot (header = row 1)
     shot_hdist_m: FloatArray | None = None  # (N,) horizontal distance; NaN = not measured
     shot_sigma_hdist_m: FloatArray | None = None  # (N,)
+    shot_prism_turned: FloatArray | None = None  # (N,) 1 prism turned to the station, 0 not, NaN not recorded
     # point -> approximate (x, y, z) m (z NaN: not given): initial values only (approximate.csv)
     approximate_xyz_m: dict[str, FloatArray] = field(default_factory=dict)
     # observations beside the shots (ties.csv) and the full covariance of the sets ties_cov.csv gives
@@ -140,7 +144,9 @@ class CampaignLog:
             self.shot_hdist_m = np.full(n, np.nan)
         if self.shot_sigma_hdist_m is None:
             self.shot_sigma_hdist_m = np.full(n, np.nan)
-        if len(self.shot_hdist_m) != n or len(self.shot_sigma_hdist_m) != n:
+        if self.shot_prism_turned is None:
+            self.shot_prism_turned = np.full(n, np.nan)
+        if len(self.shot_hdist_m) != n or len(self.shot_sigma_hdist_m) != n or len(self.shot_prism_turned) != n:
             raise ValueError("per-shot fields of different lengths: slice shots with CampaignLog.with_shots")
         missing = [n for n in self.datum_axes if n not in self.approximate_xyz_m]
         if missing:
@@ -204,6 +210,7 @@ class CampaignLog:
             shot_rows=[self.shot_rows[i] for i in keep],
             shot_hdist_m=np.asarray(self.shot_hdist_m)[keep],
             shot_sigma_hdist_m=np.asarray(self.shot_sigma_hdist_m)[keep],
+            shot_prism_turned=np.asarray(self.shot_prism_turned)[keep],
             **changes,
         )
 
@@ -245,6 +252,7 @@ class _Shots:
     target_height_m: FloatArray
     hdist_m: FloatArray
     sigma_hdist_m: FloatArray
+    prism_turned: FloatArray | None = None
 
 
 def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool, hdist: FloatArray) -> FloatArray:
@@ -349,7 +357,9 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
 
 
 def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _Shots:
-    optional = SHOT_SIGMA_COLUMNS + (SHOT_HEIGHT_COLUMNS + SHOT_HDIST_COLUMNS if settings.format_version >= 2 else [])
+    optional = SHOT_SIGMA_COLUMNS + (
+        SHOT_HEIGHT_COLUMNS + SHOT_HDIST_COLUMNS + SHOT_TURN_COLUMNS if settings.format_version >= 2 else []
+    )
     header, body = read_table(path, SHOT_COLUMNS, optional, must_exist=not with_ties)
     if not body and not with_ties:  # a log of ties alone (a levelling network) needs no shots
         raise fail(path, "no shots")
@@ -384,7 +394,22 @@ def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _
     both = set(stations) & set(targets)
     if both:
         raise fail(path, f"name(s) used both as station and as target: {', '.join(sorted(both))}")
-    return _Shots(stations, targets, shots, sigmas, row_numbers, heights, hdist, sigma_hdist)
+    turned = _prism_turned(path, body, col)
+    return _Shots(stations, targets, shots, sigmas, row_numbers, heights, hdist, sigma_hdist, turned)
+
+
+def _prism_turned(path: Path, body: list, col: dict[str, int]) -> FloatArray | None:
+    """The ``prism_turned`` column: 1 (the crew turned the prism to this station), 0 (not), empty (not recorded)."""
+    if "prism_turned" not in col:
+        return None
+    values = float_column(path, body, col["prism_turned"], "prism_turned", allow_empty=True)
+    first_bad(
+        path,
+        [row for row, _ in body],
+        ~np.isin(values, (0.0, 1.0)) & ~np.isnan(values),
+        lambda i: f"prism_turned {values[i]:g} is not 1 (turned), 0 (not turned) or empty (not recorded)",
+    )
+    return values
 
 
 @dataclass
@@ -625,6 +650,7 @@ def read_log(
         shot_rows=shots.rows,
         shot_hdist_m=shots.hdist_m,
         shot_sigma_hdist_m=shots.sigma_hdist_m,
+        shot_prism_turned=shots.prism_turned,
         approximate_xyz_m=approximate,
         ties=ties,
         tie_covariance=tie_covariance,
@@ -676,6 +702,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     with_hdist = _has_hdist(log)
     if with_hdist:
         header = header + SHOT_HDIST_COLUMNS
+    with_turns = _has_turns(log)
+    if with_turns:
+        header = header + SHOT_TURN_COLUMNS
     rows = []
     columns = (log.shot_station, log.shot_target, log.shots_rae, log.shot_sigmas_rae)
     for i, (s, t, z, sig) in enumerate(zip(*columns, strict=True)):
@@ -690,6 +719,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
         if with_hdist:
             measured = not math.isnan(log.shot_hdist_m[i])
             row += [_fmt(log.shot_hdist_m[i]), _fmt(log.shot_sigma_hdist_m[i]) if measured else ""]
+        if with_turns:
+            turned = log.shot_prism_turned[i]
+            row.append("" if math.isnan(turned) else str(int(turned)))
         rows.append(row)
     return header, rows
 
@@ -712,12 +744,17 @@ def _has_hdist(log: CampaignLog) -> bool:
     return bool(np.isfinite(np.asarray(log.shot_hdist_m, float)).any())
 
 
+def _has_turns(log: CampaignLog) -> bool:
+    return bool(np.isfinite(np.asarray(log.shot_prism_turned, float)).any())
+
+
 def _needs_version_2(log: CampaignLog) -> bool:
     return (
         bool(log.station_point)
         or bool(np.any(log.shot_target_height_m != 0))
         or bool(np.isnan(log.shots_rae).any())
         or _has_hdist(log)
+        or _has_turns(log)
         or bool(log.ties)
     )
 

@@ -8,8 +8,11 @@ knows it has.  They enter the adjustment the way the best practice has them:
   sighted at the apparent vertex, ``e - t cos alpha / sqrt(n^2 - sin^2 alpha)`` in front of its
   pivot along the axis (Rüeger, *Electronic Distance Measurement*, 1996, ch. 8).  The axis follows
   from how the crew aims (the bisector of the stops that shoot the prism, or the first of them; turned
-  to a stop that sees it beyond ``max_incidence_deg``), the incidence from the solved geometry;
-  the shots are corrected and the log solved again (:func:`corrected_log`).
+  to a stop that sees it beyond ``max_incidence_deg``, as the crew records in shots.csv
+  ``prism_turned``), the incidence from the solved geometry; the shots are corrected and the log
+  solved again (:func:`corrected_log`).  Without the record a turn near the limit is guessed from
+  the data (:func:`corrected_for_budget`); a wrong guess moves that shot's correction by ~8 mm and
+  ~640" (measured on outdoor_building, where it made 18 of 40 seeds' guesses wrong).
 * **considered** for the rest (Schmidt 1966; Bierman 1977, ch. VIII; the planner's consider analysis
   does the same by finite differences through the simulator): each systematic parameter ``p_i``
   (EDM zero, the two quadratures of the cyclic error, each prism's constant, the centring of each
@@ -119,8 +122,9 @@ def prism_aims(
     """The crew's aiming, replayed on the solved geometry: each target aimed once at the bisector of
     the stops that shoot it (or the first), turned to a stop that sees it beyond the maximum incidence.
 
-    The log does not say when the crew turned a prism: where the incidence is within 3 aiming sigmas
-    of the limit, ``turned(shot)`` decides (default: not turned); ``ambiguous`` lists those shots."""
+    Where the log records the crew's turns (shots.csv ``prism_turned``) the record decides.  Where it
+    does not, the geometry decides, except within 3 aiming sigmas of the limit: there ``turned(shot)``
+    decides (default: not turned), and ``ambiguous`` lists those shots."""
     shooters: dict[str, list[str]] = {}
     for s, t in zip(log.shot_station, log.shot_target, strict=True):
         shooters.setdefault(t, [])
@@ -130,15 +134,20 @@ def prism_aims(
     headings, ids, ambiguous = [], [], []
     n_aims = 0
     band = 3.0 * cc.aim_sigma_deg
+    recorded = np.asarray(log.shot_prism_turned, float)
     for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
         if t not in current:
             aimed = shooters[t] if cc.aim == "bisector" else shooters[t][:1]
             current[t], n_aims = (_heading(xyz[t], [xyz[v] for v in aimed]), n_aims), n_aims + 1
-        _, alpha = corner_cube_offsets(xyz[s], xyz[t], current[t][0], cc)
-        excess = math.degrees(alpha) - cc.max_incidence_deg
-        if -band < excess <= band:
-            ambiguous.append(i)
-        if excess > band or (-band < excess <= band and turned is not None and turned(i)):
+        if math.isnan(recorded[i]):
+            _, alpha = corner_cube_offsets(xyz[s], xyz[t], current[t][0], cc)
+            excess = math.degrees(alpha) - cc.max_incidence_deg
+            if -band < excess <= band:
+                ambiguous.append(i)
+            turn = excess > band or (-band < excess <= band and turned is not None and turned(i))
+        else:  # the crew's record of what it did
+            turn = bool(recorded[i])
+        if turn:
             current[t], n_aims = (_heading(xyz[t], [xyz[s]]), n_aims), n_aims + 1
         headings.append(current[t][0])
         ids.append(current[t][1])
@@ -333,6 +342,8 @@ class BudgetResult:
     sigma0_budget: float
     n_corrected: int = 0
     turned: list[int] = field(default_factory=list)  # shots.csv rows where the data say a prism was turned
+    recorded_turns: list[int] = field(default_factory=list)  # shots.csv rows where the crew's record says so
+    unrecorded: int = 0  # shots with no prism_turned record (their turns from the geometry or the data)
     max_correction: dict[str, float] = field(default_factory=dict)
     consider: dict[str, FloatArray] = field(default_factory=dict)  # name -> world covariance (4x4 / 3x3)
 
@@ -355,6 +366,8 @@ class BudgetResult:
                 "shots": self.n_corrected,
                 **self.max_correction,
                 "turned_at_rows": self.turned,
+                "recorded_turns_at_rows": self.recorded_turns,
+                "shots_without_turn_record": self.unrecorded,
             },
             "parameters": {label: self.labels.count(label) for label in dict.fromkeys(self.labels)},
             "white_global_test": {"statistic": t.statistic, "lower": t.lower, "upper": t.upper, "passed": t.passed},
@@ -496,6 +509,9 @@ def solve_with_budget(
     measured = np.isfinite(np.asarray(log.shots_rae, float))
     applied.n_corrected = int(np.any(offsets != 0, axis=1).sum())
     applied.turned = [log.shot_rows[i] for i in turned]  # shots.csv rows
+    record = np.asarray(log.shot_prism_turned, float)
+    applied.recorded_turns = [log.shot_rows[i] for i in np.flatnonzero(record == 1)]
+    applied.unrecorded = int(np.isnan(record).sum())
     if applied.n_corrected:
         applied.max_correction = {
             "max_range_m": float(np.max(np.abs(np.where(measured[:, 0], offsets[:, 0], 0.0)))),

@@ -177,6 +177,7 @@ class _Dance:
         self.shot_target: list[str] = []
         self.shots: list[FloatArray] = []
         self.incidence_rad: list[float] = []
+        self.prism_turned: list[float] = []  # per shot, the crew's record: 1 it turned the prism to this stop
         self.prism_reaims = 0
         self.child_position: dict[str, str] = {}
         self.child_moves = {name: 0 for name in self.slots}
@@ -345,7 +346,8 @@ class _Dance:
         if self.line_of_sight is not None and not self.line_of_sight(t, self.p_world_point[target]):
             raise SimulationError(f"shot from {station} to {target} is blocked (no line of sight)")
         seen = self._apparent_target(t, target)
-        if np.degrees(seen.incidence_rad) > self.errors.prism.max_incidence_deg:
+        turned = np.degrees(seen.incidence_rad) > self.errors.prism.max_incidence_deg
+        if turned:
             # No return from a corner cube this far off its axis: the child turns it to this stop.
             child, yaw, _ = self.prism_of[target]
             aim_error = self.noise_scale * self.error_rng.normal(0.0, np.deg2rad(self.errors.prism.aim_sigma_deg))
@@ -381,6 +383,7 @@ class _Dance:
         self.shot_target.append(target)
         self.shots.append(measured)
         self.incidence_rad.append(seen.incidence_rad)
+        self.prism_turned.append(float(turned))  # what the crew did (it knows), never an error it drew
 
     # ------------------------------------------------------------------ the dance
 
@@ -452,7 +455,7 @@ class _Dance:
         if seen_once:
             logger.warning("landmark(s) seen from one stop only, left out: %s", ", ".join(seen_once))
             keep = [i for i, t in enumerate(self.shot_target) if t not in set(seen_once)]
-            for seq in (self.shot_station, self.shot_target, self.shots, self.incidence_rad):
+            for seq in (self.shot_station, self.shot_target, self.shots, self.incidence_rad, self.prism_turned):
                 seq[:] = [seq[i] for i in keep]
         for name in unseen + seen_once:
             self.p_world_point.pop(name)
@@ -491,6 +494,7 @@ class _Dance:
             odometry=self.odometry,
             source=f"simulate({self.scenario.name}, seed={self.seed})",
             settings=LogSettings(format_version=1, error_budget=crew_budget(self.errors)),
+            shot_prism_turned=np.array(self.prism_turned) if self.errors.prism.tilt_effects else None,
         )
         logger.info(
             "simulated %s: %d parent stops, %d shots",

@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +136,7 @@ class SeedJob:
     calibrate: bool
     seed: int
     budget: bool = False  # solve with the log's error budget (corrections, consider covariance, its test)
+    turn_record: bool = True  # False: the crew's record of its prism turns is taken out of the log
 
 
 def seed_trial(job: SeedJob) -> dict | None:
@@ -150,7 +151,8 @@ def seed_trial(job: SeedJob) -> dict | None:
     last = campaign.parent_stops[-1]
     record = {"distance_m": campaign.distance_traveled_m}
     if job.budget:
-        qc, budget = solve_with_budget(campaign.log, job.config.method)
+        log = campaign.log if job.turn_record else replace(campaign.log, shot_prism_turned=None)
+        qc, budget = solve_with_budget(log, job.config.method)
         solution = qc.solution
         record["passed"] = bool(qc.adjustment.global_test.passed)
         record["consider_m2"] = (budget.consider[last] if budget else solution.covariance(last))[0:3, 0:3]
@@ -206,14 +208,20 @@ def _calibration_sigmas(cal_sigma: list) -> dict:
 
 
 def seed_jobs(
-    name: str, experiments_dir: Path, errors: dict, seeds: list[int], calibrate: bool = False, budget: bool = False
+    name: str,
+    experiments_dir: Path,
+    errors: dict,
+    seeds: list[int],
+    calibrate: bool = False,
+    budget: bool = False,
+    turn_record: bool = True,
 ) -> list[SeedJob]:
     """The validated jobs of one setting; ``calibrate``: the solution also estimates the calibration states."""
     path = experiments_dir / f"{name}.yaml"
     data = read_yaml(path)
     data.setdefault("scenario", {})["errors"] = errors  # replace, do not merge
     config, scene, terrain = load_mapping_experiment(data, path)
-    return [SeedJob(config, scene, terrain, calibrate, seed, budget) for seed in seeds]
+    return [SeedJob(config, scene, terrain, calibrate, seed, budget, turn_record) for seed in seeds]
 
 
 def config_errors(name: str, experiments_dir: Path) -> dict:
@@ -321,42 +329,85 @@ def markdown_table(results: dict, papers: dict[str, float | None], seeds: int, r
 
 
 def run_budget_study(
-    experiments_dir: Path, names: tuple[str, ...], seeds: list[int], executor: str = "local", workers: int = 2,
+    experiments_dir: Path,
+    names: tuple[str, ...],
+    seeds: list[int],
+    executor: str = "local",
+    workers: int = 2,
     errors: dict[str, dict] | None = None,
+    turn_record: bool = True,
 ) -> dict:
     """{experiment: stats} of every source on, solved with the log's error budget (``errors``: per
-    experiment, other error sources than the config's: a hand-broken budget is a source the log omits)."""
+    experiment, other error sources than the config's: a hand-broken budget is a source the log omits;
+    ``turn_record`` False: the crew's record of its prism turns taken out of the log)."""
     out = {}
     for name in names:
         e = (errors or {}).get(name) or config_errors(name, experiments_dir)
-        jobs = seed_jobs(name, experiments_dir, e, seeds, budget=True)
+        jobs = seed_jobs(name, experiments_dir, e, seeds, budget=True, turn_record=turn_record)
         out[name] = cell_stats(run_trials(seed_trial, jobs, executor, workers))
     return out
 
 
-def budget_markdown(results: dict, seeds: int, runtime_s: float) -> str:
+RECORD_LABEL = "**all on, the crew's prism turns recorded (shots.csv prism_turned)**"
+NO_RECORD_LABEL = "all on, turns not recorded (guessed from the data near the 60° limit)"
+
+
+def budget_rows(
+    experiments_dir: Path,
+    names: tuple[str, ...],
+    seeds: list[int],
+    executor: str = "local",
+    workers: int = 2,
+    sources: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, dict]:
+    """{row label: {experiment: stats}}: every source on with and without the turn record, and with
+    ``sources`` each source alone (the config's value, its budget in the log)."""
+    cells: list[tuple[str, dict[str, dict] | None, bool]] = [(RECORD_LABEL, None, True), (NO_RECORD_LABEL, None, False)]
+    if sources:
+        per_name = {n: settings(config_errors(n, experiments_dir), scales=()) for n in names}
+        for k, (label, _) in enumerate(per_name[names[0]]):
+            if label.endswith("alone"):
+                cells.append((label, {n: per_name[n][k][1] for n in names}, True))
+    rows = {}
+    for label, errors, record in cells:
+        rows[label] = run_budget_study(experiments_dir, names, seeds, executor, workers, errors, record)
+        if progress:
+            progress(
+                f"{label}: "
+                + ", ".join(f"{n} {st.get('nees_mean', float('nan')):.2f}" for n, st in rows[label].items())
+            )
+    return rows
+
+
+def _budget_cells(st: dict) -> str:
+    if "rms_percent" not in st:
+        return "impossible | | | | "
+    return (
+        f"{st['rms_percent']:.3f} ({st['median_percent']:.3f}) | {st['nees_mean']:.2f} | "
+        f"{st['actual_over_reported']:.2f}x | {st['inside_3sigma_percent']:.0f} % | "
+        f"{st['global_test_passed_percent']:.0f} %"
+    )
+
+
+def budget_markdown(rows: dict[str, dict], seeds: int, runtime_s: float, command: str) -> str:
     lo, hi = NEES_BAND_40
     lines = [
         "",
         f"## With the error budget ({BUDGET_LABEL})",
         "",
-        f"Seeds 0..{seeds - 1}, every source on; the log carries the simulator's budget (its sigmas, never the "
-        "drawn values). NEES with the consider covariance; inside 3σ: eᵀC⁻¹e ≤ 14.16 (χ²(3), 99.73 %); global test "
-        f"under the budget at α = 0.05. Targets: inside ≥ 95 %, NEES mean {lo}–{hi}, test passed ≥ 90 %. Written by "
-        "`python -m cpsgraph.studies.error_sources --budget-only`.",
+        f"Seeds 0..{seeds - 1}; the log carries the simulator's budget (its sigmas, never the drawn values) and "
+        "the crew's record of when it turned a prism (what it did, never an error). NEES with the consider "
+        "covariance; inside 3σ: eᵀC⁻¹e ≤ 14.16 (χ²(3), 99.73 %); global test under the budget at α = 0.05. "
+        f"Targets: inside ≥ 95 %, NEES mean {lo}–{hi}, test passed ≥ 90 %. Written by `{command}`.",
         "",
-        "| experiment | RMS % (median %) | NEES mean (consider) | actual / reported | inside 3σ | global test passed |",
-        "|---|---|---|---|---|---|",
+        "| setting | experiment | RMS % (median %) | NEES mean (consider) | actual / reported | inside 3σ "
+        "| global test passed |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, st in results.items():
-        if "rms_percent" not in st:
-            lines.append(f"| {name} | impossible | | | | |")
-            continue
-        lines.append(
-            f"| {name} | {st['rms_percent']:.3f} ({st['median_percent']:.3f}) | {st['nees_mean']:.2f} | "
-            f"{st['actual_over_reported']:.2f}x | {st['inside_3sigma_percent']:.0f} % | "
-            f"{st['global_test_passed_percent']:.0f} % |"
-        )
+    for label, results in rows.items():
+        for name, st in results.items():
+            lines.append(f"| {label} | {name} | {_budget_cells(st)} |")
     lines += ["", f"({runtime_s:.0f} s)"]
     return "\n".join(lines) + "\n"
 
@@ -368,12 +419,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--budget-only", action="store_true", help="only the error-budget section, appended to --out's table"
     )
+    parser.add_argument(
+        "--budget-sources", action="store_true", help="with --budget-only: also each source alone, budget in the log"
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
     seeds = list(range(args.seeds))
     if args.budget_only:
-        budget = run_budget_study(args.experiments_dir, tuple(args.experiments), seeds, args.executor, args.workers)
-        text = budget_markdown(budget, args.seeds, time.perf_counter() - start)
+        rows = budget_rows(
+            args.experiments_dir,
+            tuple(args.experiments),
+            seeds,
+            args.executor,
+            args.workers,
+            args.budget_sources,
+            progress=lambda line: print(line, flush=True),
+        )
+        command = (
+            "python -m cpsgraph.studies.error_sources --budget-only"
+            + (" --budget-sources" if args.budget_sources else "")
+            + f" --seeds {args.seeds}"
+        )
+        text = budget_markdown(rows, args.seeds, time.perf_counter() - start, command)
         print(text, flush=True)
         table = Path(args.out).read_text(encoding="utf-8").split("\n## With the error budget")[0].rstrip("\n") + "\n"
         atomic_write_text(Path(args.out), table + text)
