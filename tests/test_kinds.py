@@ -282,7 +282,8 @@ def test_tie_factor_linearises_to_the_whitened_error(tie_networks, entry) -> Non
 @pytest.mark.parametrize("entry", [k for k in TIE_KINDS if k.name != "vector"], ids=lambda k: k.name)
 def test_tie_redundancy_numbers_sum_to_dof(tie_networks, entry) -> None:
     log, _, _, a = tie_networks[entry.name]
-    parts = [c for c in a.components if c.shot >= log.n_shots]
+    parts = [c for c in a.components if c.observation.is_tie]
+    assert all(c.shot is None and log.ties[c.observation.index].component == c.component for c in parts)
     assert {c.component for c in parts} <= set(entry.parts) and len(parts) == len(log.ties)
     assert sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-5)
 
@@ -294,7 +295,7 @@ def test_snooping_removes_one_part_of_a_tie(tie_networks, entry, tmp_path) -> No
     fixed-azimuth's one azimuth holds the orientation: removing it leaves a rank defect."""
     log, built, values, a = tie_networks[entry.name]
     j = 1
-    excluded = {(log.n_shots + j, quality.component_index(log.ties[j].component))}
+    excluded = {quality.Observation("tie", j)}
     reduced = solve_built(without(built, excluded, values)).values
     b = adjust(built, reduced, excluded=frozenset(excluded))
     assert (a.n_rows - b.n_rows, a.dof - b.dof) == (1, 1)

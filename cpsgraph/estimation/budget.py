@@ -205,7 +205,20 @@ class _Builder:
 def systematic_effects(
     log: CampaignLog, components: list[quality.Component], xyz: dict[str, FloatArray], budget: ErrorBudget
 ) -> Effects:
-    """The budget's parameters as columns over the adjustment's observation rows (module docstring)."""
+    """The budget's parameters as columns over the adjustment's observation rows (module docstring);
+    a tie's rows are zero (the budget is the total station's: levelling and GNSS carry none of it)."""
+    at_shot = [j for j, c in enumerate(components) if c.shot is not None]
+    if len(at_shot) == len(components):
+        return _shot_effects(log, components, xyz, budget)
+    effects = _shot_effects(log, [components[j] for j in at_shot], xyz, budget)
+    G = np.zeros((len(components), effects.G.shape[1]))
+    G[at_shot] = effects.G
+    return Effects(G, effects.labels)
+
+
+def _shot_effects(
+    log: CampaignLog, components: list[quality.Component], xyz: dict[str, FloatArray], budget: ErrorBudget
+) -> Effects:
     shot = np.array([c.shot for c in components], int)
     kind = np.array([_KIND[c.component] for c in components], int)
     rae = np.asarray(log.shots_rae, float)
@@ -422,11 +435,9 @@ def budget_global_test(vtpv: float, dof: int, M: FloatArray, alpha: float) -> Gl
 def _retest(adjustment: Adjustment, D: quality._Design, R: FloatArray, M: FloatArray) -> None:
     """The adjustment's global test and w-tests under the budget (the components are D's, updated in place)."""
     adjustment.global_test = budget_global_test(adjustment.vtpv, adjustment.dof, M, adjustment.global_test.alpha)
-    extra = dict(
-        zip(((c.shot, c.component) for c in D.components), np.sum(R[: len(D.components)] ** 2, axis=1), strict=True)
-    )
+    extra = dict(zip((c.key for c in D.components), np.sum(R[: len(D.components)] ** 2, axis=1), strict=True))
     for c in adjustment.components:
-        s = float(extra.get((c.shot, c.component), 0.0))
+        s = float(extra.get(c.key, 0.0))
         if math.isfinite(c.w) and c.redundancy > 1e-9:
             c.w = (c.residual / c.sigma) / math.sqrt(c.redundancy + s)
             c.flagged = abs(c.w) > adjustment.critical_w

@@ -29,6 +29,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gtsam
 import numpy as np
@@ -143,12 +144,38 @@ def shot_factor_ids(built: BuiltGraph) -> list[int]:
     return out
 
 
+@dataclass(frozen=True)
+class Observation:
+    """The observation of the log a component is a part of: shot ``index`` (the log's per-shot
+    arrays, a shots.csv row) or tie ``index`` (``log.ties``, a ties.csv row, of tie set ``set``).
+    Code that reads the log for a component reads it through this, never through a shot number."""
+
+    source: Literal["shot", "tie"]
+    index: int
+    set: int | None = field(default=None, compare=False)
+
+    @property
+    def is_tie(self) -> bool:
+        return self.source == "tie"
+
+    @property
+    def file(self) -> str:
+        """The log file its ``Component.row`` counts rows of."""
+        return "ties.csv" if self.is_tie else "shots.csv"
+
+
+# What ``excluded`` holds to leave one component out of an adjustment: (shot, kind index) for a
+# shot's component, the Observation itself for a tie (one scalar: the observation is the component).
+Key = tuple[int, int] | Observation
+
+
 @dataclass
 class Component:
-    """One measured component of one shot, with its statistics after the adjustment."""
+    """One measured component of one observation (a shot's kind, a tie's part), with its statistics
+    after the adjustment."""
 
-    shot: int
-    row: int
+    observation: Observation
+    row: int  # the row of ``observation.file`` (header = row 1)
     station: str
     target: str
     component: str
@@ -161,8 +188,20 @@ class Component:
     external_m: float = float("nan")  # largest coordinate shift one undetected MDB causes
     flagged: bool = False
 
+    @property
+    def shot(self) -> int | None:
+        """The shot's index in the log's per-shot arrays; None for a tie's part."""
+        return None if self.observation.is_tie else self.observation.index
+
+    @property
+    def key(self) -> Key:
+        """What ``excluded`` holds to leave this component out (:data:`Key`)."""
+        o = self.observation
+        return o if o.is_tie else (o.index, kinds.index_of(self.component))
+
     def identity(self) -> dict[str, object]:
         return {
+            "file": self.observation.file,
             "row": self.row,
             "station": self.station,
             "target": self.target,
@@ -212,11 +251,11 @@ class Linearised:
 
     built: BuiltGraph
     values: gtsam.Values
-    excluded: frozenset[tuple[int, int]]
+    excluded: frozenset[Key]
     D: _Design
     normal: _Normal
 
-    def serves(self, built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]]) -> bool:
+    def serves(self, built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]) -> bool:
         return built is self.built and values is self.values and frozenset(excluded) == self.excluded
 
 
@@ -390,7 +429,7 @@ def _columns(built: BuiltGraph, values: gtsam.Values) -> tuple[dict[int, int], l
     return start, names, dims, translation
 
 
-def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]] = frozenset()) -> _Design:
+def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key] = frozenset()) -> _Design:
     """Linearise every factor at ``values``: shot components first (one row each), then the rest."""
     start, names, dims, translation = _columns(built, values)
     rows = _Rows(start, {key: (6 if built.is_station(name) else 3) for name, key in built.keys.items()})
@@ -567,9 +606,7 @@ def _hdist_all(R: FloatArray, t: FloatArray, p: FloatArray, z: FloatArray) -> tu
     return horizontal - z, H_pose, H_point
 
 
-def _shot_rows(
-    built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]], rows: _Rows
-) -> list[Component]:
+def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key], rows: _Rows) -> list[Component]:
     """One row per measured shot component (range, azimuth, elevation, horizontal distance), a
     group per shot, from the shot model of the log's frame, all shots at once (numpy over stacked
     poses: 60x faster than shot by shot at 1000 cycles)."""
@@ -590,9 +627,9 @@ def _shot_rows(
     error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, np.nan_to_num(observed))
     hdist = np.asarray(log.shot_hdist_m, float)
     measured = np.column_stack([np.isfinite(observed), np.isfinite(hdist)])
-    for shot, c in excluded:
-        if 0 <= shot < n and 0 <= c < 4:
-            measured[shot, c] = False
+    for key in excluded:
+        if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < len(COMPONENTS):
+            measured[key] = False
     h = np.flatnonzero(measured[:, HDISTANCE])
     if h.size:
         error[h, 3], H_pose[h, 3], H_point[h, 3] = _hdist_all(R[h], t[h], p_target[h], hdist[h])
@@ -611,7 +648,7 @@ def _shot_rows(
     csv_rows = shot_rows(built)
     stations, targets = log.shot_station, log.shot_target
     return [
-        Component(i, csv_rows[i], stations[i], targets[i], COMPONENTS[c], z, sd, r)
+        Component(Observation("shot", i), csv_rows[i], stations[i], targets[i], COMPONENTS[c], z, sd, r)
         for i, c, z, sd, r in zip(
             shot.tolist(),
             comp.tolist(),
@@ -624,29 +661,34 @@ def _shot_rows(
 
 
 def component_index(name: str) -> int:
-    """The index of a component name in the (row, component) pairs of snooping: a shot kind's
-    registry index, a tie part's after them (a tie is known by its row alone; the index only names it)."""
-    return COMPONENTS.index(name) if name in COMPONENTS else len(COMPONENTS) + kinds.TIE_PART_NAMES.index(name)
+    """The index of a shot kind's name in the (shot, component) keys of ``excluded`` (its registry index)."""
+    return kinds.index_of(name)
 
 
-def is_tie(built: BuiltGraph, c: Component) -> bool:
-    """A component of a tie (campaign/ties.py): its ``shot`` is n_shots + its index in ``log.ties``."""
-    return c.shot >= built.log.n_shots
+def tie_observation(built: BuiltGraph, i: int) -> Observation:
+    """Tie ``i`` of ``log.ties`` as the observation its component is (its :data:`Key` too)."""
+    return Observation("tie", i, built.log.ties[i].set)
 
 
-def _tie_rows(
-    built: BuiltGraph, values: gtsam.Values, excluded: frozenset[tuple[int, int]], rows: _Rows
-) -> list[Component]:
+def log_keys(built: BuiltGraph) -> set[Key]:
+    """The key of every measured component of the log (shots' kinds and ties), what ``excluded`` can hold."""
+    shot, kind = np.nonzero(built.log.measured_by_kind)
+    return {
+        *zip(shot.tolist(), kind.tolist(), strict=True),
+        *(tie_observation(built, i) for i in range(len(built.log.ties))),
+    }
+
+
+def _tie_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key], rows: _Rows) -> list[Component]:
     """One row per tie part, a group per set, from GTSAM's linearisation of the set's factor (whitened
     by its noise model).  A correlated set's rows are its decorrelated components (the Cholesky rows
     of its information, each labelled by the part it starts at): their w, r and MDB are of those, and
     the residual is the whitened one times the part's sigma.  An excluded part leaves the marginal of
     the others (the set's factor rebuilt without its row and column)."""
     log = built.log
-    n = log.n_shots
     components: list[Component] = []
     for number, members in built.tie_members.items():
-        kept = [i for i in members if (n + i, component_index(log.ties[i].component)) not in excluded]
+        kept = [i for i in members if tie_observation(built, i) not in excluded]
         if not kept:
             continue
         factor = (
@@ -663,7 +705,9 @@ def _tie_rows(
             t = log.ties[i]
             residual = float(e[r] * t.sigma)
             components.append(
-                Component(n + i, t.row, t.point_from, t.point_to, t.component, t.value, t.sigma, residual)
+                Component(
+                    tie_observation(built, i), t.row, t.point_from, t.point_to, t.component, t.value, t.sigma, residual
+                )
             )
         rows.add(keys, np.split(A_f, splits, axis=1), e, np.zeros(len(e), bool))
     return components
@@ -1223,7 +1267,7 @@ def adjust(
     *,
     alpha: float = DEFAULT_ALPHA,
     alpha_w: float = DEFAULT_ALPHA_W,
-    excluded: frozenset[tuple[int, int]] = frozenset(),
+    excluded: frozenset[Key] = frozenset(),
     external: bool | None = None,
 ) -> Adjustment:
     """The adjustment statistics of a solved graph; raises GraphError on a rank-deficient network.
@@ -1254,7 +1298,7 @@ def adjust(
                 c.mdb = c.sigma * math.sqrt(lambda0 / r)
                 c.flagged = abs(c.w) > critical
     tests = _shot_tests(D.components, groups, blocks, alpha_w) if dof > 0 else []
-    shots = [t for t in tests if t is not None and t.shot < built.log.n_shots]  # a tie set is no shot
+    shots = [t for t in tests if t is not None and t.shot is not None]  # a tie set is no shot
     every = len(D.components) <= EXTERNAL_ALL_MAX if external is None else external
     _external_reliability(D, normal, [k for k, c in enumerate(D.components) if every or c.flagged])
     notes = [] if every else ["external reliability (MDB effect) computed for the flagged components only"]
@@ -1371,7 +1415,7 @@ def _shot_test(components: list[Component], g: _Group, R: FloatArray, alpha_w: f
 
 
 def w_correlations(
-    built: BuiltGraph, values: gtsam.Values, index: int, excluded: frozenset[tuple[int, int]] = frozenset()
+    built: BuiltGraph, values: gtsam.Values, index: int, excluded: frozenset[Key] = frozenset()
 ) -> FloatArray:
     """Correlation of the w of component ``index`` with every component's w:
     ρ_ij = R_ij / √(r_i r_j), R = I - A N⁻¹ Aᵀ.  |ρ| near 1: the two cannot be told apart (the

@@ -30,11 +30,12 @@ from cpsgraph.estimation.quality import (
     SHOT_MODELS,
     Adjustment,
     Component,
+    Key,
+    Observation,
     ShotModel,
     _height_to_add,
     adjust,
     b_method_critical,
-    component_index,
     shot_factor_ids,
     shot_frame,
     shot_keys,
@@ -132,20 +133,20 @@ def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:
     return kinds.measured_kinds(built.log, shot)
 
 
-def without(built: BuiltGraph, excluded: set[tuple[int, int]], values: gtsam.Values) -> BuiltGraph:
-    """A copy of the graph with the components ``excluded`` ((shot, component) pairs) removed,
-    starting from ``values``; factors are shared, only the touched shots' factors are new."""
+def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> BuiltGraph:
+    """A copy of the graph with the components ``excluded`` (their :data:`quality.Key`: (shot,
+    component) pairs, tie observations) removed, starting from ``values``; factors are shared, only
+    the touched observations' factors are new."""
     out = _copy(built, values)
     ids = shot_factor_ids(built)
-    shots = {(s, c) for s, c in excluded if s < built.log.n_shots}
+    shots = {k for k in excluded if not isinstance(k, Observation)}
     for shot in sorted({s for s, _ in shots}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
     _without_hdist(built, out, shots)
-    if len(shots) < len(excluded):
-        _without_ties(
-            built, out, {s - built.log.n_shots for s, _ in excluded} - {s - built.log.n_shots for s, _ in shots}
-        )
+    ties = {k.index for k in excluded if isinstance(k, Observation)}
+    if ties:
+        _without_ties(built, out, ties)
     return out
 
 
@@ -267,7 +268,7 @@ class _State:
     """Where the DIA stands: the log as adapted (swaps applied), its graph, the removed components."""
 
     built: BuiltGraph
-    excluded: set[tuple[int, int]]
+    excluded: set[Key]
     solution: Solution
     adjustment: Adjustment
 
@@ -275,7 +276,7 @@ class _State:
 def _adapt(
     state: _State,
     built: BuiltGraph,
-    excluded: set[tuple[int, int]],
+    excluded: set[Key],
     start: gtsam.Values | None,
     method: str,
     alpha: float,
@@ -312,7 +313,7 @@ def _first_adaptable(
     """Adapt the best candidate whose removal leaves the network determined (up to MAX_TRIED)."""
     for kind, indices, statistic, _ in candidates[:MAX_TRIED]:
         components = [state.adjustment.components[k] for k in indices]
-        trial = state.excluded | {(c.shot, component_index(c.component)) for c in components}
+        trial = state.excluded | {c.key for c in components}
         try:
             return (
                 kind,
@@ -370,6 +371,20 @@ def _best_swaps(state: _State, shot: int, method: str) -> list[tuple[float, int,
     return [f for f in found if found and f[0] <= found[0][0] * (1 + INSEPARABLE_REL) + INSEPARABLE_REL]
 
 
+def _describe_tie(c: Component, statistic: float, critical: float) -> dict[str, object]:
+    """A removed tie part as a hypothesis (its ties.csv row; ``station`` / ``targets``: its points)."""
+    return {
+        "kind": "component",
+        "file": c.observation.file,
+        "rows": [c.row],
+        "station": c.station,
+        "targets": [c.target],
+        "statistic": float(statistic),
+        "q": 1,
+        "critical": float(critical),
+    }
+
+
 def _describe(
     state: _State, kind: str, shots: list[int], statistic: float, q: int, critical: float
 ) -> dict[str, object]:
@@ -377,6 +392,7 @@ def _describe(
     rows = shot_rows(state.built)
     out: dict[str, object] = {
         "kind": kind,
+        "file": "shots.csv",
         "rows": [rows[s] for s in shots],
         "station": log.shot_station[shots[0]],
         "targets": [log.shot_target[s] for s in shots],
@@ -434,7 +450,7 @@ def solve_with_quality_control(
     state = _State(built, set(), solution, adjustment)
     removed: list[dict[str, object]] = []
     adapted: list[dict[str, object]] = []
-    linear_removals: list[tuple[dict[str, object], set[tuple[int, int]]]] = []
+    linear_removals: list[tuple[dict[str, object], set[Key]]] = []
     while snoop and state.adjustment.global_test.passed is False:
         if max_removals is not None and len(adapted) >= max_removals:
             break
@@ -442,21 +458,25 @@ def solve_with_quality_control(
         if tried is None:
             break
         kind, components, statistic, linear = tried
-        shot = components[0].shot
+        shot = components[0].shot  # None: a tie's part (no swap, no other shots of its target)
         q = len(components)
         critical = state.adjustment.critical_w**2 if kind == "component" else b_method_critical(q, alpha_w)
-        described = _describe(state, kind, [shot], statistic, q, critical)
+        described = (
+            _describe(state, kind, [shot], statistic, q, critical)
+            if shot is not None
+            else _describe_tie(components[0], statistic, critical)
+        )
         if kind == "component":
             described["component"] = components[0].component
         swap = None
-        if "swap" in hypotheses and _swap_possible(state, shot):
+        if "swap" in hypotheses and shot is not None and _swap_possible(state, shot):
             swap = _accepted_swap(state, shot, linear, method, alpha, alpha_w)
         if swap is not None:
             next_state, described = swap
         else:
             removed.extend(c.identity() for c in components)
             next_state = linear
-            linear_removals.append((described, {(c.shot, component_index(c.component)) for c in components}))
+            linear_removals.append((described, {c.key for c in components}))
         adapted.append(described)
         logger.info("DIA adapted %s", described)
         state = next_state
@@ -473,7 +493,7 @@ def solve_with_quality_control(
 
 def _verify_removals(
     state: _State,
-    removals: list[tuple[dict[str, object], set[tuple[int, int]]]],
+    removals: list[tuple[dict[str, object], set[Key]]],
     method: str,
     alpha: float,
     alpha_w: float,
@@ -505,9 +525,9 @@ def _verify_removals(
             )
 
 
-def _reinserted_statistic(adjustment: Adjustment, pairs: set[tuple[int, int]]) -> float:
+def _reinserted_statistic(adjustment: Adjustment, pairs: set[Key]) -> float:
     """w² of one re-inserted component, or the whole-shot T_q of a re-inserted shot."""
-    indices = [k for k, c in enumerate(adjustment.components) if (c.shot, component_index(c.component)) in pairs]
+    indices = [k for k, c in enumerate(adjustment.components) if c.key in pairs]
     if len(indices) == 1:
         w = adjustment.components[indices[0]].w
         return w * w if math.isfinite(w) else float("nan")

@@ -32,18 +32,21 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign.kinds import TIE_KINDS, TIE_PARTS
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import BuiltGraph
 from cpsgraph.estimation.quality import (
     COMPONENTS,
     Adjustment,
+    Component,
+    Key,
     _Design,
     _Group,
     _Normal,
     _redundancy_block,
-    component_index,
     design,
+    log_keys,
     shot_factor_ids,
 )
 from cpsgraph.geometry import FloatArray
@@ -56,6 +59,16 @@ MIN_GROUP_REDUNDANCY = 1.0
 ATTITUDE = "attitude"
 # Units the summary and the report give each group's sigma in (SI: the log's own units).
 GROUP_UNITS = {"range": "m", "azimuth": "rad", "elevation": "rad", "hdistance": "m", ATTITUDE: "rad"}
+GROUP_UNITS |= {f"tie {k.name}": k.unit for k in TIE_KINDS}
+TIE_GROUP = "tie "  # a tie kind's group: "tie azimuth" is not the shots' azimuths
+
+
+def group_of(c: Component, control: set[str]) -> str:
+    """The observation group of a component: a tie's kind (``tie vector``), else the shot kind,
+    ``landmark`` before it when the target is a control point."""
+    if c.observation.is_tie:
+        return TIE_GROUP + TIE_PARTS[c.component][0].name
+    return f"landmark {c.component}" if c.target in control else c.component
 
 
 @dataclass
@@ -154,7 +167,7 @@ def row_labels(built: BuiltGraph, D: _Design) -> list[str | None]:
     labels: list[str | None] = [None] * D.A.shape[0]
     control = set(log.control)
     for i, c in enumerate(D.components):
-        labels[i] = f"landmark {c.component}" if c.target in control else c.component
+        labels[i] = group_of(c, control)
     attitude_keys = _attitude_keys(built)
     n_comp = len(D.components)
     for g in D.groups:
@@ -179,15 +192,10 @@ def _attitude_keys(built: BuiltGraph) -> set[int]:
     return out
 
 
-def excluded_of(built: BuiltGraph, adjustment: Adjustment) -> frozenset[tuple[int, int]]:
-    """The (shot, component) pairs the adjustment left out (removed by data snooping): every
-    measured component of the log that is not among the adjustment's components."""
-    kept = {(c.shot, component_index(c.component)) for c in adjustment.components}
-    log = built.log
-    measured = {(i, k) for i in range(log.n_shots) for k in range(3) if math.isfinite(log.shots_rae[i, k])}
-    hdist = log.shot_hdist_m if log.shot_hdist_m is not None else np.full(log.n_shots, np.nan)
-    measured |= {(i, 3) for i in range(log.n_shots) if math.isfinite(hdist[i])}
-    return frozenset(measured - kept)
+def excluded_of(built: BuiltGraph, adjustment: Adjustment) -> frozenset[Key]:
+    """The components the adjustment left out (removed by data snooping), by their key: every
+    measured component of the log (shots' kinds and ties) that is not among the adjustment's."""
+    return frozenset(log_keys(built) - {c.key for c in adjustment.components})
 
 
 def _scaled(D: _Design, s: FloatArray) -> _Design:
@@ -233,7 +241,7 @@ def _group_statistics(
 def estimate_variance_components(
     built: BuiltGraph,
     values: gtsam.Values,
-    excluded: frozenset[tuple[int, int]] = frozenset(),
+    excluded: frozenset[Key] = frozenset(),
     *,
     max_iterations: int = VCE_MAX_ITERATIONS,
     tolerance: float = VCE_TOLERANCE,
@@ -309,7 +317,7 @@ def one_step_from_adjustment(adjustment: Adjustment, log: CampaignLog) -> Varian
     control = set(log.control)
     stats: dict[str, list[list[float]]] = {}
     for c in adjustment.components:
-        group = f"landmark {c.component}" if c.target in control else c.component
+        group = group_of(c, control)
         stats.setdefault(group, []).append([(c.residual / c.sigma) ** 2, c.redundancy, c.sigma])
     groups = []
     for group, rows in stats.items():
@@ -339,4 +347,23 @@ def reweighted_log(log: CampaignLog, components: VarianceComponents) -> Campaign
     if ATTITUDE in factors:
         f = factors[ATTITUDE]
         tilt = {s: (a * f, b * f) for s, (a, b) in tilt.items()}
-    return dataclasses.replace(log, shot_sigmas_rae=sigmas, shot_sigma_hdist_m=hdist, station_tilt_sigma=tilt)
+    ties, covariance = _reweighted_ties(log, factors)
+    return dataclasses.replace(
+        log,
+        shot_sigmas_rae=sigmas,
+        shot_sigma_hdist_m=hdist,
+        station_tilt_sigma=tilt,
+        ties=ties,
+        tie_covariance=covariance,
+    )
+
+
+def _reweighted_ties(log: CampaignLog, factors: dict[str, float]) -> tuple[list, dict[int, FloatArray]]:
+    """Each tie's sigma times its kind's √factor; a set's covariance scaled on both sides."""
+    scale = [factors.get(TIE_GROUP + t.kind.name, 1.0) for t in log.ties]
+    ties = [dataclasses.replace(t, sigma=t.sigma * f) for t, f in zip(log.ties, scale, strict=True)]
+    covariance = {}
+    for number, C in log.tie_covariance.items():
+        f = np.array([scale[i] for i, t in enumerate(log.ties) if t.set == number])
+        covariance[number] = np.asarray(C, float) * np.outer(f, f)
+    return ties, covariance

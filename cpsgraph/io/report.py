@@ -425,7 +425,7 @@ def report_html(
         + "</table>"
     )
     flagged = _flagged_section(adjustment, linked)
-    plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected})
+    plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected if c.shot is not None})
     removed = (
         "<ul>"
         + "".join(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import logging
 import math
@@ -21,8 +22,9 @@ from scipy import stats
 
 from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.campaign.ties import Tie
 from cpsgraph.estimation.build import build_graph
-from cpsgraph.estimation.quality import COMPONENTS, DEFAULT_ALPHA, adjust, w_correlations
+from cpsgraph.estimation.quality import DEFAULT_ALPHA, Component, Observation, adjust, w_correlations
 from cpsgraph.estimation.snooping import robust_solve, robustified, solve_with_quality_control
 from cpsgraph.estimation.solve import NotConvergedError, Solution, solve_built
 from cpsgraph.geometry import predict_shot, wrap_angle
@@ -208,7 +210,7 @@ def blunder_trial(
         first.global_test.passed = False
     wrong = {(s, c) for s in injected.shots for c in injected.components}
     worst = first.suspected[0] if first.suspected else None
-    largest = worst is not None and (worst.shot, COMPONENTS.index(worst.component)) in wrong
+    largest = worst is not None and worst.key in wrong
     snooped = solve_with_quality_control(built, snoop=True)
     hypotheses = snooped.adjustment.hypotheses
     located, located_or_partner = _located(injected, kind, hypotheses[0] if hypotheses else None)
@@ -254,11 +256,43 @@ def blunder_trial(
     return out
 
 
-def with_bias(log: CampaignLog, shot: int, component: str, bias: float) -> CampaignLog:
-    """A copy of ``log`` with ``bias`` (the component's unit) added to one shot's component, any
-    observation kind (the registry says where the log keeps it)."""
+def with_bias(log: CampaignLog, observation: Observation, component: str, bias: float) -> CampaignLog:
+    """A copy of ``log`` with ``bias`` (the component's unit) added to one observation's component:
+    a shot's kind (the registry says where the log keeps it) or a tie's value."""
+    if observation.is_tie:
+        ties = list(log.ties)
+        t = ties[observation.index]
+        value = t.value + bias
+        ties[observation.index] = dataclasses.replace(t, value=value if t.kind.is_length else float(wrap_angle(value)))
+        return dataclasses.replace(log, ties=ties)
     entry = kinds.kind(component)
-    return entry.with_value(log, shot, float(entry.values(log)[shot]) + bias)
+    return entry.with_value(log, observation.index, float(entry.values(log)[observation.index]) + bias)
+
+
+# Ties of the study's logs with ties (:func:`with_ties`): a levelled height difference between the
+# children's points of consecutive stops, a digital level over ~20 m with one turning point
+# (0.3 mm per station, sqrt(2) of it); and one GNSS (network RTK) vector from the first child point
+# to the last, 8 mm horizontal / 15 mm vertical per axis (a receiver's typical datasheet, 1 sigma).
+LEVEL_SIGMA_M = 0.0005
+GNSS_SIGMA_M = (0.008, 0.008, 0.015)
+
+
+def with_ties(campaign: SimulatedCampaign, seed: int = 0) -> CampaignLog:
+    """The campaign's log with height differences and one GNSS vector between its children's true
+    points, plus noise of those sigmas (``ties.csv``, rows numbered as written): a log with ties for the studies."""
+    rng = np.random.default_rng(seed)
+    truth = campaign.p_world_point
+    points = list(dict.fromkeys(t for t in campaign.log.shot_target if t in truth))
+    ties: list[Tie] = []
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        dh = float(truth[b][2] - truth[a][2] + rng.normal(0.0, LEVEL_SIGMA_M))
+        ties.append(Tie(len(ties), "height_difference", a, b, dh, LEVEL_SIGMA_M, row=len(ties) + 2))
+    number = len(ties)
+    d = truth[points[-1]] - truth[points[0]]
+    for axis, sigma in enumerate(GNSS_SIGMA_M):
+        value = float(d[axis] + rng.normal(0.0, sigma))
+        ties.append(Tie(number, f"vector_{'xyz'[axis]}", points[0], points[-1], value, sigma, row=len(ties) + 2))
+    return dataclasses.replace(copy.deepcopy(campaign.log), ties=ties)
 
 
 def mdb_trial(
@@ -266,27 +300,30 @@ def mdb_trial(
     size_in_mdb: float,
     n_stops: int = 12,
     prepare: Callable[[SimulatedCampaign], CampaignLog] | None = None,
+    pick: Callable[[Component], bool] | None = None,
 ) -> dict[str, object]:
     """A bias of ``size_in_mdb`` times its own MDB on one random component (of redundancy > 0.05).
     detected: the global test fails; found: the DIA's first adapted hypothesis is that component
     (a one-component hypothesis); in_hypothesis: or a whole-shot hypothesis containing it;
     found_or_inseparable: or a component whose w the tests cannot tell from it (|ρ| >= 0.99).
-    ``prepare``: the log to test made from the simulated campaign (e.g. with horizontal distances)."""
+    ``prepare``: the log to test made from the simulated campaign (e.g. with horizontal distances,
+    :func:`with_ties`); ``pick``: only components it accepts are biased (e.g. a tie's)."""
     campaign = simulate(qc_scenario(seed, n_stops))
     clean_log = campaign.log if prepare is None else prepare(campaign)
     rng = np.random.default_rng(seed + 7)
     built = build_graph(clean_log)
     values = solve_built(built).values
     clean = adjust(built, values)
-    eligible = [c for c in clean.components if c.redundancy > 0.05]
+    eligible = [c for c in clean.components if c.redundancy > 0.05 and (pick is None or pick(c))]
     target = eligible[int(rng.integers(len(eligible)))]
-    log = with_bias(clean_log, target.shot, target.component, float(rng.choice([-1.0, 1.0])) * size_in_mdb * target.mdb)
+    sign = float(rng.choice([-1.0, 1.0]))
+    log = with_bias(clean_log, target.observation, target.component, sign * size_in_mdb * target.mdb)
     biased = build_graph(log)
     first = adjust(biased, solve_built(biased).values)
     snooped = solve_with_quality_control(biased, snoop=True)
     hypotheses = snooped.adjustment.hypotheses
     h = hypotheses[0] if hypotheses else None
-    on_row = h is not None and target.row in h["rows"]  # type: ignore[operator]
+    on_row = h is not None and h["file"] == target.observation.file and target.row in h["rows"]  # type: ignore[operator]
     found = on_row and h["kind"] == "component" and h["component"] == target.component  # type: ignore[index]
     in_hypothesis = found or (on_row and h["kind"] == "shot")  # type: ignore[index]
     partner = in_hypothesis
@@ -295,13 +332,14 @@ def mdb_trial(
         j = next(
             k
             for k, c in enumerate(clean.components)
-            if c.row == h["rows"][0] and c.component == h["component"]  # type: ignore[index]
+            if c.observation.file == h["file"] and c.row == h["rows"][0] and c.component == h["component"]  # type: ignore[index]
         )
         partner = bool(abs(rho[j]) >= SEPARABLE_RHO)
     result = {
         "seed": seed,
         "size_in_mdb": size_in_mdb,
         "component": target.component,
+        "file": target.observation.file,
         "redundancy": target.redundancy,
         "detected": not first.global_test.passed,
         "found": found,
@@ -368,11 +406,17 @@ def blunder_study(
 
 
 def mdb_study(
-    trials: int, sizes: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0), first_seed: int = 3000
+    trials: int,
+    sizes: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0),
+    first_seed: int = 3000,
+    ties: bool = False,
 ) -> dict[str, dict[str, float]]:
+    """:func:`mdb_trial` over seeds; ``ties``: on logs with ties (:func:`with_ties`), biasing tie parts."""
+    prepare = (lambda campaign: with_ties(campaign, campaign.scenario.seed)) if ties else None
+    pick = (lambda c: c.observation.is_tie) if ties else None
     out = {}
     for size in sizes:
-        results = [mdb_trial(first_seed + k, size) for k in range(trials)]
+        results = [mdb_trial(first_seed + k, size, prepare=prepare, pick=pick) for k in range(trials)]
         keys = ("detected", "found", "in_hypothesis", "found_or_inseparable", "n_hypotheses")
         out[f"{size:g}_mdb"] = {key: float(np.mean([r[key] for r in results])) for key in keys}
         out[f"{size:g}_mdb"]["trials"] = trials
@@ -412,6 +456,7 @@ def main() -> None:
     parser.add_argument("--kinds", default=",".join(BLUNDER_KINDS), help="blunder kinds, comma-separated")
     parser.add_argument("--sizes", default="1,1.5,2,3,4,5", help="biases in MDB for the mdb part, comma-separated")
     parser.add_argument("--no-baseline", action="store_true", help="skip one-component-at-a-time snooping")
+    parser.add_argument("--ties", action="store_true", help="mdb part: logs with ties, biases on tie parts")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")  # one JSON line per trial on stderr
     for noisy in ("cpsgraph.estimation", "cpsgraph.sim"):
@@ -424,7 +469,9 @@ def main() -> None:
             kinds=tuple(args.kinds.split(",")),
             baseline=not args.no_baseline,
         ),
-        "mdb": lambda: mdb_study(args.trials // 2, sizes=tuple(float(x) for x in args.sizes.split(","))),
+        "mdb": lambda: mdb_study(
+            args.trials // 2, sizes=tuple(float(x) for x in args.sizes.split(",")), ties=args.ties
+        ),
         "two_children": two_children_correlation,
     }
     chosen = parts if args.part == "all" else {args.part: parts[args.part]}
