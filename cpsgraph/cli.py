@@ -585,21 +585,28 @@ def live_command(
         str | None,
         typer.Option("--events", help="robot events from tcp://HOST:PORT (answers back on it); default stdin/stdout"),
     ] = None,
-    alpha: Annotated[float, typer.Option("--alpha", help="significance level of the innovation test")] = 0.01,
-    reshoots: Annotated[int, typer.Option("--reshoots", min=0, help="re-measurements of a failing shot")] = 2,
+    alpha: Annotated[
+        float | None, typer.Option("--alpha", help="significance level of the innovation test [default: 0.01]")
+    ] = None,
+    reshoots: Annotated[
+        int | None, typer.Option("--reshoots", min=0, help="re-measurements of a failing shot [default: 2]")
+    ] = None,
     no_reshoot: Annotated[
         bool, typer.Option("--no-reshoot", help="log every shot as measured (failing ones flagged)")
     ] = False,
     timeout: Annotated[int, typer.Option("--timeout", min=1, help="seconds to wait for an instrument reply")] = 5,
+    settings: Annotated[
+        Path | None,
+        typer.Option("--config", help="live settings YAML (instrument sigmas, test, odometry); default CAMPAIGN/live.yaml"),
+    ] = None,
 ) -> None:
     """Run a campaign live: robot events in, GeoCOM shots tested at the shot, journaled, answered (docs/live.md)."""
     import socket
 
-    from cpsgraph.live.campaign import LiveConfig
     from cpsgraph.live.instrument import open_instrument
-    from cpsgraph.live.run import LiveRun, RunConfig, answer_to, read_plan
+    from cpsgraph.live.run import LiveRun, answer_to, read_plan, run_config
 
-    config = RunConfig(live=LiveConfig(alpha=alpha, max_reshoots=reshoots, reshoot=not no_reshoot))
+    config = run_config(campaign, settings, alpha=alpha, max_reshoots=reshoots, reshoot=False if no_reshoot else None)
     robots = read_plan(plan) if plan is not None else None
     device = open_instrument(instrument, timeout_s=timeout)
     stream = None
@@ -648,9 +655,10 @@ def sim_instrument_command(
     fault: Annotated[list[str] | None, typer.Option("--fault", help="KIND@N: a fault at the N-th measurement")] = None,
 ) -> None:
     """A simulated total station speaking GeoCOM over TCP, and the simulated robots' event stream."""
-    from cpsgraph.sim.instrument_server import parse_faults, serve, write_control
+    from cpsgraph.sim.instrument_server import parse_faults, serve, write_control, write_live_settings
 
-    config = _scenario(_scenario_path(scenario))
+    config, line_of_sight, scene_seed = _instrument_world(_scenario_path(scenario))
+    seed = scene_seed if seed is None else seed
     faults = parse_faults(fault or [])
     if not speed > 0:
         raise CpsError(f"--speed {speed}: must be > 0")
@@ -658,12 +666,30 @@ def sim_instrument_command(
     def ready(addresses, world) -> None:
         if campaign is not None:
             write_control(world.campaign, campaign)
+            write_live_settings(config, campaign)
         for name, (host, port) in zip(("geocom", "robots"), addresses, strict=False):
             _print(f"{name} {host}:{port}")
         sys.stdout.flush()
 
     serve(config, _host_port(listen, "--listen"), _host_port(robots, "--robots") if robots else None,
-          seed=seed, speed=speed, faults=faults, ready=ready)
+          seed=seed, speed=speed, faults=faults, ready=ready, line_of_sight=line_of_sight)
+
+
+def _instrument_world(path: Path):
+    """The simulated instrument's world: a scenario YAML (open field), or a ``kind: mapping`` experiment
+    (experiments/indoor_hall.yaml): its scenario, its scene's line of sight and its seed, exactly as
+    ``cpsgraph run`` simulates it (studies.mapping_run.position_campaign)."""
+    from cpsgraph.config import read_yaml
+
+    data = read_yaml(path)
+    if not (isinstance(data, dict) and data.get("kind") == "mapping"):
+        return _scenario(path), None, None
+    from cpsgraph.sim.scene import SceneRaycaster, build_scene_mesh
+    from cpsgraph.studies.mapping_run import load_mapping_experiment
+
+    config, scene, terrain = load_mapping_experiment(data, path)
+    raycaster = SceneRaycaster(build_scene_mesh(scene, terrain))
+    return config.scenario, raycaster.line_of_sight, config.effective_seed
 
 
 @import_app.command("gsi")

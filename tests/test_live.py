@@ -42,8 +42,8 @@ def reference():
 class Sim:
     """A `cpsgraph sim-instrument` process (GeoCOM + robots on free loopback ports)."""
 
-    def __init__(self, campaign: Path, *extra: str) -> None:
-        args = [*CLI, "sim-instrument", "default", "--listen", "127.0.0.1:0", "--robots", "127.0.0.1:0"]
+    def __init__(self, campaign: Path, *extra: str, scenario: str = "default") -> None:
+        args = [*CLI, "sim-instrument", scenario, "--listen", "127.0.0.1:0", "--robots", "127.0.0.1:0"]
         args += ["--campaign", str(campaign), "--speed", "1000", *extra]
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
         lines = [self.proc.stdout.readline().split() for _ in range(2)]
@@ -67,7 +67,8 @@ class Sim:
 def _same_shots(log, ref, tol: float = 1e-12) -> None:
     assert log.shot_station == ref.shot_station and log.shot_target == ref.shot_target
     np.testing.assert_allclose(log.shots_rae, ref.shots_rae, rtol=0, atol=tol)
-    np.testing.assert_array_equal(log.shot_sigmas_rae, ref.shot_sigmas_rae)
+    # sigmas to 1 ulp: numpy's vectorised cos/tan over simulate's whole array and over one shot differ there
+    np.testing.assert_allclose(log.shot_sigmas_rae, ref.shot_sigmas_rae, rtol=1e-15, atol=0)
     assert log.station_tilt == ref.station_tilt
 
 
@@ -96,6 +97,44 @@ def test_live_default_equals_simulate_and_batch(tmp_path, reference):
     shot = next(a for a in answers if a["answer"] == "shot" and a["innovation"]["testable"])
     cov = np.array(shot["estimate"][shot["station"]]["covariance"])
     assert cov.shape == (4, 4) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_live_indoor_hall_in_its_scene(tmp_path):
+    """The indoor hall (experiments/indoor_hall.yaml) live: the simulated instrument sees the hall's
+    occlusion, and the journal is the log `cpsgraph run` simulates for the hall (same seed, same scene:
+    studies.mapping_run.position_campaign), shots and sigmas (datasheet + pointing + tilt noise, from
+    CAMPAIGN/live.yaml the simulated crew writes); its batch solve equals the live estimate to 0.1 mm."""
+    from cpsgraph.config import read_yaml
+    from cpsgraph.sim.scene import SceneRaycaster, build_scene_mesh
+    from cpsgraph.studies.mapping_run import load_mapping_experiment, position_campaign
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "indoor_hall.yaml"
+    config, scene, terrain = load_mapping_experiment(read_yaml(path), path)
+    raycaster = SceneRaycaster(build_scene_mesh(scene, terrain))
+    reference, _ = position_campaign(config, raycaster)
+    sim = Sim(tmp_path / "camp", scenario=str(path))
+    try:
+        code, answers, err = sim.live(tmp_path / "camp", "--no-reshoot")
+    finally:
+        sim.close()
+    assert code == 0, err
+    log = read_log(tmp_path / "camp" / "log")
+    _same_shots(log, reference.log)
+    assert log.station_tilt_sigma == reference.log.station_tilt_sigma
+    snapshot = json.loads((tmp_path / "camp" / "live.json").read_text())
+    batch = solve(log, method="batch")
+    worst = max(np.linalg.norm(batch.position(n) - snapshot["stops"][n]["xyz_m"]) for n in log.stations)
+    assert worst < 1e-4
+    # ATR sees through the scene's line of sight: aimed at a prism, it locks; that prism occluded: none
+    from cpsgraph.sim.instrument_server import SimWorld
+
+    world = SimWorld(reference, config.effective_seed, line_of_sight=raycaster.line_of_sight)
+    target = world.standing()[0]
+    _, az, el = world.true_shot(target)
+    world.pointing = (-az, math.pi / 2 - el)
+    assert world.fine_adjust(0.01, swap=False) == target
+    world.line_of_sight = lambda a, b: not np.allclose(b, reference.p_world_point[target])
+    assert world.fine_adjust(0.01, swap=False) != target
 
 
 def test_kill_and_resume_lose_and_double_nothing(tmp_path, reference):

@@ -57,6 +57,16 @@ class OdometryPredictionConfig(StrictModel):
     floor_m: float = Field(0.02, gt=0.0, description="added in quadrature (a stop of a few cm)")
 
 
+class ShotSigmaConfig(StrictModel):
+    """The random sources the crew adds to the datasheet sigmas of every shot (first order; the
+    systematic ones never enter the shot sigmas).  Pointing: a linear error c at the prism turns the
+    line of sight by c / r (azimuth c / (r cos el)); shots levelled with the measured tilt: its noise
+    d turns it by d in elevation and d tan(el) in azimuth (d: ``attitude.sigma_tilt_rad``)."""
+
+    pointing_sigma_at_target_m: float = Field(0.0, ge=0.0, description="1-sigma of pointing at the prism")
+    tilt_levelled: bool = Field(False, description="every shot levelled with the measured tilt (adds its noise)")
+
+
 class LiveConfig(StrictModel):
     alpha: float = Field(0.01, gt=0.0, lt=0.5, description="significance level of the innovation test")
     max_reshoots: int = Field(2, ge=0, description="re-measurements of a failing shot before it is given up")
@@ -64,6 +74,7 @@ class LiveConfig(StrictModel):
     total_station: TotalStationConfig = Field(default_factory=TotalStationConfig)
     attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
     odometry: OdometryPredictionConfig = Field(default_factory=OdometryPredictionConfig)
+    shot_sigmas: ShotSigmaConfig = Field(default_factory=ShotSigmaConfig)
 
 
 @dataclass
@@ -307,7 +318,7 @@ class LiveCampaign:
     def _sigmas(self, z: FloatArray, sigmas_rae: FloatArray | None) -> FloatArray:
         if sigmas_rae is not None:
             return np.asarray(sigmas_rae, float)
-        return self.config.total_station.sigmas(np.array([z[0]]))[0]
+        return shot_sigmas(self.config, z)
 
     def _check_shot(self, station: str, target: str, z: FloatArray) -> None:
         if station not in self.tilt:
@@ -497,6 +508,26 @@ class LiveCampaign:
         passed = None if dof <= 0 else bool(omega <= chi2.ppf(1.0 - self.config.alpha, dof))
         n_here = sum(1 for s in self.shots if s.station == station)
         return StopVerdict(station, n_here, float(omega), int(dof), passed, flagged)
+
+
+def shot_sigmas(config: LiveConfig, z: FloatArray) -> FloatArray:
+    """(sigma_range_m, sigma_azimuth_rad, sigma_elevation_rad) of a measured shot z = (r, az, el): the
+    datasheet's, with the random sources of ``config.shot_sigmas`` added in quadrature."""
+    datasheet = config.total_station.sigmas(np.array([z[0]]))[0]
+    extra = config.shot_sigmas
+    if extra.pointing_sigma_at_target_m <= 0 and not extra.tilt_levelled:
+        return datasheet
+    r, el = np.array([z[0]], float), np.array([z[2]], float)
+    var = np.zeros((1, 3))
+    c = extra.pointing_sigma_at_target_m
+    if c > 0:
+        var[:, 1] += (c / (r * np.cos(el))) ** 2
+        var[:, 2] += (c / r) ** 2
+    if extra.tilt_levelled:
+        d = config.attitude.sigma_tilt_rad
+        var[:, 2] += d**2
+        var[:, 1] += d**2 * np.tan(el) ** 2
+    return np.sqrt(datasheet**2 + var[0])
 
 
 def _level_tangent_to_world(T: gtsam.Pose3) -> FloatArray:

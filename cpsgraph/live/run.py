@@ -44,6 +44,24 @@ class RunConfig(StrictModel):
     fsync: bool = True
 
 
+SETTINGS = "live.yaml"
+
+
+def run_config(campaign_dir: Path, path: Path | None = None, **overrides) -> RunConfig:
+    """The live settings: ``path``, else ``CAMPAIGN/live.yaml`` if there is one, else the defaults; the
+    ``overrides`` (LiveConfig fields given on the command line; None: not given) replace the file's."""
+    from cpsgraph.config import load_config
+
+    if path is None and (Path(campaign_dir) / SETTINGS).is_file():
+        path = Path(campaign_dir) / SETTINGS
+    config = load_config(path, RunConfig) if path is not None else RunConfig()
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if not given:
+        return config
+    live = LiveConfig.model_validate({**config.live.model_dump(), **given})
+    return config.model_copy(update={"live": live})
+
+
 @dataclass
 class _Provisional:
     record: object  # the ShotRecord in LiveCampaign

@@ -1,7 +1,9 @@
 """A simulated total station speaking Leica GeoCOM (ASCII ``%R1Q`` / ``%R1P``) over TCP, and the
 simulated robots driving a live run through the documented event stream (docs/live.md).
 
-The world is ``simulate(scenario, seed)``: its truth, its measured shots and its dance.  The robots
+The world is ``simulate(scenario, seed, line_of_sight)``: its truth, its measured shots and its dance
+(in a scene, e.g. experiments/indoor_hall.yaml's hall, the dance adapts to the scene's occlusion and
+ATR sees only the prisms in sight, as ``simulate`` shoots only those).  The robots
 walk the dance phase by phase (a phase: the robots that move, then the shots of one parent stop while
 they stand); the next phase starts when the live run answers ``released``.  The instrument answers
 from the current phase: ``AUT_FineAdjust`` locks onto the standing prism nearest to where the
@@ -30,6 +32,7 @@ import socket
 import socketserver
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,6 +86,9 @@ class SimWorld:
     locked: str | None = None
     pending_fault: str | None = None
     distance_ready: bool = False
+    # The scene's occlusion (``SceneRaycaster.line_of_sight``, the one simulate used): ATR sees only the
+    # prisms in sight of the instrument; None: an open field.
+    line_of_sight: Callable[[np.ndarray, np.ndarray], bool] | None = None
 
     def __post_init__(self) -> None:
         self.logged = {}
@@ -111,7 +117,10 @@ class SimWorld:
     def fine_adjust(self, window_rad: float, swap: bool) -> str | None:
         hz, v = self.pointing
         candidates = []
+        origin = self.campaign.T_world_station[self.station].translation()
         for target in self.standing():
+            if self.line_of_sight is not None and not self.line_of_sight(origin, self.campaign.p_world_point[target]):
+                continue
             _, az, el = self.true_shot(target)
             d_az = wrap_angle(-hz - az)
             d_el = (math.pi / 2 - v) - el
@@ -358,10 +367,15 @@ def serve(
     speed: float = 1.0,
     faults: dict[int, str] | None = None,
     ready=None,
+    line_of_sight: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> None:
-    """Run the GeoCOM server (and the robots' event server) until the campaign ends or a signal."""
-    campaign = simulate(scenario, seed=seed)
-    world = SimWorld(campaign, scenario.seed if seed is None else seed, speed, faults or {})
+    """Run the GeoCOM server (and the robots' event server) until the campaign ends or a signal.
+    ``line_of_sight``: the scene's occlusion (a scene's ``SceneRaycaster.line_of_sight``): the dance
+    is the one ``simulate`` adapts to it, and ATR locks only onto prisms in sight."""
+    campaign = simulate(scenario, line_of_sight=line_of_sight, seed=seed)
+    world = SimWorld(
+        campaign, scenario.seed if seed is None else seed, speed, faults or {}, line_of_sight=line_of_sight
+    )
     geocom = _Server(listen, _GeoComHandler)
     geocom.world = world  # type: ignore[attr-defined]
     servers = [geocom]
@@ -402,3 +416,30 @@ def write_control(campaign: SimulatedCampaign, campaign_dir) -> None:
         for c in campaign.log.control.values()
     ]
     atomic_write_rows(log_dir / "control.csv", CONTROL_COLUMNS + CONTROL_SIGMA_COLUMNS, rows)
+
+
+LIVE_SETTINGS = "live.yaml"
+
+
+def write_live_settings(scenario: ScenarioConfig, campaign_dir) -> None:
+    """``DIR/live.yaml``: the simulated crew's instrument settings for ``cpsgraph live`` (its RunConfig):
+    the datasheet, the inclinometer, and the random sources simulate adds to the logged shot sigmas
+    (``errors.logged_sigmas``), so the live journal logs the sigmas ``simulate`` logs."""
+    from pathlib import Path
+
+    import yaml
+
+    from cpsgraph.io.atomic import atomic_write_text
+
+    errors = scenario.errors
+    random_in_sigmas = errors.logged_sigmas == "datasheet+random" and errors.any_enabled()
+    live = {
+        "total_station": scenario.instruments.total_station.model_dump(),
+        "attitude": scenario.instruments.attitude.model_dump(),
+        "shot_sigmas": {
+            "pointing_sigma_at_target_m": errors.pointing.sigma_at_target_m if random_in_sigmas else 0.0,
+            "tilt_levelled": bool(random_in_sigmas and errors.inclinometer.levels_shots),
+        },
+    }
+    Path(campaign_dir).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(campaign_dir) / LIVE_SETTINGS, yaml.safe_dump({"live": live}, sort_keys=False))
