@@ -597,7 +597,7 @@ def live_command(
     timeout: Annotated[int, typer.Option("--timeout", min=1, help="seconds to wait for an instrument reply")] = 5,
     settings: Annotated[
         Path | None,
-        typer.Option("--config", help="live settings YAML (instrument sigmas, test, odometry); default CAMPAIGN/live.yaml"),
+        typer.Option("--config", help="live settings YAML (sigmas, test, odometry); default CAMPAIGN/live.yaml"),
     ] = None,
 ) -> None:
     """Run a campaign live: robot events in, GeoCOM shots tested at the shot, journaled, answered (docs/live.md)."""
