@@ -73,9 +73,10 @@ def run(stops: int, fsync: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "camp"
         write_control(campaign, folder)
-        answers: list[dict] = []
+        answers: list[str] = []
         config = RunConfig(live=LiveConfig(reshoot=False), fsync=fsync)
-        live = LiveRun(folder, LoggedShots(campaign.log), answers.append, config)
+        # published as the CLI publishes it: one JSON line (inside the measured span)
+        live = LiveRun(folder, LoggedShots(campaign.log), lambda m: answers.append(json.dumps(m)), config)
         start = time.perf_counter()
         live.run([json.dumps(e) for e in events] + ['{"event": "end"}'])
         wall = time.perf_counter() - start
@@ -86,12 +87,19 @@ def run(stops: int, fsync: bool) -> dict:
         snapshot = json.loads((folder / "live.json").read_text())
         worst = max(np.linalg.norm(batch.position(n) - snapshot["stops"][n]["xyz_m"]) for n in log.stations)
     lat = np.array(live.latencies_s) * 1e3
+    shots = [json.loads(a) for a in answers if a.startswith('{"answer": "shot"')]
+    # a stop's first shot also journals the stop's stations.csv and odometry.csv rows (two more fsyncs)
+    first = np.array([i == 0 or s["station"] != shots[i - 1]["station"] for i, s in enumerate(shots)])
     return {
         "stops": stops,
         "shots": len(lat),
         "p50_ms": float(np.percentile(lat, 50)),
         "p99_ms": float(np.percentile(lat, 99)),
         "max_ms": float(lat.max()),
+        "later_p50_ms": float(np.percentile(lat[~first], 50)),
+        "later_p99_ms": float(np.percentile(lat[~first], 99)),
+        "first_p50_ms": float(np.percentile(lat[first], 50)),
+        "first_p99_ms": float(np.percentile(lat[first], 99)),
         "wall_s": wall,
         "live_vs_batch_m": float(worst),
     }
@@ -106,7 +114,9 @@ def main() -> None:
         r = run(stops, fsync=not args.no_fsync)
         print(
             f"{r['stops']:5d} stops {r['shots']:6d} shots: p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
-            f"max {r['max_ms']:.1f} ms  (run {r['wall_s']:.1f} s; live vs batch {r['live_vs_batch_m'] * 1e3:.4f} mm)",
+            f"max {r['max_ms']:.1f} ms  (run {r['wall_s']:.1f} s; live vs batch {r['live_vs_batch_m'] * 1e3:.4f} mm)\n"
+            f"      a stop's first shot: p50 {r['first_p50_ms']:.2f} ms p99 {r['first_p99_ms']:.2f} ms; "
+            f"later shots: p50 {r['later_p50_ms']:.2f} ms p99 {r['later_p99_ms']:.2f} ms",
             flush=True,
         )
 

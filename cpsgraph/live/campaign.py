@@ -172,13 +172,15 @@ class LiveCampaign:
         self.tilt_sigma: dict[str, tuple[float, float]] = {}
         self.shots: list[ShotRecord] = []
         self.odometry: list[tuple[str, str, float, float, float]] = []
-        self.estimate_values = gtsam.Values()
+        self._values: gtsam.Values | None = gtsam.Values()  # the whole estimate, computed when asked (O(n))
         self._pending_odometry: dict[str, tuple[str, FloatArray, FloatArray]] = {}  # new stop -> (from, delta, sig)
         self._odometry_factor: dict[str, int] = {}  # stop -> iSAM2 factor index of its temporary odometry factor
         self._buffered: dict[str, list[tuple[str, FloatArray, FloatArray]]] = {}  # stop placed by resection later
         self._verdicts: list[StopVerdict] = []
         self._tied: dict[str, int] = {}  # stop -> its shots to points located before them
         self._n_factors = 0
+        self._n_flagged = 0
+        self._n_unknowns = 0  # of the stops and points in iSAM2 (the global test's dof)
         self._chi2_critical = float(chi2.ppf(1.0 - self.config.alpha, 3))
 
     # ------------------------------------------------------------------ inputs
@@ -245,6 +247,7 @@ class LiveCampaign:
         self._ensure_station(station)
         test = innovation if innovation is not None else self.test_shot(station, target, z, sig)
         record = ShotRecord(station, target, z, sig, test, flagged)
+        self._n_flagged += int(flagged)
         if station not in self.keys:  # no odometry: wait for two shots to resect the stop
             self._buffered.setdefault(station, []).append((target, z, sig))
             self.shots.append(record)
@@ -260,13 +263,15 @@ class LiveCampaign:
     def remove_shot(self, record: ShotRecord) -> None:
         """Take an absorbed shot back out of iSAM2 (a shot to a located point only: the stop's first
         shot when a later one implicates it)."""
-        if not record.tied or record.factor_index < 0 or record not in self.shots:
+        index = next((i for i in range(len(self.shots) - 1, -1, -1) if self.shots[i] is record), None)
+        if not record.tied or record.factor_index < 0 or index is None:
             raise GraphError(
                 f"shot {record.station} -> {record.target}: only an absorbed shot to a located point can be removed"
             )
         self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), remove=[record.factor_index])
         self._tied[record.station] -= 1
-        self.shots.remove(record)
+        del self.shots[index]
+        self._n_flagged -= int(record.flagged)
 
     def tied_shots(self, station: str) -> int:
         """Shots of the stop to points located before them."""
@@ -290,6 +295,20 @@ class LiveCampaign:
 
     # ------------------------------------------------------------------ outputs
 
+    @property
+    def estimate_values(self) -> gtsam.Values:
+        """The whole current estimate (every stop and point: O(n), for snapshots and the global test)."""
+        if self._values is None:
+            self._values = self.isam.calculateEstimate()
+        return self._values
+
+    def _pose(self, key: int) -> gtsam.Pose3:
+        """One stop's current estimate: iSAM2's linearisation point plus its delta (no O(n) estimate)."""
+        return self.isam.calculateEstimatePose3(key)
+
+    def _point(self, key: int) -> FloatArray:
+        return np.asarray(self.isam.calculateEstimatePoint3(key), float)
+
     def estimate(self, name: str) -> tuple[FloatArray, float | None, FloatArray]:
         """(xyz (3,), yaw or None for a point, covariance: 4x4 world (x, y, z, yaw) for a stop, 3x3 for a point)."""
         if name not in self.keys:
@@ -297,10 +316,19 @@ class LiveCampaign:
         key = self.keys[name]
         S = np.asarray(self.isam.marginalCovariance(key))
         if name in self.tilt:
-            T = self.estimate_values.atPose3(key)
+            T = self._pose(key)
             A = _level_tangent_to_world(T)
             return T.translation().copy(), float(T.rotation().yaw()), A @ S @ A.T
-        return np.asarray(self.estimate_values.atPoint3(key), float).copy(), None, S
+        return np.asarray(self._point(key), float).copy(), None, S
+
+    def last_verdict(self) -> StopVerdict | None:
+        """The running global test of the last released stop (None before the first release)."""
+        return self._verdicts[-1] if self._verdicts else None
+
+    @property
+    def n_flagged(self) -> int:
+        """Shots that entered although their innovation test failed."""
+        return self._n_flagged
 
     def verdicts(self) -> dict:
         """QC so far: per stop the running global test; per shot the innovation test and flags."""
@@ -339,7 +367,7 @@ class LiveCampaign:
         except RuntimeError as exc:
             raise GraphError(f"iSAM2 update failed: {str(exc).strip().splitlines()[0]}") from None
         self._n_factors += graph.size()
-        self.estimate_values = self.isam.calculateEstimate()
+        self._values = None
 
     def _add_factor(self, graph: gtsam.NonlinearFactorGraph, factor: gtsam.NonlinearFactor) -> int:
         graph.add(factor)
@@ -357,7 +385,7 @@ class LiveCampaign:
         if pending is None:
             return
         origin, delta, sig = pending
-        T0 = self.estimate_values.atPose3(self.keys[origin])
+        T0 = self._pose(self.keys[origin])
         yaw0 = float(T0.rotation().yaw())
         xyz = T0.translation() + world_from_level(yaw0, delta[:3])
         graph = self._insert_station(station, xyz, yaw0 + delta[3], apply=False)
@@ -377,6 +405,7 @@ class LiveCampaign:
         key = station_key(len(self.stations))
         self.keys[station] = key
         self.stations.append(station)
+        self._n_unknowns += _unknowns(self.control.get(station), stop=True)
         graph = gtsam.NonlinearFactorGraph()
         control = self.control.get(station)
         if control is not None and control.yaw_rad is not None:
@@ -395,10 +424,11 @@ class LiveCampaign:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if target not in self.keys:
-            T = self.estimate_values.atPose3(self.keys[station])
+            T = self._pose(self.keys[station])
             key = point_key(len(self.points))
             self.keys[target] = key
             self.points.append(target)
+            self._n_unknowns += _unknowns(self.control.get(target), stop=False)
             control = self.control.get(target)
             xyz = locate_point(T.translation(), float(T.rotation().yaw()), offset_from_shot(z))
             values.insert(key, np.asarray(xyz, float))
@@ -418,9 +448,9 @@ class LiveCampaign:
         against a 0.3 mm cross-range sigma (measured: mean χ² 7.7 instead of 3 on the second shot of
         a stop).  Empty updates relinearise and step again (at most 5; usually 2)."""
         for _ in range(5):
-            before = self.estimate_values.atPose3(key)
+            before = self._pose(key)
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values())
-            after = self.estimate_values.atPose3(key)
+            after = self._pose(key)
             if np.linalg.norm(after.translation() - before.translation()) < 1e-7:
                 return
 
@@ -430,7 +460,7 @@ class LiveCampaign:
         known = [(t, z, s) for t, z, s in buffered if t in self.keys]
         if len(known) < 2:
             return
-        points = np.array([self.estimate_values.atPoint3(self.keys[t]) for t, _, _ in known])
+        points = np.array([self._point(self.keys[t]) for t, _, _ in known])
         xyz, yaw = resect(points, np.array([offset_from_shot(z) for _, z, _ in known]))
         self._insert_station(station, xyz, yaw)
         del self._buffered[station]
@@ -439,8 +469,8 @@ class LiveCampaign:
 
     def _innovation(self, station: str, target: str, z: FloatArray, sig: FloatArray) -> Innovation:
         ks, kt = self.keys[station], self.keys[target]
-        T = self.estimate_values.atPose3(ks)
-        p = np.asarray(self.estimate_values.atPoint3(kt), float)
+        T = self._pose(ks)
+        p = np.asarray(self._point(kt), float)
         t, yaw = T.translation(), float(T.rotation().yaw())
         h = predict_shot(t, yaw, p)
         v = z - h
@@ -470,9 +500,9 @@ class LiveCampaign:
         self._ensure_station(station)
         if station not in self.keys or target not in self.keys:
             return None
-        T = self.estimate_values.atPose3(self.keys[station])
+        T = self._pose(self.keys[station])
         return predict_shot(
-            T.translation(), float(T.rotation().yaw()), self.estimate_values.atPoint3(self.keys[target])
+            T.translation(), float(T.rotation().yaw()), self._point(self.keys[target])
         )
 
     def placed_by_odometry(self, station: str) -> bool:
@@ -484,30 +514,34 @@ class LiveCampaign:
         self._ensure_station(station)
         if station not in self.keys:
             return None
-        T = self.estimate_values.atPose3(self.keys[station])
+        T = self._pose(self.keys[station])
         return T.translation().copy(), float(T.rotation().yaw())
 
     def _global_test(self, station: str) -> StopVerdict:
         """Ω = Σ whitened squared residuals of the shots (2 × GTSAM's error of the graph: pins and fixed
         control contribute ~0), dof = 3 × shots − unknowns (4 per stop, 3 per point, control held)."""
         graph = self.isam.getFactorsUnsafe()
-        omega = 2.0 * graph.error(self.estimate_values)
-        unknowns = 0
-        for name in self.stations:
-            c = self.control.get(name)
-            unknowns += (
-                4
-                if c is None
-                else int(np.sum(c.sigma_xyz_m > 0)) + int((c.sigma_yaw_rad or 0) > 0 or c.yaw_rad is None)
-            )
-        for name in self.points:
-            c = self.control.get(name)
-            unknowns += 3 if c is None else int(np.sum(c.sigma_xyz_m > 0))
-        dof = 3 * len([s for s in self.shots]) - unknowns
-        flagged = [i for i, s in enumerate(self.shots) if s.station == station and s.flagged]
+        omega = 2.0 * graph.error(self.estimate_values)  # O(n) in C++: once per stop, not per shot
+        dof = 3 * len(self.shots) - self._n_unknowns
+        here = []  # the stop's shots are the last ones (one stop at a time)
+        for i in range(len(self.shots) - 1, -1, -1):
+            if self.shots[i].station != station:
+                break
+            here.append(i)
+        flagged = [i for i in reversed(here) if self.shots[i].flagged]
         passed = None if dof <= 0 else bool(omega <= chi2.ppf(1.0 - self.config.alpha, dof))
-        n_here = sum(1 for s in self.shots if s.station == station)
+        n_here = len(here)
         return StopVerdict(station, n_here, float(omega), int(dof), passed, flagged)
+
+
+def _unknowns(control: ControlEntry | None, stop: bool) -> int:
+    """Unknowns a stop (4: x, y, z, yaw) or a point (3) adds; held control coordinates add none."""
+    if control is None:
+        return 4 if stop else 3
+    free = int(np.sum(control.sigma_xyz_m > 0))
+    if stop:
+        free += int((control.sigma_yaw_rad or 0) > 0 or control.yaw_rad is None)
+    return free
 
 
 def shot_sigmas(config: LiveConfig, z: FloatArray) -> FloatArray:

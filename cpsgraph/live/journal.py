@@ -151,12 +151,41 @@ class Journal:
 
     def shot(self, station: str, target: str, z: np.ndarray, sig: np.ndarray, qc: list[object]) -> None:
         self._append(self.log_dir / SHOTS, [station, target, *(_fmt(v) for v in z), *(_fmt(v) for v in sig)])
-        self._append(self.live_dir / QC, [station, target, *qc])
+        self._append(self.live_dir / QC, [station, target, *qc], sync=False)
 
     def rejected(self, station: str, target: str, z: np.ndarray, statistic: float, reason: str) -> None:
-        self._append(self.live_dir / REJECTED, [station, target, *(_fmt(v) for v in z), _fmt(statistic), reason])
+        self._append(
+            self.live_dir / REJECTED, [station, target, *(_fmt(v) for v in z), _fmt(statistic), reason], sync=False
+        )
+
+    def drop_stop(self, name: str, odometry: bool) -> None:
+        """Take back the last stop's stations.csv (and odometry.csv) row: it got no shot."""
+        for path, column in ((self.log_dir / STATIONS, 0), *(((self.log_dir / ODOMETRY, 1),) if odometry else ())):
+            rows = _rows(path, HEADERS[path.name])
+            if not rows or rows[-1][column] != name:
+                raise OutputError(f"{path}: the last row is not stop {name}'s (cannot take it back)")
+            f = self._files.pop(path, None)
+            if f is not None:
+                f.close()
+            _drop_last_line(path)
+
+    def sync_sidecars(self) -> None:
+        """fsync live/'s QC and rejected rows (at a stop's release).  They are no part of the log: per
+        shot they are written through to the OS only (a kill -9 keeps them; a power cut may lose the
+        current stop's, and resume then reads its shots as untested), which saves one of the two
+        fsyncs per shot (measured 3-4 ms each on this machine's shared disk)."""
+        if not self.fsync:
+            return
+        for path in (self.live_dir / QC, self.live_dir / REJECTED):
+            f = self._files.get(path)
+            if f is not None:
+                try:
+                    os.fsync(f.fileno())
+                except OSError as exc:
+                    raise OutputError(f"{path}: cannot sync ({exc.strerror or exc})") from None
 
     def close(self) -> None:
+        self.sync_sidecars()
         for f in self._files.values():
             f.close()
         self._files.clear()
@@ -172,14 +201,14 @@ class Journal:
                 if self.fsync:
                     os.fsync(f.fileno())
 
-    def _append(self, path: Path, cells: list[object]) -> None:
+    def _append(self, path: Path, cells: list[object], sync: bool = True) -> None:
         f = self._files.get(path)
         if f is None:
             f = self._files[path] = open(path, "a", encoding="utf-8", newline="")
         try:
             f.write(_line(cells))
             f.flush()
-            if self.fsync:
+            if self.fsync and sync:
                 os.fsync(f.fileno())
         except OSError as exc:
             raise OutputError(f"{path}: cannot append ({exc.strerror or exc})") from None

@@ -33,6 +33,7 @@ from cpsgraph.live.journal import Journal
 logger = logging.getLogger(__name__)
 PARENT = "parent"
 LIVE_JSON = "live.json"
+SNAPSHOT_STOPS = 50  # stops in live.json while the campaign runs (the final one: all)
 
 
 class RunConfig(StrictModel):
@@ -101,7 +102,8 @@ class LiveRun:
         self.parent_stop: str | None = None
         self.shot_pairs: set[tuple[str, str]] = set()
         self.journaled_stations: set[str] = set()
-        self.pending_odometry: dict[str, tuple[str, float, float, float]] = {}
+        self.pending_odometry: dict[str, tuple[str, float, float, float]] = {}  # stop -> its odometry event
+        self.logged_shots: dict[str, int] = {}  # stop -> its shots in the journal
         self.approx: dict[str, np.ndarray] = {}
         self.last_seq: int | None = None
         self.latencies_s: list[float] = []
@@ -134,6 +136,7 @@ class LiveRun:
                     self.live.add_odometry(odometry[s][0], s, *odometry[s][1:])
                 self.journaled_stations.add(s)
                 self.robots.setdefault(PARENT, _Robot()).stops.append(s)
+            self.logged_shots[s] = self.logged_shots.get(s, 0) + 1
             qc = content.qc[i] if i < len(content.qc) else None
             flagged = bool(qc and qc[8] == "True")
             self.live.add_shot(s, t, z, sig, flagged=flagged, innovation=_innovation_from_qc(qc))
@@ -232,6 +235,28 @@ class LiveRun:
             self.live.add_odometry(a, event.stop, f, left, d)
             self.pending_odometry[event.stop] = event.odometry
         self.parent_stop = event.stop
+        self._journal_stop(event.stop)
+
+    def _journal_stop(self, station: str) -> None:
+        """The stop's stations.csv row (its attitude) and odometry.csv row, fsynced when the stop event
+        arrives, so a shot's span holds one fsync, its own (measured 3-4 ms each on this machine's
+        shared disk).  Until the stop's first shot is acknowledged they are a tail without shots that
+        ``--resume`` removes; a stop released without any shot has them taken back (_drop_unshot)."""
+        if station in self.journaled_stations:
+            return
+        roll, pitch = self.live.tilt[station]
+        sr, sp = self.live.tilt_sigma[station]
+        self.journal.station(station, roll, pitch, sr, sp)
+        if station in self.pending_odometry:
+            a, f, left, d = self.pending_odometry[station]
+            self.journal.odometry(a, station, f, left, d)
+        self.journaled_stations.add(station)
+
+    def _drop_unshot(self, station: str) -> None:
+        """A released stop none of whose shots entered: its rows leave the journal (a log stop needs shots)."""
+        if station in self.journaled_stations and self.logged_shots.get(station, 0) == 0:
+            self.journal.drop_stop(station, station in self.pending_odometry)
+            self.journaled_stations.discard(station)
 
     def _release_estimate(self, station: str) -> None:
         if station in self.journaled_stations and station in self.live.keys:
@@ -251,6 +276,7 @@ class LiveRun:
             if (station, target) not in self.shot_pairs:
                 self._shoot(station, target)
         self._flush_provisional()  # the robots move next: nothing later at this stop can implicate it
+        self._drop_unshot(station)
         verdict = self.live._global_test(station) if station in self.live.keys else None
         released = {"answer": "released", "station": station}
         if verdict is not None:
@@ -258,6 +284,7 @@ class LiveRun:
         nxt = self._next_stops()
         if nxt:
             released["next"] = nxt
+        self.journal.sync_sidecars()
         self._snapshot(station)
         self.answer(released)
 
@@ -427,14 +454,8 @@ class LiveRun:
     def _journal_and_answer(
         self, station: str, target: str, z: np.ndarray, test: Innovation, flagged: bool, attempts: int, start: float
     ) -> None:
-        if station not in self.journaled_stations:
-            roll, pitch = self.live.tilt[station]
-            sr, sp = self.live.tilt_sigma[station]
-            self.journal.station(station, roll, pitch, sr, sp)
-            if station in self.pending_odometry:
-                a, f, left, d = self.pending_odometry.pop(station)
-                self.journal.odometry(a, station, f, left, d)
-            self.journaled_stations.add(station)
+        self._journal_stop(station)
+        self.logged_shots[station] = self.logged_shots.get(station, 0) + 1
         sig = self.live._sigmas(z, None)
         qc = [test.testable, _fmt(test.statistic), _fmt(test.p_value), *(_fmt(w) for w in test.w), flagged, attempts]
         self.journal.shot(station, target, z, sig, qc)
@@ -462,26 +483,32 @@ class LiveRun:
                 "answer": "end",
                 "shots": len(self.live.shots),
                 "stops": len(self.live.stations),
-                "flagged": sum(s.flagged for s in self.live.shots),
+                "flagged": self.live.n_flagged,
                 "refused_events": self.refused,
             }
         )
         self.ended = True
 
     def _snapshot(self, station: str | None, final: bool = False) -> None:
-        values = self.live.estimate_values
+        """``live.json``: what a dashboard polls, of a size independent of the campaign's while it runs
+        (counts, the current stop's estimate and covariance, the last verdict, the last
+        ``SNAPSHOT_STOPS`` stops: where iSAM2 still moves the estimate); the final one holds every stop.
+        Measured: rewriting every stop at every release made a 1000-stop run O(n²) (114 s)."""
+        names = self.live.stations if final else self.live.stations[-SNAPSHOT_STOPS:]
         stops = {}
-        for name in self.live.stations:
-            T = values.atPose3(self.live.keys[name])
-            stops[name] = {"xyz_m": [float(v) for v in T.translation()], "yaw_rad": float(T.rotation().yaw())}
+        for name in names:
+            xyz, yaw = self.live.station_pose(name)
+            stops[name] = {"xyz_m": [float(v) for v in xyz], "yaw_rad": yaw}
+        last = self.live.last_verdict()
         data = {
             "final": final,
             "station": station,
+            "n_stops": len(self.live.stations),
             "n_shots": len(self.live.shots),
-            "n_flagged": sum(s.flagged for s in self.live.shots),
+            "n_flagged": self.live.n_flagged,
             "stops": stops,
             "current": _estimate(self.live, station) if station in self.live.keys else None,
-            "last_verdict": self.live.verdicts()["stops"][-1] if self.live.verdicts()["stops"] else None,
+            "last_verdict": last.as_dict() if last is not None else None,
         }
         atomic_write_json(self.dir / LIVE_JSON, data)
 
