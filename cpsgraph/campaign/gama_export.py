@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.ties import Tie, set_covariance, tie_sets
 from cpsgraph.errors import LogFormatError
@@ -66,7 +67,7 @@ def _irreducible(log: CampaignLog) -> list[str]:
     for i, station in enumerate(log.shot_station):
         r, _, el = log.shots_rae[i]
         heights = log.instrument_height_m(station) != 0 or log.shot_target_height_m[i] != 0
-        if heights and not math.isnan(r) and math.isnan(el):
+        if heights and kinds.is_measured(r) and not kinds.is_measured(el):
             out.append(
                 f"{log.source}: shots.csv row {log.shot_rows[i]}: slope distance {station} -> {log.shot_target[i]} "
                 "has an instrument or target height but no zenith angle: gama-local will drop it (it reduces "
@@ -125,19 +126,19 @@ def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: E
         r, az, el = log.shots_rae[i]
         s_r, s_az, s_el = log.shot_sigmas_rae[i]
         heights = {"from_dh": hi, "to_dh": ht}
-        if not math.isnan(az):
+        if kinds.is_measured(az):
             value = float((az if yaw is None else yaw + az - math.pi / 2) * RAD_TO_GON) % 400.0
             kind = "direction" if yaw is None else "azimuth"
             ET.SubElement(obs, kind, {"to": target, "val": repr(value), "stdev": repr(float(s_az * RAD_TO_CC))})
-        if not math.isnan(r):
+        if kinds.is_measured(r):
             ET.SubElement(
                 obs, "s-distance", {"to": target, "val": repr(float(r)), "stdev": repr(float(s_r * 1e3)), **heights}
             )
         hd = float(log.shot_hdist_m[i])
-        if not math.isnan(hd):
+        if kinds.is_measured(hd):
             stdev = repr(float(log.shot_sigma_hdist_m[i] * 1e3))
             ET.SubElement(obs, "distance", {"to": target, "val": repr(hd), "stdev": stdev})
-        if not math.isnan(el):
+        if kinds.is_measured(el):
             zenith = float((math.pi / 2 - el) * RAD_TO_GON)
             ET.SubElement(
                 obs, "z-angle", {"to": target, "val": repr(zenith), "stdev": repr(float(s_el * RAD_TO_CC)), **heights}

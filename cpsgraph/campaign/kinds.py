@@ -19,15 +19,33 @@ log holds them as ties (``cpsgraph.campaign.ties``, ``ties.csv``), their models 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from cpsgraph.geometry import FloatArray
 
 if TYPE_CHECKING:  # the log imports this module for its facts; only type hints go the other way
     from cpsgraph.campaign.log import CampaignLog
+
+
+# The value the log holds where a shot did not measure a kind (an empty shots.csv cell).  What reads
+# it as "not measured" is :func:`measured` / :func:`is_measured`, here only.
+NOT_MEASURED = math.nan
+
+
+def measured(values: ArrayLike) -> np.ndarray:
+    """Where ``values`` (a kind's values or sigmas, any shape: a shot's row, (N, 3) shots_rae) were
+    measured: not :data:`NOT_MEASURED`."""
+    return ~np.isnan(np.asarray(values, float))
+
+
+def is_measured(value: float) -> bool:
+    """:func:`measured` of one value (a Python float: no numpy call on the per-shot paths)."""
+    return not math.isnan(value)
 
 
 @dataclass(frozen=True)
@@ -166,12 +184,12 @@ def measured_sigmas(log: CampaignLog) -> FloatArray:
 
 def measured_mask(log: CampaignLog) -> np.ndarray:
     """(N, len(KINDS)) bool: which kinds each shot measured."""
-    return ~np.isnan(measured_values(log))
+    return measured(measured_values(log))
 
 
 def measured_kinds(log: CampaignLog, shot: int) -> list[int]:
     """Indices of the kinds shot ``shot`` measured."""
-    return [k.index for k in KINDS if np.isfinite(k.values(log)[shot])]
+    return [k.index for k in KINDS if is_measured(k.values(log)[shot])]
 
 
 # -- observations beside the shots: ties between points, of one point, or correlated sets -----------

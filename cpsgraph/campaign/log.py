@@ -162,7 +162,7 @@ class CampaignLog:
     def measured(self) -> np.ndarray:
         """(N, 3) bool: which of range, azimuth, elevation each shot measured (the polar shot only:
         every kind, the horizontal distance too, is :attr:`measured_by_kind`)."""
-        return ~np.isnan(self.shots_rae)
+        return kinds.measured(self.shots_rae)
 
     @property
     def measured_by_kind(self) -> np.ndarray:
@@ -251,7 +251,7 @@ def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool, hdi
     """(N, 3) range/azimuth/elevation; in format 2 empty cells are NaN (not measured)."""
     shots = np.column_stack([float_column(path, body, col[c], c, allow_empty=partial) for c in SHOT_COLUMNS[2:]])
     if partial:
-        empty = np.isnan(shots).all(axis=1) & np.isnan(hdist)
+        empty = ~kinds.measured(shots).any(axis=1) & ~kinds.measured(hdist)
         first_bad(
             path,
             [row for row, _ in body],
@@ -280,13 +280,13 @@ def _shot_hdist(path: Path, body: list, col: dict[str, int], ts: TotalStationCon
             ts.max_range_m,
             lambda v: f"hdist_m {v:g} m is beyond the total station's {ts.max_range_m:g} m range",
         )
-    sigma = np.where(np.isnan(hdist), np.nan, ts.sigma_range_m(np.nan_to_num(hdist)))
+    sigma = np.where(kinds.measured(hdist), ts.sigma_range_m(np.nan_to_num(hdist)), kinds.NOT_MEASURED)
     if "sigma_hdist_m" in col:
         given = float_column(path, body, col["sigma_hdist_m"], "sigma_hdist_m", allow_empty=True)
         with np.errstate(invalid="ignore"):
             first_bad(path, rows, given <= 0, lambda i: f"sigma_hdist_m {given[i]} is not a positive sigma")
             _check_bound(path, rows, given, ts.max_range_m, lambda v: _no_distance_sigma("sigma_hdist_m", v, ts))
-        sigma = np.where(np.isnan(given) | np.isnan(hdist), sigma, given)
+        sigma = np.where(kinds.measured(given) & kinds.measured(hdist), given, sigma)
     return hdist, sigma
 
 
@@ -296,19 +296,19 @@ def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: Total
         first_bad(
             path,
             rows,
-            ~(ts.in_range(r) | np.isnan(r)),
+            kinds.measured(r) & ~ts.in_range(r),
             lambda i: f"range_m {r[i]} outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m",
         )
         first_bad(
             path,
             rows,
-            ~(((az > -math.pi) & (az <= math.pi)) | np.isnan(az)),
+            kinds.measured(az) & ~((az > -math.pi) & (az <= math.pi)),
             lambda i: f"azimuth_rad {az[i]} outside (-pi, pi]",
         )
         first_bad(
             path,
             rows,
-            ~((np.abs(el) < math.pi / 2) | np.isnan(el)),
+            kinds.measured(el) & ~(np.abs(el) < math.pi / 2),
             lambda i: f"elevation_rad {el[i]} outside (-pi/2, pi/2)",
         )
 
@@ -340,8 +340,8 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
                     ANGLE_SIGMA_LIMIT_RAD,
                     lambda v, name=name: f"{name} {v:g} rad is no angle sigma (<= pi: an angle is known on a circle)",
                 )
-            sigmas[:, j] = np.where(np.isnan(given), sigmas[:, j], given)
-    zero = ~(sigmas > 0) & ~np.isnan(shots)
+            sigmas[:, j] = np.where(kinds.measured(given), given, sigmas[:, j])
+    zero = ~(sigmas > 0) & kinds.measured(shots)
     first_bad(
         path, rows, zero.any(axis=1), lambda i: "a shot sigma of 0 is not a measurement noise; give a positive sigma"
     )
@@ -683,12 +683,12 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
             s,
             t,
             *(_fmt(v) for v in z),
-            *(_fmt(v) if not math.isnan(zv) else "" for v, zv in zip(sig, z, strict=True)),
+            *(_fmt(v) if kinds.is_measured(zv) else "" for v, zv in zip(sig, z, strict=True)),
         ]
         if with_heights:
             row.append(_fmt(heights[i]))
         if with_hdist:
-            measured = not math.isnan(log.shot_hdist_m[i])
+            measured = kinds.is_measured(log.shot_hdist_m[i])
             row += [_fmt(log.shot_hdist_m[i]), _fmt(log.shot_sigma_hdist_m[i]) if measured else ""]
         rows.append(row)
     return header, rows
@@ -709,14 +709,14 @@ def _station_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
 
 
 def _has_hdist(log: CampaignLog) -> bool:
-    return bool(np.isfinite(np.asarray(log.shot_hdist_m, float)).any())
+    return bool(kinds.measured(log.shot_hdist_m).any())
 
 
 def _needs_version_2(log: CampaignLog) -> bool:
     return (
         bool(log.station_point)
         or bool(np.any(log.shot_target_height_m != 0))
-        or bool(np.isnan(log.shots_rae).any())
+        or not bool(kinds.measured(log.shots_rae).all())
         or _has_hdist(log)
         or bool(log.ties)
     )

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.settings import CornerCube, ErrorBudget
 from cpsgraph.estimation import quality
@@ -222,7 +223,7 @@ def _shot_effects(
     shot = np.array([c.shot for c in components], int)
     kind = np.array([_KIND[c.component] for c in components], int)
     rae = np.asarray(log.shots_rae, float)
-    r = np.where(np.isnan(rae[shot, 0]), np.asarray(log.shot_hdist_m, float)[shot], rae[shot, 0])
+    r = np.where(kinds.measured(rae[shot, 0]), rae[shot, 0], np.asarray(log.shot_hdist_m, float)[shot])
     el = np.nan_to_num(rae[shot, 2])
     per_range = np.select([kind == 0, kind == 3], [1.0, np.cos(el)], 0.0)  # a range term in each row
     b = _Builder(len(components))
@@ -318,7 +319,7 @@ def _inclinometer(b: _Builder, log: CampaignLog, components: list[quality.Compon
 def _tilt_derivatives(log: CampaignLog, c: quality.Component) -> tuple[float, float]:
     """d(component)/d(roll reading), d/d(pitch reading) of a levelled shot (body vector fixed)."""
     rae = np.nan_to_num(np.asarray(log.shots_rae[c.shot], float), nan=0.0)
-    if not np.isfinite(log.shots_rae[c.shot, 0]):
+    if not kinds.is_measured(log.shots_rae[c.shot, 0]):
         rae[0] = float(np.nan_to_num(log.shot_hdist_m[c.shot], nan=10.0))
     roll, pitch = log.station_tilt.get(c.station, (0.0, 0.0))
     v = offset_from_shot(rae)
@@ -504,7 +505,7 @@ def solve_with_budget(
     if budget is None or qc.get("robust"):
         return result, None
     applied = apply_budget(result.solution, result.adjustment, budget)
-    measured = np.isfinite(np.asarray(log.shots_rae, float))
+    measured = kinds.measured(log.shots_rae)
     applied.n_corrected = int(np.any(offsets != 0, axis=1).sum())
     applied.turned = [log.shot_rows[i] for i in turned]  # shots.csv rows
     if applied.n_corrected:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -156,7 +155,7 @@ def _shot_factor_list(
             for i, a, b in zip(order, station_keys, end_keys, strict=True)
         }
     # fast: every shot is measured in the frame of its pose variable (level pose or body pose)
-    measured_all = ~np.isnan(shots).any(axis=1)  # one vector pass, not a numpy call per shot
+    measured_all = kinds.measured(shots).all(axis=1)  # one vector pass, not a numpy call per shot
     complete = [n for n, i in enumerate(order) if measured_all[i]]
     out: dict[int, gtsam.NonlinearFactor] = {}
     made = (
@@ -251,7 +250,7 @@ def build_graph(
         built.shots_of_station.setdefault(station, []).append(i)
         built.shots_of_target.setdefault(target, []).append(i)
     order = [i for run in guess.update_order for i in run.shot_indices]
-    has_rae = ~np.isnan(log.shots_rae).all(axis=1)  # else the shot measured a horizontal distance only
+    has_rae = kinds.measured(log.shots_rae).any(axis=1)  # else the shot measured a horizontal distance only
     shot_factors = _shot_factor_list(log, model, keys, shot_end, [i for i in order if has_rae[i]])
     if not _add_common_case(built, shot_factors):
         _add_general(built, shot_factors)
@@ -335,7 +334,7 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
             built.shot_factor_index[i] = graph.size()
             factor_ids.append(graph.size())
             graph.add(shot_factors[i] if i in shot_factors else _hdist_factor(built, i))
-            if i in shot_factors and math.isfinite(built.log.shot_hdist_m[i]):
+            if i in shot_factors and kinds.is_measured(built.log.shot_hdist_m[i]):
                 factor_ids.append(graph.size())
                 graph.add(_hdist_factor(built, i))
         built.updates.append((factor_ids, new_names))

@@ -26,6 +26,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import BuiltGraph
@@ -108,7 +109,7 @@ def calibrated_shot_factor(
 ) -> gtsam.CustomFactor:
     """The measured components of a polar shot (NaN: not measured) joined by the calibration."""
     measured = np.array(measured_rae, dtype=float)
-    rows = tuple(int(j) for j in np.flatnonzero(~np.isnan(measured)))
+    rows = tuple(int(j) for j in np.flatnonzero(kinds.measured(measured)))
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_rae, float)[list(rows)])
     callback = partial(_callback, _error, np.nan_to_num(measured), rows)
     return gtsam.CustomFactor(noise, [level_key, target_key, CALIBRATION_KEY], callback)
@@ -196,7 +197,7 @@ def _calibrated_factors(built: BuiltGraph, shot: int) -> dict[int, gtsam.Nonline
     station, end = built.keys[log.shot_station[shot]], built.keys[built.shot_end[shot]]
     out: dict[int, gtsam.NonlinearFactor] = {}
     rae = np.asarray(log.shots_rae[shot], float)
-    if not np.isnan(rae).all():
+    if kinds.measured(rae).any():
         out[built.shot_factor_index[shot]] = calibrated_shot_factor(station, end, rae, log.shot_sigmas_rae[shot])
     f = built.hdist_factor_index.get(shot)
     if f is not None:

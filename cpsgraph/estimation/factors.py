@@ -23,6 +23,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.errors import GraphError
 from cpsgraph.geometry import (
     FloatArray,
@@ -190,7 +191,7 @@ def reference_shot_factor(
     """Reference model for any shot: CustomFactor on (body Pose3, Point3) over the measured
     components (NaN = not measured), levelled or instrument frame."""
     measured = np.array(measured_rae, dtype=float)
-    rows = np.flatnonzero(~np.isnan(measured))
+    rows = np.flatnonzero(kinds.measured(measured))
     if frame == "levelled" and len(rows) == 3:
         return shot_factor(station_key, target_key, measured, sigmas_rae)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_rae, float)[rows])
@@ -206,7 +207,7 @@ def fast_partial_shot_factor(
     range with one angle have no C++ factor and use the reference CustomFactor in the pose's frame."""
     z = np.asarray(measured_rae, float)
     sig = np.asarray(sigmas_rae, float)
-    have = ~np.isnan(z)
+    have = kinds.measured(z)
     if have.all():
         return level_shot_factor(pose_key, target_key, z, sig)
     if have[0] and not have[1] and not have[2]:

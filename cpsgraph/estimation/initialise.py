@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.ties import locate_by_tie, part_error_and_jacobians
@@ -105,10 +106,12 @@ def level_offsets(log: CampaignLog) -> tuple[FloatArray, FloatArray]:
     if log.shot_frame == "levelled":
         offsets = _from_horizontal_distances(log, offset_from_shot(z))
         return offsets, z[:, 1].copy()
-    filled = np.where(np.isnan(z), np.array([1.0, 0.0, 0.0]), z)
+    filled = np.where(kinds.measured(z), z, np.array([1.0, 0.0, 0.0]))
     level = _level_from_body(log, offset_from_shot(filled))
-    offsets = _from_horizontal_distances(log, np.where(np.isnan(z).any(axis=1)[:, None], np.nan, level))
-    azimuth = np.where(np.isnan(z[:, 1]), np.nan, np.arctan2(level[:, 1], level[:, 0]))
+    offsets = _from_horizontal_distances(
+        log, np.where(kinds.measured(z).all(axis=1)[:, None], level, kinds.NOT_MEASURED)
+    )
+    azimuth = np.where(kinds.measured(z[:, 1]), np.arctan2(level[:, 1], level[:, 0]), kinds.NOT_MEASURED)
     return offsets, azimuth
 
 
@@ -127,10 +130,10 @@ def _from_horizontal_distances(log: CampaignLog, offsets: FloatArray) -> FloatAr
     else 0 (a start; instrument-frame azimuths taken as level)."""
     hd = np.asarray(log.shot_hdist_m, float)
     az, el = log.shots_rae[:, 1], log.shots_rae[:, 2]
-    use = np.isnan(offsets[:, 0]) & np.isfinite(hd) & np.isfinite(az)
+    use = ~kinds.measured(offsets[:, 0]) & kinds.measured(hd) & kinds.measured(az)
     if use.any():
         offsets = offsets.copy()
-        up = np.where(np.isnan(el), 0.0, hd * np.tan(np.nan_to_num(el)))
+        up = np.where(kinds.measured(el), hd * np.tan(np.nan_to_num(el)), 0.0)
         offsets[use] = np.column_stack([hd * np.cos(az), hd * np.sin(az), up])[use]
     return offsets
 
@@ -143,7 +146,7 @@ def _yaw_from_azimuths(
     log: CampaignLog, shot_indices: list[int], t: FloatArray, azimuth: FloatArray, point_xyz: dict[str, FloatArray]
 ) -> float | None:
     for i in shot_indices:
-        if log.shot_target[i] in point_xyz and not math.isnan(azimuth[i]):
+        if log.shot_target[i] in point_xyz and kinds.is_measured(azimuth[i]):
             d = prism_position(log, i, point_xyz) - t
             if math.hypot(d[0], d[1]) > 1e-6:
                 return float(wrap_angle(math.atan2(d[1], d[0]) - azimuth[i]))
@@ -171,7 +174,7 @@ def try_locate_station(
         return None if yaw is None else (known_xyz, yaw)
     first: dict[str, int] = {}
     for i in shot_indices:
-        if log.shot_target[i] in point_xyz and not math.isnan(offsets[i, 0]):  # x is NaN whenever a component is
+        if log.shot_target[i] in point_xyz and kinds.is_measured(offsets[i, 0]):  # x is NaN whenever a component is
             first.setdefault(log.shot_target[i], i)
     if len(first) < 2:
         return None
@@ -194,7 +197,7 @@ def _intersect(
     rays = []
     for i in shots:
         station = log.shot_station[i]
-        if station in stations and not math.isnan(azimuth[i]):
+        if station in stations and kinds.is_measured(azimuth[i]):
             t, yaw = stations[station]
             angle = yaw + azimuth[i]
             rays.append((t, np.array([math.cos(angle), math.sin(angle)])))
@@ -217,7 +220,7 @@ def _locate_from_station(
         points[mark] = t - log.instrument_height_m(run.station) * UP
     for i in run.shot_indices:
         target = log.shot_target[i]
-        if target not in points and not math.isnan(offsets[i, 0]):  # x is NaN whenever a component is
+        if target not in points and kinds.is_measured(offsets[i, 0]):  # x is NaN whenever a component is
             points[target] = locate_point(t, yaw, offsets[i]) - log.shot_target_height_m[i] * UP
 
 
@@ -260,7 +263,7 @@ def _common_case_initialise(log: CampaignLog, offsets: FloatArray, azimuth: Floa
     untied stop and its error).  Same operations as the general one, so the same values to the bit
     (tests/test_fast_path.py).  Measured 32 -> 13 ms CPU at 1000 cycles: the general procedure pays
     numpy calls on 3-vectors per shot."""
-    if log.station_point or np.any(log.shot_target_height_m) or np.isnan(offsets).any() or log.ties:
+    if log.station_point or np.any(log.shot_target_height_m) or not kinds.measured(offsets).all() or log.ties:
         return None
     guess = InitialGuess(level_offsets=offsets, level_azimuth=azimuth)
     control_position = _control_guess(log, guess)
@@ -412,11 +415,11 @@ class _Sights:
 
     @property
     def n_equations(self) -> int:
-        return int(np.isfinite(self.z).sum())
+        return int(kinds.measured(self.z).sum())
 
     def count(self, columns: list[int]) -> int:
         """How many sights measured any of ``columns`` (0 range, 1 azimuth, 2 elevation, 3 hdist)."""
-        return int(np.isfinite(self.z[:, columns]).any(axis=1).sum())
+        return int(kinds.measured(self.z[:, columns]).any(axis=1).sum())
 
 
 def level_measurements(log: CampaignLog, azimuth: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -430,7 +433,9 @@ def level_measurements(log: CampaignLog, azimuth: FloatArray) -> tuple[FloatArra
         unit = np.column_stack([np.ones(len(rae)), np.nan_to_num(rae[:, 1]), np.nan_to_num(rae[:, 2])])
         level = _level_from_body(log, offset_from_shot(unit))
         elevation = np.where(
-            np.isnan(rae[:, 1:]).any(axis=1), np.nan, np.arctan2(level[:, 2], np.hypot(*level[:, :2].T))
+            ~kinds.measured(rae[:, 1:]).all(axis=1),
+            kinds.NOT_MEASURED,
+            np.arctan2(level[:, 2], np.hypot(*level[:, :2].T)),
         )
     z = np.column_stack([rae[:, 0], azimuth, elevation, log.shot_hdist_m])
     sigma = np.column_stack([log.shot_sigmas_rae, log.shot_sigma_hdist_m])
@@ -449,7 +454,7 @@ def _predict(t_world: FloatArray, yaw_rad: FloatArray, prism_world: FloatArray) 
 def _weighted(predicted: FloatArray, sights: _Sights) -> FloatArray:
     diff = predicted - sights.z
     diff[:, 1] = wrap_angle(diff[:, 1])
-    return (diff / sights.sigma)[np.isfinite(sights.z)]
+    return (diff / sights.sigma)[kinds.measured(sights.z)]
 
 
 def _best_fit(residuals: Callable[[FloatArray], FloatArray], starts: list[FloatArray]) -> FloatArray | None:
@@ -498,13 +503,13 @@ def _ring(centre: FloatArray, sights: _Sights, heights: tuple[float, ...] = (0.0
 
 def _station_starts(sights: _Sights) -> list[FloatArray]:
     starts = []
-    complete = np.flatnonzero(np.isfinite(sights.z[:, :3]).all(axis=1))
+    complete = np.flatnonzero(kinds.measured(sights.z[:, :3]).all(axis=1))
     if complete.size:  # the stop on one complete shot's polar offset, for a ring of yaws
         k = complete[0]
         v = offset_from_shot(sights.z[k, :3])
         for yaw in _YAW_STARTS_RAD:
             starts.append(np.append(sights.end_xyz[k] - np.asarray(_world_from_level_floats(yaw, v.tolist())), yaw))
-    with_azimuth = np.flatnonzero(np.isfinite(sights.z[:, 1]))
+    with_azimuth = np.flatnonzero(kinds.measured(sights.z[:, 1]))
     for t in _ring(sights.end_xyz.mean(axis=0), sights):
         yaw = 0.0
         if with_azimuth.size:  # turned so that the first direction points at its prism
@@ -716,7 +721,7 @@ def _shot_distance(log: CampaignLog) -> Callable[[str, str], float | None]:
     for i, station in enumerate(log.shot_station):
         mark = log.station_point.get(station)
         r, _, el = log.shots_rae[i]
-        d = log.shot_hdist_m[i] if math.isfinite(log.shot_hdist_m[i]) else r * math.cos(el)
+        d = log.shot_hdist_m[i] if kinds.is_measured(log.shot_hdist_m[i]) else r * math.cos(el)
         if mark is not None and math.isfinite(d):
             found.setdefault(frozenset((mark, log.shot_target[i])), float(d))
     return lambda a, b: found.get(frozenset((a, b)))

@@ -20,6 +20,7 @@ from cpsgraph.campaign.kinds import (
     HDISTANCE,
     KINDS,
     NAMES,
+    NOT_MEASURED,
     SHOT_RAE,
     TIE_KINDS,
     TIE_PART_NAMES,
@@ -27,7 +28,9 @@ from cpsgraph.campaign.kinds import (
     Kind,
     TieKind,
     index_of,
+    is_measured,
     kind,
+    measured,
     measured_kinds,
 )
 from cpsgraph.errors import GraphError
@@ -44,6 +47,7 @@ __all__ = [
     "HDISTANCE",
     "KINDS",
     "NAMES",
+    "NOT_MEASURED",
     "SHOT_RAE",
     "TIE_KINDS",
     "TIE_MODELS",
@@ -54,7 +58,9 @@ __all__ = [
     "ShotModel",
     "error_and_jacobians",
     "index_of",
+    "is_measured",
     "kind",
+    "measured",
     "measured_kinds",
     "rae_model",
 ]

@@ -626,7 +626,7 @@ def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]
     H_point = np.zeros((n, 4, 3))
     error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, np.nan_to_num(observed))
     hdist = np.asarray(log.shot_hdist_m, float)
-    measured = np.column_stack([np.isfinite(observed), np.isfinite(hdist)])
+    measured = np.column_stack([kinds.measured(observed), kinds.measured(hdist)])
     for key in excluded:
         if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < len(COMPONENTS):
             measured[key] = False

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.gama import GamaImport, import_gama
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.estimation.initialise import initialise
@@ -39,7 +40,7 @@ def gross_absolute_terms(log: CampaignLog, tol_abs_m: float) -> list[tuple[int, 
             abs(z[2] - computed[2]) * r,
             abs(z[3] - horizontal),
         )
-        out += [(i, k, deviation[k]) for k in range(4) if not math.isnan(z[k]) and deviation[k] > tol_abs_m]
+        out += [(i, k, deviation[k]) for k in range(4) if kinds.is_measured(z[k]) and deviation[k] > tol_abs_m]
     return out
 
 
@@ -50,7 +51,7 @@ def _mean_orientations(log: CampaignLog, offsets: list[np.ndarray]) -> dict[str,
     sums: dict[str, complex] = {}
     for i, station in enumerate(log.shot_station):
         az = log.shots_rae[i, 1]
-        if not math.isnan(az):
+        if kinds.is_measured(az):
             sums[station] = sums.get(station, 0j) + complex(
                 math.cos(math.atan2(offsets[i][1], offsets[i][0]) - az),
                 math.sin(math.atan2(offsets[i][1], offsets[i][0]) - az),

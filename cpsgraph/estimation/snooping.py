@@ -125,7 +125,7 @@ def _copy(built: BuiltGraph, values: gtsam.Values) -> BuiltGraph:
 def measured_components(built: BuiltGraph, shot: int) -> list[int]:
     """The polar-shot components (range, azimuth, elevation) shot ``shot`` measured: the rows of its
     shot factor.  Every kind it measured (the horizontal distance too) is :func:`measured_kinds`."""
-    return [k.index for k in kinds.SHOT_RAE if np.isfinite(k.values(built.log)[shot])]
+    return [k.index for k in kinds.SHOT_RAE if kinds.is_measured(k.values(built.log)[shot])]
 
 
 def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:

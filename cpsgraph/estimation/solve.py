@@ -11,6 +11,7 @@ from typing import Literal
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import (
@@ -418,7 +419,7 @@ def _point_from_located(
 ) -> np.ndarray | None:
     log = built.log
     for i in built.shots_of_target.get(name, []):
-        if math.isnan(offsets[i, 0]):  # partial shot
+        if not kinds.is_measured(offsets[i, 0]):  # partial shot
             continue
         station = log.shot_station[i]
         if station in located:
