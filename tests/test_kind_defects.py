@@ -4,6 +4,7 @@ distance (issue 22), each checked against an independent count or the simulation
 from __future__ import annotations
 
 import copy
+import re
 import sys
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from cpsgraph.campaign import kinds
 from cpsgraph.cli import main
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import build_graph
@@ -122,3 +124,26 @@ def test_calibration_keeps_horizontal_distances_and_target_heights(campaign) -> 
 
 def _level_shot(T: gtsam.Pose3, p: np.ndarray) -> np.ndarray:
     return predict_shot(T.translation(), T.rotation().yaw(), p)
+
+
+# Names of the arrays that hold observed values (NaN: not measured) in the product's code.
+_OBSERVED = re.compile(
+    r"(np|math)\.(isnan|isfinite)\((?P<arg>[^()]*(shots_rae|hdist|\brae\b|offsets|azimuth|sights\.z|\bz\b|\bz\[|"
+    r"\bel\b|\baz\b|\br\b|\bhd\b|\bs\b|measured|observed)[^()]*)\)"
+)
+
+
+def test_not_measured_is_read_in_one_place() -> None:
+    """"NaN means not measured" is campaign.kinds.measured / is_measured: no other module tests an
+    observed value for NaN itself (it did in 11 places, each a chance to read NaN differently)."""
+    root = Path(__file__).resolve().parents[1] / "cpsgraph"
+    found = [
+        f"{path.relative_to(root)}:{n}: {line.strip()}"
+        for path in sorted(root.rglob("*.py"))
+        if path.relative_to(root).parts[0] != "sim" and path.name != "kinds.py"
+        for n, line in enumerate(path.read_text().splitlines(), start=1)
+        if _OBSERVED.search(line)
+    ]
+    assert found == [], "\n".join(found)
+    assert kinds.measured(np.array([1.0, kinds.NOT_MEASURED])).tolist() == [True, False]
+    assert not kinds.is_measured(kinds.NOT_MEASURED) and kinds.is_measured(0.0)

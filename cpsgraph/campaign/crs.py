@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.settings import SETTINGS_FILE
 from cpsgraph.errors import ConfigError
@@ -199,13 +200,13 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
     sigmas = np.array(log.shot_sigmas_rae, dtype=np.float64, copy=True)
     r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
     # an elevation (with or without its range) is the grid's: tan(el_grid) = tan(el) / k
-    has_el = np.isfinite(el)
+    has_el = kinds.measured(el)
     rae[has_el, 2] = np.arctan2(np.sin(el[has_el]), k * np.cos(el[has_el]))
-    both = np.isfinite(r) & has_el
+    both = kinds.measured(r) & has_el
     rae[both, 0] = r[both] * np.hypot(k * np.cos(el[both]), np.sin(el[both]))
     # a slope distance without an elevation: its split is unknown, it is scaled whole (an error of
     # (k - 1) sin^2(elevation) of it: 4e-4 x 0.03 at 10 degrees, 0.01 mm at 100 m)
-    alone = np.isfinite(r) & ~np.isfinite(el)
+    alone = kinds.measured(r) & ~has_el
     rae[alone, 0] = k * r[alone]
     sigmas[:, 0] = k * sigmas[:, 0]
     control = {

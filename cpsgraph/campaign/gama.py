@@ -108,8 +108,10 @@ class GamaImport:
                 f"{rows[i].labels[k]}: left out, absolute term {term * 1e3:.0f} mm "
                 f"> tol-abs {self.tol_abs_m * 1e3:g} mm"
             )
-        kept = _orient_or_leave_out([r for r in rows if not all(math.isnan(v) for v in r.rae)], self._reader, notes)
-        labels = [[label if not math.isnan(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept]
+        kept = _orient_or_leave_out([r for r in rows if any(kinds.is_measured(v) for v in r.rae)], self._reader, notes)
+        labels = [
+            [label if kinds.is_measured(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept
+        ]
         control = _observed_control(self._control, kept, self._reader, notes)
         log = _to_log(self._reader, control, kept)
         return GamaImport(log, notes, self.tol_abs_m, self._reader, control, labels)
@@ -120,7 +122,7 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
     solve: alex-2015-05-17's setup at 49).  Its horizontal distances (and slope distances without
     heights) are symmetric: they join a setup at the target that has directions, as the reverse
     shot; its other components are left out, one note each."""
-    oriented = {r.station for r in rows if not math.isnan(r.rae[1])}
+    oriented = {r.station for r in rows if kinds.is_measured(r.rae[1])}
     out: list[_Row] = []
     for row in rows:
         if row.station in oriented:
@@ -131,13 +133,13 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
         symmetric = [3] + ([0] if not (height or row.target_height_m) else [])
         reverse = _Row(host or "", point, [math.nan] * 4, [math.nan] * 4, 0.0 if 0 in symmetric else None, row.element)
         for k in range(4):
-            if math.isnan(row.rae[k]):
+            if not kinds.is_measured(row.rae[k]):
                 continue
             if host is not None and k in symmetric:
                 reverse.rae[k], reverse.sigma[k], reverse.labels[k] = row.rae[k], row.sigma[k], row.labels[k]
                 continue
             notes.append(f"{row.labels[k]}: left out, its set has no direction left to orient it")
-        if host is not None and not all(math.isnan(v) for v in reverse.rae):
+        if host is not None and any(kinds.is_measured(v) for v in reverse.rae):
             notes.append(f"{row.element}: kept as the reverse distance from the setup {host} at {row.target}")
             out.append(reverse)
     return out
@@ -283,7 +285,7 @@ class _Reader:
 
     def _slot(self, station: str, target: str, component: int, height: float | None, what: str, first_row: int) -> _Row:
         for row in reversed(self.rows[first_row:]):
-            if row.station != station or row.target != target or not math.isnan(row.rae[component]):
+            if row.station != station or row.target != target or kinds.is_measured(row.rae[component]):
                 continue
             if height is not None and row.target_height_m is not None and row.target_height_m != height:
                 continue
@@ -435,7 +437,7 @@ class _Reader:
         """A set of distances and zenith angles without directions has no orientation unknown in
         Gama, but a setup here has a yaw: its shots join another setup over the same point (one with
         directions or angles, at the same instrument height), which orients them; none is refused."""
-        oriented = {r.station for r in self.rows if not math.isnan(r.rae[1])}
+        oriented = {r.station for r in self.rows if kinds.is_measured(r.rae[1])}
         for station in [s for s in self.setups if s not in oriented]:
             point, height = self.setups[station]
             host = next(
@@ -464,11 +466,11 @@ class _Reader:
     def _fold_into_host_row(self, row: _Row) -> None:
         """Put a moved row's components into the host's row to the same target that lacks them (one
         shot: the azimuth and the horizontal distance of a point together locate it at the start)."""
-        measured = [k for k in range(4) if not math.isnan(row.rae[k])]
+        measured = [k for k in range(4) if kinds.is_measured(row.rae[k])]
         for other in self.rows:
             if other is row or other.station != row.station or other.target != row.target:
                 continue
-            if any(not math.isnan(other.rae[k]) for k in measured):
+            if any(kinds.is_measured(other.rae[k]) for k in measured):
                 continue
             if any(k in (0, 2) for k in measured) and other.target_height_m not in (None, row.target_height_m):
                 continue
@@ -602,7 +604,7 @@ def _z_determined(reader: _Reader, point: str) -> bool:
     horizontal: a point reached by directions only has no height)."""
     for row in reader.rows:
         at_end = row.target == point or reader.setups[row.station][0] == point
-        if at_end and (not math.isnan(row.rae[0]) or not math.isnan(row.rae[2])):
+        if at_end and (kinds.is_measured(row.rae[0]) or kinds.is_measured(row.rae[2])):
             return True
     return any(point in t.points and t.component in _Z_TIES for t in reader.ties)
 
@@ -779,12 +781,12 @@ def reduce_heights_like_gama(reader: _Reader) -> None:
         s, el = row.rae[0], row.rae[2]
         if hi == 0.0 and ht == 0.0:
             continue
-        if math.isnan(s) != math.isnan(el):
+        if kinds.is_measured(s) != kinds.is_measured(el):
             raise LogFormatError(
                 f"{reader.path}: {row.element}: --heights gama reduces a slope distance with the zenith "
                 "angle of the same shot (and back); this one has no partner: use --heights exact"
             )
-        if math.isnan(s):
+        if not kinds.is_measured(s):
             continue
         d, v = s * math.cos(el), s * math.sin(el) + hi - ht
         row.rae[0] = math.hypot(d, v) * (1.0 - ht / GAMA_EARTH_RADIUS_M)

@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import Field
 from scipy.stats import chi2
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import ControlEntry
 from cpsgraph.config import StrictModel
 from cpsgraph.errors import GraphError
@@ -314,7 +315,7 @@ class LiveCampaign:
             raise GraphError(f"shot from {station} to {target}: no attitude reading for {station} (add_attitude first)")
         if target in self.tilt:
             raise GraphError(f"shot from {station} to {target}: the target is a parent stop")
-        if not (np.all(np.isfinite(z)) and self.config.total_station.in_range(z[0])):
+        if not (kinds.measured(z).all() and self.config.total_station.in_range(z[0])):
             raise GraphError(
                 f"shot from {station} to {target}: range {z[0]!r} m outside the instrument's range or not finite"
             )
