@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import POWER_BETA, adjust, b_method_critical
 from cpsgraph.estimation.snooping import (
@@ -103,12 +102,6 @@ def test_robust_solves_start_from_least_squares_and_converge(campaign) -> None:
     huber = robust_solve(built, "huber", least_squares)
     assert huber.iterations < ROBUST_MAX_ITERATIONS
     assert _sigmas_from(clean, huber) < _sigmas_from(clean, least_squares)
-
-
-def test_gnc_needs_cloneable_factors(campaign) -> None:
-    built = build_graph(campaign.log, "reference")
-    with pytest.raises(GraphError, match="gnc"):
-        robust_solve(built, "gnc", solve_built(built))
 
 
 def test_the_test_before_snooping_is_kept_beside_the_adapted_one(campaign) -> None:

@@ -14,10 +14,9 @@ import pytest
 
 from cpsgraph.campaign import kinds
 from cpsgraph.cli import main
-from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.calibration import solve_with_calibration
-from cpsgraph.estimation.snooping import robust_solve, solve_with_quality_control
+from cpsgraph.estimation.snooping import observation_factor_ids, solve_with_quality_control
 from cpsgraph.estimation.solve import solve_built
 from cpsgraph.geometry import predict_shot
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
@@ -64,26 +63,16 @@ def test_swap_acceptance_removes_both_shots_horizontal_distances(campaign) -> No
         np.testing.assert_allclose(snooped.solution.position(name), clean.position(name), atol=1e-6)
 
 
-def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign, monkeypatch) -> None:
-    """GNC's known inliers are the priors, ties and pins only: a horizontal distance of a complete
-    shot (its own factor beside the shot's) is an observation GNC may down-weight."""
+def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign) -> None:
+    """GNC's known inliers are the priors, prism/setup ties and pins only: a horizontal distance of a
+    complete shot (its own factor beside the shot's) is an observation GNC may reject (rejected in
+    tests/test_gnc.py)."""
     built = build_graph(with_hdist(campaign))
     separate = [i for i, f in built.hdist_factor_index.items() if built.shot_factor_index[i] != f]
     assert len(separate) == built.log.n_shots  # every shot complete: each hd is a factor of its own
-    seen: list[list[int]] = []
-
-    def capture(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: gtsam.GncLMParams) -> None:
-        seen.append(list(params.knownInliers))
-        raise RuntimeError("captured")
-
-    monkeypatch.setattr(gtsam, "GncLMOptimizer", capture)
-    least_squares = solve_built(built)
-    with pytest.raises(GraphError, match="captured"):
-        robust_solve(built, "gnc", least_squares)
-    (inliers,) = seen
-    observations = set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
-    assert observations.isdisjoint(inliers)
-    assert set(inliers) | observations == set(range(built.graph.size()))
+    observations = observation_factor_ids(built)
+    assert set(built.hdist_factor_index.values()) <= observations
+    assert observations == set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
 
 
 def test_mdb_trial_biases_a_horizontal_distance() -> None:

@@ -22,6 +22,7 @@ from cpsgraph.errors import CpsError, GraphError
 from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.factors import hdist_factor, void_factor
+from cpsgraph.estimation.gnc import gnc_tls
 from cpsgraph.estimation.quality import (
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
@@ -51,9 +52,10 @@ logger = logging.getLogger(__name__)
 
 Robust = Literal["huber", "cauchy", "gnc"]
 # Tuning constants on the whitened residual for 95 % efficiency under Gaussian noise
-# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": GTSAM's graduated
-# non-convexity with the truncated-least-squares loss (Yang et al. 2020), whole shots as factors,
-# inlier threshold the χ²(dim) quantile at GNC_INLIER_PROBABILITY.
+# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": graduated non-convexity
+# with the truncated-least-squares loss (Yang et al. 2020; GTSAM's loop, cpsgraph/estimation/gnc.py),
+# whole observations (a shot, its horizontal distance, a tie set) as factors, inlier threshold the
+# χ²(dim) quantile at GNC_INLIER_PROBABILITY.
 ROBUST_K = {"huber": 1.345, "cauchy": 2.3849, "gnc": float("nan")}
 GNC_INLIER_PROBABILITY = 0.999  # measured on 20 range/azimuth blunders: 0.9 and 0.99 reject more good shots
 # Measured (docs/quality_control.md): a Huber solve from a blunder-corrupted start needs 100-500 LM
@@ -236,31 +238,29 @@ def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> 
 
 
 def observation_factor_ids(built: BuiltGraph) -> set[int]:
-    """Index in ``built.graph`` of every factor that carries observations of a shot: the shot's own
-    factor and its separate horizontal-distance factor (every other factor is a prior, tie or pin)."""
-    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+    """Index in ``built.graph`` of every factor that carries observations: each shot's own factor, its
+    separate horizontal-distance factor, and each tie set's factor (every other factor is a prior,
+    a pin, or a prism or setup tie held by a tight sigma)."""
+    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
 
 
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
-    shots = observation_factor_ids(built)  # GNC may reject these; the rest are known inliers
-    params = gtsam.GncLMParams(lm_params())
-    params.setLossType(gtsam.GncLossType.TLS)
-    params.setKnownInliers([f for f in range(built.graph.size()) if f not in shots])
+    """GNC-TLS (cpsgraph/estimation/gnc.py: GTSAM's loop over the product's own factors, since
+    GTSAM's GncOptimizer cannot clone a Python CustomFactor) from the least-squares solution; the
+    observation factors may be rejected, the rest are known inliers."""
+    observations = sorted(observation_factor_ids(built))  # GNC may reject these; the rest are known inliers
+    dims = {key: 6 if built.is_station(name) else 3 for name, key in built.keys.items()}
     try:
-        optimizer = gtsam.GncLMOptimizer(built.graph, initial, params)
-        optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
-        values = optimizer.optimize()
-    except RuntimeError as exc:  # GNC clones every factor; Python CustomFactors cannot be cloned
-        raise GraphError(
-            f"--robust gnc failed ({str(exc).strip().splitlines()[0]}); it needs the fast model's C++ factors"
-        ) from None
-    weights = np.asarray(optimizer.getWeights())
+        found = gnc_tls(built.graph, initial, observations, dims, lm_params(), GNC_INLIER_PROBABILITY)
+    except RuntimeError as exc:
+        raise GraphError(f"--robust gnc failed: {str(exc).strip().splitlines()[0]}") from None
     logger.info(
-        "GNC: %d of %d observation factors rejected (weight < 0.5)",
-        int((weights[sorted(shots)] < 0.5).sum()),
-        len(shots),
+        "GNC: %d of %d observation factors rejected (weight < 0.5) in %d iterations",
+        int((found.weights[observations] < 0.5).sum()),
+        len(observations),
+        found.iterations,
     )
-    return Solution(built, "batch", values, time.perf_counter() - start, 0)
+    return Solution(built, "batch", found.values, time.perf_counter() - start, found.iterations)
 
 
 @dataclasses.dataclass
