@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import subprocess
 import xml.etree.ElementTree as ET
@@ -124,3 +125,24 @@ def compare(solution: object, gama: dict, names: list[str] | None = None) -> dic
             worst_m = max(worst_m, abs(float(p[2]) - g["z"]))
             worst_sigma = max(worst_sigma, abs(float(sigma[2]) / g["sigma_z"] - 1))
     return {"coordinates_m": worst_m, "sigma_rel": worst_sigma}
+
+
+def with_approximate_coordinates(network_text: str, result_xml: Path) -> str:
+    """The network with Gama's adjusted coordinates (its own x, y, z, from ``result_xml``) written
+    over the ``<point>`` coordinates it gives: gama-local re-run from its own result."""
+    adjusted: dict[str, dict[str, str]] = {}
+    for p in ET.parse(result_xml).getroot().find(f"{NS}coordinates").find(f"{NS}adjusted"):
+        values = {c.tag.replace(NS, "").lower(): c.text.strip() for c in p if c.tag != f"{NS}id"}
+        adjusted[p.find(f"{NS}id").text.strip()] = values
+
+    def rewrite(match: re.Match) -> str:
+        tag = match.group(0)
+        name = re.search(r'\bid="([^"]+)"', tag).group(1)
+        for axis, value in adjusted.get(name, {}).items():
+            if re.search(rf'\b{axis}="', tag):
+                tag = re.sub(rf'\b{axis}="[^"]*"', f'{axis}="{value}"', tag)
+            else:
+                tag = tag.replace(f'id="{name}"', f'id="{name}" {axis}="{value}"')
+        return tag
+
+    return re.sub(r"<point\b[^>]*/>", rewrite, network_text)

@@ -11,14 +11,17 @@ import dataclasses
 import math
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
-from gama_tools import compare, dof_and_sigma0, read_results
+from gama_tools import compare, dof_and_sigma0, read_results, run_gama_local, with_approximate_coordinates
 
 from cpsgraph import GraphError, LogFormatError, solve
+from cpsgraph.estimation import factors
 from cpsgraph.estimation import solve as solve_module
 from cpsgraph.estimation.screening import screened_gama_import
 
+CC = math.pi / 2e6  # 1 cc = 1e-4 gon, in rad
 SUITE = Path(__file__).parent / "data" / "gama" / "suite"
 AGREE = [
     "gama-local",
@@ -44,6 +47,8 @@ AGREE = [
     # 3-D, vectors + dh, the height defect by minimum norm on the constrained (adj="Z"/"XYZ") heights;
     # -1's "blunder" dh (1500 m) left out by tol-abs as Gama does
     "tst-tetrahedron-1",
+    # 2: its direction 2 -> 1 sits on a tie of GTSAM's Unit3 tangent basis (factors.BASIS_TIE_GAP)
+    "tst-tetrahedron-2",
     "tst-tetrahedron-3-deg",
     "tst-tetrahedron-3-gon",
 ]
@@ -163,17 +168,53 @@ def test_stripped_tetrahedron_with_its_constrained_heights_agrees_with_gama() ->
     assert agrees(r | compare(solution, gama)), r
 
 
-def test_tetrahedron_2_differs_from_gama_by_its_single_iteration() -> None:
-    """Gama stops tst-tetrahedron-2 after one linearisation ("Number of linearization iterations: 1"
-    in its text output; -1 takes 5): its v'Pv 962.5 (29 x 5.76118^2) is above the converged minimum
-    960.5 here (29 x 5.75513^2), a minimum no adjustment of the same model goes below (the same model
-    agrees to 2e-5 in sigma0 on -1, -3-deg, -3-gon).  Same dof; coordinates 0.39 mm and sigmas 0.36 %
-    from Gama's one-step answer (measured); sigma0 0.105 % (the 0.1 % target missed for that reason)."""
+def test_tetrahedron_2_leaves_out_the_blunder_and_agrees_with_gama() -> None:
+    """Gama's 1500 m "blunder" dh is left out by tol-abs as Gama does; the rest agrees (measured:
+    5 um, sigma 0.005 %, sigma0 2e-5).  It was 0.105 % off, read as Gama stopping after one
+    iteration; it was the Unit3 basis tie below (Gama is at its fixed point: the next test)."""
     r = check("tst-tetrahedron-2")
-    assert r["dof"] == r["gama_dof"] == 29
-    assert r["coordinates_m"] < 1e-3 and r["sigma_rel"] < 0.01
-    assert r["sigma0"] < r["gama_sigma0"] and math.isclose(r["sigma0"], r["gama_sigma0"], rel_tol=2e-3)
+    assert agrees(r), r
     assert any("left out, absolute term" in n and "height_difference 1 -> 2" in n for n in r["notes"])
+
+
+def test_tetrahedron_2_gama_is_at_its_fixed_point(tmp_path: Path) -> None:
+    """gama-local re-run from its own adjusted coordinates (as approximate ones) gives the same
+    v'Pv: its "1 linearization iteration" result is converged, the published one is the reference."""
+    gkf = (SUITE / "inputs" / "tst-tetrahedron-2.gkf").read_text()
+    first = run_gama_local(SUITE / "inputs" / "tst-tetrahedron-2.gkf", tmp_path / "first.xml")
+    again = tmp_path / "again.gkf"
+    again.write_text(with_approximate_coordinates(gkf, tmp_path / "first.xml"))
+    second = run_gama_local(again, tmp_path / "again.xml")
+    assert second["sigma0"] == pytest.approx(first["sigma0"], rel=1e-9)
+    assert second["dof"] == first["dof"] == 29
+
+
+def test_a_bearing_on_a_unit3_basis_tie_keeps_its_own_sigmas(monkeypatch: pytest.MonkeyPatch) -> None:
+    """tst-tetrahedron-2's direction 2 -> 1 (199.999759 gon) and zenith angle (100.001167 gon): the
+    measured and the adjusted bearing pick different first axes of GTSAM's Unit3 basis, whose C++
+    factor gives its error in the predicted bearing's basis.  The whitened error must still be
+    (d_az / 5.1 cc)^2 + (d_el / 7.3 cc)^2; it was 3.34 where this is 5.78 (the sigmas swapped)."""
+    measured = np.array([math.nan, -3.14158887, -1.83311931e-05])
+    sigmas = np.array([math.nan, 5.1 * CC, 7.3 * CC])
+    local = np.array([-3000.00919, 0.0447294, -0.0351303])  # Gama's point 1 seen from the level pose at 2
+    az, el = math.atan2(local[1], local[0]), math.atan2(local[2], math.hypot(local[0], local[1]))
+    d_az, d_el = math.remainder(az - measured[1], 2 * math.pi), el - measured[2]
+    expected = (d_az / sigmas[1]) ** 2 + (d_el / sigmas[2]) ** 2
+
+    def whitened(factor: gtsam.NonlinearFactor) -> float:
+        values = gtsam.Values()
+        values.insert(1, gtsam.Pose3())
+        values.insert(2, local)
+        return 2.0 * factor.error(values)
+
+    shot = np.array([3000.0092, *measured[1:]])
+    shot_sigmas = np.array([6.2e-3, *sigmas[1:]])
+    range_term = ((np.linalg.norm(local) - shot[0]) / shot_sigmas[0]) ** 2
+    assert whitened(factors.fast_partial_shot_factor(1, 2, measured, sigmas)) == pytest.approx(expected, rel=1e-6)
+    full = factors.level_shot_factors([1], [2], shot[None], shot_sigmas[None])[0]
+    assert whitened(full) == pytest.approx(expected + range_term, rel=1e-6)
+    monkeypatch.setattr(factors, "BASIS_TIE_GAP", 0.0)  # the C++ factor everywhere: the sigmas swap
+    assert whitened(factors.fast_partial_shot_factor(1, 2, measured, sigmas)) < 0.7 * expected
 
 
 def test_stalled_lm_without_the_convergence_check_fails(monkeypatch: pytest.MonkeyPatch) -> None:

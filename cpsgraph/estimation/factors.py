@@ -1,13 +1,15 @@
 """GTSAM factors for CPS observations.
 
-Two exactly equivalent models of a total-station shot (see geometry.py for the convention):
+Two equivalent models of a total-station shot (see geometry.py for the convention):
 
 * the *reference* model, ``shot_factor``: a ``gtsam.CustomFactor`` on the full body ``Pose3`` of the
   stop and the target ``Point3``; it depends on the stop's position and yaw only, with analytic
   Jacobians (checked numerically in tests/test_factors.py);
 * the *fast* model, ``level_shot_factor``: GTSAM's C++ ``BearingRangeFactor3D`` on a *level* pose
   ``Rz(yaw)`` of the stop, with the (azimuth, elevation) covariance mapped into the tangent basis of
-  the measured ``Unit3``.  Because tilt-compensated shots carry no roll/pitch information and the
+  the measured ``Unit3`` (a shot near a tie of that basis takes the reference factor, ``BASIS_TIE_GAP``;
+  elsewhere the two differ by the basis turning between measured and predicted bearing: 2e-5 in sigma0
+  on Gama's 3-D networks, measured).  Because tilt-compensated shots carry no roll/pitch information and the
   attitude sensor nothing else, the (x, y, z, yaw) problem separates from the tilt; solving it on the
   level pose (held level by a tight ``AttitudeFactorPose3``) gives the same optimum and marginals.
   It avoids the ~20 us + 0.11 us x |Values| per call that a Python factor costs inside GTSAM
@@ -44,6 +46,15 @@ FIXED_SIGMA_RAD = 1e-7
 LEVEL_PIN_SIGMA_RAD = 1e-7
 
 UNIT_Z = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+# GTSAM's C++ bearing factors give the error in the tangent basis of the *predicted* Unit3
+# (ExpressionFactor: -Local(predicted, measured)); a Unit3's basis starts from the axis of its smallest
+# |component|, and the noise here is mapped into the *measured* bearing's basis.  Where the two smallest
+# components nearly tie, predicted and measured pick different axes, the bases differ by ~90 deg and the
+# azimuth and elevation sigmas swap (measured: Gama's tst-tetrahedron-2, the direction 2 -> 1 at 200 gon
+# and zenith 100 gon, 5.1 cc / 7.3 cc swapped: sigma0 0.105 % off gama-local, 0.39 mm).  A shot whose
+# measured bearing is within this gap of a tie takes the reference CustomFactor instead; the bases then
+# agree while its angular residual stays below half the gap (1e-3 rad = 206", a gross error beyond).
+BASIS_TIE_GAP = 2e-3
 
 
 def gaussian_noise(covariance: FloatArray) -> gtsam.noiseModel.Gaussian:
@@ -105,6 +116,12 @@ def bearing_unit(azimuth_rad: float, elevation_rad: float) -> FloatArray:
     return np.array([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad)])
 
 
+def near_basis_tie(bearings: FloatArray) -> np.ndarray:
+    """Per unit bearing (rows of N x 3): its two smallest |components| within ``BASIS_TIE_GAP``."""
+    s = np.sort(np.abs(np.atleast_2d(np.asarray(bearings, float))), axis=1)
+    return s[:, 1] - s[:, 0] < BASIS_TIE_GAP
+
+
 def level_shot_noise(measured_rae: FloatArray, sigmas_rae: FloatArray) -> tuple[gtsam.Unit3, gtsam.noiseModel.Base]:
     """Measured Unit3 and the (bearing tangent, range) noise equivalent to sigmas on (r, az, el)."""
     _, az, el = measured_rae
@@ -121,7 +138,7 @@ def level_shot_noise(measured_rae: FloatArray, sigmas_rae: FloatArray) -> tuple[
 
 def level_shot_factors(
     level_keys: list[int], target_keys: list[int], measured_rae: FloatArray, sigmas_rae: FloatArray
-) -> list[gtsam.BearingRangeFactor3D]:
+) -> list[gtsam.NonlinearFactor]:
     """Vectorised :func:`level_shot_factor` for many shots (same noise mapping, numpy in bulk)."""
     z = np.asarray(measured_rae, float)
     sig = np.asarray(sigmas_rae, float)
@@ -138,10 +155,13 @@ def level_shot_factors(
     covariance[:, 0:2, 0:2] = np.einsum("nij,nj,nkj->nik", M, sig[:, 1:3] ** 2, M)
     covariance[:, 2, 2] = sig[:, 0] ** 2
     Covariance = gaussian_noise
-    return [
+    out: list[gtsam.NonlinearFactor] = [
         gtsam.BearingRangeFactor3D(a, b, u, r, Covariance(C))
         for a, b, u, r, C in zip(level_keys, target_keys, units, z[:, 0].tolist(), covariance, strict=True)
     ]
+    for n in np.flatnonzero(near_basis_tie(bearings)):  # BASIS_TIE_GAP: rare (none in the simulator's logs)
+        out[n] = reference_shot_factor(level_keys[n], target_keys[n], z[n], sig[n], frame="instrument")
+    return out
 
 
 def body_shot_error_and_jacobians(
@@ -213,7 +233,7 @@ def fast_partial_shot_factor(
         return gtsam.RangeFactor3D(
             pose_key, target_key, float(z[0]), gtsam.noiseModel.Isotropic.Sigma(1, float(sig[0]))
         )
-    if have[1] and have[2] and not have[0]:
+    if have[1] and have[2] and not have[0] and not near_basis_tie(bearing_unit(z[1], z[2]))[0]:
         u, noise = level_shot_noise(np.array([1.0, z[1], z[2]]), np.array([1.0, sig[1], sig[2]]))
         cov = np.asarray(noise.covariance())[0:2, 0:2]
         return gtsam.BearingFactor3D(pose_key, target_key, u, gaussian_noise(cov))
@@ -249,8 +269,11 @@ def prism_tie_factor(point_key: int, prism_key: int, target_height_m: float) -> 
 
 def level_shot_factor(
     level_key: int, target_key: int, measured_rae: FloatArray, sigmas_rae: FloatArray
-) -> gtsam.BearingRangeFactor3D:
-    """Fast model: C++ BearingRangeFactor3D on the level pose Rz(yaw) of the stop."""
+) -> gtsam.NonlinearFactor:
+    """Fast model: C++ BearingRangeFactor3D on the level pose Rz(yaw) of the stop (the reference
+    CustomFactor near a tie of the Unit3 basis, ``BASIS_TIE_GAP``)."""
+    if near_basis_tie(bearing_unit(measured_rae[1], measured_rae[2]))[0]:
+        return reference_shot_factor(level_key, target_key, measured_rae, sigmas_rae, frame="instrument")
     u, noise = level_shot_noise(measured_rae, sigmas_rae)
     return gtsam.BearingRangeFactor3D(level_key, target_key, u, float(measured_rae[0]), noise)
 
