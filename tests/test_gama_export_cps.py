@@ -1,4 +1,5 @@
-"""``cpsgraph export gama`` on cpsgraph's own logs, adjusted by the real gama-local (``GAMA_LOCAL``
+"""``cpsgraph export gama`` on cpsgraph's own logs (``simulate default``, a turning formation, and the
+three mapping experiments' configurations in experiments/), adjusted by the real gama-local (``GAMA_LOCAL``
 or ``gama-local`` on PATH, else skipped): coordinates to 0.1 mm, sigmas to 1 %, the same
 dof and sigma0 as ``cpsgraph solve``.  The simulator's first stop has a fixed yaw, which gama-local
 cannot hold: its directions are exported as azimuths (gama_export's docstring)."""
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gama_tools import compare, dof_and_sigma0, run_gama_local
+from gama_tools import compare, dof_and_sigma0, require_gama_local, run_gama_local
 
 from cpsgraph import read_log, solve
 from cpsgraph.campaign.gama_export import export_gama
@@ -66,6 +67,35 @@ def test_gama_local_adjusts_the_export_to_what_solve_gives(which, request, tmp_p
     assert worst["sigma_rel"] < 0.01
     stops = [p for p in gama["points"] if p in solution.stations]
     assert len(stops) == len(solution.stations) - 1  # every stop but the fixed first one is compared
+
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+@pytest.mark.parametrize("name", ["indoor_hall", "outdoor_building", "long_distance"])
+def test_gama_local_adjusts_each_experiments_log_to_what_solve_gives(name, tmp_path) -> None:
+    """The three mapping experiments' own configurations, every stop and error source (the campaign
+    log only: line of sight from the scene, no scans; about 1 s each).  Measured: indoor_hall dof 44,
+    outdoor_building 48, long_distance 64; coordinates within 1e-7 m, sigmas 1e-5, sigma0 1e-7."""
+    from cpsgraph.config import read_yaml
+    from cpsgraph.sim.scene import SceneRaycaster
+    from cpsgraph.studies.mapping_run import load_mapping_experiment, position_campaign
+
+    require_gama_local()
+    path = EXPERIMENTS / f"{name}.yaml"
+    config, scene, terrain = load_mapping_experiment(read_yaml(path), path)
+    campaign, _ = position_campaign(config, SceneRaycaster.from_scene(scene, terrain))
+    log_dir = write_log(campaign.log, tmp_path / name)
+    done = _cli("export", "gama", str(log_dir), "--out", str(tmp_path / "net.gkf"))
+    assert done.returncode == 0 and done.stderr == "", done.stderr  # nothing Gama would drop
+    gama = run_gama_local(tmp_path / "net.gkf", tmp_path / "net.xml")
+    solution = solve(read_log(log_dir))
+    dof, sigma0 = dof_and_sigma0(solution)
+    assert dof == gama["dof"] > 0
+    assert sigma0 == pytest.approx(gama["sigma0"], rel=1e-4)
+    worst = compare(solution, gama)
+    assert worst["coordinates_m"] < 1e-4 and worst["sigma_rel"] < 0.01
+    assert sum(p in solution.stations for p in gama["points"]) == len(solution.stations) - 1
 
 
 def test_a_fixed_yaw_becomes_azimuths_of_that_stop_only(default_log, tmp_path) -> None:
