@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -537,47 +539,56 @@ def _read_height_differences(reader: _Reader, element: ET.Element) -> None:
         reader.add_ties([part], [variance], f"dh {dh.get('from')} -> {dh.get('to')}")
 
 
-def _read_vectors(reader: _Reader, element: ET.Element) -> None:
-    """``<vectors>``: each ``<vec dx dy dz>`` three ties in ENU axes; the ``<cov-mat>`` (mm^2, all three
-    elements of every vector) makes the block one correlated set."""
-    items, cov = _children(element, "vec")
-    what = f"vectors ({len(items)} vec)"
-    if cov is None:
-        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for vectors)")
-    parts, order = [], []
-    axes = reader.enu_axes()
-    for n, vec in enumerate(items):
-        a, b = vec.get("from"), vec.get("to")
-        label = f"vec {a} -> {b} (element {n + 1})"
-        d = [_float(reader.path, vec, c, label) for c in ("dx", "dy", "dz")]
-        if not a or not b or any(v is None for v in d):
-            raise LogFormatError(f"{reader.path}: {label}: needs from, to, dx, dy and dz")
-        if any(_float(reader.path, vec, h, label) for h in ("from_dh", "to_dh")):
-            raise LogFormatError(f"{reader.path}: {label}: instrument/target heights on vectors are not supported")
-        for (axis, sign), v in zip(axes, d, strict=True):
-            parts.append((f"vector_{'xyz'[axis]}", a, b, sign * v))
-            order.append((n, axis, sign))
-    reader.add_ties(*_in_world_order(parts, order, _cov_mat(reader, cov, len(parts), 1e-6, what)), what)
+def _vec_item(reader: _Reader, vec: ET.Element, n: int, _what: str) -> tuple[str, str, list[float | None]]:
+    """One ``<vec from to dx dy dz>``: its ends and its three parts (all required, no heights)."""
+    a, b = vec.get("from"), vec.get("to")
+    label = f"vec {a} -> {b} (element {n + 1})"
+    d = [_float(reader.path, vec, c, label) for c in ("dx", "dy", "dz")]
+    if not a or not b or any(v is None for v in d):
+        raise LogFormatError(f"{reader.path}: {label}: needs from, to, dx, dy and dz")
+    if any(_float(reader.path, vec, h, label) for h in ("from_dh", "to_dh")):
+        raise LogFormatError(f"{reader.path}: {label}: instrument/target heights on vectors are not supported")
+    return a, b, d
 
 
-def _read_coordinates(reader: _Reader, element: ET.Element) -> None:
-    """``<coordinates>``: the x, y, z each ``<point>`` gives, observed, under the ``<cov-mat>`` (mm^2)."""
-    items, cov = _children(element, "point")
-    what = f"coordinates ({len(items)} point)"
+def _coordinates_item(reader: _Reader, point: ET.Element, _n: int, what: str) -> tuple[str, str, list[float | None]]:
+    """One observed ``<point id x y z>``: its x, y, z (each optional)."""
+    name = point.get("id")
+    if not name:
+        raise LogFormatError(f"{reader.path}: {what}: <point> without id")
+    return name, "", [_float(reader.path, point, c, f"coordinates point {name}") for c in "xyz"]
+
+
+@dataclass(frozen=True)
+class _CorrelatedSet:
+    """A Gama block of x, y, z parts under one ``<cov-mat>`` (mm^2): its items and their tie kind."""
+
+    item: str  # the child element: "vec", "point"
+    component: str  # tie component prefix: "vector", "coordinate"
+    requires: str  # for the message when the cov-mat is missing
+    parts: Callable[[_Reader, ET.Element, int, str], tuple[str, str, list[float | None]]]
+
+
+def _read_correlated_set(reader: _Reader, element: ET.Element, spec: _CorrelatedSet) -> None:
+    """``<vectors>`` (each ``<vec dx dy dz>`` three ties in ENU axes) or ``<coordinates>`` (the x, y, z
+    each ``<point>`` gives, observed): the ``<cov-mat>`` over all their parts makes one correlated set."""
+    items, cov = _children(element, spec.item)
+    what = f"{_tag(element)} ({len(items)} {spec.item})"
     if cov is None:
-        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for observed coordinates)")
+        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for {spec.requires})")
     parts, order = [], []
     axes = reader.enu_axes()
-    for n, point in enumerate(items):
-        name = point.get("id")
-        if not name:
-            raise LogFormatError(f"{reader.path}: {what}: <point> without id")
-        for c, (axis, sign) in zip("xyz", axes, strict=True):
-            v = _float(reader.path, point, c, f"coordinates point {name}")
+    for n, item in enumerate(items):
+        a, b, values = spec.parts(reader, item, n, what)
+        for (axis, sign), v in zip(axes, values, strict=True):
             if v is not None:
-                parts.append((f"coordinate_{'xyz'[axis]}", name, "", sign * v))
+                parts.append((f"{spec.component}_{'xyz'[axis]}", a, b, sign * v))
                 order.append((n, axis, sign))
     reader.add_ties(*_in_world_order(parts, order, _cov_mat(reader, cov, len(parts), 1e-6, what)), what)
+
+
+VECTORS = _CorrelatedSet("vec", "vector", "vectors", _vec_item)
+COORDINATES = _CorrelatedSet("point", "coordinate", "observed coordinates", _coordinates_item)
 
 
 def _in_world_order(
@@ -592,8 +603,8 @@ def _in_world_order(
 
 TIE_SET_READERS = {
     "height-differences": _read_height_differences,
-    "vectors": _read_vectors,
-    "coordinates": _read_coordinates,
+    "vectors": partial(_read_correlated_set, spec=VECTORS),
+    "coordinates": partial(_read_correlated_set, spec=COORDINATES),
 }
 
 
