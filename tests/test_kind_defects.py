@@ -4,6 +4,7 @@ distance (issue 22), each checked against an independent count or the simulation
 from __future__ import annotations
 
 import copy
+import re
 import sys
 from pathlib import Path
 
@@ -11,11 +12,11 @@ import gtsam
 import numpy as np
 import pytest
 
+from cpsgraph.campaign import kinds
 from cpsgraph.cli import main
-from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.calibration import solve_with_calibration
-from cpsgraph.estimation.snooping import robust_solve, solve_with_quality_control
+from cpsgraph.estimation.snooping import observation_factor_ids, solve_with_quality_control
 from cpsgraph.estimation.solve import solve_built
 from cpsgraph.geometry import predict_shot
 from cpsgraph.sim.simulate import SimulatedCampaign, simulate
@@ -62,26 +63,16 @@ def test_swap_acceptance_removes_both_shots_horizontal_distances(campaign) -> No
         np.testing.assert_allclose(snooped.solution.position(name), clean.position(name), atol=1e-6)
 
 
-def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign, monkeypatch) -> None:
-    """GNC's known inliers are the priors, ties and pins only: a horizontal distance of a complete
-    shot (its own factor beside the shot's) is an observation GNC may down-weight."""
+def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign) -> None:
+    """GNC's known inliers are the priors, prism/setup ties and pins only: a horizontal distance of a
+    complete shot (its own factor beside the shot's) is an observation GNC may reject (rejected in
+    tests/test_gnc.py)."""
     built = build_graph(with_hdist(campaign))
     separate = [i for i, f in built.hdist_factor_index.items() if built.shot_factor_index[i] != f]
     assert len(separate) == built.log.n_shots  # every shot complete: each hd is a factor of its own
-    seen: list[list[int]] = []
-
-    def capture(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: gtsam.GncLMParams) -> None:
-        seen.append(list(params.knownInliers))
-        raise RuntimeError("captured")
-
-    monkeypatch.setattr(gtsam, "GncLMOptimizer", capture)
-    least_squares = solve_built(built)
-    with pytest.raises(GraphError, match="captured"):
-        robust_solve(built, "gnc", least_squares)
-    (inliers,) = seen
-    observations = set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
-    assert observations.isdisjoint(inliers)
-    assert set(inliers) | observations == set(range(built.graph.size()))
+    observations = observation_factor_ids(built)
+    assert set(built.hdist_factor_index.values()) <= observations
+    assert observations == set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
 
 
 def test_mdb_trial_biases_a_horizontal_distance() -> None:
@@ -122,3 +113,26 @@ def test_calibration_keeps_horizontal_distances_and_target_heights(campaign) -> 
 
 def _level_shot(T: gtsam.Pose3, p: np.ndarray) -> np.ndarray:
     return predict_shot(T.translation(), T.rotation().yaw(), p)
+
+
+# Names of the arrays that hold observed values (NaN: not measured) in the product's code.
+_OBSERVED = re.compile(
+    r"(np|math)\.(isnan|isfinite)\((?P<arg>[^()]*(shots_rae|hdist|\brae\b|offsets|azimuth|sights\.z|\bz\b|\bz\[|"
+    r"\bel\b|\baz\b|\br\b|\bhd\b|\bs\b|measured|observed)[^()]*)\)"
+)
+
+
+def test_not_measured_is_read_in_one_place() -> None:
+    """"NaN means not measured" is campaign.kinds.measured / is_measured: no other module tests an
+    observed value for NaN itself (it did in 11 places, each a chance to read NaN differently)."""
+    root = Path(__file__).resolve().parents[1] / "cpsgraph"
+    found = [
+        f"{path.relative_to(root)}:{n}: {line.strip()}"
+        for path in sorted(root.rglob("*.py"))
+        if path.relative_to(root).parts[0] != "sim" and path.name != "kinds.py"
+        for n, line in enumerate(path.read_text().splitlines(), start=1)
+        if _OBSERVED.search(line)
+    ]
+    assert found == [], "\n".join(found)
+    assert kinds.measured(np.array([1.0, kinds.NOT_MEASURED])).tolist() == [True, False]
+    assert not kinds.is_measured(kinds.NOT_MEASURED) and kinds.is_measured(0.0)

@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -108,8 +110,10 @@ class GamaImport:
                 f"{rows[i].labels[k]}: left out, absolute term {term * 1e3:.0f} mm "
                 f"> tol-abs {self.tol_abs_m * 1e3:g} mm"
             )
-        kept = _orient_or_leave_out([r for r in rows if not all(math.isnan(v) for v in r.rae)], self._reader, notes)
-        labels = [[label if not math.isnan(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept]
+        kept = _orient_or_leave_out([r for r in rows if any(kinds.is_measured(v) for v in r.rae)], self._reader, notes)
+        labels = [
+            [label if kinds.is_measured(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept
+        ]
         control = _observed_control(self._control, kept, self._reader, notes)
         log = _to_log(self._reader, control, kept)
         return GamaImport(log, notes, self.tol_abs_m, self._reader, control, labels)
@@ -120,7 +124,7 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
     solve: alex-2015-05-17's setup at 49).  Its horizontal distances (and slope distances without
     heights) are symmetric: they join a setup at the target that has directions, as the reverse
     shot; its other components are left out, one note each."""
-    oriented = {r.station for r in rows if not math.isnan(r.rae[1])}
+    oriented = {r.station for r in rows if kinds.is_measured(r.rae[1])}
     out: list[_Row] = []
     for row in rows:
         if row.station in oriented:
@@ -131,13 +135,13 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
         symmetric = [3] + ([0] if not (height or row.target_height_m) else [])
         reverse = _Row(host or "", point, [math.nan] * 4, [math.nan] * 4, 0.0 if 0 in symmetric else None, row.element)
         for k in range(4):
-            if math.isnan(row.rae[k]):
+            if not kinds.is_measured(row.rae[k]):
                 continue
             if host is not None and k in symmetric:
                 reverse.rae[k], reverse.sigma[k], reverse.labels[k] = row.rae[k], row.sigma[k], row.labels[k]
                 continue
             notes.append(f"{row.labels[k]}: left out, its set has no direction left to orient it")
-        if host is not None and not all(math.isnan(v) for v in reverse.rae):
+        if host is not None and any(kinds.is_measured(v) for v in reverse.rae):
             notes.append(f"{row.element}: kept as the reverse distance from the setup {host} at {row.target}")
             out.append(reverse)
     return out
@@ -283,7 +287,7 @@ class _Reader:
 
     def _slot(self, station: str, target: str, component: int, height: float | None, what: str, first_row: int) -> _Row:
         for row in reversed(self.rows[first_row:]):
-            if row.station != station or row.target != target or not math.isnan(row.rae[component]):
+            if row.station != station or row.target != target or kinds.is_measured(row.rae[component]):
                 continue
             if height is not None and row.target_height_m is not None and row.target_height_m != height:
                 continue
@@ -435,7 +439,7 @@ class _Reader:
         """A set of distances and zenith angles without directions has no orientation unknown in
         Gama, but a setup here has a yaw: its shots join another setup over the same point (one with
         directions or angles, at the same instrument height), which orients them; none is refused."""
-        oriented = {r.station for r in self.rows if not math.isnan(r.rae[1])}
+        oriented = {r.station for r in self.rows if kinds.is_measured(r.rae[1])}
         for station in [s for s in self.setups if s not in oriented]:
             point, height = self.setups[station]
             host = next(
@@ -464,11 +468,11 @@ class _Reader:
     def _fold_into_host_row(self, row: _Row) -> None:
         """Put a moved row's components into the host's row to the same target that lacks them (one
         shot: the azimuth and the horizontal distance of a point together locate it at the start)."""
-        measured = [k for k in range(4) if not math.isnan(row.rae[k])]
+        measured = [k for k in range(4) if kinds.is_measured(row.rae[k])]
         for other in self.rows:
             if other is row or other.station != row.station or other.target != row.target:
                 continue
-            if any(not math.isnan(other.rae[k]) for k in measured):
+            if any(kinds.is_measured(other.rae[k]) for k in measured):
                 continue
             if any(k in (0, 2) for k in measured) and other.target_height_m not in (None, row.target_height_m):
                 continue
@@ -537,47 +541,56 @@ def _read_height_differences(reader: _Reader, element: ET.Element) -> None:
         reader.add_ties([part], [variance], f"dh {dh.get('from')} -> {dh.get('to')}")
 
 
-def _read_vectors(reader: _Reader, element: ET.Element) -> None:
-    """``<vectors>``: each ``<vec dx dy dz>`` three ties in ENU axes; the ``<cov-mat>`` (mm^2, all three
-    elements of every vector) makes the block one correlated set."""
-    items, cov = _children(element, "vec")
-    what = f"vectors ({len(items)} vec)"
-    if cov is None:
-        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for vectors)")
-    parts, order = [], []
-    axes = reader.enu_axes()
-    for n, vec in enumerate(items):
-        a, b = vec.get("from"), vec.get("to")
-        label = f"vec {a} -> {b} (element {n + 1})"
-        d = [_float(reader.path, vec, c, label) for c in ("dx", "dy", "dz")]
-        if not a or not b or any(v is None for v in d):
-            raise LogFormatError(f"{reader.path}: {label}: needs from, to, dx, dy and dz")
-        if any(_float(reader.path, vec, h, label) for h in ("from_dh", "to_dh")):
-            raise LogFormatError(f"{reader.path}: {label}: instrument/target heights on vectors are not supported")
-        for (axis, sign), v in zip(axes, d, strict=True):
-            parts.append((f"vector_{'xyz'[axis]}", a, b, sign * v))
-            order.append((n, axis, sign))
-    reader.add_ties(*_in_world_order(parts, order, _cov_mat(reader, cov, len(parts), 1e-6, what)), what)
+def _vec_item(reader: _Reader, vec: ET.Element, n: int, _what: str) -> tuple[str, str, list[float | None]]:
+    """One ``<vec from to dx dy dz>``: its ends and its three parts (all required, no heights)."""
+    a, b = vec.get("from"), vec.get("to")
+    label = f"vec {a} -> {b} (element {n + 1})"
+    d = [_float(reader.path, vec, c, label) for c in ("dx", "dy", "dz")]
+    if not a or not b or any(v is None for v in d):
+        raise LogFormatError(f"{reader.path}: {label}: needs from, to, dx, dy and dz")
+    if any(_float(reader.path, vec, h, label) for h in ("from_dh", "to_dh")):
+        raise LogFormatError(f"{reader.path}: {label}: instrument/target heights on vectors are not supported")
+    return a, b, d
 
 
-def _read_coordinates(reader: _Reader, element: ET.Element) -> None:
-    """``<coordinates>``: the x, y, z each ``<point>`` gives, observed, under the ``<cov-mat>`` (mm^2)."""
-    items, cov = _children(element, "point")
-    what = f"coordinates ({len(items)} point)"
+def _coordinates_item(reader: _Reader, point: ET.Element, _n: int, what: str) -> tuple[str, str, list[float | None]]:
+    """One observed ``<point id x y z>``: its x, y, z (each optional)."""
+    name = point.get("id")
+    if not name:
+        raise LogFormatError(f"{reader.path}: {what}: <point> without id")
+    return name, "", [_float(reader.path, point, c, f"coordinates point {name}") for c in "xyz"]
+
+
+@dataclass(frozen=True)
+class _CorrelatedSet:
+    """A Gama block of x, y, z parts under one ``<cov-mat>`` (mm^2): its items and their tie kind."""
+
+    item: str  # the child element: "vec", "point"
+    component: str  # tie component prefix: "vector", "coordinate"
+    requires: str  # for the message when the cov-mat is missing
+    parts: Callable[[_Reader, ET.Element, int, str], tuple[str, str, list[float | None]]]
+
+
+def _read_correlated_set(reader: _Reader, element: ET.Element, spec: _CorrelatedSet) -> None:
+    """``<vectors>`` (each ``<vec dx dy dz>`` three ties in ENU axes) or ``<coordinates>`` (the x, y, z
+    each ``<point>`` gives, observed): the ``<cov-mat>`` over all their parts makes one correlated set."""
+    items, cov = _children(element, spec.item)
+    what = f"{_tag(element)} ({len(items)} {spec.item})"
     if cov is None:
-        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for observed coordinates)")
+        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for {spec.requires})")
     parts, order = [], []
     axes = reader.enu_axes()
-    for n, point in enumerate(items):
-        name = point.get("id")
-        if not name:
-            raise LogFormatError(f"{reader.path}: {what}: <point> without id")
-        for c, (axis, sign) in zip("xyz", axes, strict=True):
-            v = _float(reader.path, point, c, f"coordinates point {name}")
+    for n, item in enumerate(items):
+        a, b, values = spec.parts(reader, item, n, what)
+        for (axis, sign), v in zip(axes, values, strict=True):
             if v is not None:
-                parts.append((f"coordinate_{'xyz'[axis]}", name, "", sign * v))
+                parts.append((f"{spec.component}_{'xyz'[axis]}", a, b, sign * v))
                 order.append((n, axis, sign))
     reader.add_ties(*_in_world_order(parts, order, _cov_mat(reader, cov, len(parts), 1e-6, what)), what)
+
+
+VECTORS = _CorrelatedSet("vec", "vector", "vectors", _vec_item)
+COORDINATES = _CorrelatedSet("point", "coordinate", "observed coordinates", _coordinates_item)
 
 
 def _in_world_order(
@@ -592,8 +605,8 @@ def _in_world_order(
 
 TIE_SET_READERS = {
     "height-differences": _read_height_differences,
-    "vectors": _read_vectors,
-    "coordinates": _read_coordinates,
+    "vectors": partial(_read_correlated_set, spec=VECTORS),
+    "coordinates": partial(_read_correlated_set, spec=COORDINATES),
 }
 
 
@@ -602,7 +615,7 @@ def _z_determined(reader: _Reader, point: str) -> bool:
     horizontal: a point reached by directions only has no height)."""
     for row in reader.rows:
         at_end = row.target == point or reader.setups[row.station][0] == point
-        if at_end and (not math.isnan(row.rae[0]) or not math.isnan(row.rae[2])):
+        if at_end and (kinds.is_measured(row.rae[0]) or kinds.is_measured(row.rae[2])):
             return True
     return any(point in t.points and t.component in _Z_TIES for t in reader.ties)
 
@@ -779,12 +792,12 @@ def reduce_heights_like_gama(reader: _Reader) -> None:
         s, el = row.rae[0], row.rae[2]
         if hi == 0.0 and ht == 0.0:
             continue
-        if math.isnan(s) != math.isnan(el):
+        if kinds.is_measured(s) != kinds.is_measured(el):
             raise LogFormatError(
                 f"{reader.path}: {row.element}: --heights gama reduces a slope distance with the zenith "
                 "angle of the same shot (and back); this one has no partner: use --heights exact"
             )
-        if math.isnan(s):
+        if not kinds.is_measured(s):
             continue
         d, v = s * math.cos(el), s * math.sin(el) + hi - ht
         row.rae[0] = math.hypot(d, v) * (1.0 - ht / GAMA_EARTH_RADIUS_M)

@@ -22,6 +22,7 @@ from cpsgraph.errors import CpsError, GraphError
 from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.factors import hdist_factor, void_factor
+from cpsgraph.estimation.gnc import gnc_tls
 from cpsgraph.estimation.quality import (
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
@@ -30,11 +31,12 @@ from cpsgraph.estimation.quality import (
     SHOT_MODELS,
     Adjustment,
     Component,
+    Key,
+    Observation,
     ShotModel,
     _height_to_add,
     adjust,
     b_method_critical,
-    component_index,
     shot_factor_ids,
     shot_frame,
     shot_keys,
@@ -50,9 +52,10 @@ logger = logging.getLogger(__name__)
 
 Robust = Literal["huber", "cauchy", "gnc"]
 # Tuning constants on the whitened residual for 95 % efficiency under Gaussian noise
-# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": GTSAM's graduated
-# non-convexity with the truncated-least-squares loss (Yang et al. 2020), whole shots as factors,
-# inlier threshold the χ²(dim) quantile at GNC_INLIER_PROBABILITY.
+# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": graduated non-convexity
+# with the truncated-least-squares loss (Yang et al. 2020; GTSAM's loop, cpsgraph/estimation/gnc.py),
+# whole observations (a shot, its horizontal distance, a tie set) as factors, inlier threshold the
+# χ²(dim) quantile at GNC_INLIER_PROBABILITY.
 ROBUST_K = {"huber": 1.345, "cauchy": 2.3849, "gnc": float("nan")}
 GNC_INLIER_PROBABILITY = 0.999  # measured on 20 range/azimuth blunders: 0.9 and 0.99 reject more good shots
 # Measured (docs/quality_control.md): a Huber solve from a blunder-corrupted start needs 100-500 LM
@@ -124,7 +127,7 @@ def _copy(built: BuiltGraph, values: gtsam.Values) -> BuiltGraph:
 def measured_components(built: BuiltGraph, shot: int) -> list[int]:
     """The polar-shot components (range, azimuth, elevation) shot ``shot`` measured: the rows of its
     shot factor.  Every kind it measured (the horizontal distance too) is :func:`measured_kinds`."""
-    return [k.index for k in kinds.SHOT_RAE if np.isfinite(k.values(built.log)[shot])]
+    return [k.index for k in kinds.SHOT_RAE if kinds.is_measured(k.values(built.log)[shot])]
 
 
 def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:
@@ -132,20 +135,20 @@ def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:
     return kinds.measured_kinds(built.log, shot)
 
 
-def without(built: BuiltGraph, excluded: set[tuple[int, int]], values: gtsam.Values) -> BuiltGraph:
-    """A copy of the graph with the components ``excluded`` ((shot, component) pairs) removed,
-    starting from ``values``; factors are shared, only the touched shots' factors are new."""
+def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> BuiltGraph:
+    """A copy of the graph with the components ``excluded`` (their :data:`quality.Key`: (shot,
+    component) pairs, tie observations) removed, starting from ``values``; factors are shared, only
+    the touched observations' factors are new."""
     out = _copy(built, values)
     ids = shot_factor_ids(built)
-    shots = {(s, c) for s, c in excluded if s < built.log.n_shots}
+    shots = {k for k in excluded if not isinstance(k, Observation)}
     for shot in sorted({s for s, _ in shots}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
     _without_hdist(built, out, shots)
-    if len(shots) < len(excluded):
-        _without_ties(
-            built, out, {s - built.log.n_shots for s, _ in excluded} - {s - built.log.n_shots for s, _ in shots}
-        )
+    ties = {k.index for k in excluded if isinstance(k, Observation)}
+    if ties:
+        _without_ties(built, out, ties)
     return out
 
 
@@ -235,31 +238,29 @@ def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> 
 
 
 def observation_factor_ids(built: BuiltGraph) -> set[int]:
-    """Index in ``built.graph`` of every factor that carries observations of a shot: the shot's own
-    factor and its separate horizontal-distance factor (every other factor is a prior, tie or pin)."""
-    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+    """Index in ``built.graph`` of every factor that carries observations: each shot's own factor, its
+    separate horizontal-distance factor, and each tie set's factor (every other factor is a prior,
+    a pin, or a prism or setup tie held by a tight sigma)."""
+    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
 
 
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
-    shots = observation_factor_ids(built)  # GNC may reject these; the rest are known inliers
-    params = gtsam.GncLMParams(lm_params())
-    params.setLossType(gtsam.GncLossType.TLS)
-    params.setKnownInliers([f for f in range(built.graph.size()) if f not in shots])
+    """GNC-TLS (cpsgraph/estimation/gnc.py: GTSAM's loop over the product's own factors, since
+    GTSAM's GncOptimizer cannot clone a Python CustomFactor) from the least-squares solution; the
+    observation factors may be rejected, the rest are known inliers."""
+    observations = sorted(observation_factor_ids(built))  # GNC may reject these; the rest are known inliers
+    dims = {key: 6 if built.is_station(name) else 3 for name, key in built.keys.items()}
     try:
-        optimizer = gtsam.GncLMOptimizer(built.graph, initial, params)
-        optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
-        values = optimizer.optimize()
-    except RuntimeError as exc:  # GNC clones every factor; Python CustomFactors cannot be cloned
-        raise GraphError(
-            f"--robust gnc failed ({str(exc).strip().splitlines()[0]}); it needs the fast model's C++ factors"
-        ) from None
-    weights = np.asarray(optimizer.getWeights())
+        found = gnc_tls(built.graph, initial, observations, dims, lm_params(), GNC_INLIER_PROBABILITY)
+    except RuntimeError as exc:
+        raise GraphError(f"--robust gnc failed: {str(exc).strip().splitlines()[0]}") from None
     logger.info(
-        "GNC: %d of %d observation factors rejected (weight < 0.5)",
-        int((weights[sorted(shots)] < 0.5).sum()),
-        len(shots),
+        "GNC: %d of %d observation factors rejected (weight < 0.5) in %d iterations",
+        int((found.weights[observations] < 0.5).sum()),
+        len(observations),
+        found.iterations,
     )
-    return Solution(built, "batch", values, time.perf_counter() - start, 0)
+    return Solution(built, "batch", found.values, time.perf_counter() - start, found.iterations)
 
 
 @dataclasses.dataclass
@@ -267,7 +268,7 @@ class _State:
     """Where the DIA stands: the log as adapted (swaps applied), its graph, the removed components."""
 
     built: BuiltGraph
-    excluded: set[tuple[int, int]]
+    excluded: set[Key]
     solution: Solution
     adjustment: Adjustment
 
@@ -275,7 +276,7 @@ class _State:
 def _adapt(
     state: _State,
     built: BuiltGraph,
-    excluded: set[tuple[int, int]],
+    excluded: set[Key],
     start: gtsam.Values | None,
     method: str,
     alpha: float,
@@ -312,7 +313,7 @@ def _first_adaptable(
     """Adapt the best candidate whose removal leaves the network determined (up to MAX_TRIED)."""
     for kind, indices, statistic, _ in candidates[:MAX_TRIED]:
         components = [state.adjustment.components[k] for k in indices]
-        trial = state.excluded | {(c.shot, component_index(c.component)) for c in components}
+        trial = state.excluded | {c.key for c in components}
         try:
             return (
                 kind,
@@ -370,6 +371,20 @@ def _best_swaps(state: _State, shot: int, method: str) -> list[tuple[float, int,
     return [f for f in found if found and f[0] <= found[0][0] * (1 + INSEPARABLE_REL) + INSEPARABLE_REL]
 
 
+def _describe_tie(c: Component, statistic: float, critical: float) -> dict[str, object]:
+    """A removed tie part as a hypothesis (its ties.csv row; ``station`` / ``targets``: its points)."""
+    return {
+        "kind": "component",
+        "file": c.observation.file,
+        "rows": [c.row],
+        "station": c.station,
+        "targets": [c.target],
+        "statistic": float(statistic),
+        "q": 1,
+        "critical": float(critical),
+    }
+
+
 def _describe(
     state: _State, kind: str, shots: list[int], statistic: float, q: int, critical: float
 ) -> dict[str, object]:
@@ -377,6 +392,7 @@ def _describe(
     rows = shot_rows(state.built)
     out: dict[str, object] = {
         "kind": kind,
+        "file": "shots.csv",
         "rows": [rows[s] for s in shots],
         "station": log.shot_station[shots[0]],
         "targets": [log.shot_target[s] for s in shots],
@@ -434,7 +450,7 @@ def solve_with_quality_control(
     state = _State(built, set(), solution, adjustment)
     removed: list[dict[str, object]] = []
     adapted: list[dict[str, object]] = []
-    linear_removals: list[tuple[dict[str, object], set[tuple[int, int]]]] = []
+    linear_removals: list[tuple[dict[str, object], set[Key]]] = []
     while snoop and state.adjustment.global_test.passed is False:
         if max_removals is not None and len(adapted) >= max_removals:
             break
@@ -442,21 +458,25 @@ def solve_with_quality_control(
         if tried is None:
             break
         kind, components, statistic, linear = tried
-        shot = components[0].shot
+        shot = components[0].shot  # None: a tie's part (no swap, no other shots of its target)
         q = len(components)
         critical = state.adjustment.critical_w**2 if kind == "component" else b_method_critical(q, alpha_w)
-        described = _describe(state, kind, [shot], statistic, q, critical)
+        described = (
+            _describe(state, kind, [shot], statistic, q, critical)
+            if shot is not None
+            else _describe_tie(components[0], statistic, critical)
+        )
         if kind == "component":
             described["component"] = components[0].component
         swap = None
-        if "swap" in hypotheses and _swap_possible(state, shot):
+        if "swap" in hypotheses and shot is not None and _swap_possible(state, shot):
             swap = _accepted_swap(state, shot, linear, method, alpha, alpha_w)
         if swap is not None:
             next_state, described = swap
         else:
             removed.extend(c.identity() for c in components)
             next_state = linear
-            linear_removals.append((described, {(c.shot, component_index(c.component)) for c in components}))
+            linear_removals.append((described, {c.key for c in components}))
         adapted.append(described)
         logger.info("DIA adapted %s", described)
         state = next_state
@@ -473,7 +493,7 @@ def solve_with_quality_control(
 
 def _verify_removals(
     state: _State,
-    removals: list[tuple[dict[str, object], set[tuple[int, int]]]],
+    removals: list[tuple[dict[str, object], set[Key]]],
     method: str,
     alpha: float,
     alpha_w: float,
@@ -505,9 +525,9 @@ def _verify_removals(
             )
 
 
-def _reinserted_statistic(adjustment: Adjustment, pairs: set[tuple[int, int]]) -> float:
+def _reinserted_statistic(adjustment: Adjustment, pairs: set[Key]) -> float:
     """w² of one re-inserted component, or the whole-shot T_q of a re-inserted shot."""
-    indices = [k for k, c in enumerate(adjustment.components) if (c.shot, component_index(c.component)) in pairs]
+    indices = [k for k, c in enumerate(adjustment.components) if c.key in pairs]
     if len(indices) == 1:
         w = adjustment.components[indices[0]].w
         return w * w if math.isfinite(w) else float("nan")

@@ -223,8 +223,13 @@ def histogram_figure(adjustment: Adjustment) -> HistogramFigure:
 
 def figures_of(solution: Solution, adjustment: Adjustment) -> tuple[PlanFigure, HistogramFigure]:
     """The report's two figures as data (:mod:`cpsgraph.io.report_worker` draws them beside the rest)."""
-    plan = plan_figure(solution, ellipses(solution), {c.shot for c in adjustment.suspected})
+    plan = plan_figure(solution, ellipses(solution), _flagged_shots(adjustment))
     return plan, histogram_figure(adjustment)
+
+
+def _flagged_shots(adjustment: Adjustment) -> set[int]:
+    """The log's shots of the flagged components (a tie's component has no shot)."""
+    return {c.shot for c in adjustment.suspected if c.shot is not None}
 
 
 def _format(x: float, unit_scale: float = 1.0, digits: int = 4) -> str:
@@ -406,7 +411,7 @@ def report_html(
     if figures is not None:
         plan, histogram = figures()
     else:
-        plan = plan_plot(solution, ellipse_of, {c.shot for c in adjustment.suspected})
+        plan = plan_plot(solution, ellipse_of, _flagged_shots(adjustment))
         histogram = residual_histogram(adjustment)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Adjustment report: {html.escape(source)}</title>
