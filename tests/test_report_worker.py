@@ -103,3 +103,29 @@ def test_cpsgraph_solve_with_a_failing_worker_writes_nothing(
             "trajectory.tum",
         ]
     )
+
+
+@pytest.mark.parametrize("limits", [None, (30, 50)])
+def test_the_legend_placed_once_is_the_legend_searched_each_time(
+    network, monkeypatch: pytest.MonkeyPatch, limits: tuple[int, int] | None
+) -> None:  # noqa: ANN001
+    """The plan's loc="best" legend searched once instead of at each of savefig's three layouts:
+    the same bytes, with everything drawn and decimated."""
+    _, solution, adjustment = network
+    if limits is not None:
+        monkeypatch.setattr(report, "MAX_PLOT_ELLIPSES", limits[0])
+        monkeypatch.setattr(report, "MAX_PLOT_SHOTS", limits[1])
+    plan, _ = report.figures_of(solution, adjustment)
+    once = report_figures.plan_png(plan)
+    searches: list[int] = []
+    original = report_figures._placed_once  # noqa: SLF001
+
+    def counted(legend) -> None:  # noqa: ANN001
+        search = legend._find_best_position  # noqa: SLF001
+        legend._find_best_position = lambda *a: searches.append(1) or search(*a)  # noqa: SLF001
+        original(legend)
+
+    monkeypatch.setattr(report_figures, "_placed_once", counted)
+    assert report_figures.plan_png(plan) == once and len(searches) == 1
+    monkeypatch.setattr(report_figures, "_placed_once", lambda legend: None)
+    assert report_figures.plan_png(plan) == once

@@ -94,9 +94,36 @@ def plan_png(plan: PlanFigure) -> str:
     axes.set_ylabel("north y (m)")
     axes.set_title(plan.title)
     draw_plan_labels(axes, plan.labels)
-    axes.legend(loc="best")
+    _placed_once(axes.legend(loc="best"))
     axes.grid(alpha=0.3)
     return _png(figure)
+
+
+def _placed_once(legend) -> None:  # noqa: ANN001 (a matplotlib Legend)
+    """A legend at loc="best" searches its place over every artist of the axes at each of savefig's
+    layouts (its tight bounding box draws the plan twice and measures it once: three searches, each
+    over every label, ellipse centre and marker; 0.1 s of a 1000-cycle plan).  The first search's
+    answer is one of the fixed locations; it is kept for the other two, which (the layout only
+    translated by the tight box) would find the same one: the same pixels
+    (tests/test_report_worker.py draws it both ways)."""
+    from matplotlib.transforms import Bbox
+
+    search = getattr(legend, "_find_best_position", None)
+    anchored = getattr(legend, "_get_anchored_bbox", None)
+    if search is None or anchored is None:  # another matplotlib: search each time
+        return
+    chosen: list[int] = []
+
+    def placed(width: float, height: float, renderer) -> tuple[float, float]:  # noqa: ANN001
+        box, parent = Bbox.from_bounds(0, 0, width, height), legend.get_bbox_to_anchor()
+        if chosen:
+            x, y = anchored(chosen[0], box, parent, renderer)
+            return x, y
+        x, y = search(width, height, renderer)
+        chosen.extend(i for i in range(1, len(legend.codes)) if tuple(anchored(i, box, parent, renderer)) == (x, y))
+        return x, y
+
+    legend._find_best_position = placed
 
 
 def _draw_ellipses(axes, plan: PlanFigure) -> None:  # noqa: ANN001 (matplotlib Axes)
