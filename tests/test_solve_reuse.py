@@ -30,12 +30,17 @@ def log():  # noqa: ANN201
 
 
 @pytest.fixture(scope="module")
-def blundered():  # noqa: ANN201
-    """A smaller network with one range blunder (the DIA and the M-estimator take many solves)."""
-    log = simulate(scenario(n_stops=6, children=THREE_CHILDREN, seed=5)).log
-    shots = log.shots_rae.copy()
+def small():  # noqa: ANN201
+    """A smaller network (the DIA and the M-estimator take many solves)."""
+    return simulate(scenario(n_stops=6, children=THREE_CHILDREN, seed=5)).log
+
+
+@pytest.fixture(scope="module")
+def blundered(small):  # noqa: ANN001, ANN201
+    """The smaller network with one range blunder."""
+    shots = small.shots_rae.copy()
     shots[BLUNDER_SHOT, 0] += 0.5
-    return replace(log, shots_rae=shots)
+    return replace(small, shots_rae=shots)
 
 
 def _gtsam_world(solution) -> dict[str, np.ndarray]:  # noqa: ANN001
@@ -96,9 +101,9 @@ def test_isam2_reads_the_same_elimination(log, monkeypatch) -> None:  # noqa: AN
         assert np.allclose(isam2.covariance(name), batch.covariance(name), rtol=1e-6, atol=1e-15), name
 
 
-def test_a_robust_solution_keeps_gtsams_marginals_of_its_own_graph(blundered) -> None:  # noqa: ANN001
+def test_a_robust_solution_keeps_gtsams_marginals_of_its_own_graph(small) -> None:  # noqa: ANN001
     """The robust graph weighs the shots by the M-estimator and the adjustment does not: no reuse."""
-    solution = solve_adjusted(blundered, robust="huber")
+    solution = solve_adjusted(small, robust="huber")
     assert not solution.marginals_from_adjustment
     assert _worst_relative(solution, _gtsam_world(solution)) < 1e-12
 
