@@ -61,8 +61,11 @@ LINKABLE = ("observations.csv", "estimates.csv", "relative_precision.csv")
 Ellipse = tuple[float, float, float]  # semi-major a (m), semi-minor b (m), direction (rad from east)
 
 
-def _number(x: float) -> str:
-    return repr(float(x)) if math.isfinite(x) else ""
+def _number(x: float) -> float | str:
+    """A finite number as a float (the writer spells it with ``repr``), an undefined one empty.  As a
+    float rather than its text: the writer's check of text cells (a ``-`` could start a formula) was
+    0.1 s of a 1000-cycle observations.csv."""
+    return float(x) if math.isfinite(x) else ""
 
 
 def observation_rows(adjustment: Adjustment) -> list[list[object]]:

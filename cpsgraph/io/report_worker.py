@@ -10,6 +10,7 @@ The outputs stay atomic and all-or-nothing: the worker only returns the PNGs; re
 here, inside the command's scratch folder, after them.  A worker that fails or dies is the command's
 error, one line (:class:`~cpsgraph.errors.OutputError`).  Where ``fork`` is not available (not Linux)
 the figures are drawn in this process, as before: the same bytes (tests/test_report_worker.py).
+``CPSGRAPH_FIGURE_WORKER=0`` draws them in this process on Linux too (to compare).
 """
 
 from __future__ import annotations
