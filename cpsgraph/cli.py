@@ -572,10 +572,10 @@ def export_gama_command(
 
 
 def _host_port(text: str, option: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise CpsError(f"{option} {text}: give HOST:PORT")
-    return host, int(port)
+    """HOST:PORT of ``live`` and ``sim-instrument`` options: one parser (cpsgraph.live.events)."""
+    from cpsgraph.live.events import host_port
+
+    return host_port(text, option)
 
 
 @app.command("live")
@@ -602,42 +602,31 @@ def live_command(
         Path | None,
         typer.Option("--config", help="live settings YAML (sigmas, test, odometry); default CAMPAIGN/live.yaml"),
     ] = None,
+    no_recording: Annotated[
+        bool, typer.Option("--no-recording", help="do not stream CAMPAIGN/live/recording.rrd")
+    ] = False,
+    rerun_url: Annotated[
+        str | None, typer.Option("--rerun", help="also stream to a rerun viewer: rerun+http://HOST:PORT/proxy")
+    ] = None,
 ) -> None:
     """Run a campaign live: robot events in, GeoCOM shots tested at the shot, journaled, answered (docs/live.md)."""
-    import socket
-
+    from cpsgraph.live.events import open_event_stream
     from cpsgraph.live.instrument import open_instrument
-    from cpsgraph.live.run import LiveRun, answer_to, read_plan, run_config
+    from cpsgraph.live.run import LiveRun, read_plan, run_config
 
-    config = run_config(campaign, settings, alpha=alpha, max_reshoots=reshoots, reshoot=False if no_reshoot else None)
+    live_settings = {"alpha": alpha, "max_reshoots": reshoots, "reshoot": False if no_reshoot else None}
+    config = run_config(
+        campaign, settings, live_settings, recording=False if no_recording else None, rerun_url=rerun_url
+    )
     robots = read_plan(plan) if plan is not None else None
     device = open_instrument(instrument, timeout_s=timeout)
-    stream = None
-    if events is not None:
-        if not events.startswith("tcp://"):
-            raise CpsError(f"--events {events}: give tcp://HOST:PORT")
-        try:
-            stream = socket.create_connection(_host_port(events[len("tcp://"):], "--events"), timeout=None)
-        except OSError as exc:
-            raise CpsError(f"--events {events}: cannot connect ({exc.strerror or exc})") from None
-        reader = stream.makefile("r", encoding="utf-8")
-        writer = stream.makefile("w", encoding="utf-8")
-        to_socket, to_stdout = answer_to(writer), answer_to(sys.stdout)
-
-        def answer(message: dict) -> None:  # the robots read them on the socket, the operator on stdout
-            to_socket(message)
-            to_stdout(message)
-
-        lines = reader
-    else:
-        lines, answer = sys.stdin, answer_to(sys.stdout)
-    run = LiveRun(campaign, device, answer, config, resume=resume, plan=robots)
+    stream = open_event_stream(events, sys.stdin, sys.stdout)
+    run = LiveRun(campaign, device, stream.answer, config, resume=resume, plan=robots)
     try:
-        run.run(lines)
+        run.run(stream.lines)
     finally:
         run.close()
-        if stream is not None:
-            stream.close()
+        stream.close()
     if not run.ended:
         _warn("warning: the event stream ended without an end event")
 

@@ -9,9 +9,14 @@ uniformly among the *testable* ones (both ends located before it: 60 of the 120)
 * ``direction``: +0.01 rad on the azimuth;
 * ``swap``: ATR locked onto the other standing prism: the shot holds the other child's measurement.
 
-The blunder is flagged when its innovation test fails at α.  Shots to a point never located before
-(the other 60) have no redundancy at the shot and are not testable; the per-stop global test sees them
-later.  The false re-shoot rate is the fraction of clean testable shots that fail.  Results split by
+Each trial is the whole LiveRun with re-shooting on (an instrument that re-measures with fresh
+noise).  *Flagged at the shot*: a re-shoot answered at the blundered shot's own measurement (its
+innovation test fails at α, or, at a new stop's first shot, the check measurement disagrees);
+*before the robots move*: any re-shoot of it (also implicated by a later shot of the stop); *kept
+out*: the log holds another measurement.  Shots to a point never located before (the other 60) have
+no redundancy at the shot and are not testable; the per-stop global test sees them later.  The false
+re-shoot rate: re-shoot answers of clean runs per clean testable shot (and the share of them re-shot
+at least once).  Results split by
 the shot's place at its stop: the *first* shot from a new stop is tested against the odometry
 prediction only, the *second* against odometry + the first shot.
 """
@@ -27,8 +32,9 @@ import numpy as np
 
 from cpsgraph.config import load_config
 from cpsgraph.geometry import predict_shot, wrap_angle
-from cpsgraph.live import LiveCampaign, LiveConfig
+from cpsgraph.live import LiveConfig
 from cpsgraph.live.instrument import Measurement
+from cpsgraph.live.replay import replay_log
 from cpsgraph.live.run import LiveRun, RunConfig
 from cpsgraph.sim.instrument_server import build_phases, write_control
 from cpsgraph.sim.scenario import ScenarioConfig
@@ -38,26 +44,9 @@ from cpsgraph.sim.simulate import simulate
 KINDS = ("range", "direction", "swap")
 
 
-def replay(log, alpha: float, blunder: tuple[int, np.ndarray] | None = None) -> list[tuple[int, bool, bool, int]]:
-    """(shot index, testable, passed, place at its stop) of every shot; the blunder replaces shot i's
-    measurement at the test, and the clean shot is absorbed (as a re-shoot would leave it)."""
-    live = LiveCampaign(log.control, LiveConfig(alpha=alpha))
-    odometry = {b: (a, f, left, d) for a, b, f, left, d in log.odometry}
-    current, place, out = None, 0, []
-    for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
-        if s != current:
-            if current is not None:
-                live.release_stop(current)
-            current, place = s, 0
-            live.add_attitude(s, *log.station_tilt[s])
-            if s in odometry:
-                live.add_odometry(odometry[s][0], s, *odometry[s][1:])
-        z = blunder[1] if blunder is not None and blunder[0] == i else log.shots_rae[i]
-        test = live.test_shot(s, t, z, log.shot_sigmas_rae[i])
-        out.append((i, test.testable, test.passed, place))
-        live.add_shot(s, t, log.shots_rae[i], log.shot_sigmas_rae[i])
-        place += 1
-    return out
+def replay(log, alpha: float) -> list[tuple[int, bool, bool, int]]:
+    """(shot index, testable, passed, place at its stop) of every clean shot (cpsgraph.live.replay)."""
+    return [(r.index, r.test.testable, r.test.passed, r.place) for r in replay_log(log, LiveConfig(alpha=alpha))]
 
 
 def blundered(log, i: int, kind: str) -> np.ndarray | None:
@@ -146,9 +135,9 @@ def study(trials: int, alpha: float) -> dict:
     config = load_config(builtin_scenario_path("default"), ScenarioConfig)
     rng = np.random.default_rng(2026)
     result: dict = {"alpha": alpha, "trials": trials}
-    clean_reshoots = clean_testable = 0
+    clean_reshoots = clean_reshot = clean_testable = 0
     for kind in KINDS:
-        counts = {"first": [0, 0, 0], "later": [0, 0, 0]}  # [at the shot, at the stop, n]
+        counts = {"first": [0, 0, 0, 0], "later": [0, 0, 0, 0]}  # [at the shot, kept out, n, before the move]
         for trial in range(trials):
             campaign = simulate(config, seed=1000 + trial)
             log = campaign.log
@@ -157,6 +146,7 @@ def study(trials: int, alpha: float) -> dict:
                 answers, _ = live_run(campaign, alpha, None, trial)
                 clean_testable += sum(r[1] for r in clean)
                 clean_reshoots += sum(a["answer"] == "reshoot" for a in answers)
+                clean_reshot += len({(a["station"], a["target"]) for a in answers if a["answer"] == "reshoot"})
             testable = [r for r in clean if r[1]]
             i, _, _, place = testable[int(rng.integers(len(testable)))]
             z = blundered(log, i, kind)
@@ -169,21 +159,33 @@ def study(trials: int, alpha: float) -> dict:
                 a["answer"] == "reshoot" and a["station"] == station and a["target"] == target and "statistic" in a
                 for a in answers
             )
+            # a re-shoot of it (at its test, or implicated by a later shot of the stop): the robots stand
+            before_move = any(
+                a["answer"] == "reshoot" and a["station"] == station and a["target"] == target for a in answers
+            )
             key = "first" if place == 0 else "later"
             counts[key][0] += int(at_shot)
             counts[key][1] += int(kept_out)
             counts[key][2] += 1
+            counts[key][3] += int(before_move)
             del logged
         n = sum(c[2] for c in counts.values())
         result[kind] = {
             "flagged_at_the_shot": sum(c[0] for c in counts.values()) / n,
+            "flagged_before_the_robots_move": sum(c[3] for c in counts.values()) / n,
             "kept_out_of_the_log": sum(c[1] for c in counts.values()) / n,
             **{
-                f"{k}_shot_of_stop": {"n": c[2], "at_the_shot": c[0] / max(c[2], 1), "kept_out": c[1] / max(c[2], 1)}
+                f"{k}_shot_of_stop": {
+                    "n": c[2],
+                    "at_the_shot": c[0] / max(c[2], 1),
+                    "before_the_move": c[3] / max(c[2], 1),
+                    "kept_out": c[1] / max(c[2], 1),
+                }
                 for k, c in counts.items()
             },
         }
-    result["false_reshoot_rate"] = clean_reshoots / clean_testable
+    result["false_reshoot_rate"] = clean_reshoots / clean_testable  # re-shoot answers (a shot re-shot twice: 2)
+    result["clean_shots_reshot"] = clean_reshot / clean_testable  # shots re-shot at least once
     result["clean_testable_shots"] = clean_testable
     return result
 

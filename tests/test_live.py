@@ -20,6 +20,7 @@ import pytest
 from cpsgraph.campaign.log import read_log
 from cpsgraph.config import load_config
 from cpsgraph.estimation.solve import solve
+from cpsgraph.geometry import predict_shot, wrap_angle, yaw_of
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.scenarios import builtin_scenario_path
 from cpsgraph.sim.simulate import simulate
@@ -97,6 +98,35 @@ def test_live_default_equals_simulate_and_batch(tmp_path, reference):
     shot = next(a for a in answers if a["answer"] == "shot" and a["innovation"]["testable"])
     cov = np.array(shot["estimate"][shot["station"]]["covariance"])
     assert cov.shape == (4, 4) and np.all(np.linalg.eigvalsh(cov) > 0)
+    _check_recording(tmp_path / "camp" / "live" / "recording.rrd", batch, log, answers)
+
+
+def _check_recording(path: Path, batch, log, answers) -> None:
+    """The streamed recording is readable and holds every stop (origin-shifted: stored + origin is the
+    world position; the stop as released, within 5 mm of the final batch solve), its 3-sigma ellipsoid
+    and one flag line per flagged shot."""
+    import rerun as rr
+
+    from cpsgraph.io.recording import read_recording_origin
+
+    origin, _ = read_recording_origin(path)
+    columns: dict[str, dict[str, list]] = {}
+    for chunk in rr.chunk.RrdReader(path).stream():
+        table = chunk.to_record_batch()
+        entity = columns.setdefault(str(chunk.entity_path), {})
+        for name in table.schema.names:
+            if name in ("log_time", "RecordingInfo:start_time"):  # nanosecond timestamps pyarrow cannot convert
+                continue
+            entity.setdefault(name, []).extend(table.column(name).to_pylist())
+    for name in log.stations:
+        stored = np.array(columns[f"/world/stops/{name}"]["Transform3D:translation"][-1][0])
+        assert np.linalg.norm(stored + origin - batch.position(name)) < 5e-3
+        half = np.array(columns[f"/world/covariance/{name}"]["Ellipsoids3D:half_sizes"][-1][0])
+        sigma = np.sqrt(np.linalg.eigvalsh(batch.covariance(name)[:3, :3]))
+        assert np.all(half > 0) and 0.5 < np.max(half) / (3 * np.max(sigma)) < 2.0
+    flags = {line[0] for line in columns.get("/world/flags", {}).get("TextLog:text", [])}
+    flagged = {f"{a['station']} -> {a['target']}" for a in answers if a["answer"] == "shot" and a["flagged"]}
+    assert {f.split(":")[0] for f in flags} == flagged
 
 
 def test_live_indoor_hall_in_its_scene(tmp_path):
@@ -181,30 +211,55 @@ def test_instrument_faults_are_retried_and_never_logged(tmp_path, reference):
     _same_shots(read_log(tmp_path / "camp" / "log"), reference.log)
 
 
-def test_blunder_reshot_and_kept_out(tmp_path, reference):
-    """A +0.5 m range blunder on a shot to a located point fails the innovation test, is re-shot, and
-    the log holds the re-measurement (near the truth); the blunder is in live/rejected.csv only."""
+def _measurement_numbers(log) -> tuple[list[int], set[int]]:
+    """The GeoCOM measurement number of each shot of a clean live run with re-shooting on: one per
+    shot, plus the check measurement after an odometry-placed stop's first shot to a located point
+    (those shots: the second set)."""
+    odometry = {b for _, b, *_ in log.odometry}
+    located: set[str] = set()
+    checked: set[str] = set()
+    numbers, checks, n = [], set(), 0
+    for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
+        n += 1
+        numbers.append(n)
+        if s in odometry and s not in checked and t in located:
+            checked.add(s)
+            checks.add(i)
+            n += 1
+        located.add(t)
+    return numbers, checks
+
+
+@pytest.mark.parametrize("kind", ["range", "direction"])
+def test_blunder_reshot_and_kept_out(tmp_path, reference, kind):
+    """A blunder flagged at the shot, re-shot, and the log holds the re-measurement (near the truth);
+    the blunder is in live/rejected.csv only.  +0.5 m range: on a later shot of a stop (its innovation
+    test fails); +0.01 rad direction: on a new stop's first shot to a located point, which the
+    odometry's ~0.02 rad yaw cannot test: the check measurement disagrees."""
     log = reference.log
+    numbers, checks = _measurement_numbers(log)
     located: set[str] = set()
     index = None
-    for i, t in enumerate(log.shot_target):  # a shot whose target an earlier stop located, after a few stops
-        if t in located and i > 20 and log.shot_station[i] == log.shot_station[i - 1]:
+    for i, t in enumerate(log.shot_target):  # after a few stops
+        later = t in located and log.shot_station[i] == log.shot_station[i - 1] and i not in checks
+        if i > 20 and (later if kind == "range" else i in checks):
             index = i
             break
         located.add(t)
-    sim = Sim(tmp_path / "camp", "--fault", f"range@{index + 1}")
+    sim = Sim(tmp_path / "camp", "--fault", f"{kind}@{numbers[index]}")
     try:
         code, answers, err = sim.live(tmp_path / "camp")
     finally:
         sim.close()
     assert code == 0, err
     station, target = log.shot_station[index], log.shot_target[index]
-    reshoots = [a for a in answers if a["answer"] == "reshoot"]
+    reshoots = [a for a in answers if a["answer"] == "reshoot" and "statistic" in a]  # at the shot itself
     assert any(a["station"] == station and a["target"] == target for a in reshoots)
     live_log = read_log(tmp_path / "camp" / "log")
     assert live_log.shot_station == log.shot_station and live_log.shot_target == log.shot_target
-    truth_range = np.linalg.norm(reference.p_world_point[target] - reference.T_world_station[station].translation())
-    assert abs(live_log.shots_rae[index, 0] - truth_range) < 0.05
+    truth = reference.T_world_station[station]
+    r, az, _ = predict_shot(truth.translation(), yaw_of(truth.rotation().matrix()), reference.p_world_point[target])
+    assert abs(live_log.shots_rae[index, 0] - r) < 0.05 and abs(wrap_angle(live_log.shots_rae[index, 1] - az)) < 1e-3
     rejected = (tmp_path / "camp" / "live" / "rejected.csv").read_text().splitlines()
     assert any(line.startswith(f"{station},{target},") for line in rejected[1:])
 
@@ -214,27 +269,14 @@ def test_innovation_statistic_is_chi2(reference):
     follows χ²(3) where the prediction rests on shots (a stop's later shots): mean 3 within 4 standard
     errors over 8 seeded campaigns (Monte Carlo).  Against the odometry alone (a stop's first shot) the
     assumed odometry sigmas are wider than the simulated slip: the mean is below 3 (conservative)."""
-    from cpsgraph.live import LiveCampaign
+    from cpsgraph.live.replay import replay_log
 
     later, first = [], []
     config = load_config(builtin_scenario_path("default"), ScenarioConfig)
     for seed in range(8):
-        log = simulate(config, seed=seed).log
-        live = LiveCampaign(log.control)
-        odometry = {b: (a, f, left, d) for a, b, f, left, d in log.odometry}
-        current, place = None, 0
-        for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
-            if s != current:
-                if current is not None:
-                    live.release_stop(current)
-                current, place = s, 0
-                live.add_attitude(s, *log.station_tilt[s])
-                if s in odometry:
-                    live.add_odometry(odometry[s][0], s, *odometry[s][1:])
-            record = live.add_shot(s, t, log.shots_rae[i], log.shot_sigmas_rae[i])
-            if record.innovation.testable:
-                (first if place == 0 else later).append(record.innovation.statistic)
-            place += 1
+        for shot in replay_log(simulate(config, seed=seed).log):
+            if shot.test.testable:
+                (first if shot.place == 0 else later).append(shot.test.statistic)
     later, first = np.array(later), np.array(first)
     assert len(later) >= 200 and len(first) >= 200
     assert abs(later.mean() - 3.0) < 4 * math.sqrt(6.0 / len(later))

@@ -72,6 +72,11 @@ class LiveConfig(StrictModel):
     alpha: float = Field(0.01, gt=0.0, lt=0.5, description="significance level of the innovation test")
     max_reshoots: int = Field(2, ge=0, description="re-measurements of a failing shot before it is given up")
     reshoot: bool = Field(True, description="False: every shot enters as measured (flagged if it fails)")
+    # A direction blunder on a new stop's first shot hides in the odometry's ~0.02 rad yaw: measured
+    # (experiments/live_blunders.py) 3 % of 0.01 rad blunders flagged at that shot without the check.
+    check_first_shot: bool = Field(
+        True, description="measure a new stop's first shot to a located point twice (with reshoot on)"
+    )
     total_station: TotalStationConfig = Field(default_factory=TotalStationConfig)
     attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
     odometry: OdometryPredictionConfig = Field(default_factory=OdometryPredictionConfig)
@@ -509,6 +514,14 @@ class LiveCampaign:
     def placed_by_odometry(self, station: str) -> bool:
         """The stop's estimate still leans on its odometry (fewer than two shots to located points)."""
         return station in self._odometry_factor and self._tied.get(station, 0) < 2
+
+    def position(self, name: str) -> FloatArray:
+        """The current xyz of a located stop or point (one key: no O(n) estimate)."""
+        if name not in self.keys:
+            raise GraphError(f"unknown stop or point {name!r} (not located yet)")
+        if name in self.tilt:
+            return np.asarray(self._pose(self.keys[name]).translation(), float)
+        return self._point(self.keys[name])
 
     def station_pose(self, station: str) -> tuple[FloatArray, float] | None:
         """Estimated (xyz, yaw) of a stop (odometry-predicted while new), None if not placed."""

@@ -86,3 +86,57 @@ def parse_event(line: str, number: int) -> Event:
             raise EventRefused(f"{where}: approx_xyz_m must be [x, y, z]")
         event.approx_xyz_m = tuple(_number({"v": v}, "v", where + " approx_xyz_m") for v in approx)  # type: ignore[assignment]
     return event
+
+
+def host_port(text: str, option: str) -> tuple[str, int]:
+    """``HOST:PORT`` of a command-line option (``--listen``, ``--robots``, ``--events tcp://...``)."""
+    from cpsgraph.errors import CpsError
+
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise CpsError(f"{option} {text}: give HOST:PORT")
+    return host, int(port)
+
+
+@dataclass
+class EventStream:
+    """The robots' events in (lines) and the live run's answers out (JSON lines)."""
+
+    lines: object  # an iterable of str
+    answer: object  # Callable[[dict], None]
+    close: object  # Callable[[], None]
+
+
+def open_event_stream(url: str | None, stdin, stdout) -> EventStream:
+    """``tcp://HOST:PORT`` (the live run connects; answers go back on the socket and to ``stdout``),
+    or None: events on ``stdin``, answers on ``stdout``."""
+    import socket
+
+    from cpsgraph.errors import CpsError
+
+    to_stdout = answer_lines(stdout)
+    if url is None:
+        return EventStream(stdin, to_stdout, lambda: None)
+    if not url.startswith("tcp://"):
+        raise CpsError(f"--events {url}: give tcp://HOST:PORT")
+    try:
+        sock = socket.create_connection(host_port(url[len("tcp://") :], "--events"), timeout=None)
+    except OSError as exc:
+        raise CpsError(f"--events {url}: cannot connect ({exc.strerror or exc})") from None
+    to_socket = answer_lines(sock.makefile("w", encoding="utf-8"))
+
+    def answer(message: dict) -> None:  # the robots read them on the socket, the operator on stdout
+        to_socket(message)
+        to_stdout(message)
+
+    return EventStream(sock.makefile("r", encoding="utf-8"), answer, sock.close)
+
+
+def answer_lines(stream):
+    """An answer callback writing each message as one flushed JSON line."""
+
+    def write(message: dict) -> None:
+        stream.write(json.dumps(message) + "\n")
+        stream.flush()
+
+    return write

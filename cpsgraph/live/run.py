@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from cpsgraph.live.campaign import Innovation, LiveCampaign, LiveConfig
 from cpsgraph.live.events import Event, EventRefused, parse_event
 from cpsgraph.live.instrument import Instrument, InstrumentError, azimuth_from_hz, hz_from_azimuth
 from cpsgraph.live.journal import Journal
+from cpsgraph.live.recording import RECORDING, LiveRecording
 
 logger = logging.getLogger(__name__)
 PARENT = "parent"
@@ -43,24 +43,27 @@ class RunConfig(StrictModel):
     # 13 m sight up to ~0.05 rad (2 sigma) off; ATR's search covers a wider window at such stops.
     new_stop_window_rad: float = Field(0.2, gt=0.0, le=1.0, description="ATR search window at a stop odometry placed")
     fsync: bool = True
+    recording: bool = Field(True, description="stream CAMPAIGN/live/recording.rrd (rerun) while the campaign runs")
+    rerun_url: str | None = Field(None, description="also stream to this rerun viewer (rerun+http://HOST:PORT/proxy)")
 
 
 SETTINGS = "live.yaml"
 
 
-def run_config(campaign_dir: Path, path: Path | None = None, **overrides) -> RunConfig:
-    """The live settings: ``path``, else ``CAMPAIGN/live.yaml`` if there is one, else the defaults; the
-    ``overrides`` (LiveConfig fields given on the command line; None: not given) replace the file's."""
+def run_config(campaign_dir: Path, path: Path | None = None, live: dict | None = None, **run) -> RunConfig:
+    """The live settings: ``path``, else ``CAMPAIGN/live.yaml`` if there is one, else the defaults;
+    ``live`` (LiveConfig fields) and ``run`` (RunConfig fields) given on the command line replace the
+    file's (None: not given)."""
     from cpsgraph.config import load_config
 
     if path is None and (Path(campaign_dir) / SETTINGS).is_file():
         path = Path(campaign_dir) / SETTINGS
     config = load_config(path, RunConfig) if path is not None else RunConfig()
-    given = {k: v for k, v in overrides.items() if v is not None}
-    if not given:
-        return config
-    live = LiveConfig.model_validate({**config.live.model_dump(), **given})
-    return config.model_copy(update={"live": live})
+    given_live = {k: v for k, v in (live or {}).items() if v is not None}
+    given_run = {k: v for k, v in run.items() if v is not None}
+    if given_live:
+        given_run["live"] = LiveConfig.model_validate({**config.live.model_dump(), **given_live})
+    return RunConfig.model_validate({**config.model_dump(), **given_run}) if given_run else config
 
 
 @dataclass
@@ -114,9 +117,18 @@ class LiveRun:
         self.refused = 0
         self.ended = False
         if resume:
+            self.recording = self._open_recording(control)
             self._replay()
         else:
             self.journal.create()
+            self.recording = self._open_recording(control)
+
+    def _open_recording(self, control) -> LiveRecording | None:
+        """A fresh recording (a resumed run logs the replayed stops again: the file is whole after it)."""
+        if not self.config.recording:
+            return None
+        path = self.journal.live_dir / RECORDING
+        return LiveRecording(path, [c.xyz_m for c in control.values()], self.config.rerun_url)
 
     # ------------------------------------------------------------------ resume
 
@@ -129,6 +141,7 @@ class LiveRun:
             if s != current:
                 if current is not None:
                     self.live.release_stop(current)
+                    self._record(current)
                 current = s
                 roll, pitch, sigma = tilt[s]
                 self.live.add_attitude(s, roll, pitch, sigma)
@@ -286,6 +299,7 @@ class LiveRun:
             released["next"] = nxt
         self.journal.sync_sidecars()
         self._snapshot(station)
+        self._record(station)
         self.answer(released)
 
     def _next_stops(self) -> dict[str, str]:
@@ -346,6 +360,16 @@ class LiveRun:
                 )
                 return
             test = self.live.test_shot(station, target, z)
+            if attempt == 1 and test.passed and cfg.reshoot and cfg.check_first_shot and self._first_of_new_stop(
+                station, target
+            ):
+                check = self._check_measurement(station, target, aim, z)
+                if check is None:
+                    return
+                if check:
+                    failing.extend(check)
+                    continue
+                start = time.perf_counter()
             confirmed = any(_agree(z, f, self.live, cfg.alpha) for f in failing)
             if confirmed and self._implicates_provisional(station, target, z, attempt, start):
                 return
@@ -373,6 +397,46 @@ class LiveRun:
                 "reason": f"{cfg.max_reshoots + 1} measurements failed the innovation test and none confirmed another",
             }
         )
+
+    def _first_of_new_stop(self, station: str, target: str) -> bool:
+        """The stop's first shot to a located point while only odometry places the stop: its test sees
+        the range but hardly the direction (the odometry's yaw is good to ~0.02 rad)."""
+        return (
+            self.live.placed_by_odometry(station)
+            and self.live.tied_shots(station) == 0
+            and target in self.live.keys
+        )
+
+    def _check_measurement(
+        self, station: str, target: str, aim: tuple[float, float], z: np.ndarray
+    ) -> list[np.ndarray] | None:
+        """A second measurement of a new stop's first shot (the crew's check at a new setup): agreeing
+        with the first (their difference within χ²(3) of 2R at α): [] (the first enters as it is);
+        disagreeing: both kept out, "re-shoot" answered, and a third measurement decides ([z, z2]);
+        an instrument fault: None (answered)."""
+        cfg = self.config.live
+        try:
+            m = self.instrument.measure(aim[0], aim[1], self._window(station))
+        except InstrumentError as exc:
+            self.answer({"answer": "fault", "station": station, "target": target, "reason": str(exc)})
+            return None
+        z2 = np.array([m.slope_m, azimuth_from_hz(m.hz_rad), math.pi / 2 - m.v_rad])
+        statistic = _disagreement(z, z2, self.live)
+        if statistic <= chi2.ppf(1.0 - cfg.alpha, 3):
+            return []
+        for x in (z, z2):
+            self.journal.rejected(station, target, x, statistic, "check measurement at a new stop disagrees")
+        self.answer(
+            {
+                "answer": "reshoot",
+                "station": station,
+                "target": target,
+                "statistic": statistic,
+                "p_value": float(chi2.sf(statistic, 3)),
+                "reason": "the check measurement at a new stop disagrees with the first",
+            }
+        )
+        return [z, z2]
 
     def _implicates_provisional(self, station: str, target: str, z: np.ndarray, attempt: int, start: float) -> bool:
         """A failing shot confirmed by its re-measurement, while the stop's first shot is provisional:
@@ -434,13 +498,7 @@ class LiveRun:
         start: float,
         may_wait: bool = True,
     ) -> None:
-        provisional = (
-            may_wait
-            and self.config.live.reshoot
-            and self.live.placed_by_odometry(station)
-            and self.live.tied_shots(station) == 0
-            and target in self.live.keys
-        )
+        provisional = may_wait and self.config.live.reshoot and self._first_of_new_stop(station, target)
         if self.provisional is not None and self.provisional.record.station == station:
             self._flush_provisional()
         sig = self.live._sigmas(z, None)
@@ -478,6 +536,8 @@ class LiveRun:
         if self.parent_stop is not None:
             self._release_estimate(self.parent_stop)
         self._snapshot(self.parent_stop, final=True)
+        if self.recording is not None:
+            self.recording.trajectory(np.array([self.live.position(n) for n in self.live.stations]).reshape(-1, 3))
         self.answer(
             {
                 "answer": "end",
@@ -512,9 +572,26 @@ class LiveRun:
         }
         atomic_write_json(self.dir / LIVE_JSON, data)
 
+    def _record(self, station: str | None) -> None:
+        """The stop into the streamed recording: pose, 3-sigma ellipsoid, its shots and their flags."""
+        if self.recording is None or station not in self.live.keys:
+            return
+        xyz, yaw, cov = self.live.estimate(station)
+        shots = []
+        for record in reversed(self.live.shots):  # the stop's shots are the last ones
+            if record.station != station:
+                break
+            shots.append((record.target, record.flagged))
+        shots.reverse()
+        targets = {t: self.live.position(t) for t, _ in shots if t in self.live.keys}
+        self.recording.stop(station, xyz, yaw, cov[:3, :3], targets, shots)
+
     def close(self) -> None:
         self.journal.close()
         self.instrument.close()
+        if self.recording is not None:
+            self.recording.close()
+            self.recording = None
 
 
 def _estimate(live: LiveCampaign, name: str) -> dict:
@@ -522,12 +599,17 @@ def _estimate(live: LiveCampaign, name: str) -> dict:
     return {"xyz_m": [float(v) for v in xyz], "yaw_rad": yaw, "covariance": np.asarray(cov).tolist()}
 
 
-def _agree(z: np.ndarray, previous: np.ndarray, live: LiveCampaign, alpha: float) -> bool:
-    """Two measurements of one shot agree: their difference within χ²(3) of its covariance 2R."""
+def _disagreement(z: np.ndarray, previous: np.ndarray, live: LiveCampaign) -> float:
+    """χ²(3) statistic of two measurements of one shot: their difference against its covariance 2R."""
     d = z - previous
     d[1] = wrap_angle(d[1])
     sig = live._sigmas(z, None)
-    return bool(float(np.sum(d**2 / (2.0 * sig**2))) <= chi2.ppf(1.0 - alpha, 3))
+    return float(np.sum(d**2 / (2.0 * sig**2)))
+
+
+def _agree(z: np.ndarray, previous: np.ndarray, live: LiveCampaign, alpha: float) -> bool:
+    """Two measurements of one shot agree: their difference within χ²(3) of its covariance 2R."""
+    return bool(_disagreement(z, previous, live) <= chi2.ppf(1.0 - alpha, 3))
 
 
 def _fmt(x: float) -> str:
@@ -592,17 +674,3 @@ def read_plan(path: Path) -> dict[str, list[str]]:
 def batch_check(campaign_dir: Path) -> CampaignLog:
     """The journal read back as a log (the check that it is one)."""
     return read_log(campaign_dir / "log")
-
-
-def answer_to(stream) -> Callable[[dict], None]:
-    import json
-
-    def write(message: dict) -> None:
-        stream.write(json.dumps(message) + "\n")
-        stream.flush()
-
-    return write
-
-
-def stdout_answers() -> Callable[[dict], None]:
-    return answer_to(sys.stdout)
