@@ -535,6 +535,8 @@ class LiveRun:
     def _end(self) -> None:
         if self.parent_stop is not None:
             self._release_estimate(self.parent_stop)
+        if self.live.keys:
+            self.live.finish()
         self._snapshot(self.parent_stop, final=True)
         if self.recording is not None:
             self.recording.trajectory(np.array([self.live.position(n) for n in self.live.stations]).reshape(-1, 3))
