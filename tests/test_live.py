@@ -230,38 +230,43 @@ def _measurement_numbers(log) -> tuple[list[int], set[int]]:
     return numbers, checks
 
 
-@pytest.mark.parametrize("kind", ["range", "direction"])
-def test_blunder_reshot_and_kept_out(tmp_path, reference, kind):
-    """A blunder flagged at the shot, re-shot, and the log holds the re-measurement (near the truth);
-    the blunder is in live/rejected.csv only.  +0.5 m range: on a later shot of a stop (its innovation
-    test fails); +0.01 rad direction: on a new stop's first shot to a located point, which the
-    odometry's ~0.02 rad yaw cannot test: the check measurement disagrees."""
+def test_blunders_reshot_at_the_shot_and_kept_out(tmp_path, reference):
+    """Two blunders in one live run, each flagged at the shot, re-shot, and the log holds the
+    re-measurement (near the truth); the blunders are in live/rejected.csv only.  +0.01 rad direction
+    on a new stop's first shot to a located point (the odometry's ~0.02 rad yaw cannot test it: the
+    check measurement disagrees); +0.5 m range on a later shot of a later stop (its innovation test)."""
     log = reference.log
     numbers, checks = _measurement_numbers(log)
-    located: set[str] = set()
-    index = None
-    for i, t in enumerate(log.shot_target):  # after a few stops
-        later = t in located and log.shot_station[i] == log.shot_station[i - 1] and i not in checks
-        if i > 20 and (later if kind == "range" else i in checks):
-            index = i
-            break
-        located.add(t)
-    sim = Sim(tmp_path / "camp", "--fault", f"{kind}@{numbers[index]}")
+    direction = min(i for i in checks if i > 20)
+    ranged = next(  # a later shot of a later stop, to a point located before it
+        i
+        for i in range(direction + 1, log.n_shots)
+        if log.shot_station[i] != log.shot_station[direction]
+        and log.shot_station[i] == log.shot_station[i - 1]
+        and i not in checks
+        and log.shot_target[i] in set(log.shot_target[:i])
+    )
+    # the direction blunder's disagreement costs one more measurement (the third) before the range one
+    faults = ["--fault", f"direction@{numbers[direction]}", "--fault", f"range@{numbers[ranged] + 1}"]
+    sim = Sim(tmp_path / "camp", *faults)
     try:
         code, answers, err = sim.live(tmp_path / "camp")
     finally:
         sim.close()
     assert code == 0, err
-    station, target = log.shot_station[index], log.shot_target[index]
-    reshoots = [a for a in answers if a["answer"] == "reshoot" and "statistic" in a]  # at the shot itself
-    assert any(a["station"] == station and a["target"] == target for a in reshoots)
     live_log = read_log(tmp_path / "camp" / "log")
     assert live_log.shot_station == log.shot_station and live_log.shot_target == log.shot_target
-    truth = reference.T_world_station[station]
-    r, az, _ = predict_shot(truth.translation(), yaw_of(truth.rotation().matrix()), reference.p_world_point[target])
-    assert abs(live_log.shots_rae[index, 0] - r) < 0.05 and abs(wrap_angle(live_log.shots_rae[index, 1] - az)) < 1e-3
     rejected = (tmp_path / "camp" / "live" / "rejected.csv").read_text().splitlines()
-    assert any(line.startswith(f"{station},{target},") for line in rejected[1:])
+    for index in (direction, ranged):
+        station, target = log.shot_station[index], log.shot_target[index]
+        at_shot = [a for a in answers if a["answer"] == "reshoot" and "statistic" in a]  # at the shot itself
+        assert any(a["station"] == station and a["target"] == target for a in at_shot)
+        truth = reference.T_world_station[station]
+        p = reference.p_world_point[target]
+        r, az, _ = predict_shot(truth.translation(), yaw_of(truth.rotation().matrix()), p)
+        assert abs(live_log.shots_rae[index, 0] - r) < 0.05
+        assert abs(wrap_angle(live_log.shots_rae[index, 1] - az)) < 1e-3
+        assert any(line.startswith(f"{station},{target},") for line in rejected[1:])
 
 
 def test_innovation_statistic_is_chi2(reference):
