@@ -349,6 +349,9 @@ def map_command(
     executor: Annotated[
         str, typer.Option("--executor", help="who merges the voxel map's tiles: local (here) | ray (RAY_ADDRESS)")
     ] = "local",
+    copc: Annotated[
+        bool, typer.Option("--copc", help="also map.copc.laz: map.laz's points in an octree (Potree, QGIS, PDAL)")
+    ] = False,
 ) -> None:
     """Solve a campaign, put every scan into the world: map.ply/.laz, trajectory, recording.rrd, summary.json."""
     from cpsgraph.pipeline import map_campaign
@@ -362,6 +365,7 @@ def map_command(
         refine=refine,
         overwrite=overwrite,
         tile_executor=tile_executor(executor),
+        copc=copc,
     )
     _print(
         f"{s['name']}: {s['n_scans']} scans, {s['n_stops']} stops, {s['n_map_points']} map points "
@@ -375,7 +379,11 @@ def map_command(
         )
     adjustment = s["adjustment"]
     _print(f"{len(adjustment['suspected'])} shot component(s) flagged (report.html)")
-    _print(f"wrote {out}: map.ply, map.laz, map.e57, trajectory_estimate.tum, summary.json, report.html, recording.rrd")
+    copc_file = ", map.copc.laz" if copc else ""
+    _print(
+        f"wrote {out}: map.ply, map.laz{copc_file}, map.e57, trajectory_estimate.tum, summary.json, report.html, "
+        "recording.rrd"
+    )
     _print(f"open the recording: rerun {out / 'recording.rrd'}", highlight=False, soft_wrap=True)
     _exit_on_test(adjustment)
 

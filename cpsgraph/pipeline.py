@@ -631,9 +631,11 @@ def map_campaign(
     progress: bool | None = None,
     overwrite: bool = False,
     tile_executor: Any = None,
+    copc: bool = False,
 ) -> dict[str, Any]:
     """``cpsgraph map CAMPAIGN --out DIR``: read, validate, map; DIR is written whole or not at all
-    (refused when not empty unless ``overwrite``; never the campaign folder or inside it)."""
+    (refused when not empty unless ``overwrite``; never the campaign folder or inside it).  ``copc``:
+    also ``map.copc.laz``, map.laz's points in an octree (:mod:`cpsgraph.io.copc`)."""
     campaign_dir, out_dir = Path(campaign_dir), Path(out_dir)
     campaign_abs, out_abs = campaign_dir.resolve(), out_dir.resolve()
     if out_abs == campaign_abs or campaign_abs in out_abs.parents or out_abs in campaign_abs.parents:
@@ -643,6 +645,10 @@ def map_campaign(
     options = map_options(folder, method, landmarks, refine)
     with atomic_output_dir(out_dir, overwrite, inputs=[campaign_dir]) as scratch, named_as_output(scratch, out_dir):
         summary = map_into(folder, scratch, options, progress, tile_executor=tile_executor)
+        if copc:
+            from cpsgraph.io.copc import COPC_FILE, write_copc
+
+            write_copc(scratch / "map.laz", scratch / COPC_FILE)
         check_stop()  # the last moment a swallowed signal can keep the output from appearing
         return summary
 
