@@ -97,10 +97,11 @@ def test_copc_nodes_lie_in_their_cubes(copc_file: tuple[Path, Path]) -> None:
 def test_map_copc_writes_map_copc_laz(tmp_path: Path) -> None:
     """``cpsgraph map --copc``: map.copc.laz beside map.laz, with its points; without --copc, none."""
     import laspy
-    from helpers import run_cli
     from test_experiments import EXPERIMENTS, reduced_data
 
     from cpsgraph.studies.mapping_run import run_mapping
+
+    from helpers import run_cli
 
     run_mapping(reduced_data("indoor_hall", 2), EXPERIMENTS / "indoor_hall.yaml", tmp_path / "run", progress=False)
     assert run_cli("map", str(tmp_path / "run"), "--out", str(tmp_path / "map"), "--copc") in (0, 3)
