@@ -11,9 +11,9 @@ depth ``d`` gives every point of the map at a spacing of ``cube / (NODE_GRID 2^d
 together give every point of ``map.laz`` exactly once, with the same coordinates (the same scale and
 offset: the same integers), attributes, point format (6, or 7 with colour) and CRS.
 
-Memory: ``map.laz`` is read whole (its point records, 30 or 36 bytes a point, plus ~40 bytes a point of
-node keys while sorting: ~0.45 GB for the indoor hall's 6 M points), unlike the streamed map stage;
-``--copc`` is for maps that fit (docs/scale.md).
+Memory: ``map.laz`` is read whole and sorted by node, unlike the streamed map stage (measured: a peak
+of 1.1 GB RSS and 12 s for the indoor hall's 6.0 M points, laspy's read alone 0.26 GB); ``--copc`` is
+for maps that fit (docs/scale.md).
 """
 
 from __future__ import annotations
