@@ -22,7 +22,8 @@ from cpsgraph.geometry import FloatArray
 from cpsgraph.sim.error_sources import measurable
 from cpsgraph.sim.scenario import ErrorSourcesConfig, InstrumentsConfig
 from cpsgraph.studies.planner.config import ObjectiveConfig, RobotsConfig
-from cpsgraph.studies.planner.objective import cycle_covariances, cycle_score
+from cpsgraph.studies.planner.objective import cycle_covariances, cycle_maps, cycle_score
+from cpsgraph.studies.planner.systematics import carried_sources, carry, with_shifts
 
 logger = logging.getLogger(__name__)
 
@@ -160,6 +161,9 @@ def _per_cycle(
     Sigma = np.zeros((4, 4))
     covariances = [Sigma]
     children: list[FloatArray] = []
+    # With select_by: consider, the systematic errors' shifts are carried and scored too (systematics.py).
+    by_consider = objective.select_by == "consider" and errors.any_enabled()
+    shifts = {s: np.zeros(4) for s in carried_sources(errors, robots.n_children)} if by_consider else {}
     for k, (xy, xyz) in enumerate(cycles):
         a, b = stops_xyz[k], stops_xyz[k + 1]
         chosen = _choose(
@@ -170,7 +174,7 @@ def _per_cycle(
             stops_xy,
             a,
             b,
-            Sigma,
+            (Sigma, shifts),
             stops_xy[-1] - stops_xy[k + 1],
             robots,
             instruments,
@@ -179,7 +183,9 @@ def _per_cycle(
         )
         children.append(xy[chosen])
         previous = xy[chosen]
-        Sigma = cycle_covariances(Sigma, a, b, [xyz[c] for c in chosen], instruments, errors)[0]
+        maps = cycle_maps(Sigma, a, b, [xyz[c] for c in chosen], instruments, errors)
+        shifts = {s: g[0] for s, g in carry(shifts, maps, a, b, [xyz[c] for c in chosen], errors).items()}
+        Sigma = maps[0][0]
         covariances.append(Sigma)
     return FormationPlan(children, covariances)
 
@@ -311,6 +317,21 @@ def _score_constant(params: FloatArray, route: _Route, max_move_m: float = np.in
     return np.where(feasible, Sigma[:, 0, 0] + Sigma[:, 1, 1], np.inf)
 
 
+def _consider_growth(
+    state: tuple[FloatArray, dict[str, FloatArray]],
+    a: FloatArray,
+    b: FloatArray,
+    children_xyz: list[FloatArray],
+    instruments: InstrumentsConfig,
+    errors: ErrorSourcesConfig,
+) -> FloatArray:
+    """(N, 4, 4) stop k + 1's covariance from ``state`` (stop k's covariance and carried systematic shifts)
+    plus the outer products of the carried shifts (none carried: the white covariance)."""
+    Sigma, shifts = state
+    maps = cycle_maps(Sigma, a, b, children_xyz, instruments, errors)
+    return with_shifts(maps[0], carry(shifts, maps, a, b, children_xyz, errors)) if shifts else maps[0]
+
+
 def _choose(
     k: int,
     cand_xy: FloatArray,
@@ -319,7 +340,7 @@ def _choose(
     stops_xy: FloatArray,
     a: FloatArray,
     b: FloatArray,
-    Sigma: FloatArray,
+    state: tuple[FloatArray, dict[str, FloatArray]],
     lever_xy: FloatArray,
     robots: RobotsConfig,
     instruments: InstrumentsConfig,
@@ -353,7 +374,7 @@ def _choose(
             trial = [cand_xyz[c] for c in chosen]
             trial[j] = cand_xyz[options]
             scores = cycle_score(
-                cycle_covariances(Sigma, a, b, trial, instruments, errors), lever_xy, objective.heading_weight
+                _consider_growth(state, a, b, trial, instruments, errors), lever_xy, objective.heading_weight
             )
             moved = np.linalg.norm(cand_xy[options] - previous[j], axis=1)
             chosen[j] = int(options[np.argmin(scores * (1.0 + objective.child_move_weight_per_m * moved))])

@@ -68,6 +68,20 @@ def cycle_covariances(
     The paper's recursion in covariance form (analytic.py's _locate / _resect, batched): children
     located from stop k (Eqs. 17-24), stop k + 1 resected from them (Eqs. 7-16).
     """
+    return cycle_maps(Sigma_k, stop_k_xyz, stop_next_xyz, children_xyz, instruments, errors)[0]
+
+
+def cycle_maps(
+    Sigma_k: FloatArray,
+    stop_k_xyz: FloatArray,
+    stop_next_xyz: FloatArray,
+    children_xyz: list[FloatArray],
+    instruments: InstrumentsConfig,
+    errors: ErrorSourcesConfig,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`cycle_covariances` and the cycle's linear maps: stop k + 1's error is ``G dx_k + K_loc e_loc +
+    K_res e_res`` (G (N, 4, 4); K_loc, K_res (N, 4, 3n)) for errors ``e`` of the shots (range, azimuth,
+    elevation per child, in child order) from stop k (locating) and from stop k + 1 (resection)."""
     n_alt = max([len(c) for c in children_xyz if np.ndim(c) == 2] or [1])
     n = len(children_xyz)
     Sk = np.broadcast_to(np.asarray(Sigma_k, float), (n_alt, 4, 4))
@@ -85,11 +99,13 @@ def cycle_covariances(
             else:
                 out_s.append(H_s)
                 out_t.append(H_p)
-    # Children from stop k: joint covariance (N, 3n, 3n).
+    # Children from stop k: joint covariance (N, 3n, 3n); their error is J0 dx_k + H_p^-1 e_loc.
     J0_all = np.concatenate([J for J, _ in J0s], axis=1)  # (N, 3n, 4)
+    H_inv_all = np.zeros((n_alt, 3 * n, 3 * n))
     Sigma_c = J0_all @ Sk @ np.transpose(J0_all, (0, 2, 1))
     for j, (_, K2) in enumerate(J0s):
         sl = slice(3 * j, 3 * j + 3)
+        H_inv_all[:, sl, sl] = K2
         Sigma_c[:, sl, sl] += K2 @ (var_loc[j][:, :, None] * np.transpose(K2, (0, 2, 1)))
     # Stop k + 1 by weighted least squares: Sigma_L = K1 Sigma_c K1^T + Sigma_Theta.
     A_all = np.concatenate(A, axis=1)  # (N, 3n, 4)
@@ -99,7 +115,9 @@ def cycle_covariances(
     Sigma_L = K1_all @ Sigma_c @ np.transpose(K1_all, (0, 2, 1))
     Sigma_L += np.einsum("nk,kl->nkl", np.concatenate(var_res, axis=1), np.eye(3 * n))
     W_A = np.linalg.solve(Sigma_L, A_all)
-    return np.linalg.inv(np.transpose(A_all, (0, 2, 1)) @ W_A)
+    Sigma_next = np.linalg.inv(np.transpose(A_all, (0, 2, 1)) @ W_A)
+    M = Sigma_next @ np.transpose(W_A, (0, 2, 1))  # (A^T W A)^-1 A^T W: resection shots -> stop k + 1
+    return Sigma_next, M @ K1_all @ J0_all, M @ K1_all @ H_inv_all, M
 
 
 def cycle_score(Sigma_next: FloatArray, lever_xy_m: FloatArray, heading_weight: float = 1.0) -> FloatArray:

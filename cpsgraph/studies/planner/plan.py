@@ -340,13 +340,29 @@ def candidate_consider(candidate: Candidate, site: Site, config: PlanConfig) -> 
     experiment = dict(candidate.experiment, scene_file=str(site.source.resolve()))
     restart = candidate.restart
     done = None if restart is None else measured_experiment(restart, config, experiment["scene_file"])
+    sight = site.raycaster.line_of_sight
     if done is not None:
         experiment = completed_experiment(done, experiment)
+        sight = shots_made_from(restart.done_stops_xy_m, sight)
     scenario, _ = scenario_and_scanner(experiment, site)
-    budget = consider_budget(scenario, site.raycaster.line_of_sight, config.method)
+    budget = consider_budget(scenario, sight, config.method)
     if restart is not None and done is None:  # the restart stop's own error, carried to the rest's last stop
         budget.source_cov[RESTART] = restart.cov_xy_at(candidate.stops_xy[-1])
     return budget
+
+
+def shots_made_from(stops_xy: FloatArray, sight: Any) -> Any:
+    """``sight``, except that a shot from one of the measured stops is clear: it was made.  (Their solved xy,
+    off the true ones by the restart's sigma - decimetres on the long route - may graze a wall the true
+    sight line cleared; the rest's shots were checked by its replay.)"""
+    measured = np.asarray(stops_xy, float)
+
+    def clear(a_xyz: FloatArray, b_xyz: FloatArray) -> bool:
+        if np.min(np.linalg.norm(measured - np.asarray(a_xyz, float)[:2], axis=1)) < 1e-6:
+            return True
+        return bool(sight(a_xyz, b_xyz))
+
+    return clear
 
 
 def measured_experiment(restart: Restart, config: PlanConfig, scene_file: str) -> dict[str, Any] | None:

@@ -1,0 +1,186 @@
+"""Reliability by design (issue 21): why a CPS dance's azimuths have almost no redundancy, what a crew's
+additions reach, and what ``--snoop`` locates before and after them.
+
+1. Open ground, two children, eight 20 m legs (no scene): the smallest redundancy of each component kind by
+   the product's quality control (``quality.adjust``) with the children on opposite sides of the stops (the
+   planner's formation) and both ahead subtending an angle, at 20-300 m.
+2. A planned campaign (``cpsgraph plan`` on the scene, the reduced search of run_plan_replan.py): the plan and
+   every addition the planner tries for a reliability constraint (``plan.reliability_options``: 1-4 landmark
+   prisms, a third and fourth child, both), plus a leapfrog dance (one child moves a cycle: every child
+   point is shot from three stops, a backsight) - smallest redundancy per kind, share of azimuths at 0.2 or
+   more, largest MDB effect, duration.
+3. ``--snoop`` on ``--trials`` seeded runs of the plan and of the addition with the highest smallest
+   redundancy: one +0.5 m range or 0.01 rad azimuth blunder a run (``studies.quality_control.inject``), the
+   share the global test detects and the share whose first adapted hypothesis names the wrong shot (located).
+
+    .venv/bin/python experiments/run_plan_reliability.py [--scene outdoor_building] [--trials 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from cpsgraph.io.atomic import atomic_path  # noqa: E402
+
+LEG_M = 20.0
+N_CYCLES = 8
+
+
+def open_ground_case(placement: str, distance_m: float, angle_deg: float = 0.0) -> dict:
+    """Two children per cycle at ``distance_m``: opposite sides of the move's end, or both ahead ``angle_deg`` apart."""
+    from cpsgraph.sim.scenario import ScenarioConfig
+    from cpsgraph.sim.simulate import simulate
+    from cpsgraph.studies.planner.dance import planned_dance
+    from cpsgraph.studies.planner.reliability import predicted_reliability
+
+    if placement == "opposite":
+        offsets = [(0.0, distance_m), (0.0, -distance_m)]
+    else:
+        half = np.radians(angle_deg / 2)
+        offsets = [
+            (distance_m * np.cos(half), distance_m * np.sin(half)),
+            (distance_m * np.cos(half), -distance_m * np.sin(half)),
+        ]
+    children = [
+        {"name": f"child{j + 1}", "stops_xy_m": [[LEG_M * (k + 1) + f, left] for k in range(N_CYCLES)]}
+        for j, (f, left) in enumerate(offsets)
+    ]
+    scenario = ScenarioConfig.model_validate(
+        {
+            "name": "open",
+            "route": {"stops_xy_m": [[LEG_M * k, 0.0] for k in range(N_CYCLES + 1)]},
+            "formation": {"children": children},
+            "dance": planned_dance(N_CYCLES, ["child1", "child2"], set()),
+            "noise": False,
+        }
+    )
+    s = predicted_reliability(simulate(scenario)).summary()
+    return {"placement": placement, "distance_m": distance_m, "angle_deg": angle_deg} | {
+        "min_redundancy_by_component": s["min_redundancy_by_component"],
+        "mean_redundancy": s["mean_redundancy"],
+    }
+
+
+def leapfrog(experiment: dict) -> dict:
+    """The plan's dance with one child moving a cycle (after the first): a child point is shot from three stops."""
+    out = copy.deepcopy(experiment)
+    scenario = out["scenario"]
+    names = [c["name"] for c in scenario["formation"]["children"]]
+    n_cycles = len(scenario["route"]["stops_xy_m"]) - 1
+    kept: dict[str, list] = {name: [] for name in names}
+    dance = []
+    for k in range(n_cycles):
+        movers = names if k == 0 else [names[k % len(names)]]
+        for name, child in zip(names, scenario["formation"]["children"], strict=True):
+            if name in movers:
+                kept[name].append(child["stops_xy_m"][k])
+        dance += [{"move": movers}, {"shoot": movers}, {"move": ["parent"]}, dict(scenario["dance"][4 * k + 3])]
+    for name, child in zip(names, scenario["formation"]["children"], strict=True):
+        child["stops_xy_m"] = kept[name]
+    scenario["dance"] = dance
+    return out
+
+
+def reliability_row(label: str, campaign, duration_s: float) -> dict:  # noqa: ANN001 (a SimulatedCampaign)
+    from cpsgraph.studies.planner.reliability import predicted_reliability
+
+    rel = predicted_reliability(campaign)
+    az = rel.redundancy[[i for i, k in enumerate(rel.component) if k == "azimuth"]]
+    s = rel.summary()
+    return {
+        "variant": label,
+        "campaign_duration_s": duration_s,
+        "dof": s["dof"],
+        "n_components": s["n_components"],
+        "min_redundancy_by_component": s["min_redundancy_by_component"],
+        "azimuth_median_redundancy": float(np.median(az)),
+        "azimuth_share_at_least_0.2": float(np.mean(az >= 0.2)),
+        "max_mdb_effect_m": s["max_mdb_effect_m"],
+    }
+
+
+def snoop_study(scenario, sight, trials: int, kind: str) -> dict:  # noqa: ANN001 (ScenarioConfig, a sight test)
+    from cpsgraph.estimation.build import build_graph
+    from cpsgraph.estimation.snooping import solve_with_quality_control
+    from cpsgraph.estimation.solve import NotConvergedError
+    from cpsgraph.sim.simulate import simulate
+    from cpsgraph.studies.quality_control import inject
+
+    detected = located = 0
+    for k in range(trials):
+        campaign = simulate(scenario, line_of_sight=sight, seed=3000 + k)
+        injected = inject(campaign, kind, np.random.default_rng(3000 + k))
+        wrong = {injected.log.shot_rows[s] for s in injected.shots}
+        try:
+            result = solve_with_quality_control(build_graph(injected.log), snoop=True)
+        except NotConvergedError:
+            detected += 1  # no adapted network converges: detected, not located
+            continue
+        hypotheses = result.adjustment.hypotheses  # adapted only when the global test failed (detection)
+        detected += bool(hypotheses) or result.adjustment.global_test.passed is False
+        located += bool(hypotheses) and bool(set(hypotheses[0]["rows"]) & wrong)
+    return {"kind": kind, "trials": trials, "detected": detected / trials, "located": located / trials}
+
+
+def planned_variants(name: str, runs: Path) -> tuple[list[tuple[str, object, float, dict]], object]:
+    """(label, noise-free campaign, duration, experiment) of the plan, its additions and its leapfrog dance."""
+    from run_plan_replan import plan_config
+
+    from cpsgraph.studies.planner.plan import load_plan_config, make_plan, reliability_options, replay
+
+    config = load_plan_config(plan_config(name, runs))
+    plan = make_plan(HERE.parent / "datasets" / f"{name}.yaml", config, runs / f"reliability_{name}")
+    chosen = plan.chosen
+    rows = [("plan", chosen.campaign, chosen.duration_s, chosen.experiment)]
+    for c in reliability_options(chosen, plan.site, plan.config):
+        label = f"{c.config.robots.n_children} children, {len(c.experiment['scenario'].get('landmarks', []))} landmarks"
+        rows.append((label, c.campaign, c.duration_s, c.experiment))
+    frog = leapfrog(chosen.experiment)
+    campaign, _, summary = replay(dict(frog, scene_file=str(plan.site.source.resolve())), plan.site, plan.config)
+    rows.append(("leapfrog (one child moves a cycle)", campaign, summary["campaign_duration_s"], frog))
+    return rows, plan.site
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=Path, default=HERE.parent / "runs")
+    parser.add_argument("--out", type=Path, default=HERE / "plan_reliability.json")
+    parser.add_argument("--scene", default="outdoor_building")
+    parser.add_argument("--trials", type=int, default=200)
+    args = parser.parse_args(argv)
+    args.runs.mkdir(parents=True, exist_ok=True)
+    sys.path.insert(0, str(HERE))
+    result: dict = {"open_ground": [open_ground_case("opposite", d) for d in (10.0, 20.0, 50.0, 100.0, 300.0)]}
+    result["open_ground"] += [open_ground_case("ahead", d, a) for a in (30.0, 90.0) for d in (20.0, 100.0)]
+    print(json.dumps(result["open_ground"]), flush=True)
+    rows, site = planned_variants(args.scene, args.runs)
+    result["planned"] = [reliability_row(label, c, t) for label, c, t, _ in rows]
+    for row in result["planned"]:
+        print(json.dumps(row), flush=True)
+    best = max(range(len(rows)), key=lambda i: min(result["planned"][i]["min_redundancy_by_component"].values()))
+    from cpsgraph.studies.mapping_run import load_mapping_experiment
+
+    result["snoop"] = {}
+    for i in (0, best):
+        label, _, _, experiment = rows[i]
+        scenario = load_mapping_experiment(dict(experiment, scene_file=str(site.source.resolve())), None)[0].scenario
+        result["snoop"][label] = [
+            snoop_study(scenario, site.raycaster.line_of_sight, args.trials, kind) for kind in ("range", "azimuth")
+        ]
+        print(label, json.dumps(result["snoop"][label]), flush=True)
+    with atomic_path(args.out) as tmp:
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
