@@ -358,7 +358,7 @@ def shots_made_from(stops_xy: FloatArray, sight: Any) -> Any:
     measured = np.asarray(stops_xy, float)
 
     def clear(a_xyz: FloatArray, b_xyz: FloatArray) -> bool:
-        if np.min(np.linalg.norm(measured - np.asarray(a_xyz, float)[:2], axis=1)) < 1e-6:
+        if np.min(np.linalg.norm(measured - np.asarray(a_xyz, float)[:2], axis=1)) < 2e-3:  # plan.yaml: mm
             return True
         return bool(sight(a_xyz, b_xyz))
 
