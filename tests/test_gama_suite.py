@@ -46,11 +46,11 @@ AGREE = [
     "tst-tetrahedron-1",
     "tst-tetrahedron-3-deg",
     "tst-tetrahedron-3-gon",
+    # one stop's directions and distances under one <cov-mat>: a correlated shot set (campaign/shot_sets.py)
+    "scale-cov-gon",
 ]
-# Not built yet (issue 17, other parts): refused naming the cause.
-REFUSED = {
-    "scale-cov-gon": r"correlated observations \(<cov-mat>\) are not supported",
-}
+# Not built yet (issue 17, other parts): refused naming the cause (none left).
+REFUSED: dict[str, str] = {}
 
 
 def check(name: str, method: str = "batch") -> dict:

@@ -40,6 +40,7 @@ import numpy as np
 from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.campaign.settings import LogSettings
+from cpsgraph.campaign.shot_sets import ShotSet
 from cpsgraph.campaign.ties import Tie
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import ARCSEC_TO_RAD, wrap_angle
@@ -64,6 +65,7 @@ class _Row:
     target_height_m: float | None
     element: str  # for messages: "z-angle 1003 -> 04-1125 (obs set 33)"
     labels: list[str] = field(default_factory=lambda: ["", "", "", ""])
+    set_part: dict[int, tuple[int, int]] = field(default_factory=dict)  # component -> (<cov-mat> set, position)
 
 
 @dataclass
@@ -98,7 +100,16 @@ class GamaImport:
     def leave_out(self, components: list[tuple[int, int, float]]) -> GamaImport:
         """The log without the given (shot, component, absolute term m), one note line each."""
         rows = [
-            _Row(r.station, r.target, list(r.rae), list(r.sigma), r.target_height_m, r.element, r.labels)
+            _Row(
+                r.station,
+                r.target,
+                list(r.rae),
+                list(r.sigma),
+                r.target_height_m,
+                r.element,
+                r.labels,
+                dict(r.set_part),
+            )
             for r in self._reader.rows
         ]
         notes = list(self.notes)
@@ -230,6 +241,7 @@ class _Reader:
         self.ties: list[Tie] = []  # height differences, azimuths, vectors, observed coordinates
         self.tie_cov: dict[int, np.ndarray] = {}  # set -> its covariance (a <cov-mat>), SI units
         self.tie_elements: list[str] = []  # per tie: the Gama element, for messages
+        self.shot_cov: list[np.ndarray] = []  # per correlated obs set (<cov-mat>): its covariance, SI units
         self.datum: dict[str, str] = {}  # constrained points (adj in capitals) -> their datum axes
 
     # -- sigmas ------------------------------------------------------------------------------------
@@ -301,12 +313,14 @@ class _Reader:
         set_dh = _float(self.path, obs, "from_dh", f"obs set {index}")
         first_row = len(self.rows)
         stations: dict[str, str] = {}  # standpoint -> its setup in this set (observations with their own from)
+        cov = next((e for e in obs if _tag(e) == "cov-mat"), None)
+        slots: list[tuple[_Row, int, float]] | None = [] if cov is not None else None
         for n, element in enumerate(obs):
             kind = _tag(element)
             if kind == "cov-mat":
-                raise LogFormatError(
-                    f"{self.path}: obs set {index}: correlated observations (<cov-mat>) are not supported"
-                )
+                continue
+            if slots is not None and kind in ("angle", "azimuth"):
+                raise LogFormatError(f"{self.path}: obs set {index}: a correlated <{kind}> is not supported")
             if kind == "angle":
                 self._read_angle(index, origin, set_dh, element)
                 continue
@@ -335,11 +349,29 @@ class _Reader:
                 elif (dh or 0.0) != height:
                     raise LogFormatError(f"{self.path}: {what}: from_dh {dh} differs from the set's {height}")
             to_dh = _float(self.path, element, "to_dh", what)
-            self._read_component(kind, element, station, target, to_dh, what, first_row)
+            slot = self._read_component(kind, element, station, target, to_dh, what, first_row)
+            if slots is not None:
+                slots.append(slot)
+        if slots is not None:
+            self._correlate(index, cov, slots)
+
+    def _correlate(self, index: int, cov: ET.Element, slots: list[tuple[_Row, int, float]]) -> None:
+        """A ``<cov-mat>`` over the set's observations (mm^2, cc^2 or ss^2, their products): one
+        correlated shot set (cpsgraph.campaign.shot_sets) in SI units, signs as the log's values."""
+        scale = np.array([unit for _, _, unit in slots])
+        C = _cov_mat(self, cov, len(slots), 1.0, f"obs set {index}") * np.outer(scale, scale)
+        number = len(self.shot_cov)
+        self.shot_cov.append(C)
+        for position, (row, k, _) in enumerate(slots):
+            if k in row.set_part:
+                raise LogFormatError(f"{self.path}: obs set {index}: {row.labels[k]} measured twice in one set")
+            row.set_part[k] = (number, position)
+            row.sigma[k] = float(np.sqrt(C[position, position]))
 
     def _read_component(
         self, kind: str, element: ET.Element, station: str, target: str, to_dh: float | None, what: str, first_row: int
-    ) -> None:
+    ) -> tuple[_Row, int, float]:
+        """The observation into its shot's row; (row, component, SI value per Gama covariance unit)."""
         value = element.get("val")
         if value is None:
             raise LogFormatError(f"{self.path}: {what}: no val")
@@ -350,6 +382,7 @@ class _Reader:
             k = kinds.BY_GAMA_ELEMENT[kind].index
             row = self._slot(station, target, k, (to_dh or 0.0) if k == 0 else None, what, first_row)
             row.rae[k], row.sigma[k] = r, self._distance_sigma(element, r, what)
+            unit = 1e-3  # mm
         elif kind == "direction":
             d, dms = _angle_rad(self.path, value, what)
             row = self._slot(station, target, 1, None, what, first_row)
@@ -357,11 +390,15 @@ class _Reader:
                 float(wrap_angle(self.sense * d)),
                 self._angle_sigma(element, "direction-stdev", dms, what),
             )
+            unit = self.sense * (ARCSEC_TO_RAD if dms else CC_TO_RAD)
         else:
             z, dms = _angle_rad(self.path, value, what)
             row = self._slot(station, target, 2, to_dh or 0.0, what, first_row)
             row.rae[2], row.sigma[2] = math.pi / 2 - z, self._angle_sigma(element, "zenith-angle-stdev", dms, what)
-        row.labels[kinds.BY_GAMA_ELEMENT[kind].index] = what
+            unit = -(ARCSEC_TO_RAD if dms else CC_TO_RAD)  # an elevation is 90 deg minus the zenith angle
+        k = kinds.BY_GAMA_ELEMENT[kind].index
+        row.labels[k] = what
+        return row, k, unit
 
     def _read_angle(self, index: int, origin: str | None, set_dh: float | None, element: ET.Element) -> None:
         source = element.get("from", origin)
@@ -751,8 +788,24 @@ def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row])
         approximate_xyz_m=_approximate(reader, control, rows),
         ties=list(reader.ties),
         tie_covariance=dict(reader.tie_cov),
+        shot_sets=_shot_sets(reader, rows),
         datum_axes={n: a for n, a in reader.datum.items() if n in _used_points(reader, rows)},
     )
+
+
+def _shot_sets(reader: _Reader, rows: list[_Row]) -> list[ShotSet]:
+    """The correlated obs sets over the rows kept: each over its measured parts' marginal covariance."""
+    found: dict[int, list[tuple[int, tuple[int, int]]]] = {}
+    for i, row in enumerate(rows):
+        for k, (number, position) in row.set_part.items():
+            if kinds.is_measured(row.rae[k]):
+                found.setdefault(number, []).append((position, (i, k)))
+    out = []
+    for number, parts in sorted(found.items()):
+        parts.sort()
+        index = [p for p, _ in parts]
+        out.append(ShotSet(tuple(part for _, part in parts), reader.shot_cov[number][np.ix_(index, index)]))
+    return out
 
 
 def _approximate(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row]) -> dict[str, np.ndarray]:

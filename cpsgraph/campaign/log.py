@@ -41,6 +41,7 @@ from cpsgraph.campaign.csvtable import (
     sigma_cell,
 )
 from cpsgraph.campaign.settings import SETTINGS_FILE, LogSettings, read_settings, settings_document, version_1_settings
+from cpsgraph.campaign.shot_sets import ShotSet, read_shot_sets, shot_set_table, sliced_shot_sets, with_set_sigmas
 from cpsgraph.campaign.ties import Tie, read_ties, tie_points, tie_tables
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import FloatArray
@@ -135,6 +136,8 @@ class CampaignLog:
     # point -> its datum coordinates ("xy", "xyz", "z"...): a free network's datum by minimum
     # constraints on these points (approximate.csv's datum column; cpsgraph.estimation.datum)
     datum_axes: dict[str, str] = field(default_factory=dict)
+    # correlated sets over several shots of one stop (shots_cov.csv; cpsgraph.campaign.shot_sets)
+    shot_sets: list[ShotSet] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = len(self.shot_station)
@@ -211,6 +214,7 @@ class CampaignLog:
             shot_hdist_m=np.asarray(self.shot_hdist_m)[keep],
             shot_sigma_hdist_m=np.asarray(self.shot_sigma_hdist_m)[keep],
             shot_prism_turned=np.asarray(self.shot_prism_turned)[keep],
+            shot_sets=sliced_shot_sets(self.shot_sets, keep),
             **changes,
         )
 
@@ -624,6 +628,9 @@ def read_log(
     settings = settings.model_copy(update=overrides)
     ties, tie_covariance = read_ties(root)
     shots = _read_shots(root / "shots.csv", settings, with_ties=bool(ties))
+    measured = np.column_stack([kinds.measured(shots.rae), kinds.measured(shots.hdist_m)])
+    shot_sets = read_shot_sets(root, shots.rows, measured, shots.stations)
+    with_set_sigmas(shots.sigmas, shots.sigma_hdist_m, shot_sets)
     stations = _read_stations(root / "stations.csv", shots, settings)
     points = set(shots.targets) | set(stations.point.values()) | set(tie_points(ties))
     _check_tie_points(root, ties, stations)
@@ -655,6 +662,7 @@ def read_log(
         ties=ties,
         tie_covariance=tie_covariance,
         datum_axes=datum,
+        shot_sets=shot_sets,
     )
 
 
@@ -756,7 +764,13 @@ def _needs_version_2(log: CampaignLog) -> bool:
         or _has_hdist(log)
         or _has_turns(log)
         or bool(log.ties)
+        or bool(log.shot_sets)
     )
+
+
+def _written_rows(log: CampaignLog) -> list[int]:
+    """The shots.csv row each shot is written to (header = row 1)."""
+    return list(range(2, log.n_shots + 2))
 
 
 def write_log(
@@ -807,6 +821,7 @@ def write_log(
             )
         if settings != version_1_settings():
             atomic_write_text(tmp / SETTINGS_FILE, yaml.safe_dump(settings_document(settings), sort_keys=False))
-        for name, (header, rows) in {**tie_tables(log.ties, log.tie_covariance), **(extra_files or {})}.items():
+        tables = {**tie_tables(log.ties, log.tie_covariance), **shot_set_table(log.shot_sets, _written_rows(log))}
+        for name, (header, rows) in {**tables, **(extra_files or {})}.items():
             _write_csv(tmp / name, header, rows)
     return target

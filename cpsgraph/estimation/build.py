@@ -15,6 +15,7 @@ from cpsgraph.campaign.ties import tie_sets
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation import factors
 from cpsgraph.estimation.initialise import InitialGuess, initialise, level_offsets
+from cpsgraph.estimation.shot_sets import shot_set_factor
 from cpsgraph.estimation.ties import tie_set_factor
 
 Model = Literal["fast", "reference"]
@@ -68,7 +69,15 @@ class BuiltGraph:
     # tie set number -> index in graph of its one factor, and its members (indices into log.ties)
     tie_factor_index: dict[int, int] = field(default_factory=dict)
     tie_members: dict[int, list[int]] = field(default_factory=dict)
+    # correlated shot set (index into log.shot_sets) -> index in graph of its one factor; its shots'
+    # own slots hold a row with no information (shot_factor_index stays every shot's)
+    shot_set_factor_index: dict[int, int] = field(default_factory=dict)
     datum_defect: list[str] = field(default_factory=list)  # the motions the datum factor removes (datum.py)
+
+    @property
+    def set_of_shot(self) -> dict[int, int]:
+        """Shot -> the correlated set (index into ``log.shot_sets``) it is a member of."""
+        return {i: s for s, shot_set in enumerate(self.log.shot_sets) for i in shot_set.shots}
 
     def is_station(self, name: str) -> bool:
         return name in self.log.station_tilt
@@ -251,7 +260,8 @@ def build_graph(
         built.shots_of_target.setdefault(target, []).append(i)
     order = [i for run in guess.update_order for i in run.shot_indices]
     has_rae = kinds.measured(log.shots_rae).any(axis=1)  # else the shot measured a horizontal distance only
-    shot_factors = _shot_factor_list(log, model, keys, shot_end, [i for i in order if has_rae[i]])
+    in_set = built.set_of_shot  # a set's shots are its factor's (estimation/shot_sets.py)
+    shot_factors = _shot_factor_list(log, model, keys, shot_end, [i for i in order if has_rae[i] and i not in in_set])
     if not _add_common_case(built, shot_factors):
         _add_general(built, shot_factors)
     # Stops with attitude and control but no shots were rejected by initialise(); nothing is left out.
@@ -269,7 +279,7 @@ def _is_common_case(built: BuiltGraph) -> bool:
     The straight-line path adds one factor per shot, its polar shot: every shot measured exactly the
     registry's polar-shot kinds (range, azimuth, elevation) and no other kind, whatever kinds exist."""
     log = built.log
-    if built.model != "fast" or built.prisms or log.station_point or log.ties:
+    if built.model != "fast" or built.prisms or log.station_point or log.ties or log.shot_sets:
         return False
     measured = log.measured_by_kind
     polar = [k.index for k in kinds.SHOT_RAE]
@@ -325,6 +335,8 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
     """Any log: prisms, setups, partial shots, body poses, the reference model."""
     graph, shot_end = built.graph, built.shot_end
     adder = _Adder(built, built.prisms)
+    in_set = built.set_of_shot
+    waiting = {s: len(shot_set.shots) for s, shot_set in enumerate(built.log.shot_sets)}
     for run in built.guess.update_order:
         new_names: list[str] = []
         factor_ids: list[int] = []
@@ -333,6 +345,12 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
             adder.add(shot_end[i], new_names, factor_ids)
             built.shot_factor_index[i] = graph.size()
             factor_ids.append(graph.size())
+            if i in in_set:  # the set's factor carries it, once its last shot's variables are in
+                graph.add(factors.void_factor(built.keys[built.log.shot_station[i]], built.keys[shot_end[i]]))
+                waiting[in_set[i]] -= 1
+                if not waiting[in_set[i]]:
+                    _add_shot_set(built, in_set[i], factor_ids)
+                continue
             graph.add(shot_factors[i] if i in shot_factors else _hdist_factor(built, i))
             if i in shot_factors and kinds.is_measured(built.log.shot_hdist_m[i]):
                 factor_ids.append(graph.size())
@@ -340,6 +358,13 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
         built.updates.append((factor_ids, new_names))
     if built.log.ties:
         _add_ties(built, adder)
+
+
+def _add_shot_set(built: BuiltGraph, number: int, factor_ids: list[int]) -> None:
+    """Correlated set ``number``'s one factor (its shots' slots hold rows with no information)."""
+    built.shot_set_factor_index[number] = built.graph.size()
+    factor_ids.append(built.graph.size())
+    built.graph.add(shot_set_factor(built, built.log.shot_sets[number]))
 
 
 def _add_ties(built: BuiltGraph, adder: _Adder) -> None:

@@ -32,6 +32,8 @@ from cpsgraph.campaign.kinds import (
     kind,
     measured,
     measured_kinds,
+    measured_sigmas,
+    measured_values,
 )
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.factors import (
@@ -62,6 +64,8 @@ __all__ = [
     "kind",
     "measured",
     "measured_kinds",
+    "measured_sigmas",
+    "measured_values",
     "rae_model",
 ]
 

@@ -40,6 +40,7 @@ from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph
 from cpsgraph.estimation.factors import body_shot_error_and_jacobians
 from cpsgraph.estimation.quantiles import chi2_ppf, ncx2_ppf, norm_ppf
+from cpsgraph.estimation.shot_sets import shot_set_factor
 from cpsgraph.estimation.ties import tie_set_factor
 from cpsgraph.geometry import FloatArray
 
@@ -435,8 +436,9 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key] = f
     rows = _Rows(start, {key: (6 if built.is_station(name) else 3) for name, key in built.keys.items()})
     components = _shot_rows(built, values, excluded, rows)
     components += _tie_rows(built, values, excluded, rows)
+    components += _shot_set_rows(built, values, excluded, rows)
     shot_set = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
-    shot_set |= set(built.tie_factor_index.values())
+    shot_set |= set(built.tie_factor_index.values()) | set(built.shot_set_factor_index.values())
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
         if f in shot_set or factor is None:
@@ -630,6 +632,7 @@ def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]
     for key in excluded:
         if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < len(COMPONENTS):
             measured[key] = False
+    measured[list(built.set_of_shot)] = False  # rows of their set's factor (_shot_set_rows)
     h = np.flatnonzero(measured[:, HDISTANCE])
     if h.size:
         error[h, 3], H_pose[h, 3], H_point[h, 3] = _hdist_all(R[h], t[h], p_target[h], hdist[h])
@@ -713,14 +716,58 @@ def _tie_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key],
     return components
 
 
+def _shot_set_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key], rows: _Rows) -> list[Component]:
+    """One row per part of each correlated shot set, a group per set, from GTSAM's linearisation of
+    its factor: the decorrelated components (as a correlated tie set's, :func:`_tie_rows`), each
+    labelled by the part it starts at.  An excluded part leaves the marginal of the others."""
+    log = built.log
+    csv_rows = shot_rows(built)
+    observed = kinds.measured_values(log)
+    sigmas = kinds.measured_sigmas(log)
+    components: list[Component] = []
+    for number, f in built.shot_set_factor_index.items():
+        shot_set = log.shot_sets[number]
+        kept = [p for p in shot_set.parts if p not in excluded]
+        if not kept:
+            continue
+        factor = built.graph.at(f) if len(kept) == len(shot_set.parts) else shot_set_factor(built, shot_set, kept)
+        linear = factor.linearize(values)
+        A_f, b_f = linear.jacobian()
+        keys = list(linear.keys())
+        e = -np.asarray(b_f, float)  # GTSAM's b is minus the whitened error
+        for r, (i, k) in enumerate(kept):
+            sigma = float(sigmas[i, k])
+            components.append(
+                Component(
+                    Observation("shot", i, number),
+                    csv_rows[i],
+                    log.shot_station[i],
+                    log.shot_target[i],
+                    COMPONENTS[k],
+                    float(observed[i, k]),
+                    sigma,
+                    float(e[r] * sigma),
+                )
+            )
+        splits = np.cumsum([rows.width[k] for k in keys])[:-1]
+        rows.add(keys, np.split(A_f, splits, axis=1), e, np.zeros(len(e), bool))
+    return components
+
+
 def _tie_notes(built: BuiltGraph) -> list[str]:
     correlated = [s for s in built.tie_members if s in built.log.tie_covariance]
-    if not correlated:
-        return []
-    return [
-        f"{len(correlated)} correlated tie set(s): w, redundancy and MDB of their parts are of the decorrelated "
-        "(whitened) components, each named by the part it starts at"
-    ]
+    out = []
+    if correlated:
+        out.append(
+            f"{len(correlated)} correlated tie set(s): w, redundancy and MDB of their parts are of the decorrelated "
+            "(whitened) components, each named by the part it starts at"
+        )
+    if built.shot_set_factor_index:
+        out.append(
+            f"{len(built.shot_set_factor_index)} correlated shot set(s): w, redundancy and MDB of their parts are "
+            "of the decorrelated (whitened) components, each named by the part it starts at"
+        )
+    return out
 
 
 @dataclass
@@ -1298,7 +1345,8 @@ def adjust(
                 c.mdb = c.sigma * math.sqrt(lambda0 / r)
                 c.flagged = abs(c.w) > critical
     tests = _shot_tests(D.components, groups, blocks, alpha_w) if dof > 0 else []
-    shots = [t for t in tests if t is not None and t.shot is not None]  # a tie set is no shot
+    # a tie set is no shot, nor a correlated set over several shots
+    shots = [t for t in tests if t is not None and t.shot is not None and _one_observation(D.components, t)]
     every = len(D.components) <= EXTERNAL_ALL_MAX if external is None else external
     _external_reliability(D, normal, [k for k, c in enumerate(D.components) if every or c.flagged])
     notes = [] if every else ["external reliability (MDB effect) computed for the flagged components only"]
@@ -1307,6 +1355,11 @@ def adjust(
     adjustment = Adjustment(dof, vtpv, sigma0, test, D.components, critical, alpha_w, m, n, notes=notes, shots=shots)
     adjustment.linear = Linearised(built, values, excluded, D, normal)
     return adjustment
+
+
+def _one_observation(components: list[Component], test: ShotTest) -> bool:
+    first = components[test.components[0]].observation
+    return all(components[r].observation == first for r in test.components)
 
 
 def consecutive_links(built: BuiltGraph) -> list[tuple[int, int]]:

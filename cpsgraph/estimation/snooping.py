@@ -44,6 +44,7 @@ from cpsgraph.estimation.quality import (
     target_heights,
 )
 from cpsgraph.estimation.quantiles import chi2_ppf, norm_ppf
+from cpsgraph.estimation.shot_sets import shot_set_factor, void_set_factor
 from cpsgraph.estimation.solve import NotConvergedError, Solution, lm_params, solve_built
 from cpsgraph.estimation.ties import tie_set_factor, void_tie_factor
 from cpsgraph.geometry import FloatArray
@@ -142,6 +143,9 @@ def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> Buil
     out = _copy(built, values)
     ids = shot_factor_ids(built)
     shots = {k for k in excluded if not isinstance(k, Observation)}
+    in_set = built.set_of_shot
+    _without_set_parts(built, out, {k for k in shots if k[0] in in_set})
+    shots = {k for k in shots if k[0] not in in_set}
     for shot in sorted({s for s, _ in shots}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
@@ -150,6 +154,18 @@ def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> Buil
     if ties:
         _without_ties(built, out, ties)
     return out
+
+
+def _without_set_parts(built: BuiltGraph, out: BuiltGraph, removed: set[tuple[int, int]]) -> None:
+    """Each touched correlated shot set's factor rebuilt over its kept parts (their marginal), or a
+    row with no information where none is left."""
+    for number, f in built.shot_set_factor_index.items():
+        shot_set = built.log.shot_sets[number]
+        if removed.isdisjoint(shot_set.parts):
+            continue
+        kept = [p for p in shot_set.parts if p not in removed]
+        factor = shot_set_factor(built, shot_set, kept) if kept else void_set_factor(list(built.graph.at(f).keys()))
+        out.graph.replace(f, factor)
 
 
 def _without_ties(built: BuiltGraph, out: BuiltGraph, removed: set[int]) -> None:
@@ -188,7 +204,10 @@ def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
         raise GraphError(f"--robust must be one of {', '.join(ROBUST_K)}, not {robust!r}")
     out = _copy(built, built.initial)
     update_of = {f: k for k, (ids, _) in enumerate(out.updates) for f in ids}
+    in_set = built.set_of_shot  # a correlated set stays one factor under its covariance (not robust)
     for shot, f in enumerate(shot_factor_ids(built)):
+        if shot in in_set:
+            continue
         components = measured_components(built, shot)
         out.graph.replace(f, component_factor(built, shot, tuple(components[:1]), robust))
         for c in components[1:]:
@@ -239,9 +258,10 @@ def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> 
 
 def observation_factor_ids(built: BuiltGraph) -> set[int]:
     """Index in ``built.graph`` of every factor that carries observations: each shot's own factor, its
-    separate horizontal-distance factor, and each tie set's factor (every other factor is a prior,
+    separate horizontal-distance factor, each tie set's and correlated shot set's factor (every other factor is a prior,
     a pin, or a prism or setup tie held by a tight sigma)."""
-    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
+    ids = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
+    return ids | set(built.shot_set_factor_index.values())
 
 
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:

@@ -348,6 +348,7 @@ def reweighted_log(log: CampaignLog, components: VarianceComponents) -> Campaign
         f = factors[ATTITUDE]
         tilt = {s: (a * f, b * f) for s, (a, b) in tilt.items()}
     ties, covariance = _reweighted_ties(log, factors)
+    shot_sets = _reweighted_shot_sets(log, factors)
     return dataclasses.replace(
         log,
         shot_sigmas_rae=sigmas,
@@ -355,7 +356,19 @@ def reweighted_log(log: CampaignLog, components: VarianceComponents) -> Campaign
         station_tilt_sigma=tilt,
         ties=ties,
         tie_covariance=covariance,
+        shot_sets=shot_sets,
     )
+
+
+def _reweighted_shot_sets(log: CampaignLog, factors: dict[str, float]) -> list:
+    """Each correlated shot set's covariance scaled by its parts' groups' √factor on both sides."""
+    control = set(log.control)
+    out = []
+    for shot_set in log.shot_sets:
+        prefix = ["landmark " if log.shot_target[i] in control else "" for i, _ in shot_set.parts]
+        f = np.array([factors.get(p + COMPONENTS[k], 1.0) for p, (_, k) in zip(prefix, shot_set.parts, strict=True)])
+        out.append(dataclasses.replace(shot_set, covariance=np.asarray(shot_set.covariance) * np.outer(f, f)))
+    return out
 
 
 def _reweighted_ties(log: CampaignLog, factors: dict[str, float]) -> tuple[list, dict[int, FloatArray]]:
