@@ -473,3 +473,66 @@ def test_observations_with_their_own_from_are_the_same_network(tmp_path) -> None
     assert 2 * b.built.graph.error(b.values) == pytest.approx(2 * a.built.graph.error(a.values), rel=1e-9)
     for name in ("403", "407", "424"):
         np.testing.assert_allclose(b.position(name), a.position(name), atol=1e-7)
+
+
+# -- a kind added through the registry only ------------------------------------------------------
+
+TAPE = campaign_kinds.TieKind("tape", ("tape_distance",), "m", 2, "tape")  # a taped distance between marks
+TAPE_SIGMA_M = 0.002  # a steel tape over tens of metres, pulled and read by hand
+
+
+def _tape(p: list[np.ndarray], z: float, axis: int) -> tuple[float, list[np.ndarray]]:
+    d = np.asarray(p[1], float) - np.asarray(p[0], float)
+    u = d / np.linalg.norm(d)
+    return float(np.linalg.norm(d) - z), [-u, u]
+
+
+@pytest.fixture
+def tape_kind(monkeypatch):
+    """The toy kind's entry, its part and its model: nothing else of the product is touched."""
+    from cpsgraph.estimation import ties as estimation_ties
+
+    monkeypatch.setitem(campaign_kinds.TIE_KIND_BY_NAME, "tape", TAPE)
+    monkeypatch.setitem(campaign_kinds.TIE_PARTS, "tape_distance", (TAPE, 0))
+    monkeypatch.setitem(estimation_ties.TIE_MODELS, "tape", _tape)
+    return TAPE
+
+
+def test_a_toy_kind_added_through_the_registry_flows_through(tape_kind, campaign, tmp_path) -> None:
+    """Taped distances between the children's points of consecutive stops: built, Σr = dof, snooping
+    removes one (the vᵀPv of a log written without it), observations.csv names them, the log round trips."""
+    from cpsgraph.io.report import write_observations
+
+    rng = np.random.default_rng(5)
+    truth = campaign.p_world_point
+    points = list(dict.fromkeys(t for t in campaign.log.shot_target if t in truth))
+    ties = [
+        Tie(
+            n,
+            "tape_distance",
+            a,
+            b,
+            float(np.linalg.norm(truth[b] - truth[a]) + rng.normal(0, TAPE_SIGMA_M)),
+            TAPE_SIGMA_M,
+        )
+        for n, (a, b) in enumerate(zip(points[:-1], points[1:], strict=True))
+    ]
+    log = read_log(write_log(dataclasses.replace(campaign.log, ties=ties), tmp_path / "log"))
+    assert [(t.component, t.value, t.sigma) for t in log.ties] == [(t.component, t.value, t.sigma) for t in ties]
+    built = build_graph(log)
+    values = solve_built(built).values
+    a = adjust(built, values)
+    taped = [c for c in a.components if c.component == "tape_distance"]
+    assert len(taped) == len(ties) and all(c.observation.is_tie for c in taped)
+    assert sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-6)
+    j = 2
+    removed = {quality.Observation("tie", j)}
+    b = adjust(built, solve_built(without(built, removed, values)).values, excluded=frozenset(removed))
+    assert (a.n_rows - b.n_rows, a.dof - b.dof) == (1, 1)
+    never = read_log(
+        write_log(dataclasses.replace(log, ties=[t for i, t in enumerate(log.ties) if i != j]), tmp_path / "never")
+    )
+    c = adjust(build_graph(never), solve_built(build_graph(never)).values)
+    assert c.dof == b.dof and b.vtpv == pytest.approx(c.vtpv, rel=1e-6)
+    write_observations(a, tmp_path / "observations.csv")
+    assert (tmp_path / "observations.csv").read_text().count(",tape_distance,") == len(ties)

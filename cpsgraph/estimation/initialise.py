@@ -18,7 +18,7 @@ import numpy as np
 from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
-from cpsgraph.estimation.ties import locate_by_tie, part_error_and_jacobians
+from cpsgraph.estimation.ties import locate_by_tie, part_error_and_jacobians, tie_starts
 from cpsgraph.geometry import FloatArray, offset_from_shot, wrap_angle
 
 
@@ -543,26 +543,7 @@ def _tie_terms(log: CampaignLog, name: str | None, located: dict[str, FloatArray
 
     partners = [located[q] for t in chosen for q in t.points if q != name]
     centre = np.mean(partners, axis=0) if partners else np.zeros(3)
-    return _TieTerms(residuals, len(chosen), centre, _azimuth_crossings(chosen, name, located))
-
-
-def _azimuth_crossings(chosen: list, name: str, located: dict[str, FloatArray]) -> list[FloatArray]:
-    """Where two azimuth rays from located points cross (a start for an intersection by azimuths)."""
-    rays = []
-    for t in chosen:
-        if t.component == "azimuth":
-            other = t.point_to if t.point_from == name else t.point_from
-            azimuth = t.value if t.point_to == name else t.value + math.pi
-            rays.append((located[other], np.array([math.sin(azimuth), math.cos(azimuth)])))
-    out = []
-    for a in range(len(rays)):
-        for b in range(a + 1, len(rays)):
-            (ta, da), (tb, db) = rays[a], rays[b]
-            M = np.column_stack([da, -db])
-            if abs(np.linalg.det(M)) > 0.05:
-                s, _ = np.linalg.solve(M, (tb - ta)[:2])
-                out.append(np.array([*(ta[:2] + s * da), 0.5 * (ta[2] + tb[2])]))
-    return out
+    return _TieTerms(residuals, len(chosen), centre, tie_starts(chosen, name, located))
 
 
 def place_station(

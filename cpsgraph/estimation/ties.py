@@ -159,32 +159,105 @@ def void_tie_factor(point_keys: list[int]) -> gtsam.CustomFactor:
 # -- initial values: where a tie places a point the shots could not ------------------------------
 
 
-def locate_by_tie(
-    tie: Tie, located: dict[str, FloatArray], distance: Callable[[str, str], float | None]
-) -> tuple[str, FloatArray, list[int]] | None:
-    """(point, position, the axes the tie fixed) for an unlocated point of ``tie`` given its other
-    located point, or None.  A height difference fixes z, a vector all three, a coordinate one axis,
-    an azimuth x and y given a horizontal distance between its points (``distance``, from the shots)."""
-    kind = tie.kind.name
-    if kind == "coordinate":
-        p = tie.point_from
-        base = np.array(located.get(p, np.zeros(3)), float)
-        base[tie.axis] = tie.value
-        return p, base, [tie.axis]
+Hint = Callable[
+    [Tie, dict[str, FloatArray], Callable[[str, str], float | None]], tuple[str, FloatArray, list[int]] | None
+]
+
+
+def _other_end(tie: Tie, located: dict[str, FloatArray]) -> tuple[float, str, FloatArray] | None:
+    """(+1 from -> to, -1 back; the unlocated point; the located one's position), or None."""
     a, b = tie.points
     if (a in located) == (b in located):
         return None
     sign, known, unknown = (1.0, a, b) if a in located else (-1.0, b, a)
-    base = np.array(located[known], float)
-    if kind == "height_difference":
-        base[2] += sign * tie.value
-        return unknown, base, [2]
-    if kind == "vector":
-        base[tie.axis] += sign * tie.value
-        return unknown, base, [tie.axis]
-    d = distance(a, b)
+    return sign, unknown, np.array(located[known], float)
+
+
+def _hint_coordinate(tie: Tie, located: dict[str, FloatArray], distance: Callable) -> tuple | None:
+    """An observed coordinate fixes its axis."""
+    base = np.array(located.get(tie.point_from, np.zeros(3)), float)
+    base[tie.axis] = tie.value
+    return tie.point_from, base, [tie.axis]
+
+
+def _hint_height_difference(tie: Tie, located: dict[str, FloatArray], distance: Callable) -> tuple | None:
+    """A height difference fixes z from the located end."""
+    found = _other_end(tie, located)
+    if found is None:
+        return None
+    sign, unknown, base = found
+    base[2] += sign * tie.value
+    return unknown, base, [2]
+
+
+def _hint_vector(tie: Tie, located: dict[str, FloatArray], distance: Callable) -> tuple | None:
+    """One axis of a vector fixes that axis from the located end."""
+    found = _other_end(tie, located)
+    if found is None:
+        return None
+    sign, unknown, base = found
+    base[tie.axis] += sign * tie.value
+    return unknown, base, [tie.axis]
+
+
+def _hint_azimuth(tie: Tie, located: dict[str, FloatArray], distance: Callable) -> tuple | None:
+    """An azimuth fixes x and y given a horizontal distance between its points (from the shots)."""
+    found = _other_end(tie, located)
+    d = distance(*tie.points) if found is not None else None
     if d is None:
         return None
+    sign, unknown, base = found
     azimuth = tie.value if sign > 0 else tie.value + math.pi
     base[:2] += d * np.array([math.sin(azimuth), math.cos(azimuth)])
     return unknown, base, [0, 1]
+
+
+def _azimuth_crossings(ties: list[Tie], name: str, located: dict[str, FloatArray]) -> list[FloatArray]:
+    """Where two azimuth rays from located points cross (a start for an intersection by azimuths)."""
+    rays = []
+    for t in ties:
+        other = t.point_to if t.point_from == name else t.point_from
+        azimuth = t.value if t.point_to == name else t.value + math.pi
+        rays.append((located[other], np.array([math.sin(azimuth), math.cos(azimuth)])))
+    out = []
+    for a in range(len(rays)):
+        for b in range(a + 1, len(rays)):
+            (ta, da), (tb, db) = rays[a], rays[b]
+            M = np.column_stack([da, -db])
+            if abs(np.linalg.det(M)) > 0.05:
+                s, _ = np.linalg.solve(M, (tb - ta)[:2])
+                out.append(np.array([*(ta[:2] + s * da), 0.5 * (ta[2] + tb[2])]))
+    return out
+
+
+# Each tie kind's initial-geometry hint (optional): where one tie places an unlocated point from a
+# located one, and which axes it fixes; and (optional) starts for a point from several ties of the kind
+# together (the least-squares fit of the point to its ties starts there, initialise._tie_terms).
+TIE_HINTS: dict[str, Hint] = {
+    "coordinate": _hint_coordinate,
+    "height_difference": _hint_height_difference,
+    "vector": _hint_vector,
+    "azimuth": _hint_azimuth,
+}
+TIE_STARTS: dict[str, Callable[[list[Tie], str, dict[str, FloatArray]], list[FloatArray]]] = {
+    "azimuth": _azimuth_crossings,
+}
+
+
+def locate_by_tie(
+    tie: Tie, located: dict[str, FloatArray], distance: Callable[[str, str], float | None]
+) -> tuple[str, FloatArray, list[int]] | None:
+    """(point, position, the axes the tie fixed) for an unlocated point of ``tie`` given its other
+    located point, by its kind's hint (:data:`TIE_HINTS`), or None (no hint, or it cannot place one)."""
+    hint = TIE_HINTS.get(tie.kind.name)
+    return None if hint is None else hint(tie, located, distance)
+
+
+def tie_starts(ties: list[Tie], name: str, located: dict[str, FloatArray]) -> list[FloatArray]:
+    """Starts for point ``name`` from its ties to located points, kind by kind (:data:`TIE_STARTS`)."""
+    out: list[FloatArray] = []
+    for kind, starts in TIE_STARTS.items():
+        of_kind = [t for t in ties if t.kind.name == kind]
+        if of_kind:
+            out += starts(of_kind, name, located)
+    return out
