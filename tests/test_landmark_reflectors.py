@@ -43,3 +43,26 @@ def test_back_projection_with_360_degree_prisms_beats_cps_on_the_long_route(long
         ReflectorJob(with_reflector(scenario, "corner_cube", 0.0), long_dense.scene, long_dense.terrain, 0)
     )
     assert cubes["landmark_no_return"] > 0 and cubes["landmark_shots"] < records[0]["landmark_shots"]
+
+
+def test_360_degree_landmarks_are_not_corrected_as_single_corner_cubes() -> None:
+    """The crew's budget names the ring prisms it installed; their shots get no corner-cube offset (a
+    ring returns from every direction), while the children's corner cubes still do.  Without that
+    record the ring landmarks were corrected as fixed cubes seen far off their axis (cm-level, found by
+    test_compare: back-projection then ended 2x worse than CPS alone)."""
+    from cpsgraph.estimation.budget import corner_cube_corrections
+    from cpsgraph.sim.scene import SceneRaycaster
+    from cpsgraph.sim.simulate import simulate
+
+    small = load_compare(Path(__file__).resolve().parent / "data" / "compare_small.yaml")
+    raycaster = SceneRaycaster.shared(small.scene, small.terrain)
+    campaign = simulate(small.mapping.scenario, line_of_sight=raycaster.line_of_sight, seed=0)
+    cc = campaign.log.settings.error_budget.corner_cube
+    assert set(cc.ring_targets) == set(campaign.landmark_names) != set()
+    xyz, _ = campaign.truth_geometry()
+    ring = [t in set(cc.ring_targets) for t in campaign.log.shot_target]
+    offsets = corner_cube_corrections(campaign.log, xyz, cc)
+    assert any(ring) and not offsets[ring].any()
+    assert abs(offsets[[not r for r in ring]]).max() > 1e-4  # the children's cubes are corrected
+    as_cubes = corner_cube_corrections(campaign.log, xyz, cc.model_copy(update={"ring_targets": []}))
+    assert abs(as_cubes[ring]).max() > 1e-3  # the record is what keeps them out (the test can fail)

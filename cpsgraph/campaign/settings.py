@@ -56,6 +56,11 @@ class CornerCube(StrictModel):
         60.0, gt=0.0, le=90.0, description="beyond it no return: the crew turns the prism to the stop shooting it"
     )
     aim_sigma_deg: float = Field(0.0, ge=0.0, description="1-sigma aiming error, one per prism stop")
+    ring_targets: list[str] = Field(
+        default_factory=list,
+        description="targets carrying a 360-degree prism (a ring of corner cubes, Leica GRZ122 class): it returns "
+        "from every direction, so it is neither turned nor corrected for a single cube's tilt",
+    )
     source: str = ""
 
 

@@ -136,7 +136,12 @@ def prism_aims(
     n_aims = 0
     band = 3.0 * cc.aim_sigma_deg
     recorded = np.asarray(log.shot_prism_turned, float)
+    ring = set(cc.ring_targets)
     for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
+        if t in ring:  # a 360-degree prism: no axis, no turn (its shots are not corrected)
+            headings.append(math.nan)
+            ids.append(-1)
+            continue
         if t not in current:
             aimed = shooters[t] if cc.aim == "bisector" else shooters[t][:1]
             current[t], n_aims = (_heading(xyz[t], [xyz[v] for v in aimed]), n_aims), n_aims + 1
@@ -171,6 +176,8 @@ def corner_cube_corrections(
     heights = np.asarray(log.shot_target_height_m, float)
     out = np.zeros((log.n_shots, 3))
     for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
+        if aims.aim_id[i] < 0:  # a 360-degree prism
+            continue
         pivot = xyz[t] + np.array([0.0, 0.0, heights[i]])
         out[i], _ = corner_cube_offsets(xyz[s], pivot, aims.heading_rad[i], cc)
     return out
@@ -291,6 +298,8 @@ def _aiming(
     columns: dict[int, FloatArray] = {}
     for j, c in enumerate(components):
         i = c.shot
+        if aims.aim_id[i] < 0:  # a 360-degree prism: not aimed
+            continue
         pivot = xyz[c.target] + np.array([0.0, 0.0, heights[i]])
         h = aims.heading_rad[i]
         d = (

@@ -15,8 +15,9 @@ RUEGER_7 = "Rueger, Electronic Distance Measurement (1996), ch. 7"
 RUEGER_8 = "Rueger (1996), ch. 8: corner cube seen off its axis"
 
 
-def crew_budget(errors: ErrorSourcesConfig) -> ErrorBudget | None:
-    """The budget of the enabled systematic sources (None: none is enabled)."""
+def crew_budget(errors: ErrorSourcesConfig, ring_targets: list[str] | None = None) -> ErrorBudget | None:
+    """The budget of the enabled systematic sources (None: none is enabled); ``ring_targets`` are the
+    landmarks the crew fitted with a 360-degree prism (it knows which reflector it installed)."""
     e, p, i = errors.edm, errors.prism, errors.inclinometer
     budget = ErrorBudget(
         edm_zero_m=_m(e.additive_constant_sigma_m, f"{RUEGER_7}: baseline calibration ~1 mm, drifts a few mm"),
@@ -34,6 +35,7 @@ def crew_budget(errors: ErrorSourcesConfig) -> ErrorBudget | None:
             aim=p.aim,
             max_incidence_deg=p.max_incidence_deg,
             aim_sigma_deg=p.aim_sigma_deg,
+            ring_targets=sorted(ring_targets or []),
             source=f"{RUEGER_8}; aiming error assumed",
         )
         if p.tilt_effects

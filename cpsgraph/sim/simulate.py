@@ -187,6 +187,7 @@ class _Dance:
             for lm in scenario.landmarks
         }
         self.p_world_point.update(self.landmark_xyz)
+        self.ring_targets = [lm.name for lm in scenario.landmarks if lm.reflector == "prism_360"]
         self.landmarks_done: set[str] = set()
         self.landmark_no_return = 0
         # Fixed prisms, installed once; their own stream (adding landmarks moves no other draw).
@@ -196,7 +197,7 @@ class _Dance:
             self.errors.prism,
             np.random.default_rng(np.random.SeedSequence([seed, 11])),
             scale=self.noise_scale,
-            ring={lm.name for lm in scenario.landmarks if lm.reflector == "prism_360"},
+            ring=set(self.ring_targets),
         )
         self.parent_index = 0
         self.current = ""
@@ -493,7 +494,7 @@ class _Dance:
             control=control,
             odometry=self.odometry,
             source=f"simulate({self.scenario.name}, seed={self.seed})",
-            settings=LogSettings(format_version=1, error_budget=crew_budget(self.errors)),
+            settings=LogSettings(format_version=1, error_budget=crew_budget(self.errors, self.ring_targets)),
             shot_prism_turned=np.array(self.prism_turned) if self.errors.prism.tilt_effects else None,
         )
         logger.info(
