@@ -146,3 +146,23 @@ def with_approximate_coordinates(network_text: str, result_xml: Path) -> str:
         return tag
 
     return re.sub(r"<point\b[^>]*/>", rewrite, network_text)
+
+
+def gama_approximate_coordinates(network: Path, out_text: Path) -> dict[str, dict[str, float]]:
+    """gama-local's own approximate coordinates of the points it adjusts (its text output run with
+    ``--iterations 0``: the "approximate value" column, Gama's x, y, z as in the file)."""
+    subprocess.run(
+        [str(require_gama_local()), str(network), "--iterations", "0", "--text", str(out_text)],
+        capture_output=True,
+        check=False,
+        timeout=120,
+    )
+    table = out_text.read_text().split("Adjusted coordinates\n", 1)[1].split("Adjusted orientation", 1)[0]
+    points: dict[str, dict[str, float]] = {}
+    current = None
+    for line in table.splitlines():
+        if re.fullmatch(r"\s{10,}(\S+)\s*", line):
+            current = line.strip()
+        elif (m := re.match(r"\s*\d+\s+([xyzXYZ])\s\*?\s*(-?\d+\.\d+)", line)) and current:
+            points.setdefault(current, {})[m.group(1).lower()] = float(m.group(2))
+    return points

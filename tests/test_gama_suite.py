@@ -14,7 +14,14 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
-from gama_tools import compare, dof_and_sigma0, read_results, run_gama_local, with_approximate_coordinates
+from gama_tools import (
+    compare,
+    dof_and_sigma0,
+    gama_approximate_coordinates,
+    read_results,
+    run_gama_local,
+    with_approximate_coordinates,
+)
 
 from cpsgraph import GraphError, LogFormatError, solve
 from cpsgraph.estimation import factors
@@ -29,6 +36,9 @@ AGREE = [
     "gama-local-nop",
     "gama-local-par",
     "xml-gama-local-example",
+    # Gama's approximate coordinates (estimation/gama_approximate.py): 49 placed from 33 and 69 at once,
+    # its observations then gross (tol-abs), 49 singular and dropped
+    "alex-2015-05-17",
     "triangle-1",
     "triangle-2",
     "zoltan-test_2d_dms",
@@ -94,13 +104,46 @@ def test_network_is_refused_naming_the_cause(name: str) -> None:
         screened_gama_import(SUITE / "inputs" / f"{name}.gkf")
 
 
-def test_alex_leaves_out_fixed_point_69_and_says_so() -> None:
-    """The log the importer writes solves; 3, 4, 33 as Gama's.  dof 2 against Gama's 1: Gama also
-    drops point 49 (no approximate coordinates for it in its output) and with it the set at 33."""
+def test_alex_places_49_from_33_and_69_and_leaves_it_out_as_gama_does() -> None:
+    """Gama places 49 from all its observations to placed points at once (33, and fixed 69 whose data
+    disagree by metres): tol-abs then leaves out six of them, and 49, left with one direction of its
+    own set, is singular and dropped with it.  Gama's list (its text output): 33 -> 49 direction and
+    distance, 49 -> 33 distance, 49 -> 69 direction and distance, 69 -> 49 direction.  Here the same but
+    49 -> 33's direction instead of 49 -> 69's (which of the two of 49's set is gross depends on the
+    orientation's tie-break at 49's place, 13 m from Gama's: angle pairs are not used); either way both
+    go, with 49.  Before, 49 was placed from 33 alone and fixed 69 lost every observation (dof 2)."""
     r = check("alex-2015-05-17")
-    assert "point 69: left out, no observation of it is left" in r["notes"]
-    assert r["coordinates_m"] < 1e-6 and r["sigma_rel"] < 0.5
-    assert (r["dof"], r["gama_dof"]) == (2, 1)
+    assert agrees(r), r
+    gross = [n.split(" (obs")[0] for n in r["notes"] if "left out, absolute term" in n]
+    expected = [
+        "direction 33 -> 49",
+        "distance 33 -> 49",
+        "distance 49 -> 33",
+        "distance 49 -> 69",
+        "direction 69 -> 49",
+    ]
+    assert len(gross) == 6 and set(expected) <= set(gross), gross
+    assert "point 49: left out, the observations left cannot determine its x, y (Gama: singular)" in r["notes"]
+    assert not any(n.startswith("point 69: left out") for n in r["notes"])
+
+
+def test_approximate_coordinates_are_gamas(tmp_path: Path) -> None:
+    """The points alex-2015-05-17's file gives no coordinates for (3, 4, 33), placed by Gama's rule,
+    against gama-local's own approximate coordinates (its text output, no iteration): to 5 um (it
+    prints 0.01 mm).  triangle-1's one point likewise."""
+    from cpsgraph.campaign.gama import import_gama
+    from cpsgraph.estimation.gama_approximate import approximate_xy
+    from cpsgraph.estimation.screening import given_xy
+
+    for name, points in (("alex-2015-05-17", ["3", "4", "33"]), ("triangle-1", None)):
+        gkf = SUITE / "inputs" / f"{name}.gkf"
+        gama = gama_approximate_coordinates(gkf, tmp_path / f"{name}.txt")
+        imported = import_gama(gkf)
+        xy, _ = approximate_xy(imported.log, given_xy(imported.log))
+        ax, ay = imported.axes_xy
+        for point in points or [p for p in xy if p not in given_xy(imported.log)]:
+            expected = gama[point]["x"] * ax + gama[point]["y"] * ay
+            assert np.abs(xy[point] - expected).max() < 1e-5, (name, point, xy[point], expected)
 
 
 def test_fixed_constrained_initialised_from_the_files_approximate_coordinates() -> None:

@@ -17,7 +17,9 @@ What maps to what (units and conventions from Gama's input manual, folded into d
   sigmas in mm, defaults ``a [b [c]]`` = a + b * D_km^c.
 
 Gama leaves out observations whose absolute term (from approximate coordinates) exceeds ``tol-abs``
-and coordinates that no observation determines; so does the importer, one note line each.
+and coordinates that no observation determines; so does the importer, one note line each (the
+approximate coordinates by Gama's rule: estimation/gama_approximate.py; the screening:
+estimation/screening.py).
 
 Heights (``heights=``): ``"exact"`` (the default) keeps ``from_dh``/``to_dh`` as setup and prism ties,
 so every shot is modelled from the instrument centre to the reflector; ``"gama"`` reduces each slope
@@ -79,6 +81,11 @@ class GamaImport:
     labels: list[list[str]] = field(default_factory=list)
 
     @property
+    def axes_xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gama's x and y axes as ENU unit vectors (``axes-xy``)."""
+        return self._reader.ax, self._reader.ay
+
+    @property
     def held_heights(self) -> dict[str, float]:
         """Adjusted points whose height no observation determines -> the height they are held at."""
         return dict(self._reader.held_heights)
@@ -97,8 +104,10 @@ class GamaImport:
         log = _to_log(self._reader, control, self._reader.rows)
         return GamaImport(log, self.notes, self.tol_abs_m, self._reader, control, self.labels)
 
-    def leave_out(self, components: list[tuple[int, int, float]]) -> GamaImport:
-        """The log without the given (shot, component, absolute term m), one note line each."""
+    def leave_out(self, components: list[tuple[int, int, float]], singular: tuple[str, ...] = ()) -> GamaImport:
+        """The log without the given (shot, component, absolute term m), one note line each, and
+        without the ``singular`` points (whose x, y the observations left cannot determine: Gama's
+        "singular coordinates xy") and every observation still on them, one note each."""
         rows = [
             _Row(r.station, r.target, list(r.rae), list(r.sigma), r.target_height_m, r.element, r.labels)
             for r in self._reader.rows
@@ -110,11 +119,17 @@ class GamaImport:
                 f"{rows[i].labels[k]}: left out, absolute term {term * 1e3:.0f} mm "
                 f"> tol-abs {self.tol_abs_m * 1e3:g} mm"
             )
+        for name in singular:
+            notes.append(f"point {name}: left out, the observations left cannot determine its x, y (Gama: singular)")
+            for row in (r for r in rows if name in (r.target, self._reader.setups[r.station][0])):
+                for k in (k for k in range(4) if kinds.is_measured(row.rae[k])):
+                    row.rae[k] = math.nan
+                    notes.append(f"{row.labels[k]}: left out with point {name}")
         kept = _orient_or_leave_out([r for r in rows if any(kinds.is_measured(v) for v in r.rae)], self._reader, notes)
         labels = [
             [label if kinds.is_measured(v) else "" for label, v in zip(r.labels, r.rae, strict=True)] for r in kept
         ]
-        control = _observed_control(self._control, kept, self._reader, notes)
+        control = _observed_control(self._control, kept, self._reader, notes, said=frozenset(singular))
         log = _to_log(self._reader, control, kept)
         return GamaImport(log, notes, self.tol_abs_m, self._reader, control, labels)
 
@@ -148,13 +163,17 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
 
 
 def _observed_control(
-    control: dict[str, ControlEntry], rows: list[_Row], reader: _Reader, notes: list[str]
+    control: dict[str, ControlEntry],
+    rows: list[_Row],
+    reader: _Reader,
+    notes: list[str],
+    said: frozenset[str] = frozenset(),
 ) -> dict[str, ControlEntry]:
     """Control without the points no observation is left on (a log names only points it observes;
-    alex-2015-05-17's fixed point 69 loses all its observations to tol-abs), one note each."""
+    a fixed point whose every observation tol-abs leaves out), one note each."""
     used = _used_points(reader, rows)
     for name in control:
-        if name not in used:
+        if name not in used and name not in said:  # said: already noted why
             notes.append(f"point {name}: left out, no observation of it is left")
     return {name: entry for name, entry in control.items() if name in used}
 

@@ -12,22 +12,35 @@ import numpy as np
 from cpsgraph.campaign import kinds
 from cpsgraph.campaign.gama import GamaImport, import_gama
 from cpsgraph.campaign.log import CampaignLog
+from cpsgraph.estimation.gama_approximate import approximate_xy
 from cpsgraph.estimation.initialise import initialise
 from cpsgraph.geometry import wrap_angle
 
 
-def gross_absolute_terms(log: CampaignLog, tol_abs_m: float) -> list[tuple[int, int, float]]:
+def gross_absolute_terms(
+    log: CampaignLog, tol_abs_m: float, axes: tuple[float, int] = (0.0, 1)
+) -> list[tuple[int, int, float]]:
     """(shot, component, deviation in m) of every measured component (3: the horizontal distance)
     whose absolute term from the initial values exceeds ``tol_abs_m``: distances as they are, angles
     as the transverse deviation (angle times the horizontal distance for azimuths, the slope distance
     for elevations).
     Levelled shots only (what the Gama importer writes)."""
     guess = initialise(log)
+    xy, gama_yaw = approximate_xy(log, given_xy(log), axes)  # Gama's rule where it places a point
+
+    def at(name: str, xyz: np.ndarray) -> np.ndarray:
+        p = np.array(xyz, float)
+        if name in xy:
+            p[:2] = xy[name]
+        return p
+
     offsets = [
-        guess.point_xyz[t] + np.array([0.0, 0.0, h]) - guess.station_xyz_yaw[s][0]
+        at(t, guess.point_xyz[t])
+        + np.array([0.0, 0.0, h])
+        - at(log.station_point.get(s, s), guess.station_xyz_yaw[s][0])
         for s, t, h in zip(log.shot_station, log.shot_target, log.shot_target_height_m, strict=True)
     ]
-    yaw = _mean_orientations(log, offsets)
+    yaw = _mean_orientations(log, offsets) | gama_yaw
     out = []
     for i, station in enumerate(log.shot_station):
         d = offsets[i]
@@ -42,6 +55,49 @@ def gross_absolute_terms(log: CampaignLog, tol_abs_m: float) -> list[tuple[int, 
         )
         out += [(i, k, deviation[k]) for k in range(4) if kinds.is_measured(z[k]) and deviation[k] > tol_abs_m]
     return out
+
+
+def singular_points(log: CampaignLog, left_out: list[tuple[int, int, float]]) -> tuple[str, ...]:
+    """Adjusted points that lost observations to ``left_out`` and whose x, y what is left cannot
+    determine (fewer than two equations: a distance at either end, a direction from a set of two or
+    more, a set of n directions at the point n - 1, a tie), in turn until none: Gama then drops them
+    (alex-2015-05-17's 49, left with one direction of its own set)."""
+    gone = {(i, k) for i, k, _ in left_out}
+    fixed = {n for n, c in log.control.items() if np.all(np.asarray(c.sigma_xyz_m)[:2] == 0)}
+    at = [(log.station_point.get(s, s), t) for s, t in zip(log.shot_station, log.shot_target, strict=True)]
+    touched = {p for i, _ in gone for p in at[i]} - fixed
+    singular: list[str] = []
+    while True:
+        kept = [i for i in range(log.n_shots) if not {at[i][0], at[i][1]} & set(singular)]
+        found = [p for p in sorted(touched - set(singular)) if _xy_equations(log, p, kept, gone, at) < 2]
+        if not found:
+            return tuple(singular)
+        singular += found
+
+
+def _xy_equations(
+    log: CampaignLog, p: str, kept: list[int], gone: set[tuple[int, int]], at: list[tuple[str, str]]
+) -> int:
+    """How many of the kept observations bear on the x, y of ``p`` (see :func:`singular_points`)."""
+    z = np.column_stack([log.shots_rae, log.shot_hdist_m])
+    has = [[kinds.is_measured(z[i, k]) and (i, k) not in gone for k in range(4)] for i in range(log.n_shots)]
+    directions: dict[str, int] = {}
+    for i in kept:
+        directions[log.shot_station[i]] = directions.get(log.shot_station[i], 0) + int(has[i][1])
+    n = 0
+    for i in (i for i in kept if p in at[i]):
+        n += int(has[i][0]) + int(has[i][3])
+        if has[i][1] and directions[log.shot_station[i]] >= 2:
+            n += 1 if at[i][1] == p else 0
+    n += sum(max(c - 1, 0) for s, c in directions.items() if log.station_point.get(s, s) == p)
+    return n + sum(1 for t in log.ties if p in t.points)
+
+
+def given_xy(log: CampaignLog) -> dict[str, np.ndarray]:
+    """The x, y the file gives: fixed control and the approximate coordinates of adjusted points."""
+    fixed = {n: c.xyz_m[:2] for n, c in log.control.items() if np.all(np.asarray(c.sigma_xyz_m)[:2] == 0)}
+    given = {n: np.asarray(v, float)[:2] for n, v in log.approximate_xyz_m.items() if np.all(np.isfinite(v[:2]))}
+    return fixed | given
 
 
 def _mean_orientations(log: CampaignLog, offsets: list[np.ndarray]) -> dict[str, float]:
@@ -67,7 +123,10 @@ def screened_gama_import(path: str | Path, heights: str = "exact") -> GamaImport
     imported = import_gama(path, heights)
     if imported.held_heights:  # a 2-D network: its points' weak priors start from approximate x, y
         imported = imported.hold_heights(initialise(imported.log).point_xyz)
-    imported = imported.leave_out(gross_absolute_terms(imported.log, imported.tol_abs_m))
+    x_axis, y_axis = imported.axes_xy
+    axes = (math.atan2(x_axis[1], x_axis[0]), int(np.sign(x_axis[0] * y_axis[1] - x_axis[1] * y_axis[0])))
+    gross = gross_absolute_terms(imported.log, imported.tol_abs_m, axes)
+    imported = imported.leave_out(gross, singular_points(imported.log, gross))
     return _leave_out_ties(imported, gross_tie_terms(imported.log, imported.tol_abs_m))
 
 
