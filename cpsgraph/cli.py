@@ -244,6 +244,7 @@ def solve(
     from cpsgraph.estimation.relative_precision import Tolerance, parse_pair
     from cpsgraph.estimation.snooping import ROBUST_K
     from cpsgraph.io.estimates import add_deliverables, solution_summary, write_solution
+    from cpsgraph.io.report_worker import FigureWorker
 
     if method not in ("batch", "isam2"):
         raise CpsError(f"--method must be batch or isam2, not {method!r}")
@@ -272,6 +273,7 @@ def solve(
         for name in (a, b):
             if name not in known:
                 raise CpsError(f"--pair {a},{b}: {name!r} is no stop or point of {log_dir}")
+    figures = FigureWorker.start()  # report.html's figures: a forked process imports matplotlib meanwhile
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
     # Raises on a rank-deficient network before anything is written.
     solution = solve_adjusted(
@@ -287,6 +289,7 @@ def solve(
     adjustment = solution.adjustment
     assert adjustment is not None
     relative = solution.relative_precision(named_pairs, allowed)
+    solution.keep_marginals()  # estimates.csv's sigmas from the same elimination (no second factorisation)
     adjustment.linear = None  # its last user: the elimination freed before the outputs (peak memory)
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
     summary.update(robust=robust, adjustment=adjustment.summary())
@@ -314,6 +317,7 @@ def solve(
         inputs=inputs,
         components=solution.variance_components,
         relative=relative,
+        figures=figures,
     )
     if solution.variance_components is not None:
         factors = ", ".join(f"{g.group} {g.sigma_factor:.2f}" for g in solution.variance_components.groups)
@@ -349,6 +353,9 @@ def map_command(
     executor: Annotated[
         str, typer.Option("--executor", help="who merges the voxel map's tiles: local (here) | ray (RAY_ADDRESS)")
     ] = "local",
+    copc: Annotated[
+        bool, typer.Option("--copc", help="also map.copc.laz: map.laz's points in an octree (Potree, QGIS, PDAL)")
+    ] = False,
 ) -> None:
     """Solve a campaign, put every scan into the world: map.ply/.laz, trajectory, recording.rrd, summary.json."""
     from cpsgraph.pipeline import map_campaign
@@ -362,6 +369,7 @@ def map_command(
         refine=refine,
         overwrite=overwrite,
         tile_executor=tile_executor(executor),
+        copc=copc,
     )
     _print(
         f"{s['name']}: {s['n_scans']} scans, {s['n_stops']} stops, {s['n_map_points']} map points "
@@ -375,7 +383,11 @@ def map_command(
         )
     adjustment = s["adjustment"]
     _print(f"{len(adjustment['suspected'])} shot component(s) flagged (report.html)")
-    _print(f"wrote {out}: map.ply, map.laz, map.e57, trajectory_estimate.tum, summary.json, report.html, recording.rrd")
+    copc_file = ", map.copc.laz" if copc else ""
+    _print(
+        f"wrote {out}: map.ply, map.laz{copc_file}, map.e57, trajectory_estimate.tum, summary.json, report.html, "
+        "recording.rrd"
+    )
     _print(f"open the recording: rerun {out / 'recording.rrd'}", highlight=False, soft_wrap=True)
     _exit_on_test(adjustment)
 
