@@ -16,7 +16,7 @@ from scipy.stats import chi2
 
 from cpsgraph.campaign.log import read_log, write_log
 from cpsgraph.errors import LogFormatError
-from cpsgraph.estimation.budget import budget_global_test, solve_with_budget
+from cpsgraph.estimation.budget import budget_global_test, solve_with_budget, without_levelling_reading
 from cpsgraph.estimation.quality import global_test
 from cpsgraph.estimation.solve import solve
 from cpsgraph.sim.scenario import ScenarioConfig
@@ -201,6 +201,10 @@ def test_map_exits_3_on_a_failed_global_test_with_its_outputs_written(
             cells[i] = repr(float(cells[i]) * 0.05)  # sigmas 20x too optimistic: the test must fail
         rows.append(",".join(cells))
     shots.write_text("\n".join([lines[0], *rows]) + "\n")
+    settings = campaign / "log" / "log.yaml"  # sigmas that small no longer include the levelling reading
+    document = yaml.safe_load(settings.read_text())
+    document["error_budget"].pop("inclinometer_reading_arcsec")
+    settings.write_text(yaml.safe_dump(document))
     code, out, err = cli(capsys, "map", str(campaign), "--out", str(tmp_path / "map"))
     assert code == 3, err
     assert "global test FAILED" in out
@@ -272,3 +276,44 @@ def test_a_prism_turn_record_that_is_not_0_1_or_empty_is_one_line(tmp_path: Path
     lines[3] = lines[3].rsplit(",", 1)[0] + ",1"
     shots.write_text("\n".join(lines) + "\n")
     assert np.isnan(read_log(log_dir).shot_prism_turned[3])
+
+
+def test_the_levelling_reading_is_one_error_per_stop_as_the_simulator_draws_it() -> None:
+    """Shots levelled with the measured tilt: the reading's noise (the white stream's per-stop draw,
+    scripted to +1 sigma at one stop) moves the last stop by what the budget's per-stop column for
+    that reading predicts; the shot sigmas lose exactly the per-shot share the log gave it."""
+    errors = {"inclinometer": {"levels_shots": True}}
+    white = ScriptedDraws()
+    base = simulate(scenario(errors), ALWAYS_VISIBLE, generators=(white, ScriptedDraws()))
+    reading = base.log.settings.error_budget.inclinometer_reading_arcsec
+    assert reading is not None and reading.in_shot_sigmas and reading.sigma == pytest.approx(36.0)
+    datasheet = base.scenario.instruments.total_station.sigmas(base.log.shots_rae[:, 0])
+    np.testing.assert_allclose(
+        without_levelling_reading(base.log, base.log.settings.error_budget).shot_sigmas_rae, datasheet, rtol=1e-12
+    )
+    tilt_draws = [first for method, first, k in white.calls if method == "normal" and k == 2]
+    assert len(tilt_draws) == len(base.parent_stops)  # one (roll, pitch) reading per stop
+    stop = 3
+    qc0, budget = solve_with_budget(base.log)
+    moved = simulate(
+        scenario(errors), ALWAYS_VISIBLE, generators=(ScriptedDraws({tilt_draws[stop] + 1: 1.0}), ScriptedDraws())
+    )
+    qc1, _ = solve_with_budget(moved.log)
+    last = base.parent_stops[-1]
+    actual = qc1.solution.position(last) - qc0.solution.position(last)
+    assert np.linalg.norm(actual) > 1e-4
+    R = qc0.solution.values.atPose3(qc0.solution.built.keys[last]).rotation().matrix()
+    columns = [k for k, lab in enumerate(budget.labels) if lab == "inclinometer_reading"]
+    assert len(columns) == 2 * len(base.parent_stops)
+    predicted = [R @ budget.shifts[last][3:6, k] for k in columns]
+    best = min(min(np.linalg.norm(actual - p), np.linalg.norm(actual + p)) for p in predicted)
+    assert best < 0.03 * np.linalg.norm(actual)
+
+
+def test_shot_sigmas_below_the_levelling_reading_they_claim_to_include_are_one_line() -> None:
+    campaign = simulate(scenario({"inclinometer": {"levels_shots": True}}), ALWAYS_VISIBLE)
+    sigmas = np.array(campaign.log.shot_sigmas_rae, copy=True)
+    sigmas[5, 2] = 1e-5  # 2": below the 36" reading
+    log = replace(campaign.log, shot_sigmas_rae=sigmas)
+    with pytest.raises(LogFormatError, match=r"shots\.csv: row 7: sigma_elevation_rad 1e-05 is not above"):
+        solve_with_budget(log)

@@ -59,6 +59,19 @@ class CornerCube(StrictModel):
     source: str = ""
 
 
+class LevellingReading(StrictModel):
+    """The attitude reading every shot of a stop is levelled with (levelled logs): its white noise is
+    one error per stop and axis, common to all the stop's shots, not one per shot."""
+
+    sigma: float = Field(ge=0.0, description="1-sigma per axis, arcsec (the sensor's white noise)")
+    in_shot_sigmas: bool = Field(
+        True,
+        description="the shot sigmas include it as if it were one per shot (elevation sigma^2 + s^2, azimuth "
+        "sigma^2 + s^2 tan^2 el): the budget takes it out of them and carries it once per stop",
+    )
+    source: str = ""
+
+
 class ErrorBudget(StrictModel):
     """The systematic effects a crew knows it has, beside the random sigmas of the shots
     (docs/campaign_log.md, "Error budget").  Every field is optional: what is left out is taken
@@ -76,6 +89,9 @@ class ErrorBudget(StrictModel):
     )
     inclinometer_drift_arcsec_per_stop: Magnitude | None = Field(
         None, description="random-walk step of the offset per parent stop"
+    )
+    inclinometer_reading_arcsec: LevellingReading | None = Field(
+        None, description="noise of the one attitude reading each stop's shots are all levelled with"
     )
 
 

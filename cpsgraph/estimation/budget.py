@@ -17,7 +17,8 @@ knows it has.  They enter the adjustment the way the best practice has them:
   does the same by finite differences through the simulator): each systematic parameter ``p_i``
   (EDM zero, the two quadratures of the cyclic error, each prism's constant, the centring of each
   prism at a surveyed mark, each prism stop's aiming error, the inclinometer offset and its drift
-  per stop) moves the observations by ``g_i`` (whitened, one sigma of the budget).  The white
+  per stop, the noise of each stop's one tilt reading, taken out of the shot sigmas first where they
+  hold it per shot: :func:`without_levelling_reading`) moves the observations by ``g_i`` (whitened, one sigma of the budget).  The white
   least squares moves the unknowns by ``dx_i = N^-1 A^T g_i`` and leaves ``P g_i = g_i - A dx_i`` in
   the residuals, so that
 
@@ -47,6 +48,7 @@ import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.settings import CornerCube, ErrorBudget
+from cpsgraph.errors import LogFormatError
 from cpsgraph.estimation import quality
 from cpsgraph.estimation.quality import Adjustment, GlobalTest
 from cpsgraph.estimation.quantiles import chi2_ppf  # not scipy.stats: 0.9 s of every solve's imports
@@ -304,10 +306,12 @@ def _aiming(
 
 
 def _inclinometer(b: _Builder, log: CampaignLog, components: list[quality.Component], budget: ErrorBudget) -> None:
-    """The offset levels every shot with the wrong tilt: the offset (per campaign) and its random walk
-    (one step per parent stop, stops in log order) turn each level-frame sight line."""
+    """The offset levels every shot with the wrong tilt: the offset (per campaign), its random walk
+    (one step per parent stop, stops in log order) and the noise of each stop's one reading turn each
+    level-frame sight line."""
     offset, drift = budget.inclinometer_offset_arcsec, budget.inclinometer_drift_arcsec_per_stop
-    if offset is None and drift is None:
+    reading = budget.inclinometer_reading_arcsec
+    if offset is None and drift is None and reading is None:
         return
     stations = log.stations
     order = {s: k for k, s in enumerate(stations)}
@@ -322,6 +326,9 @@ def _inclinometer(b: _Builder, log: CampaignLog, components: list[quality.Compon
         if drift is not None:
             for k in range(1, len(stations)):
                 b.add(drift.sigma * ARCSEC_TO_RAD * derivative * (stop >= k), "inclinometer_drift")
+        if reading is not None:
+            for k in range(len(stations)):
+                b.add(reading.sigma * ARCSEC_TO_RAD * derivative * (stop == k), "inclinometer_reading")
 
 
 def _tilt_derivatives(log: CampaignLog, c: quality.Component) -> tuple[float, float]:
@@ -460,6 +467,31 @@ def _retest(adjustment: Adjustment, D: quality._Design, R: FloatArray, M: FloatA
     )
 
 
+def without_levelling_reading(log: CampaignLog, budget: ErrorBudget | None) -> CampaignLog:
+    """The log with the levelling reading's noise taken out of its shot sigmas, where the budget says
+    they include it as one per shot (elevation sigma^2 - s^2, azimuth sigma^2 - s^2 tan^2 el): the
+    budget carries it once per stop instead (:func:`_inclinometer`).  Measured on 200 seeds of the
+    indoor hall with only that source: NEES 3.57 with it per shot (pure instrument noise 2.86)."""
+    reading = budget.inclinometer_reading_arcsec if budget is not None else None
+    if reading is None or not reading.in_shot_sigmas or log.shot_frame != "levelled" or not log.n_shots:
+        return log
+    s2 = (reading.sigma * ARCSEC_TO_RAD) ** 2
+    rae, sigmas = np.asarray(log.shots_rae, float), np.array(log.shot_sigmas_rae, float, copy=True)
+    el = np.nan_to_num(rae[:, 2])
+    white = np.column_stack([sigmas[:, 1] ** 2 - s2 * np.tan(el) ** 2, sigmas[:, 2] ** 2 - s2])
+    bad = np.isfinite(rae[:, 1:]) & ~(white > 0)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        name = ("sigma_azimuth_rad", "sigma_elevation_rad")[k]
+        raise LogFormatError(
+            f"{log.source}/shots.csv: row {log.shot_rows[i]}: {name} {sigmas[i, k + 1]:g} is not above the "
+            f"levelling reading's {reading.sigma:g}\" that log.yaml's error_budget.inclinometer_reading_arcsec "
+            "says it includes (in_shot_sigmas)"
+        )
+    sigmas[:, 1:] = np.where(np.isfinite(rae[:, 1:]), np.sqrt(np.maximum(white, 0.0)), sigmas[:, 1:])
+    return replace(log, shot_sigmas_rae=sigmas)
+
+
 # --------------------------------------------------------------------------- the solve
 
 
@@ -512,6 +544,7 @@ def solve_with_budget(
     from cpsgraph.estimation.snooping import solve_with_quality_control
 
     budget = budget_of(log)
+    log = without_levelling_reading(log, budget)
     corrected, offsets, turned = corrected_for_budget(log, method, model)
     result = solve_with_quality_control(build_graph(corrected, model), method, **qc)  # type: ignore[arg-type]
     if budget is None or qc.get("robust"):

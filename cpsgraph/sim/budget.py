@@ -8,15 +8,19 @@ instrument's calibration uncertainty, not the error it happens to have today.  T
 
 from __future__ import annotations
 
-from cpsgraph.campaign.settings import CornerCube, CyclicError, ErrorBudget, Magnitude
+from cpsgraph.campaign.settings import CornerCube, CyclicError, ErrorBudget, LevellingReading, Magnitude
+from cpsgraph.geometry import ARCSEC_TO_RAD
 from cpsgraph.sim.error_sources import ErrorSourcesConfig
 
 RUEGER_7 = "Rueger, Electronic Distance Measurement (1996), ch. 7"
 RUEGER_8 = "Rueger (1996), ch. 8: corner cube seen off its axis"
 
 
-def crew_budget(errors: ErrorSourcesConfig) -> ErrorBudget | None:
-    """The budget of the enabled systematic sources (None: none is enabled)."""
+def crew_budget(errors: ErrorSourcesConfig, sigma_tilt_rad: float = 0.0) -> ErrorBudget | None:
+    """The budget of the enabled systematic sources (None: none is enabled).  ``sigma_tilt_rad``: the
+    attitude sensor's white noise; with ``levels_shots`` every shot of a stop is levelled with its one
+    reading, an error common to the stop's shots (the logged shot sigmas hold it per shot with
+    ``logged_sigmas: datasheet+random``: the budget says so)."""
     e, p, i = errors.edm, errors.prism, errors.inclinometer
     budget = ErrorBudget(
         edm_zero_m=_m(e.additive_constant_sigma_m, f"{RUEGER_7}: baseline calibration ~1 mm, drifts a few mm"),
@@ -44,6 +48,13 @@ def crew_budget(errors: ErrorSourcesConfig) -> ErrorBudget | None:
         inclinometer_drift_arcsec_per_stop=_m(
             i.drift_arcsec_per_stop if i.levels_shots else 0.0, "random walk per parent stop (assumed)"
         ),
+        inclinometer_reading_arcsec=LevellingReading(
+            sigma=sigma_tilt_rad / ARCSEC_TO_RAD,
+            in_shot_sigmas=errors.logged_sigmas == "datasheet+random",
+            source="attitude sensor white noise (stations.csv sigma); one reading levels all shots of a stop",
+        )
+        if i.levels_shots and sigma_tilt_rad > 0
+        else None,
     )
     return budget if budget.model_dump(exclude_none=True) else None
 

@@ -493,7 +493,7 @@ class _Dance:
             control=control,
             odometry=self.odometry,
             source=f"simulate({self.scenario.name}, seed={self.seed})",
-            settings=LogSettings(format_version=1, error_budget=crew_budget(self.errors)),
+            settings=LogSettings(format_version=1, error_budget=crew_budget(self.errors, self.sigma_tilt)),
             shot_prism_turned=np.array(self.prism_turned) if self.errors.prism.tilt_effects else None,
         )
         logger.info(
