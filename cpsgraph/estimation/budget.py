@@ -18,9 +18,9 @@ knows it has.  They enter the adjustment the way the best practice has them:
   (EDM zero, the two quadratures of the cyclic error, each prism's constant, the centring of each
   prism at a surveyed mark, each prism stop's aiming error, the inclinometer offset and its drift
   per stop, the noise of each stop's one tilt reading, taken out of the shot sigmas first where they
-  hold it per shot: :func:`without_levelling_reading`) moves the observations by ``g_i`` (whitened, one sigma of the budget).  The white
-  least squares moves the unknowns by ``dx_i = N^-1 A^T g_i`` and leaves ``P g_i = g_i - A dx_i`` in
-  the residuals, so that
+  hold it per shot: :func:`without_levelling_reading`) moves the observations by ``g_i`` (whitened,
+  one sigma of the budget).  The white least squares moves the unknowns by ``dx_i = N^-1 A^T g_i``
+  and leaves ``P g_i = g_i - A dx_i`` in the residuals, so that
 
       C_consider = C_white + sum_i dx_i dx_i^T,
       v^T P v ~ sum_j lambda_j chi^2(1),  lambda = eig(P + R R^T),  R = [P g_1 ... P g_K].
