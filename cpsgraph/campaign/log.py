@@ -41,6 +41,7 @@ from cpsgraph.campaign.csvtable import (
     sigma_cell,
 )
 from cpsgraph.campaign.settings import SETTINGS_FILE, LogSettings, read_settings, settings_document, version_1_settings
+from cpsgraph.campaign.shot_sets import ShotSet, read_shot_sets, shot_set_table, sliced_shot_sets, with_set_sigmas
 from cpsgraph.campaign.ties import Tie, read_ties, tie_points, tie_tables
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import FloatArray
@@ -135,6 +136,8 @@ class CampaignLog:
     # point -> its datum coordinates ("xy", "xyz", "z"...): a free network's datum by minimum
     # constraints on these points (approximate.csv's datum column; cpsgraph.estimation.datum)
     datum_axes: dict[str, str] = field(default_factory=dict)
+    # correlated sets over several shots of one stop (shots_cov.csv; cpsgraph.campaign.shot_sets)
+    shot_sets: list[ShotSet] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = len(self.shot_station)
@@ -168,7 +171,7 @@ class CampaignLog:
     def measured(self) -> np.ndarray:
         """(N, 3) bool: which of range, azimuth, elevation each shot measured (the polar shot only:
         every kind, the horizontal distance too, is :attr:`measured_by_kind`)."""
-        return ~np.isnan(self.shots_rae)
+        return kinds.measured(self.shots_rae)
 
     @property
     def measured_by_kind(self) -> np.ndarray:
@@ -211,6 +214,7 @@ class CampaignLog:
             shot_hdist_m=np.asarray(self.shot_hdist_m)[keep],
             shot_sigma_hdist_m=np.asarray(self.shot_sigma_hdist_m)[keep],
             shot_prism_turned=np.asarray(self.shot_prism_turned)[keep],
+            shot_sets=sliced_shot_sets(self.shot_sets, keep),
             **changes,
         )
 
@@ -259,7 +263,7 @@ def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool, hdi
     """(N, 3) range/azimuth/elevation; in format 2 empty cells are NaN (not measured)."""
     shots = np.column_stack([float_column(path, body, col[c], c, allow_empty=partial) for c in SHOT_COLUMNS[2:]])
     if partial:
-        empty = np.isnan(shots).all(axis=1) & np.isnan(hdist)
+        empty = ~kinds.measured(shots).any(axis=1) & ~kinds.measured(hdist)
         first_bad(
             path,
             [row for row, _ in body],
@@ -288,13 +292,13 @@ def _shot_hdist(path: Path, body: list, col: dict[str, int], ts: TotalStationCon
             ts.max_range_m,
             lambda v: f"hdist_m {v:g} m is beyond the total station's {ts.max_range_m:g} m range",
         )
-    sigma = np.where(np.isnan(hdist), np.nan, ts.sigma_range_m(np.nan_to_num(hdist)))
+    sigma = np.where(kinds.measured(hdist), ts.sigma_range_m(np.nan_to_num(hdist)), kinds.NOT_MEASURED)
     if "sigma_hdist_m" in col:
         given = float_column(path, body, col["sigma_hdist_m"], "sigma_hdist_m", allow_empty=True)
         with np.errstate(invalid="ignore"):
             first_bad(path, rows, given <= 0, lambda i: f"sigma_hdist_m {given[i]} is not a positive sigma")
             _check_bound(path, rows, given, ts.max_range_m, lambda v: _no_distance_sigma("sigma_hdist_m", v, ts))
-        sigma = np.where(np.isnan(given) | np.isnan(hdist), sigma, given)
+        sigma = np.where(kinds.measured(given) & kinds.measured(hdist), given, sigma)
     return hdist, sigma
 
 
@@ -304,19 +308,19 @@ def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: Total
         first_bad(
             path,
             rows,
-            ~(ts.in_range(r) | np.isnan(r)),
+            kinds.measured(r) & ~ts.in_range(r),
             lambda i: f"range_m {r[i]} outside the total station's {ts.min_range_m:g}-{ts.max_range_m:g} m",
         )
         first_bad(
             path,
             rows,
-            ~(((az > -math.pi) & (az <= math.pi)) | np.isnan(az)),
+            kinds.measured(az) & ~((az > -math.pi) & (az <= math.pi)),
             lambda i: f"azimuth_rad {az[i]} outside (-pi, pi]",
         )
         first_bad(
             path,
             rows,
-            ~((np.abs(el) < math.pi / 2) | np.isnan(el)),
+            kinds.measured(el) & ~(np.abs(el) < math.pi / 2),
             lambda i: f"elevation_rad {el[i]} outside (-pi/2, pi/2)",
         )
 
@@ -348,8 +352,8 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
                     ANGLE_SIGMA_LIMIT_RAD,
                     lambda v, name=name: f"{name} {v:g} rad is no angle sigma (<= pi: an angle is known on a circle)",
                 )
-            sigmas[:, j] = np.where(np.isnan(given), sigmas[:, j], given)
-    zero = ~(sigmas > 0) & ~np.isnan(shots)
+            sigmas[:, j] = np.where(kinds.measured(given), given, sigmas[:, j])
+    zero = ~(sigmas > 0) & kinds.measured(shots)
     first_bad(
         path, rows, zero.any(axis=1), lambda i: "a shot sigma of 0 is not a measurement noise; give a positive sigma"
     )
@@ -624,6 +628,9 @@ def read_log(
     settings = settings.model_copy(update=overrides)
     ties, tie_covariance = read_ties(root)
     shots = _read_shots(root / "shots.csv", settings, with_ties=bool(ties))
+    measured = np.column_stack([kinds.measured(shots.rae), kinds.measured(shots.hdist_m)])
+    shot_sets = read_shot_sets(root, shots.rows, measured, shots.stations)
+    with_set_sigmas(shots.sigmas, shots.sigma_hdist_m, shot_sets)
     stations = _read_stations(root / "stations.csv", shots, settings)
     points = set(shots.targets) | set(stations.point.values()) | set(tie_points(ties))
     _check_tie_points(root, ties, stations)
@@ -655,6 +662,7 @@ def read_log(
         ties=ties,
         tie_covariance=tie_covariance,
         datum_axes=datum,
+        shot_sets=shot_sets,
     )
 
 
@@ -712,12 +720,12 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
             s,
             t,
             *(_fmt(v) for v in z),
-            *(_fmt(v) if not math.isnan(zv) else "" for v, zv in zip(sig, z, strict=True)),
+            *(_fmt(v) if kinds.is_measured(zv) else "" for v, zv in zip(sig, z, strict=True)),
         ]
         if with_heights:
             row.append(_fmt(heights[i]))
         if with_hdist:
-            measured = not math.isnan(log.shot_hdist_m[i])
+            measured = kinds.is_measured(log.shot_hdist_m[i])
             row += [_fmt(log.shot_hdist_m[i]), _fmt(log.shot_sigma_hdist_m[i]) if measured else ""]
         if with_turns:
             turned = log.shot_prism_turned[i]
@@ -741,7 +749,7 @@ def _station_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
 
 
 def _has_hdist(log: CampaignLog) -> bool:
-    return bool(np.isfinite(np.asarray(log.shot_hdist_m, float)).any())
+    return bool(kinds.measured(log.shot_hdist_m).any())
 
 
 def _has_turns(log: CampaignLog) -> bool:
@@ -752,11 +760,17 @@ def _needs_version_2(log: CampaignLog) -> bool:
     return (
         bool(log.station_point)
         or bool(np.any(log.shot_target_height_m != 0))
-        or bool(np.isnan(log.shots_rae).any())
+        or not bool(kinds.measured(log.shots_rae).all())
         or _has_hdist(log)
         or _has_turns(log)
         or bool(log.ties)
+        or bool(log.shot_sets)
     )
+
+
+def _written_rows(log: CampaignLog) -> list[int]:
+    """The shots.csv row each shot is written to (header = row 1)."""
+    return list(range(2, log.n_shots + 2))
 
 
 def write_log(
@@ -807,6 +821,7 @@ def write_log(
             )
         if settings != version_1_settings():
             atomic_write_text(tmp / SETTINGS_FILE, yaml.safe_dump(settings_document(settings), sort_keys=False))
-        for name, (header, rows) in {**tie_tables(log.ties, log.tie_covariance), **(extra_files or {})}.items():
+        tables = {**tie_tables(log.ties, log.tie_covariance), **shot_set_table(log.shot_sets, _written_rows(log))}
+        for name, (header, rows) in {**tables, **(extra_files or {})}.items():
             _write_csv(tmp / name, header, rows)
     return target

@@ -20,6 +20,7 @@ from cpsgraph.campaign.kinds import (
     HDISTANCE,
     KINDS,
     NAMES,
+    NOT_MEASURED,
     SHOT_RAE,
     TIE_KINDS,
     TIE_PART_NAMES,
@@ -27,8 +28,12 @@ from cpsgraph.campaign.kinds import (
     Kind,
     TieKind,
     index_of,
+    is_measured,
     kind,
+    measured,
     measured_kinds,
+    measured_sigmas,
+    measured_values,
 )
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.factors import (
@@ -44,6 +49,7 @@ __all__ = [
     "HDISTANCE",
     "KINDS",
     "NAMES",
+    "NOT_MEASURED",
     "SHOT_RAE",
     "TIE_KINDS",
     "TIE_MODELS",
@@ -54,8 +60,12 @@ __all__ = [
     "ShotModel",
     "error_and_jacobians",
     "index_of",
+    "is_measured",
     "kind",
+    "measured",
     "measured_kinds",
+    "measured_sigmas",
+    "measured_values",
     "rae_model",
 ]
 

@@ -22,6 +22,7 @@ from cpsgraph.errors import CpsError, GraphError
 from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph, build_graph
 from cpsgraph.estimation.factors import hdist_factor, void_factor
+from cpsgraph.estimation.gnc import gnc_tls
 from cpsgraph.estimation.quality import (
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
@@ -43,6 +44,7 @@ from cpsgraph.estimation.quality import (
     target_heights,
 )
 from cpsgraph.estimation.quantiles import chi2_ppf, norm_ppf
+from cpsgraph.estimation.shot_sets import shot_set_factor, void_set_factor
 from cpsgraph.estimation.solve import NotConvergedError, Solution, lm_params, solve_built
 from cpsgraph.estimation.ties import tie_set_factor, void_tie_factor
 from cpsgraph.geometry import FloatArray
@@ -51,9 +53,10 @@ logger = logging.getLogger(__name__)
 
 Robust = Literal["huber", "cauchy", "gnc"]
 # Tuning constants on the whitened residual for 95 % efficiency under Gaussian noise
-# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": GTSAM's graduated
-# non-convexity with the truncated-least-squares loss (Yang et al. 2020), whole shots as factors,
-# inlier threshold the χ²(dim) quantile at GNC_INLIER_PROBABILITY.
+# (Huber 1981; Holland & Welsch 1977): Huber 1.345, Cauchy 2.3849.  "gnc": graduated non-convexity
+# with the truncated-least-squares loss (Yang et al. 2020; GTSAM's loop, cpsgraph/estimation/gnc.py),
+# whole observations (a shot, its horizontal distance, a tie set) as factors, inlier threshold the
+# χ²(dim) quantile at GNC_INLIER_PROBABILITY.
 ROBUST_K = {"huber": 1.345, "cauchy": 2.3849, "gnc": float("nan")}
 GNC_INLIER_PROBABILITY = 0.999  # measured on 20 range/azimuth blunders: 0.9 and 0.99 reject more good shots
 # Measured (docs/quality_control.md): a Huber solve from a blunder-corrupted start needs 100-500 LM
@@ -125,7 +128,7 @@ def _copy(built: BuiltGraph, values: gtsam.Values) -> BuiltGraph:
 def measured_components(built: BuiltGraph, shot: int) -> list[int]:
     """The polar-shot components (range, azimuth, elevation) shot ``shot`` measured: the rows of its
     shot factor.  Every kind it measured (the horizontal distance too) is :func:`measured_kinds`."""
-    return [k.index for k in kinds.SHOT_RAE if np.isfinite(k.values(built.log)[shot])]
+    return [k.index for k in kinds.SHOT_RAE if kinds.is_measured(k.values(built.log)[shot])]
 
 
 def measured_kinds(built: BuiltGraph, shot: int) -> list[int]:
@@ -140,6 +143,9 @@ def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> Buil
     out = _copy(built, values)
     ids = shot_factor_ids(built)
     shots = {k for k in excluded if not isinstance(k, Observation)}
+    in_set = built.set_of_shot
+    _without_set_parts(built, out, {k for k in shots if k[0] in in_set})
+    shots = {k for k in shots if k[0] not in in_set}
     for shot in sorted({s for s, _ in shots}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
@@ -148,6 +154,18 @@ def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> Buil
     if ties:
         _without_ties(built, out, ties)
     return out
+
+
+def _without_set_parts(built: BuiltGraph, out: BuiltGraph, removed: set[tuple[int, int]]) -> None:
+    """Each touched correlated shot set's factor rebuilt over its kept parts (their marginal), or a
+    row with no information where none is left."""
+    for number, f in built.shot_set_factor_index.items():
+        shot_set = built.log.shot_sets[number]
+        if removed.isdisjoint(shot_set.parts):
+            continue
+        kept = [p for p in shot_set.parts if p not in removed]
+        factor = shot_set_factor(built, shot_set, kept) if kept else void_set_factor(list(built.graph.at(f).keys()))
+        out.graph.replace(f, factor)
 
 
 def _without_ties(built: BuiltGraph, out: BuiltGraph, removed: set[int]) -> None:
@@ -186,7 +204,10 @@ def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
         raise GraphError(f"--robust must be one of {', '.join(ROBUST_K)}, not {robust!r}")
     out = _copy(built, built.initial)
     update_of = {f: k for k, (ids, _) in enumerate(out.updates) for f in ids}
+    in_set = built.set_of_shot  # a correlated set stays one factor under its covariance (not robust)
     for shot, f in enumerate(shot_factor_ids(built)):
+        if shot in in_set:
+            continue
         components = measured_components(built, shot)
         out.graph.replace(f, component_factor(built, shot, tuple(components[:1]), robust))
         for c in components[1:]:
@@ -236,31 +257,30 @@ def robust_solve(built: BuiltGraph, robust: Robust, least_squares: Solution) -> 
 
 
 def observation_factor_ids(built: BuiltGraph) -> set[int]:
-    """Index in ``built.graph`` of every factor that carries observations of a shot: the shot's own
-    factor and its separate horizontal-distance factor (every other factor is a prior, tie or pin)."""
-    return set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+    """Index in ``built.graph`` of every factor that carries observations: each shot's own factor, its
+    separate horizontal-distance factor, each tie set's and correlated shot set's factor (every other factor is a prior,
+    a pin, or a prism or setup tie held by a tight sigma)."""
+    ids = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
+    return ids | set(built.shot_set_factor_index.values())
 
 
 def _gnc_solve(built: BuiltGraph, initial: gtsam.Values, start: float) -> Solution:
-    shots = observation_factor_ids(built)  # GNC may reject these; the rest are known inliers
-    params = gtsam.GncLMParams(lm_params())
-    params.setLossType(gtsam.GncLossType.TLS)
-    params.setKnownInliers([f for f in range(built.graph.size()) if f not in shots])
+    """GNC-TLS (cpsgraph/estimation/gnc.py: GTSAM's loop over the product's own factors, since
+    GTSAM's GncOptimizer cannot clone a Python CustomFactor) from the least-squares solution; the
+    observation factors may be rejected, the rest are known inliers."""
+    observations = sorted(observation_factor_ids(built))  # GNC may reject these; the rest are known inliers
+    dims = {key: 6 if built.is_station(name) else 3 for name, key in built.keys.items()}
     try:
-        optimizer = gtsam.GncLMOptimizer(built.graph, initial, params)
-        optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
-        values = optimizer.optimize()
-    except RuntimeError as exc:  # GNC clones every factor; Python CustomFactors cannot be cloned
-        raise GraphError(
-            f"--robust gnc failed ({str(exc).strip().splitlines()[0]}); it needs the fast model's C++ factors"
-        ) from None
-    weights = np.asarray(optimizer.getWeights())
+        found = gnc_tls(built.graph, initial, observations, dims, lm_params(), GNC_INLIER_PROBABILITY)
+    except RuntimeError as exc:
+        raise GraphError(f"--robust gnc failed: {str(exc).strip().splitlines()[0]}") from None
     logger.info(
-        "GNC: %d of %d observation factors rejected (weight < 0.5)",
-        int((weights[sorted(shots)] < 0.5).sum()),
-        len(shots),
+        "GNC: %d of %d observation factors rejected (weight < 0.5) in %d iterations",
+        int((found.weights[observations] < 0.5).sum()),
+        len(observations),
+        found.iterations,
     )
-    return Solution(built, "batch", values, time.perf_counter() - start, 0)
+    return Solution(built, "batch", found.values, time.perf_counter() - start, found.iterations)
 
 
 @dataclasses.dataclass

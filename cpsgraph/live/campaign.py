@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import Field
 from scipy.stats import chi2
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import ControlEntry
 from cpsgraph.config import StrictModel
 from cpsgraph.errors import GraphError
@@ -57,6 +58,16 @@ class OdometryPredictionConfig(StrictModel):
     floor_m: float = Field(0.02, gt=0.0, description="added in quadrature (a stop of a few cm)")
 
 
+class ShotSigmaConfig(StrictModel):
+    """The random sources the crew adds to the datasheet sigmas of every shot (first order; the
+    systematic ones never enter the shot sigmas).  Pointing: a linear error c at the prism turns the
+    line of sight by c / r (azimuth c / (r cos el)); shots levelled with the measured tilt: its noise
+    d turns it by d in elevation and d tan(el) in azimuth (d: ``attitude.sigma_tilt_rad``)."""
+
+    pointing_sigma_at_target_m: float = Field(0.0, ge=0.0, description="1-sigma of pointing at the prism")
+    tilt_levelled: bool = Field(False, description="every shot levelled with the measured tilt (adds its noise)")
+
+
 class LiveConfig(StrictModel):
     alpha: float = Field(0.01, gt=0.0, lt=0.5, description="significance level of the innovation test")
     max_reshoots: int = Field(2, ge=0, description="re-measurements of a failing shot before it is given up")
@@ -64,6 +75,7 @@ class LiveConfig(StrictModel):
     total_station: TotalStationConfig = Field(default_factory=TotalStationConfig)
     attitude: AttitudeSensorConfig = Field(default_factory=AttitudeSensorConfig)
     odometry: OdometryPredictionConfig = Field(default_factory=OdometryPredictionConfig)
+    shot_sigmas: ShotSigmaConfig = Field(default_factory=ShotSigmaConfig)
 
 
 @dataclass
@@ -161,13 +173,15 @@ class LiveCampaign:
         self.tilt_sigma: dict[str, tuple[float, float]] = {}
         self.shots: list[ShotRecord] = []
         self.odometry: list[tuple[str, str, float, float, float]] = []
-        self.estimate_values = gtsam.Values()
+        self._values: gtsam.Values | None = gtsam.Values()  # the whole estimate, computed when asked (O(n))
         self._pending_odometry: dict[str, tuple[str, FloatArray, FloatArray]] = {}  # new stop -> (from, delta, sig)
         self._odometry_factor: dict[str, int] = {}  # stop -> iSAM2 factor index of its temporary odometry factor
         self._buffered: dict[str, list[tuple[str, FloatArray, FloatArray]]] = {}  # stop placed by resection later
         self._verdicts: list[StopVerdict] = []
         self._tied: dict[str, int] = {}  # stop -> its shots to points located before them
         self._n_factors = 0
+        self._n_flagged = 0
+        self._n_unknowns = 0  # of the stops and points in iSAM2 (the global test's dof)
         self._chi2_critical = float(chi2.ppf(1.0 - self.config.alpha, 3))
 
     # ------------------------------------------------------------------ inputs
@@ -234,6 +248,7 @@ class LiveCampaign:
         self._ensure_station(station)
         test = innovation if innovation is not None else self.test_shot(station, target, z, sig)
         record = ShotRecord(station, target, z, sig, test, flagged)
+        self._n_flagged += int(flagged)
         if station not in self.keys:  # no odometry: wait for two shots to resect the stop
             self._buffered.setdefault(station, []).append((target, z, sig))
             self.shots.append(record)
@@ -249,13 +264,15 @@ class LiveCampaign:
     def remove_shot(self, record: ShotRecord) -> None:
         """Take an absorbed shot back out of iSAM2 (a shot to a located point only: the stop's first
         shot when a later one implicates it)."""
-        if not record.tied or record.factor_index < 0 or record not in self.shots:
+        index = next((i for i in range(len(self.shots) - 1, -1, -1) if self.shots[i] is record), None)
+        if not record.tied or record.factor_index < 0 or index is None:
             raise GraphError(
                 f"shot {record.station} -> {record.target}: only an absorbed shot to a located point can be removed"
             )
         self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), remove=[record.factor_index])
         self._tied[record.station] -= 1
-        self.shots.remove(record)
+        del self.shots[index]
+        self._n_flagged -= int(record.flagged)
 
     def tied_shots(self, station: str) -> int:
         """Shots of the stop to points located before them."""
@@ -279,6 +296,20 @@ class LiveCampaign:
 
     # ------------------------------------------------------------------ outputs
 
+    @property
+    def estimate_values(self) -> gtsam.Values:
+        """The whole current estimate (every stop and point: O(n), for snapshots and the global test)."""
+        if self._values is None:
+            self._values = self.isam.calculateEstimate()
+        return self._values
+
+    def _pose(self, key: int) -> gtsam.Pose3:
+        """One stop's current estimate: iSAM2's linearisation point plus its delta (no O(n) estimate)."""
+        return self.isam.calculateEstimatePose3(key)
+
+    def _point(self, key: int) -> FloatArray:
+        return np.asarray(self.isam.calculateEstimatePoint3(key), float)
+
     def estimate(self, name: str) -> tuple[FloatArray, float | None, FloatArray]:
         """(xyz (3,), yaw or None for a point, covariance: 4x4 world (x, y, z, yaw) for a stop, 3x3 for a point)."""
         if name not in self.keys:
@@ -286,10 +317,19 @@ class LiveCampaign:
         key = self.keys[name]
         S = np.asarray(self.isam.marginalCovariance(key))
         if name in self.tilt:
-            T = self.estimate_values.atPose3(key)
+            T = self._pose(key)
             A = _level_tangent_to_world(T)
             return T.translation().copy(), float(T.rotation().yaw()), A @ S @ A.T
-        return np.asarray(self.estimate_values.atPoint3(key), float).copy(), None, S
+        return np.asarray(self._point(key), float).copy(), None, S
+
+    def last_verdict(self) -> StopVerdict | None:
+        """The running global test of the last released stop (None before the first release)."""
+        return self._verdicts[-1] if self._verdicts else None
+
+    @property
+    def n_flagged(self) -> int:
+        """Shots that entered although their innovation test failed."""
+        return self._n_flagged
 
     def verdicts(self) -> dict:
         """QC so far: per stop the running global test; per shot the innovation test and flags."""
@@ -307,14 +347,14 @@ class LiveCampaign:
     def _sigmas(self, z: FloatArray, sigmas_rae: FloatArray | None) -> FloatArray:
         if sigmas_rae is not None:
             return np.asarray(sigmas_rae, float)
-        return self.config.total_station.sigmas(np.array([z[0]]))[0]
+        return shot_sigmas(self.config, z)
 
     def _check_shot(self, station: str, target: str, z: FloatArray) -> None:
         if station not in self.tilt:
             raise GraphError(f"shot from {station} to {target}: no attitude reading for {station} (add_attitude first)")
         if target in self.tilt:
             raise GraphError(f"shot from {station} to {target}: the target is a parent stop")
-        if not (np.all(np.isfinite(z)) and self.config.total_station.in_range(z[0])):
+        if not (kinds.measured(z).all() and self.config.total_station.in_range(z[0])):
             raise GraphError(
                 f"shot from {station} to {target}: range {z[0]!r} m outside the instrument's range or not finite"
             )
@@ -328,7 +368,7 @@ class LiveCampaign:
         except RuntimeError as exc:
             raise GraphError(f"iSAM2 update failed: {str(exc).strip().splitlines()[0]}") from None
         self._n_factors += graph.size()
-        self.estimate_values = self.isam.calculateEstimate()
+        self._values = None
 
     def _add_factor(self, graph: gtsam.NonlinearFactorGraph, factor: gtsam.NonlinearFactor) -> int:
         graph.add(factor)
@@ -346,7 +386,7 @@ class LiveCampaign:
         if pending is None:
             return
         origin, delta, sig = pending
-        T0 = self.estimate_values.atPose3(self.keys[origin])
+        T0 = self._pose(self.keys[origin])
         yaw0 = float(T0.rotation().yaw())
         xyz = T0.translation() + world_from_level(yaw0, delta[:3])
         graph = self._insert_station(station, xyz, yaw0 + delta[3], apply=False)
@@ -366,6 +406,7 @@ class LiveCampaign:
         key = station_key(len(self.stations))
         self.keys[station] = key
         self.stations.append(station)
+        self._n_unknowns += _unknowns(self.control.get(station), stop=True)
         graph = gtsam.NonlinearFactorGraph()
         control = self.control.get(station)
         if control is not None and control.yaw_rad is not None:
@@ -384,10 +425,11 @@ class LiveCampaign:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if target not in self.keys:
-            T = self.estimate_values.atPose3(self.keys[station])
+            T = self._pose(self.keys[station])
             key = point_key(len(self.points))
             self.keys[target] = key
             self.points.append(target)
+            self._n_unknowns += _unknowns(self.control.get(target), stop=False)
             control = self.control.get(target)
             xyz = locate_point(T.translation(), float(T.rotation().yaw()), offset_from_shot(z))
             values.insert(key, np.asarray(xyz, float))
@@ -407,9 +449,9 @@ class LiveCampaign:
         against a 0.3 mm cross-range sigma (measured: mean χ² 7.7 instead of 3 on the second shot of
         a stop).  Empty updates relinearise and step again (at most 5; usually 2)."""
         for _ in range(5):
-            before = self.estimate_values.atPose3(key)
+            before = self._pose(key)
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values())
-            after = self.estimate_values.atPose3(key)
+            after = self._pose(key)
             if np.linalg.norm(after.translation() - before.translation()) < 1e-7:
                 return
 
@@ -419,7 +461,7 @@ class LiveCampaign:
         known = [(t, z, s) for t, z, s in buffered if t in self.keys]
         if len(known) < 2:
             return
-        points = np.array([self.estimate_values.atPoint3(self.keys[t]) for t, _, _ in known])
+        points = np.array([self._point(self.keys[t]) for t, _, _ in known])
         xyz, yaw = resect(points, np.array([offset_from_shot(z) for _, z, _ in known]))
         self._insert_station(station, xyz, yaw)
         del self._buffered[station]
@@ -428,8 +470,8 @@ class LiveCampaign:
 
     def _innovation(self, station: str, target: str, z: FloatArray, sig: FloatArray) -> Innovation:
         ks, kt = self.keys[station], self.keys[target]
-        T = self.estimate_values.atPose3(ks)
-        p = np.asarray(self.estimate_values.atPoint3(kt), float)
+        T = self._pose(ks)
+        p = np.asarray(self._point(kt), float)
         t, yaw = T.translation(), float(T.rotation().yaw())
         h = predict_shot(t, yaw, p)
         v = z - h
@@ -459,9 +501,9 @@ class LiveCampaign:
         self._ensure_station(station)
         if station not in self.keys or target not in self.keys:
             return None
-        T = self.estimate_values.atPose3(self.keys[station])
+        T = self._pose(self.keys[station])
         return predict_shot(
-            T.translation(), float(T.rotation().yaw()), self.estimate_values.atPoint3(self.keys[target])
+            T.translation(), float(T.rotation().yaw()), self._point(self.keys[target])
         )
 
     def placed_by_odometry(self, station: str) -> bool:
@@ -473,30 +515,54 @@ class LiveCampaign:
         self._ensure_station(station)
         if station not in self.keys:
             return None
-        T = self.estimate_values.atPose3(self.keys[station])
+        T = self._pose(self.keys[station])
         return T.translation().copy(), float(T.rotation().yaw())
 
     def _global_test(self, station: str) -> StopVerdict:
         """Ω = Σ whitened squared residuals of the shots (2 × GTSAM's error of the graph: pins and fixed
         control contribute ~0), dof = 3 × shots − unknowns (4 per stop, 3 per point, control held)."""
         graph = self.isam.getFactorsUnsafe()
-        omega = 2.0 * graph.error(self.estimate_values)
-        unknowns = 0
-        for name in self.stations:
-            c = self.control.get(name)
-            unknowns += (
-                4
-                if c is None
-                else int(np.sum(c.sigma_xyz_m > 0)) + int((c.sigma_yaw_rad or 0) > 0 or c.yaw_rad is None)
-            )
-        for name in self.points:
-            c = self.control.get(name)
-            unknowns += 3 if c is None else int(np.sum(c.sigma_xyz_m > 0))
-        dof = 3 * len([s for s in self.shots]) - unknowns
-        flagged = [i for i, s in enumerate(self.shots) if s.station == station and s.flagged]
+        omega = 2.0 * graph.error(self.estimate_values)  # O(n) in C++: once per stop, not per shot
+        dof = 3 * len(self.shots) - self._n_unknowns
+        here = []  # the stop's shots are the last ones (one stop at a time)
+        for i in range(len(self.shots) - 1, -1, -1):
+            if self.shots[i].station != station:
+                break
+            here.append(i)
+        flagged = [i for i in reversed(here) if self.shots[i].flagged]
         passed = None if dof <= 0 else bool(omega <= chi2.ppf(1.0 - self.config.alpha, dof))
-        n_here = sum(1 for s in self.shots if s.station == station)
+        n_here = len(here)
         return StopVerdict(station, n_here, float(omega), int(dof), passed, flagged)
+
+
+def _unknowns(control: ControlEntry | None, stop: bool) -> int:
+    """Unknowns a stop (4: x, y, z, yaw) or a point (3) adds; held control coordinates add none."""
+    if control is None:
+        return 4 if stop else 3
+    free = int(np.sum(control.sigma_xyz_m > 0))
+    if stop:
+        free += int((control.sigma_yaw_rad or 0) > 0 or control.yaw_rad is None)
+    return free
+
+
+def shot_sigmas(config: LiveConfig, z: FloatArray) -> FloatArray:
+    """(sigma_range_m, sigma_azimuth_rad, sigma_elevation_rad) of a measured shot z = (r, az, el): the
+    datasheet's, with the random sources of ``config.shot_sigmas`` added in quadrature."""
+    datasheet = config.total_station.sigmas(np.array([z[0]]))[0]
+    extra = config.shot_sigmas
+    if extra.pointing_sigma_at_target_m <= 0 and not extra.tilt_levelled:
+        return datasheet
+    r, el = np.array([z[0]], float), np.array([z[2]], float)
+    var = np.zeros((1, 3))
+    c = extra.pointing_sigma_at_target_m
+    if c > 0:
+        var[:, 1] += (c / (r * np.cos(el))) ** 2
+        var[:, 2] += (c / r) ** 2
+    if extra.tilt_levelled:
+        d = config.attitude.sigma_tilt_rad
+        var[:, 2] += d**2
+        var[:, 1] += d**2 * np.tan(el) ** 2
+    return np.sqrt(datasheet**2 + var[0])
 
 
 def _level_tangent_to_world(T: gtsam.Pose3) -> FloatArray:
