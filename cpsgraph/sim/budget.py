@@ -3,7 +3,8 @@ the simulator draws (:mod:`cpsgraph.sim.error_sources`, where each magnitude's s
 
 The budget states the distributions, never the values drawn for the campaign: a crew knows its
 instrument's calibration uncertainty, not the error it happens to have today.  The random sources
-(pointing, tilt noise of measured-tilt levelling) are in the shot sigmas already, not here.
+(pointing, tilt noise of measured-tilt levelling) are in the shot sigmas already; the tilt noise is
+also here, once per stop (``inclinometer_reading_arcsec``: the budget takes it out of the shot sigmas).
 """
 
 from __future__ import annotations
@@ -16,11 +17,14 @@ RUEGER_7 = "Rueger, Electronic Distance Measurement (1996), ch. 7"
 RUEGER_8 = "Rueger (1996), ch. 8: corner cube seen off its axis"
 
 
-def crew_budget(errors: ErrorSourcesConfig, sigma_tilt_rad: float = 0.0) -> ErrorBudget | None:
-    """The budget of the enabled systematic sources (None: none is enabled).  ``sigma_tilt_rad``: the
-    attitude sensor's white noise; with ``levels_shots`` every shot of a stop is levelled with its one
-    reading, an error common to the stop's shots (the logged shot sigmas hold it per shot with
-    ``logged_sigmas: datasheet+random``: the budget says so)."""
+def crew_budget(
+    errors: ErrorSourcesConfig, ring_targets: list[str] | None = None, sigma_tilt_rad: float = 0.0
+) -> ErrorBudget | None:
+    """The budget of the enabled systematic sources (None: none is enabled); ``ring_targets`` are the
+    landmarks the crew fitted with a 360-degree prism (it knows which reflector it installed).
+    ``sigma_tilt_rad``: the attitude sensor's white noise; with ``levels_shots`` every shot of a stop
+    is levelled with its one reading, an error common to the stop's shots (the logged shot sigmas hold
+    it per shot with ``logged_sigmas: datasheet+random``: the budget says so)."""
     e, p, i = errors.edm, errors.prism, errors.inclinometer
     budget = ErrorBudget(
         edm_zero_m=_m(e.additive_constant_sigma_m, f"{RUEGER_7}: baseline calibration ~1 mm, drifts a few mm"),
@@ -38,6 +42,7 @@ def crew_budget(errors: ErrorSourcesConfig, sigma_tilt_rad: float = 0.0) -> Erro
             aim=p.aim,
             max_incidence_deg=p.max_incidence_deg,
             aim_sigma_deg=p.aim_sigma_deg,
+            ring_targets=sorted(ring_targets or []),
             source=f"{RUEGER_8}; aiming error assumed",
         )
         if p.tilt_effects
