@@ -56,6 +56,24 @@ class CornerCube(StrictModel):
         60.0, gt=0.0, le=90.0, description="beyond it no return: the crew turns the prism to the stop shooting it"
     )
     aim_sigma_deg: float = Field(0.0, ge=0.0, description="1-sigma aiming error, one per prism stop")
+    ring_targets: list[str] = Field(
+        default_factory=list,
+        description="targets carrying a 360-degree prism (a ring of corner cubes, Leica GRZ122 class): it returns "
+        "from every direction, so it is neither turned nor corrected for a single cube's tilt",
+    )
+    source: str = ""
+
+
+class LevellingReading(StrictModel):
+    """The attitude reading every shot of a stop is levelled with (levelled logs): its white noise is
+    one error per stop and axis, common to all the stop's shots, not one per shot."""
+
+    sigma: float = Field(ge=0.0, description="1-sigma per axis, arcsec (the sensor's white noise)")
+    in_shot_sigmas: bool = Field(
+        True,
+        description="the shot sigmas include it as if it were one per shot (elevation sigma^2 + s^2, azimuth "
+        "sigma^2 + s^2 tan^2 el): the budget takes it out of them and carries it once per stop",
+    )
     source: str = ""
 
 
@@ -76,6 +94,9 @@ class ErrorBudget(StrictModel):
     )
     inclinometer_drift_arcsec_per_stop: Magnitude | None = Field(
         None, description="random-walk step of the offset per parent stop"
+    )
+    inclinometer_reading_arcsec: LevellingReading | None = Field(
+        None, description="noise of the one attitude reading each stop's shots are all levelled with"
     )
 
 
