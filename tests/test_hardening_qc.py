@@ -272,34 +272,12 @@ def test_a_near_vertical_shot_is_not_rank_deficient(default_log: Path, tmp_path:
 
 def test_one_shot_repeated_2000_times_is_not_rank_deficient(default_log: Path) -> None:
     log = read_log(default_log)
-    import dataclasses
-
     k, n = 9, 2000
     picks = list(range(log.n_shots)) + [k] * n
-    repeated = dataclasses.replace(
-        log,
-        shot_station=[log.shot_station[i] for i in picks],
-        shot_target=[log.shot_target[i] for i in picks],
-        shots_rae=log.shots_rae[picks],
-        shot_sigmas_rae=log.shot_sigmas_rae[picks],
-        **_per_shot_arrays(log, picks),
-    )
+    repeated = log.with_shots(picks)
     built = build_graph(repeated)
     a = adjust(built, solve_built(built).values)
     assert a.dof == adjust(build_graph(log), solve_built(build_graph(log)).values).dof + 3 * n
-
-
-def _per_shot_arrays(log, picks: list[int]) -> dict[str, object]:  # noqa: ANN001
-    """Every other per-shot array of the log, picked the same way (whatever the format carries)."""
-    out: dict[str, object] = {}
-    for name in ("shot_target_height_m", "shot_hdist_m", "shot_sigma_hdist_m"):
-        value = getattr(log, name, None)
-        if value is not None and len(value) == log.n_shots:
-            out[name] = np.asarray(value)[picks]
-    rows = getattr(log, "shot_rows", None)
-    if rows:
-        out["shot_rows"] = [rows[i] for i in picks]
-    return out
 
 
 def test_two_children_at_one_spot_is_still_rank_deficient() -> None:
@@ -359,15 +337,9 @@ def _with_shot_from(log, station: str, like: int):  # noqa: ANN001
     target = log.shot_target[like]
     rae = shot_error_and_jacobians(solution.pose(station), solution.position(target), np.zeros(3))[0]
     picks = list(range(log.n_shots)) + [like]
-    out = dataclasses.replace(
-        log,
-        shot_station=list(log.shot_station) + [station],
-        shot_target=list(log.shot_target) + [target],
-        shots_rae=np.vstack([log.shots_rae, rae]),
-        shot_sigmas_rae=log.shot_sigmas_rae[picks],
-        **_per_shot_arrays(log, picks),
-    )
-    return out
+    more = log.with_shots(picks)  # every per-shot field of shot ``like`` repeated, then its station and value
+    stations = [*log.shot_station, station]
+    return dataclasses.replace(more, shot_station=stations, shots_rae=np.vstack([log.shots_rae, rae]))
 
 
 def test_write_log_round_trip_of_a_swapped_case(default_log: Path, tmp_path: Path) -> None:
@@ -384,6 +356,13 @@ def test_quality_control_of_a_network_whose_root_clique_holds_a_first_eliminated
     from cpsgraph.estimation.screening import screened_gama_import
 
     imported = screened_gama_import(REPO / "tests" / "data" / "gama" / "suite" / "inputs" / "alex-2015-05-17.gkf")
+    from cpsgraph.estimation import quality
+
     built = build_graph(imported.log)
-    a = adjust(built, solve_built(built).values)
-    assert a.dof == 2 and sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-6)
+    values = solve_built(built).values
+    normal = quality._Normal(quality.design(built, values), built.keys)
+    root, *rest = normal._cliques()
+    # still the case this test is for: the root clique holds the variable eliminated first
+    assert min(normal.position[k] for k in root.keys[: root.n_frontal]) == 0 and rest
+    a = adjust(built, values)  # dof 1 as gama-local (its screening drops point 49: tests/test_gama_suite.py)
+    assert a.dof == 1 and sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-6)

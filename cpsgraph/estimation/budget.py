@@ -489,7 +489,7 @@ def without_levelling_reading(log: CampaignLog, budget: ErrorBudget | None) -> C
     rae, sigmas = np.asarray(log.shots_rae, float), np.array(log.shot_sigmas_rae, float, copy=True)
     el = np.nan_to_num(rae[:, 2])
     white = np.column_stack([sigmas[:, 1] ** 2 - s2 * np.tan(el) ** 2, sigmas[:, 2] ** 2 - s2])
-    bad = np.isfinite(rae[:, 1:]) & ~(white > 0)
+    bad = kinds.measured(rae[:, 1:]) & ~(white > 0)
     if bad.any():
         i, k = np.argwhere(bad)[0]
         name = ("sigma_azimuth_rad", "sigma_elevation_rad")[k]
@@ -498,7 +498,7 @@ def without_levelling_reading(log: CampaignLog, budget: ErrorBudget | None) -> C
             f"levelling reading's {reading.sigma:g}\" that log.yaml's error_budget.inclinometer_reading_arcsec "
             "says it includes (in_shot_sigmas)"
         )
-    sigmas[:, 1:] = np.where(np.isfinite(rae[:, 1:]), np.sqrt(np.maximum(white, 0.0)), sigmas[:, 1:])
+    sigmas[:, 1:] = np.where(kinds.measured(rae[:, 1:]), np.sqrt(np.maximum(white, 0.0)), sigmas[:, 1:])
     return replace(log, shot_sigmas_rae=sigmas)
 
 

@@ -32,6 +32,7 @@ from collections import defaultdict
 
 import numpy as np
 
+from cpsgraph.campaign import kinds
 from cpsgraph.campaign.log import CampaignLog
 
 SMALL_ANGLE_RAD = 0.15  # Gama's limit for an intersection's angle (g2d_cogo: "< 10 gon")
@@ -53,10 +54,10 @@ class _Observations:
         self.distances: dict[frozenset, list[float]] = defaultdict(list)
         for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
             r, az, el = log.shots_rae[i]
-            if not math.isnan(az):
+            if kinds.is_measured(az):
                 self.directions[s].append((t, float(az)))
-            hd = log.shot_hdist_m[i] if math.isfinite(log.shot_hdist_m[i]) else r * math.cos(el)
-            if math.isfinite(hd) and self.point(s) != t:
+            hd = log.shot_hdist_m[i] if kinds.is_measured(log.shot_hdist_m[i]) else r * math.cos(el)
+            if kinds.is_measured(hd) and self.point(s) != t:
                 self.distances[frozenset((self.point(s), t))].append(float(hd))
 
     def point(self, station: str) -> str:
