@@ -77,8 +77,37 @@ def test_snooping_removes_a_blundered_tie(tied) -> None:
 
 def test_mdb_study_on_a_log_with_ties(campaign) -> None:
     """The MDB trial biases a tie part (5 MDB): detected, and the DIA's first hypothesis is that part."""
-    result = mdb_trial(
-        4, 5.0, n_stops=6, prepare=lambda c: with_ties(c, 4), pick=lambda c: c.observation.is_tie
-    )
+    result = mdb_trial(4, 5.0, n_stops=6, prepare=lambda c: with_ties(c, 4), pick=lambda c: c.observation.is_tie)
     assert result["file"] == "ties.csv" and result["detected"] and result["found"]
     assert LEVEL_SIGMA_M > 0
+
+
+def test_the_error_budget_leaves_ties_alone() -> None:
+    """The budget is the total station's: a log with ties and a budget solves (the budget's effect
+    columns indexed the shot arrays with every component before, ties too), the tie rows carry none
+    of it, and the shot rows carry exactly what they carry without the ties."""
+    from cpsgraph.estimation.budget import solve_with_budget, solved_xyz, systematic_effects
+    from cpsgraph.sim.scenario import ScenarioConfig
+
+    config = ScenarioConfig.model_validate(
+        {
+            "name": "budget",
+            "seed": 2,
+            "route": {"waypoints_xy_m": [[0, 0], [48, 0]], "step_m": 8.0},
+            "formation": {"children": [{"name": "c1", "forward_m": 0, "left_m": 6}, {"name": "c2", "left_m": -9}]},
+            "errors": {"edm": {"additive_constant_sigma_m": 0.002}, "prism": {"constant_error_sigma_m": 0.001}},
+        }
+    )
+    campaign = simulate(config)
+    budget = campaign.log.settings.error_budget
+    assert budget is not None
+    tied = with_ties(campaign, seed=2)
+    qc, applied = solve_with_budget(tied)
+    assert applied is not None and qc.adjustment.dof > 0
+    components = qc.adjustment.components
+    effects = systematic_effects(tied, components, solved_xyz(qc.solution), budget)
+    at_tie = [j for j, c in enumerate(components) if c.observation.is_tie]
+    assert at_tie and not effects.G[at_tie].any()
+    shots_only = [c for c in components if not c.observation.is_tie]
+    alone = systematic_effects(tied, shots_only, solved_xyz(qc.solution), budget)
+    np.testing.assert_array_equal(effects.G[[j for j in range(len(components)) if j not in at_tie]], alone.G)
