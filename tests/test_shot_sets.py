@@ -16,8 +16,10 @@ from gama_tools import compare, dof_and_sigma0, read_results
 
 from cpsgraph import solve
 from cpsgraph.campaign import kinds
+from cpsgraph.campaign.gama_export import export_gama
 from cpsgraph.campaign.log import read_log, write_log
 from cpsgraph.campaign.shot_sets import ShotSet
+from cpsgraph.errors import LogFormatError
 from cpsgraph.estimation.build import build_graph
 from cpsgraph.estimation.quality import adjust
 from cpsgraph.estimation.screening import screened_gama_import
@@ -59,6 +61,8 @@ def test_the_cov_mat_is_one_set_of_six_parts_and_agrees_with_gama(imported) -> N
 
 
 def test_log_round_trip(imported, tmp_path) -> None:
+    with pytest.raises(LogFormatError, match="correlated shot sets"):  # never written uncorrelated
+        export_gama(imported, tmp_path / "out.gkf")
     again = read_log(write_log(imported, tmp_path / "log"))
     (a,), (b,) = imported.shot_sets, again.shot_sets
     assert a.parts == b.parts and np.array_equal(a.covariance, b.covariance)

@@ -49,6 +49,8 @@ GAMA_DATUM_AXES = ("xy", "xyz", "z")  # the constrained coordinates gama-local's
 def _check(log: CampaignLog) -> None:
     if log.shot_frame != "levelled":
         raise LogFormatError(f"{log.source}: instrument-frame shots have no gama-local counterpart (levelled only)")
+    if log.shot_sets:  # written without their <cov-mat> Gama would adjust other (uncorrelated) observations
+        raise LogFormatError(f"{log.source}: correlated shot sets (shots_cov.csv) are not exported to gama-local yet")
     for entry in log.control.values():
         if entry.yaw_rad is not None and entry.sigma_yaw_rad != 0:
             raise LogFormatError(
