@@ -353,6 +353,9 @@ def map_command(
     executor: Annotated[
         str, typer.Option("--executor", help="who merges the voxel map's tiles: local (here) | ray (RAY_ADDRESS)")
     ] = "local",
+    copc: Annotated[
+        bool, typer.Option("--copc", help="also map.copc.laz: map.laz's points in an octree (Potree, QGIS, PDAL)")
+    ] = False,
 ) -> None:
     """Solve a campaign, put every scan into the world: map.ply/.laz, trajectory, recording.rrd, summary.json."""
     from cpsgraph.pipeline import map_campaign
@@ -366,6 +369,7 @@ def map_command(
         refine=refine,
         overwrite=overwrite,
         tile_executor=tile_executor(executor),
+        copc=copc,
     )
     _print(
         f"{s['name']}: {s['n_scans']} scans, {s['n_stops']} stops, {s['n_map_points']} map points "
@@ -379,7 +383,11 @@ def map_command(
         )
     adjustment = s["adjustment"]
     _print(f"{len(adjustment['suspected'])} shot component(s) flagged (report.html)")
-    _print(f"wrote {out}: map.ply, map.laz, map.e57, trajectory_estimate.tum, summary.json, report.html, recording.rrd")
+    copc_file = ", map.copc.laz" if copc else ""
+    _print(
+        f"wrote {out}: map.ply, map.laz{copc_file}, map.e57, trajectory_estimate.tum, summary.json, report.html, "
+        "recording.rrd"
+    )
     _print(f"open the recording: rerun {out / 'recording.rrd'}", highlight=False, soft_wrap=True)
     _exit_on_test(adjustment)
 
@@ -576,10 +584,10 @@ def export_gama_command(
 
 
 def _host_port(text: str, option: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise CpsError(f"{option} {text}: give HOST:PORT")
-    return host, int(port)
+    """HOST:PORT of ``live`` and ``sim-instrument`` options: one parser (cpsgraph.live.events)."""
+    from cpsgraph.live.events import host_port
+
+    return host_port(text, option)
 
 
 @app.command("live")
@@ -606,42 +614,31 @@ def live_command(
         Path | None,
         typer.Option("--config", help="live settings YAML (sigmas, test, odometry); default CAMPAIGN/live.yaml"),
     ] = None,
+    no_recording: Annotated[
+        bool, typer.Option("--no-recording", help="do not stream CAMPAIGN/live/recording.rrd")
+    ] = False,
+    rerun_url: Annotated[
+        str | None, typer.Option("--rerun", help="also stream to a rerun viewer: rerun+http://HOST:PORT/proxy")
+    ] = None,
 ) -> None:
     """Run a campaign live: robot events in, GeoCOM shots tested at the shot, journaled, answered (docs/live.md)."""
-    import socket
-
+    from cpsgraph.live.events import open_event_stream
     from cpsgraph.live.instrument import open_instrument
-    from cpsgraph.live.run import LiveRun, answer_to, read_plan, run_config
+    from cpsgraph.live.run import LiveRun, read_plan, run_config
 
-    config = run_config(campaign, settings, alpha=alpha, max_reshoots=reshoots, reshoot=False if no_reshoot else None)
+    live_settings = {"alpha": alpha, "max_reshoots": reshoots, "reshoot": False if no_reshoot else None}
+    config = run_config(
+        campaign, settings, live_settings, recording=False if no_recording else None, rerun_url=rerun_url
+    )
     robots = read_plan(plan) if plan is not None else None
     device = open_instrument(instrument, timeout_s=timeout)
-    stream = None
-    if events is not None:
-        if not events.startswith("tcp://"):
-            raise CpsError(f"--events {events}: give tcp://HOST:PORT")
-        try:
-            stream = socket.create_connection(_host_port(events[len("tcp://"):], "--events"), timeout=None)
-        except OSError as exc:
-            raise CpsError(f"--events {events}: cannot connect ({exc.strerror or exc})") from None
-        reader = stream.makefile("r", encoding="utf-8")
-        writer = stream.makefile("w", encoding="utf-8")
-        to_socket, to_stdout = answer_to(writer), answer_to(sys.stdout)
-
-        def answer(message: dict) -> None:  # the robots read them on the socket, the operator on stdout
-            to_socket(message)
-            to_stdout(message)
-
-        lines = reader
-    else:
-        lines, answer = sys.stdin, answer_to(sys.stdout)
-    run = LiveRun(campaign, device, answer, config, resume=resume, plan=robots)
+    stream = open_event_stream(events, sys.stdin, sys.stdout)
+    run = LiveRun(campaign, device, stream.answer, config, resume=resume, plan=robots)
     try:
-        run.run(lines)
+        run.run(stream.lines)
     finally:
         run.close()
-        if stream is not None:
-            stream.close()
+        stream.close()
     if not run.ended:
         _warn("warning: the event stream ended without an end event")
 
