@@ -135,6 +135,7 @@ def planned_variants(name: str, runs: Path) -> tuple[list[tuple[str, object, flo
     """(label, noise-free campaign, duration, experiment) of the plan, its additions and its leapfrog dance."""
     from run_plan_replan import plan_config
 
+    from cpsgraph.errors import SimulationError
     from cpsgraph.studies.planner.plan import load_plan_config, make_plan, reliability_options, replay
 
     config = load_plan_config(plan_config(name, runs))
@@ -145,8 +146,11 @@ def planned_variants(name: str, runs: Path) -> tuple[list[tuple[str, object, flo
         label = f"{c.config.robots.n_children} children, {len(c.experiment['scenario'].get('landmarks', []))} landmarks"
         rows.append((label, c.campaign, c.duration_s, c.experiment))
     frog = leapfrog(chosen.experiment)
-    campaign, _, summary = replay(dict(frog, scene_file=str(plan.site.source.resolve())), plan.site, plan.config)
-    rows.append(("leapfrog (one child moves a cycle)", campaign, summary["campaign_duration_s"], frog))
+    try:
+        campaign, _, summary = replay(dict(frog, scene_file=str(plan.site.source.resolve())), plan.site, plan.config)
+        rows.append(("leapfrog (one child moves a cycle)", campaign, summary["campaign_duration_s"], frog))
+    except SimulationError as exc:  # a child that stays is out of sight of the third stop
+        print(f"leapfrog dance not feasible on this route: {exc}", flush=True)
     return rows, plan.site
 
 
