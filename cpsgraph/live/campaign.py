@@ -41,17 +41,24 @@ from cpsgraph.geometry import (
     wrap_angle,
 )
 from cpsgraph.sensors.attitude import AttitudeSensorConfig
+from cpsgraph.sensors.odometry import OdometryConfig
 from cpsgraph.sensors.total_station import TotalStationConfig
 
 
 class OdometryPredictionConfig(StrictModel):
     """The wheel odometry's uncertainty as the prediction assumes it (per metre driven).
 
-    Defaults cover the simulated robots' 2 % slip bias with 2 % slip sigma (sqrt(0.02² + 0.02²) ≈ 0.03)
-    and 0.002 rad/m heading error; the height change is not measured by planar odometry: it is predicted
+    The wheels over-count the distance by ``slip_bias`` (the odometry sensor's documented mean slip,
+    cpsgraph/sensors/odometry.py ``OdometryConfig.slip_bias``): the prediction divides the increments by
+    1 + slip_bias, and ``along_fraction`` is the remaining random slip (``OdometryConfig.slip_sigma``).
+    Before, the bias was carried as noise (0.03 ≈ sqrt(0.02² + 0.02²)): a mean error taken for a random one.
+    Heading error 0.002 rad/m; the height change is not measured by planar odometry: it is predicted
     from the mean pitch of the two stops, with ``z_fraction`` of the distance for the terrain between."""
 
-    along_fraction: float = Field(0.03, gt=0.0)
+    slip_bias: float = Field(
+        OdometryConfig().slip_bias, ge=0.0, lt=0.5, description="mean fractional over-count of the wheels"
+    )
+    along_fraction: float = Field(OdometryConfig().slip_sigma, gt=0.0)
     across_fraction: float = Field(0.01, gt=0.0)
     z_fraction: float = Field(0.05, gt=0.0)
     yaw_rad_per_m: float = Field(0.002, gt=0.0)
@@ -212,9 +219,10 @@ class LiveCampaign:
             raise GraphError(f"odometry to {to_station}: that stop is already located")
         self.odometry.append((from_station, to_station, float(forward_m), float(left_m), float(dyaw_rad)))
         pitch = 0.5 * (self.tilt.get(from_station, (0, 0))[1] + self.tilt.get(to_station, (0, 0))[1])
+        o = self.config.odometry
+        forward_m, left_m = forward_m / (1.0 + o.slip_bias), left_m / (1.0 + o.slip_bias)
         distance = math.hypot(forward_m, left_m)
         delta = np.array([forward_m * math.cos(pitch), left_m, -distance * math.sin(pitch), dyaw_rad])
-        o = self.config.odometry
         sig = np.array(
             [
                 math.hypot(o.along_fraction * distance, o.floor_m),

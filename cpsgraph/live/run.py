@@ -12,7 +12,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -360,9 +360,12 @@ class LiveRun:
                 )
                 return
             test = self.live.test_shot(station, target, z)
-            if attempt == 1 and test.passed and cfg.reshoot and cfg.check_first_shot and self._first_of_new_stop(
-                station, target
-            ):
+            checked = attempt == 1 and cfg.reshoot and cfg.check_first_shot and self._first_of_new_stop(station, target)
+            if checked and test.testable:
+                # two tests of one clean shot (innovation, then the check): each at the Šidák level so that
+                # the shot is re-shot with probability α in all
+                test = replace(test, passed=bool(test.statistic <= chi2.ppf(1.0 - sidak_alpha(cfg.alpha), 3)))
+            if checked and test.passed:
                 check = self._check_measurement(station, target, aim, z)
                 if check is None:
                     return
@@ -422,7 +425,7 @@ class LiveRun:
             return None
         z2 = np.array([m.slope_m, azimuth_from_hz(m.hz_rad), math.pi / 2 - m.v_rad])
         statistic = _disagreement(z, z2, self.live)
-        if statistic <= chi2.ppf(1.0 - cfg.alpha, 3):
+        if statistic <= chi2.ppf(1.0 - sidak_alpha(cfg.alpha), 3):
             return []
         for x in (z, z2):
             self.journal.rejected(station, target, x, statistic, "check measurement at a new stop disagrees")
@@ -599,6 +602,11 @@ class LiveRun:
 def _estimate(live: LiveCampaign, name: str) -> dict:
     xyz, yaw, cov = live.estimate(name)
     return {"xyz_m": [float(v) for v in xyz], "yaw_rad": yaw, "covariance": np.asarray(cov).tolist()}
+
+
+def sidak_alpha(alpha: float) -> float:
+    """The level of each of two independent tests whose joint false-alarm probability is ``alpha``."""
+    return 1.0 - math.sqrt(1.0 - alpha)
 
 
 def _disagreement(z: np.ndarray, previous: np.ndarray, live: LiveCampaign) -> float:
