@@ -337,3 +337,17 @@ def test_bad_events_refused_in_one_line(tmp_path, reference):
     assert all("\n" not in a["reason"] and a["reason"].startswith(f"event line {a['line']}") for a in refused)
     assert [a["target"] for a in answers if a["answer"] == "shot"] == ["child1_0000", "child2_0000"]
     run.close()
+
+
+def test_first_shot_tests_share_alpha():
+    """A new stop's first shot meets two independent tests (innovation, check measurement); each at the
+    Šidák level, a clean shot passes both with probability 1 − α (Monte Carlo of two χ²(3) tests)."""
+    from scipy.stats import chi2
+
+    from cpsgraph.live.run import sidak_alpha
+
+    alpha = 0.01
+    critical = chi2.ppf(1.0 - sidak_alpha(alpha), 3)
+    draws = np.random.default_rng(20).chisquare(3, size=(200_000, 2))
+    rejected = np.mean((draws > critical).any(axis=1))
+    assert abs(rejected - alpha) < 4 * math.sqrt(alpha * (1 - alpha) / len(draws))
