@@ -26,6 +26,7 @@ from cpsgraph.estimation.variance_components import (
     row_labels,
 )
 from cpsgraph.sim.simulate import simulate
+from cpsgraph.studies import variance_components as study
 from cpsgraph.studies.variance_components import GROUPS, noisier, study_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,6 +57,25 @@ def test_monte_carlo_finds_the_noisy_group() -> None:
     assert median["elevation"] == pytest.approx(2.0, rel=0.10), median
     assert median["range"] == pytest.approx(1.0, abs=0.2), median
     assert median["azimuth"] == pytest.approx(1.0, abs=0.4), median  # redundancy ~30 of 170: a wide spread
+
+
+def test_group_without_redundancy_is_held_not_cycled() -> None:
+    """Range-noisy trial seed 1000 (the study's trial 0): the azimuths' factor creeps towards 0 and
+    their redundancy below 1 at iteration 29.  The rule that re-decided estimability every iteration
+    reset it to 1 eleven times and hit a 300-iteration cap (measured); held at 1 for good, the
+    estimate converges, reports the azimuths not estimable, and still finds the noisy ranges."""
+    vc = study.trial(study_scenario(11), "range", 2.0, seed=1000)
+    assert vc.converged and vc.iterations < 100, vc.iterations
+    azimuth = next(g for g in vc.groups if g.group == "azimuth")
+    assert not azimuth.estimated and azimuth.factor == 1.0
+    assert azimuth.held_at_redundancy is not None and azimuth.held_at_redundancy < 1.0
+    assert azimuth.status == f"not estimable: redundancy {azimuth.held_at_redundancy:.3f}"
+    assert azimuth.summary()["status"] == azimuth.status
+    assert vc.factor("range") == pytest.approx(4.0, rel=0.25)  # 2x noisier: σ² 4 in expectation
+    for g in vc.groups:
+        if g.estimated:
+            assert g.status == "estimated"
+            assert g.vtpv / g.factor == pytest.approx(g.redundancy, rel=1e-2)  # the fixed point: σ0_k = 1
 
 
 def test_one_step_identities_at_the_logged_weights(noisy_elevations) -> None:

@@ -13,6 +13,16 @@ with v, P and the redundancy numbers r_i = (I - A N⁻¹ Aᵀ P)_ii recomputed u
 weights, until no factor changes by more than :data:`VCE_TOLERANCE`.  At convergence every group
 has v_kᵀP_kv_k = r_k (its own σ0 is 1), the fixed point of Helmert's estimator.
 
+A group whose redundancy is below :data:`MIN_GROUP_REDUNDANCY` -- at the a-priori weights, or
+later as its factor shrinks (its weight grows, its redundancy falls) -- is not estimable: it is
+held at its a-priori factor 1 for the rest of the estimate, reported ``not estimable: redundancy
+r``, and the other groups are iterated again from factors 1: survey adjustment practice estimates
+a variance component only where its group has redundancy (Förstner 1979; Koch 1999, "Parameter
+Estimation and Hypothesis Testing in Linear Models", ch. 3.6).  The decision is final: re-deciding it every
+iteration (the rule before) cycled -- the factor of a group with little redundancy (azimuths,
+range-noisy Monte Carlo, 7 children) creeps towards 0, its redundancy falls below 1, a reset to 1
+restores it, and it creeps down again: 35 of 100 trials hit the iteration cap that way.
+
 The iteration works on the network linearised once at the solution (the design of the quality
 control, :func:`cpsgraph.estimation.quality.design`): re-weighting moves the optimum by a fraction
 of a sigma, where the linearisation is exact to second order.  ``cpsgraph solve --vce`` then
@@ -52,7 +62,9 @@ from cpsgraph.estimation.quality import (
 from cpsgraph.geometry import FloatArray
 
 VCE_TOLERANCE = 1e-4  # largest relative change of any factor between iterations at convergence
-VCE_MAX_ITERATIONS = 100
+# Förstner converges linearly: a group at an interior optimum near its boundary (azimuths at factor
+# 0.24, range-noisy trial 2) takes ~120 iterations (15 ms each here); the cap leaves room for that.
+VCE_MAX_ITERATIONS = 300
 # A group whose redundancy is below this is not estimated (factor kept at 1): the relative standard
 # deviation of σ̂² is about √(2 / r_k) (χ² with r_k degrees of freedom), above 140 % there.
 MIN_GROUP_REDUNDANCY = 1.0
@@ -83,6 +95,15 @@ class VarianceComponent:
     factor: float
     sigma_apriori: float  # median logged sigma of the group's rows (GROUP_UNITS)
     estimated: bool  # False: too little redundancy (MIN_GROUP_REDUNDANCY), factor kept at 1
+    held_at_redundancy: float | None = None  # r_k that made the group not estimable (None: estimated)
+
+    @property
+    def status(self) -> str:
+        """``estimated``, or ``not estimable: redundancy r`` (the group's r_k when it was held at 1)."""
+        if self.estimated:
+            return "estimated"
+        r = self.redundancy if self.held_at_redundancy is None else self.held_at_redundancy
+        return f"not estimable: redundancy {r:.3f}"
 
     @property
     def sigma_factor(self) -> float:
@@ -115,6 +136,7 @@ class VarianceComponent:
             "sigma_aposteriori": self.sigma_aposteriori,
             "unit": self.unit,
             "estimated": self.estimated,
+            "status": self.status,
         }
 
 
@@ -256,11 +278,19 @@ def estimate_variance_components(
         raise GraphError("no observation groups to estimate variance components for")
     factors = dict.fromkeys(groups, 1.0)
     estimable = set(groups)
+    held: dict[str, float] = {}  # a group not estimated -> its redundancy when it was held at 1
     converged = False
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         redundancy, vtpv, _ = _group_statistics(built, D, labels, factors)
-        estimable = {k for k in groups if redundancy[k] >= MIN_GROUP_REDUNDANCY}
+        low = {k: redundancy[k] for k in estimable if redundancy[k] < MIN_GROUP_REDUNDANCY}
+        if low:
+            # Held at 1 for good (never re-admitted: re-deciding every iteration is what cycled),
+            # and the others iterated again from the a-priori weights.
+            held |= low
+            estimable -= set(low)
+            factors = dict.fromkeys(groups, 1.0)
+            continue
         new = {k: (factors[k] * vtpv[k] / redundancy[k] if k in estimable else 1.0) for k in groups}
         if any(not math.isfinite(v) or v <= 0.0 for v in new.values()):
             raise GraphError(f"variance component estimation failed: factors {new}")
@@ -283,6 +313,7 @@ def estimate_variance_components(
                 factors[k],
                 float(np.median(sigmas[rows])),
                 k in estimable,
+                held.get(k),
             )
         )
     m, n = D.A.shape

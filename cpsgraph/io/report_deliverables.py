@@ -25,7 +25,7 @@ def _group_rows(groups: list[VarianceComponent]) -> str:
     body = []
     for g in groups:
         scale, unit = _SCALE.get(g.unit, (1.0, g.unit))
-        estimated = "" if g.estimated else " (not estimated: too little redundancy)"
+        estimated = "" if g.estimated else f" ({g.status})"
         body.append(
             f"<tr><td>{html.escape(g.group)}{estimated}</td><td>{g.n_rows}</td><td>{_number(g.redundancy, 2)}</td>"
             f"<td>{_number(g.factor, 3)} &plusmn; {_number(g.factor_sd, 3)}</td><td>{_number(g.sigma_factor, 3)}</td>"

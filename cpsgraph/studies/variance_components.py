@@ -70,16 +70,20 @@ def run(trials: int, ratio: float = 2.0, n_stops: int = 11, groups: tuple[str, .
     for noisy in groups:
         factors = []
         converged = 0
+        not_estimable = dict.fromkeys(GROUPS, 0)  # trials in which the group was held at 1
         for t in range(trials):
             vc = trial(config, noisy, ratio, seed=1000 + t)
             factors.append([vc.factor(g) for g in GROUPS])
             converged += vc.converged
+            for g in vc.groups:
+                not_estimable[g.group] += not g.estimated
         sigma = np.sqrt(np.array(factors))
         out[noisy] = {
             "median_sigma_factor": dict(zip(GROUPS, np.median(sigma, axis=0).round(4).tolist(), strict=True)),
             "p05_sigma_factor": dict(zip(GROUPS, np.percentile(sigma, 5, axis=0).round(3).tolist(), strict=True)),
             "p95_sigma_factor": dict(zip(GROUPS, np.percentile(sigma, 95, axis=0).round(3).tolist(), strict=True)),
             "converged": converged,
+            "not_estimable": not_estimable,
         }
     return out
 
