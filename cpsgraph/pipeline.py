@@ -123,7 +123,7 @@ def solve_log(
     log: CampaignLog, landmark_names: Iterable[str], options: MapOptions
 ) -> tuple[Solution, Any, dict[str, Any]]:
     """:func:`solve_stage` on a log in memory (``cpsgraph compare`` solves its simulated campaigns here)."""
-    from cpsgraph.estimation.budget import solve_with_budget
+    from cpsgraph.estimation.adjusted import solve_adjusted
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
 
     landmarks = set(landmark_names) & set(log.shot_target)
@@ -133,15 +133,17 @@ def solve_log(
         dropped = log.n_shots - plain.n_shots
         log = plain
     alpha = log_alpha(log) or DEFAULT_ALPHA
-    qc, budget = solve_with_budget(log, options.method, "fast", alpha=alpha)  # without a budget: the plain QC
+    # as ``cpsgraph solve`` (without a budget: the plain QC); the solution carries the budget, so the
+    # report's budget section and the consider sigmas are the same as solve's on the same log
+    solution = solve_adjusted(log, options.method, "fast", alpha=alpha)
     figures = {
         "landmark_shots_used": 0 if dropped else sum(t in landmarks for t in log.shot_target),
         "landmark_shots_dropped": dropped,
     }
-    if budget is not None:
-        figures["error_budget"] = budget.summary(qc.solution)
-        figures["consider_covariance"] = budget.consider
-    return qc.solution, qc.adjustment, figures
+    if solution.budget is not None:
+        figures["error_budget"] = solution.budget.summary(solution)
+        figures["consider_covariance"] = solution.budget.consider
+    return solution, solution.adjustment, figures
 
 
 def read_icp_calibration(folder: CampaignFolder) -> Any:

@@ -53,3 +53,8 @@ def test_demo_end_to_end(tmp_path: Path) -> None:
     las = laspy.read(str(out / "map.laz"))
     assert len(las.points) == results["n_raw_points"]  # every point, world frame, with its scan id
     assert np.ptp(np.asarray(las.x)) > 20.0  # the hall is 26 m long
+    # The report says what the log's error budget did, as `cpsgraph solve`'s does (the map path once
+    # reported "No error budget" beside a consider line in error_growth.png).
+    report = (out / "report.html").read_text()
+    assert "No error budget in log.yaml" not in report
+    assert "Corner cubes:" in report and "consider" in report
