@@ -73,24 +73,31 @@ def _same_shots(log, ref, tol: float = 1e-12) -> None:
     assert log.station_tilt == ref.station_tilt
 
 
-def test_live_default_equals_simulate_and_batch(tmp_path, reference):
-    """Driven live end to end: the journal holds simulate's shots in simulate's order (re-shooting off),
-    its batch solve equals the live estimate to 0.1 mm, and the answers carry every shot."""
-    sim = Sim(tmp_path / "camp")
+def _live_equals_reference_and_batch(camp: Path, ref, **sim_options):  # noqa: ANN001, ANN003
+    """Run the campaign live (re-shooting off), check its log holds ``ref``'s shots and its batch solve
+    equals the live estimate to 0.1 mm; returns the log, the answers, the snapshot and the batch solve."""
+    sim = Sim(camp, **sim_options)
     try:
-        code, answers, err = sim.live(tmp_path / "camp", "--no-reshoot")
+        code, answers, err = sim.live(camp, "--no-reshoot")
     finally:
         sim.close()
     assert code == 0, err
-    log = read_log(tmp_path / "camp" / "log")
-    _same_shots(log, reference.log)
-    assert [a["answer"] for a in answers].count("shot") == reference.log.n_shots
-    assert answers[-1]["answer"] == "end"
-    snapshot = json.loads((tmp_path / "camp" / "live.json").read_text())
-    assert snapshot["final"]
+    log = read_log(camp / "log")
+    _same_shots(log, ref)
+    snapshot = json.loads((camp / "live.json").read_text())
     batch = solve(log, method="batch")
     worst = max(np.linalg.norm(batch.position(n) - snapshot["stops"][n]["xyz_m"]) for n in log.stations)
     assert worst < 1e-4
+    return log, answers, snapshot, batch
+
+
+def test_live_default_equals_simulate_and_batch(tmp_path, reference):
+    """Driven live end to end: the journal holds simulate's shots in simulate's order (re-shooting off),
+    its batch solve equals the live estimate to 0.1 mm, and the answers carry every shot."""
+    log, answers, snapshot, batch = _live_equals_reference_and_batch(tmp_path / "camp", reference.log)
+    assert [a["answer"] for a in answers].count("shot") == reference.log.n_shots
+    assert answers[-1]["answer"] == "end"
+    assert snapshot["final"]
     last = log.stations[-1]
     truth = reference.T_world_station[last].translation()
     sigma = np.sqrt(np.diag(batch.covariance(last))[:3])
@@ -142,19 +149,8 @@ def test_live_indoor_hall_in_its_scene(tmp_path):
     config, scene, terrain = load_mapping_experiment(read_yaml(path), path)
     raycaster = SceneRaycaster(build_scene_mesh(scene, terrain))
     reference, _ = position_campaign(config, raycaster)
-    sim = Sim(tmp_path / "camp", scenario=str(path))
-    try:
-        code, answers, err = sim.live(tmp_path / "camp", "--no-reshoot")
-    finally:
-        sim.close()
-    assert code == 0, err
-    log = read_log(tmp_path / "camp" / "log")
-    _same_shots(log, reference.log)
+    log, _, _, _ = _live_equals_reference_and_batch(tmp_path / "camp", reference.log, scenario=str(path))
     assert log.station_tilt_sigma == reference.log.station_tilt_sigma
-    snapshot = json.loads((tmp_path / "camp" / "live.json").read_text())
-    batch = solve(log, method="batch")
-    worst = max(np.linalg.norm(batch.position(n) - snapshot["stops"][n]["xyz_m"]) for n in log.stations)
-    assert worst < 1e-4
     # ATR sees through the scene's line of sight: aimed at a prism, it locks; that prism occluded: none
     from cpsgraph.sim.instrument_server import SimWorld
 
