@@ -16,7 +16,10 @@ innovation test fails at α, or, at a new stop's first shot, the check measureme
 out*: the log holds another measurement.  Shots to a point never located before (the other 60) have
 no redundancy at the shot and are not testable; the per-stop global test sees them later.  The false
 re-shoot rate: re-shoot answers of clean runs per clean testable shot (and the share of them re-shot
-at least once).  Results split by
+at least once), with exact binomial 95 % intervals.  *As clean as --snoop would leave it*: `cpsgraph
+solve --snoop`'s DIA (its library call, ``solve_adjusted(..., snoop=True)``) adapts in the live run's
+final log exactly what it adapts in the clean simulated log, never the blundered shot (and, the
+baseline, finds the blunder when the log holds it).  Results split by
 the shot's place at its stop: the *first* shot from a new stop is tested against the odometry
 prediction only, the *second* against odometry + the first shot.
 """
@@ -24,13 +27,17 @@ prediction only, the *second* against odometry + the first shot.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import binomtest
 
+from cpsgraph.campaign.log import read_log
 from cpsgraph.config import load_config
+from cpsgraph.estimation.adjusted import solve_adjusted
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.live import LiveConfig
 from cpsgraph.live.instrument import Measurement
@@ -128,7 +135,28 @@ def live_run(campaign, alpha: float, blunder, seed: int) -> tuple[list[dict], st
         run.run([json.dumps(e) for e in events] + ['{"event": "end"}'])
         run.close()
         shots = (folder / "log" / "shots.csv").read_text()
-    return answers, shots
+        final = read_log(folder / "log")
+    return answers, shots, final
+
+
+def snooped(log, alpha: float) -> list[tuple[str, tuple[str, ...]]]:
+    """What `cpsgraph solve --snoop` adapts in ``log`` (its library call: the DIA of solve_adjusted):
+    (station, targets) of each hypothesis; [] when the global test passes as it stands."""
+    hypotheses = solve_adjusted(log, "batch", "fast", alpha=alpha, snoop=True).adjustment.hypotheses
+    return [(h["station"], tuple(h["targets"])) for h in hypotheses]
+
+
+def with_shot(log, i: int, z: np.ndarray):
+    """``log`` with shot i measured as ``z`` (the blunder, no live run: what --snoop alone meets)."""
+    rae = log.shots_rae.copy()
+    rae[i] = z
+    return dataclasses.replace(log, shots_rae=rae)
+
+
+def exact_ci(k: int, n: int) -> list[float]:
+    """Clopper-Pearson (exact binomial) 95 % interval of k / n."""
+    ci = binomtest(k, n).proportion_ci(0.95, method="exact")
+    return [float(ci.low), float(ci.high)]
 
 
 def study(trials: int, alpha: float) -> dict:
@@ -136,23 +164,25 @@ def study(trials: int, alpha: float) -> dict:
     rng = np.random.default_rng(2026)
     result: dict = {"alpha": alpha, "trials": trials}
     clean_reshoots = clean_reshot = clean_testable = 0
+    clean_snooped: dict[int, list] = {}  # trial -> what --snoop adapts in the clean simulated log
     for kind in KINDS:
         counts = {"first": [0, 0, 0, 0], "later": [0, 0, 0, 0]}  # [at the shot, kept out, n, before the move]
+        snoop = {"as_clean_as_snoop": 0, "snoop_finds_blunder_in_live_log": 0, "snoop_finds_blunder_without_live": 0}
         for trial in range(trials):
             campaign = simulate(config, seed=1000 + trial)
             log = campaign.log
             clean = replay(log, alpha)
             if kind == KINDS[0]:
-                answers, _ = live_run(campaign, alpha, None, trial)
+                answers, _, _ = live_run(campaign, alpha, None, trial)
                 clean_testable += sum(r[1] for r in clean)
                 clean_reshoots += sum(a["answer"] == "reshoot" for a in answers)
                 clean_reshot += len({(a["station"], a["target"]) for a in answers if a["answer"] == "reshoot"})
+                clean_snooped[trial] = snooped(log, alpha)
             testable = [r for r in clean if r[1]]
             i, _, _, place = testable[int(rng.integers(len(testable)))]
             z = blundered(log, i, kind)
             station, target = log.shot_station[i], log.shot_target[i]
-            answers, shots = live_run(campaign, alpha, (station, target, z), trial)
-            logged = {line.split(",")[0:2] == [station, target] and line for line in shots.splitlines()}
+            answers, shots, final = live_run(campaign, alpha, (station, target, z), trial)
             row = next(line for line in shots.splitlines() if line.startswith(f"{station},{target},"))
             kept_out = abs(float(row.split(",")[2]) - z[0]) > 1e-9 or abs(float(row.split(",")[3]) - z[1]) > 1e-12
             at_shot = any(
@@ -168,12 +198,23 @@ def study(trials: int, alpha: float) -> dict:
             counts[key][1] += int(kept_out)
             counts[key][2] += 1
             counts[key][3] += int(before_move)
-            del logged
+            # "as clean as --snoop would leave it": snooping the live run's final log adapts exactly what it
+            # adapts in the clean simulated log (nothing, unless the global test fails there at α), and
+            # never the blundered shot; the baseline: --snoop alone on the log with the blunder finds it
+            live_snoop = snooped(final, alpha)
+            blamed = [h for h in live_snoop if h[0] == station and target in h[1]]
+            snoop["as_clean_as_snoop"] += int(live_snoop == clean_snooped[trial] and not blamed)
+            snoop["snoop_finds_blunder_in_live_log"] += int(bool(blamed))
+            without = snooped(with_shot(log, i, z), alpha)
+            snoop["snoop_finds_blunder_without_live"] += int(any(h[0] == station and target in h[1] for h in without))
         n = sum(c[2] for c in counts.values())
+        flagged = sum(c[0] for c in counts.values())
         result[kind] = {
-            "flagged_at_the_shot": sum(c[0] for c in counts.values()) / n,
+            "flagged_at_the_shot": flagged / n,
+            "flagged_at_the_shot_ci95": exact_ci(flagged, n),
             "flagged_before_the_robots_move": sum(c[3] for c in counts.values()) / n,
             "kept_out_of_the_log": sum(c[1] for c in counts.values()) / n,
+            **{k: v / trials for k, v in snoop.items()},
             **{
                 f"{k}_shot_of_stop": {
                     "n": c[2],
@@ -185,8 +226,12 @@ def study(trials: int, alpha: float) -> dict:
             },
         }
     result["false_reshoot_rate"] = clean_reshoots / clean_testable  # re-shoot answers (a shot re-shot twice: 2)
+    result["false_reshoot_rate_ci95"] = exact_ci(clean_reshoots, clean_testable)
+    result["clean_reshoot_answers"] = clean_reshoots
     result["clean_shots_reshot"] = clean_reshot / clean_testable  # shots re-shot at least once
+    result["clean_shots_reshot_ci95"] = exact_ci(clean_reshot, clean_testable)
     result["clean_testable_shots"] = clean_testable
+    result["clean_logs_snoop_adapts_nothing"] = sum(not h for h in clean_snooped.values()) / trials
     return result
 
 

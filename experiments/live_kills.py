@@ -2,7 +2,8 @@
 
 `python experiments/live_kills.py --kills 20`: the `default` scenario lengthened to 76 parent stops
 (300 shots), driven over loopback GeoCOM by `cpsgraph sim-instrument`; `cpsgraph live` is killed
-(SIGKILL) after a random number of answers, 20 times, and resumed each time.  Checks: the final log
+(SIGKILL) 20 times at moments drawn uniformly over the whole run (its answers counted over all
+sessions, then 0-10 ms more), and resumed each time.  Checks: the final log
 equals an uninterrupted run's (same shots, same order, same numbers), and every shot acknowledged
 (answered ``shot``) before a kill is in it.
 """
@@ -15,6 +16,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,25 +51,34 @@ def live(geocom: str, robots: str, campaign: Path, resume: bool) -> subprocess.P
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=os.environ)
 
 
-def run(folder: Path, scenario: Path, kills: list[int]) -> tuple[Path, list[tuple[str, str]]]:
+def run(folder: Path, scenario: Path, moments: list[int], rng: np.random.Generator) -> tuple[Path, list, list]:
+    """The campaign live; killed when its answers, counted over all sessions, reach each of ``moments``
+    (then 0-10 ms later: a kill may land within the next shot), resumed each time.  Returns the
+    campaign, the acknowledged shots and, per kill, (answers so far, acknowledged shots so far)."""
     campaign = folder / "camp"
     sim, geocom, robots = start_sim(scenario, campaign)
     acknowledged: list[tuple[str, str]] = []
-    for n, after in enumerate(kills):
+    where: list[tuple[int, int]] = []
+    answers = 0
+    for n, moment in enumerate(moments):
         proc = live(geocom, robots, campaign, resume=n > 0)
-        for _ in range(after):
+        while answers < moment:
             line = proc.stdout.readline()
             if not line:
                 break
+            answers += 1
             message = json.loads(line)
             if message["answer"] == "shot":
                 acknowledged.append((message["station"], message["target"]))
+        time.sleep(float(rng.uniform(0.0, 0.01)))
         proc.kill()
         proc.communicate()
-    proc = live(geocom, robots, campaign, resume=bool(kills))
-    proc.communicate()
+        where.append((answers, len(acknowledged)))
+    proc = live(geocom, robots, campaign, resume=bool(moments))
+    out, _ = proc.communicate()
     sim.wait(timeout=60)
-    return campaign, acknowledged
+    where.append((answers + len(out.splitlines()), len(acknowledged)))  # the last: the whole run's answers
+    return campaign, acknowledged, where
 
 
 def main() -> None:
@@ -82,18 +93,20 @@ def main() -> None:
         scenario = scenario_file(folder, args.stops)
         (folder / "a").mkdir()
         (folder / "b").mkdir()
-        reference, _ = run(folder / "a", scenario, [])
-        # answers per stop ~ 2 shots + 1 release: spread the kills over the whole run
-        total = int(1.6 * 4 * (args.stops - 1))
-        kills = sorted(int(x) for x in rng.integers(3, total // args.kills, size=args.kills))
-        killed, acknowledged = run(folder / "b", scenario, kills)
+        reference, _, ends = run(folder / "a", scenario, [], rng)
+        total = ends[-1][0]  # answers of the uninterrupted run
+        # the kill moments uniform over the whole run (before: 3-23 answers into each session, so the
+        # 20 kills fell within the first 174 of the 300 shots)
+        moments = sorted(int(x) for x in rng.choice(np.arange(1, total), size=args.kills, replace=False))
+        killed, acknowledged, where = run(folder / "b", scenario, moments, rng)
         a, b = read_log(reference / "log"), read_log(killed / "log")
         same = a.shot_station == b.shot_station and a.shot_target == b.shot_target
         same = same and np.array_equal(a.shots_rae, b.shots_rae) and a.station_tilt == b.station_tilt
         logged = set(zip(b.shot_station, b.shot_target, strict=True))
         lost = [x for x in acknowledged if x not in logged]
         print(
-            f"{args.kills} kills (after {kills} answers each), {b.n_shots} shots: "
+            f"{args.kills} kills of a run of {total} answers, {b.n_shots} shots, at answers "
+            f"{[w[0] for w in where[:-1]]} (acknowledged shots then: {[w[1] for w in where[:-1]]}); "
             f"identical to the uninterrupted run: {same}; acknowledged {len(acknowledged)}, lost {len(lost)}"
         )
         sys.exit(0 if same and not lost else 1)

@@ -347,3 +347,181 @@ def test_first_shot_tests_share_alpha():
     draws = np.random.default_rng(20).chisquare(3, size=(200_000, 2))
     rejected = np.mean((draws > critical).any(axis=1))
     assert abs(rejected - alpha) < 4 * math.sqrt(alpha * (1 - alpha) / len(draws))
+
+
+class _Scripted:
+    """An instrument answering from the simulated world: ``script[(station, target)](n, run)`` gives the
+    n-th measurement of a shot (None: the logged one the first time, the true shot after)."""
+
+    def __init__(self, campaign, script: dict) -> None:
+        self.campaign, self.script, self.count, self.run = campaign, script, {}, None
+        log = campaign.log
+        self.logged = dict(zip(zip(log.shot_station, log.shot_target, strict=True), log.shots_rae, strict=True))
+
+    def true_shot(self, station: str, target: str) -> np.ndarray:
+        T = self.campaign.T_world_station[station]
+        return predict_shot(T.translation(), yaw_of(T.rotation().matrix()), self.campaign.p_world_point[target])
+
+    def measure(self, hz, v, window):
+        from cpsgraph.live.instrument import Measurement
+
+        station = self.run.parent_stop
+        target = min(  # ATR: the standing target nearest the telescope's direction
+            (t for s, t in self.logged if s == station),
+            key=lambda t: abs(wrap_angle(-hz - self.true_shot(station, t)[1])),
+        )
+        n = self.count.get((station, target), 0)
+        self.count[(station, target)] = n + 1
+        z = self.script.get((station, target), lambda n, run: None)(n, self.run)
+        if z is None:
+            z = self.logged[(station, target)] if n == 0 else self.true_shot(station, target)
+        return Measurement(float((-z[1]) % (2 * math.pi)), float(math.pi / 2 - z[2]), float(z[0]))
+
+    def inclination(self):
+        return (0.0, 0.0)
+
+    def close(self):
+        pass
+
+
+def _scripted_run(tmp_path: Path, campaign, script: dict, **live):  # noqa: ANN003
+    """The whole LiveRun (re-shooting on) of ``campaign``'s dance against a scripted instrument."""
+    from cpsgraph.live import LiveConfig
+    from cpsgraph.live.run import LiveRun, RunConfig
+    from cpsgraph.sim.instrument_server import build_phases, write_control
+
+    events = [e for phase in build_phases(campaign, np.random.default_rng(0)) for e in phase.events]
+    for e in events:
+        if e["event"] == "stop" and e["robot"] == "parent":
+            e["roll_rad"], e["pitch_rad"] = campaign.log.station_tilt[e["stop"]]
+    write_control(campaign, tmp_path / "camp")
+    answers: list[dict] = []
+    instrument = _Scripted(campaign, script)
+    config = RunConfig(live=LiveConfig(**live), fsync=False, recording=False)
+    run = LiveRun(tmp_path / "camp", instrument, answers.append, config)
+    instrument.run = run
+    run.run([json.dumps(e) for e in events] + ['{"event": "end"}'])
+    run.close()
+    rejected = (tmp_path / "camp" / "live" / "rejected.csv").read_text().splitlines()[1:]
+    return answers, read_log(tmp_path / "camp" / "log"), rejected, instrument
+
+
+def _row(log, station: str, target: str) -> int:
+    return next(k for k in range(log.n_shots) if (log.shot_station[k], log.shot_target[k]) == (station, target))
+
+
+def _checked_stop(log) -> tuple[int, int]:
+    """(first, second): an odometry-placed stop's first shot to a located point (the checked one) and
+    the stop's next shot, also to a point located before it (tested against odometry + the first)."""
+    _, checks = _measurement_numbers(log)
+    for i in sorted(checks):
+        j = i + 1
+        if j < log.n_shots and log.shot_station[j] == log.shot_station[i] and log.shot_target[j] in log.shot_target[:i]:
+            return i, j
+    raise AssertionError("no stop with two testable shots")
+
+
+def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
+    """Clean shots, a prediction that is off: the new stop's odometry heading is δ off (the smallest
+    δ in 5 mrad steps, 3-4 of its assumed sigmas, at which the stop's first shot passes its tests and the
+    second fails at α: found by replaying the log).  The second shot fails and re-measures failing
+    too (the same clean value: the prediction's error, not the shot's); the two shots agree with each other
+    (``LiveCampaign.shots_agree``), so both enter as measured: one re-shoot answer, of the second shot,
+    not two (the rule before this change implicated the first shot as well and re-shot it)."""
+    import dataclasses
+
+    from scipy.stats import chi2
+
+    from cpsgraph.live.replay import replay_log
+    from cpsgraph.live.run import sidak_alpha
+
+    log = reference.log
+    first, second = _checked_stop(log)
+    station = log.shot_station[first]
+
+    def heading_off(delta: float):
+        odometry = [(a, b, f, left, d + delta if b == station else d) for a, b, f, left, d in log.odometry]
+        return dataclasses.replace(log, odometry=odometry)
+
+    for delta in np.arange(0.005, 0.2, 0.005):
+        tests = replay_log(heading_off(delta))
+        if tests[second].test.statistic > chi2.ppf(0.99, 3):
+            break
+    assert tests[first].test.statistic < chi2.ppf(1 - sidak_alpha(0.01), 3)
+    campaign = dataclasses.replace(reference, log=heading_off(delta))
+    again = {(station, log.shot_target[second]): lambda n, run: log.shots_rae[second]}  # re-measured as clean
+    answers, live_log, rejected, instrument = _scripted_run(tmp_path, campaign, again)
+    reshoots = [a["target"] for a in answers if a["answer"] == "reshoot" and a["station"] == station]
+    assert reshoots == [log.shot_target[second]]
+    here = [a for a in answers if a.get("station") == station]
+    entered = next(a for a in here if a["answer"] == "shot" and a["target"] == log.shot_target[second])
+    assert not entered["innovation"]["passed"] and not entered["flagged"]  # failed twice, then vindicated
+    assert entered["agreement"]["passed"] and entered["agreement"]["dof"] == 2
+    # the stop's first two shots are the campaign's first redundancy: their agreement (scipy least
+    # squares, the stop free) is the running global test of the graph iSAM2 then holds (GTSAM's error)
+    released = next(a for a in here if a["answer"] == "released")["global_test"]
+    assert released["dof"] == 2 and released["global_test_passed"]
+    assert entered["agreement"]["statistic"] == pytest.approx(released["chi2"], rel=1e-3)
+    k = _row(live_log, station, log.shot_target[first])
+    np.testing.assert_allclose(live_log.shots_rae[k], log.shots_rae[first], rtol=0, atol=1e-12)  # as measured
+    assert instrument.count[(station, log.shot_target[first])] == 2  # the shot and its check, no re-shoot
+
+
+def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference):
+    """A blunder on a new stop's first shot that repeats on its check (+0.01 rad direction, ATR locked
+    twice on a reflection: the odometry's ~0.02 rad yaw cannot see it) shows as a failing second shot
+    whose re-measurement is clean and fails too (the prediction is wrong): that confirmed failure
+    implicates the first shot, which is rejected and re-shot; the log holds clean shots only."""
+    log = reference.log
+    first, second = _checked_stop(log)
+    station, target = log.shot_station[first], log.shot_target[first]
+    blunder = log.shots_rae[first] + np.array([0.0, 0.01, 0.0])
+
+    answers, live_log, rejected, _ = _scripted_run(
+        tmp_path, reference, {(station, target): lambda n, run: blunder if n < 2 else None}
+    )
+    reshoots = [a["target"] for a in answers if a["answer"] == "reshoot" and a["station"] == station]
+    assert reshoots == [log.shot_target[second], target]
+    assert any(line.startswith(f"{station},{target},") and "implicated" in line for line in rejected)
+    truth = reference.T_world_station[station]
+    for t in (target, log.shot_target[second]):
+        k = _row(live_log, station, t)
+        _, az, _ = predict_shot(truth.translation(), yaw_of(truth.rotation().matrix()), reference.p_world_point[t])
+        assert abs(wrap_angle(live_log.shots_rae[k, 1] - az)) < 1e-4
+
+
+def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
+    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km (scale factor 1.00037, 370 ppm):
+    the live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned
+    by the convergence), so its estimate equals `cpsgraph solve`'s (reduce_to_crs, then the batch solve)
+    of the journal to 0.1 mm; the same journal solved unreduced is centimetres away (the reduction is
+    seen).  Re-shooting off, the instrument answering simulate's shots."""
+    import dataclasses
+
+    import gtsam
+    import yaml
+
+    from cpsgraph.campaign.crs import reduce_to_crs
+    from cpsgraph.live.run import LIVE_JSON
+
+    east_north = np.array([700_000.0, 5_500_000.0, 0.0])
+    log = reference.log
+    control = {n: dataclasses.replace(c, xyz_m=c.xyz_m + east_north) for n, c in log.control.items()}
+    moved = gtsam.Pose3(gtsam.Rot3(), east_north)
+    campaign = dataclasses.replace(
+        reference,
+        log=dataclasses.replace(log, control=control),
+        T_world_station={n: moved.compose(T) for n, T in reference.T_world_station.items()},
+        p_world_point={n: p + east_north for n, p in reference.p_world_point.items()},
+    )
+    (tmp_path / "camp" / "log").mkdir(parents=True)
+    (tmp_path / "camp" / "log" / "log.yaml").write_text(yaml.safe_dump({"format_version": 1, "crs": "EPSG:32633"}))
+    answers, journal, _, _ = _scripted_run(tmp_path, campaign, {}, reshoot=False)
+    assert answers[-1]["answer"] == "end"
+    stops = json.loads((tmp_path / "camp" / LIVE_JSON).read_text())["stops"]
+    grid_log, grid = reduce_to_crs(journal)
+    assert grid is not None and abs(grid.scale_factor - 1.0) > 3e-4
+    batch, unreduced = solve(grid_log, method="batch"), solve(journal, method="batch")
+    worst = max(np.linalg.norm(batch.position(n) - stops[n]["xyz_m"]) for n in journal.stations)
+    assert worst < 1e-4
+    assert max(np.linalg.norm(unreduced.position(n) - stops[n]["xyz_m"]) for n in journal.stations) > 1e-2

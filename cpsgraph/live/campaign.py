@@ -24,7 +24,8 @@ from pydantic import Field
 from scipy.stats import chi2
 
 from cpsgraph.campaign import kinds
-from cpsgraph.campaign.log import ControlEntry
+from cpsgraph.campaign.crs import GridReduction, reduce_log_to_grid
+from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.config import StrictModel
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation import factors
@@ -172,10 +173,19 @@ class LiveCampaign:
     >>> live.estimate("P0000")                            # (xyz, yaw), 4x4 world covariance
     """
 
-    def __init__(self, control: dict[str, ControlEntry], config: LiveConfig | None = None) -> None:
+    def __init__(
+        self,
+        control: dict[str, ControlEntry],
+        config: LiveConfig | None = None,
+        grid: GridReduction | None = None,
+    ) -> None:
+        """``grid``: the CRS's reduction (``cpsgraph.campaign.crs.reduce_to_crs`` of the campaign, ``control``
+        already reduced by it): every shot and odometry leg given as measured (on the ground) is reduced
+        to the grid as it arrives, as ``cpsgraph solve`` reduces the log, so the estimate is the CRS's."""
         if not control:
             raise GraphError("live campaign: no control (the first parent stop at least)")
         self.config = config or LiveConfig()
+        self.grid = grid
         self.control = dict(control)
         self.isam = gtsam.ISAM2(live_isam2_params())
         self.keys: dict[str, int] = {}
@@ -218,6 +228,8 @@ class LiveCampaign:
         if to_station in self.keys:
             raise GraphError(f"odometry to {to_station}: that stop is already located")
         self.odometry.append((from_station, to_station, float(forward_m), float(left_m), float(dyaw_rad)))
+        if self.grid is not None:  # horizontal: times the scale factor (reduce_log_to_grid)
+            forward_m, left_m = forward_m * self.grid.scale_factor, left_m * self.grid.scale_factor
         pitch = 0.5 * (self.tilt.get(from_station, (0, 0))[1] + self.tilt.get(to_station, (0, 0))[1])
         o = self.config.odometry
         forward_m, left_m = forward_m / (1.0 + o.slip_bias), left_m / (1.0 + o.slip_bias)
@@ -242,7 +254,7 @@ class LiveCampaign:
         self._ensure_station(station)
         if station not in self.keys or target not in self.keys:
             return Innovation(testable=False)
-        return self._innovation(station, target, z, sig)
+        return self._innovation(station, target, *self._to_grid(z, sig))
 
     def add_shot(
         self,
@@ -262,15 +274,16 @@ class LiveCampaign:
         test = innovation if innovation is not None else self.test_shot(station, target, z, sig)
         record = ShotRecord(station, target, z, sig, test, flagged)
         self._n_flagged += int(flagged)
+        z_grid, sig_grid = self._to_grid(z, sig)  # the record keeps the shot as measured
         if station not in self.keys:  # no odometry: wait for two shots to resect the stop
-            self._buffered.setdefault(station, []).append((target, z, sig))
+            self._buffered.setdefault(station, []).append((target, z_grid, sig_grid))
             self.shots.append(record)
             self._try_resection(station)
             return record
         if target in self.keys:
             self._tied[station] = self._tied.get(station, 0) + 1
             record.tied = True
-        record.factor_index = self._absorb(station, target, z, sig)
+        record.factor_index = self._absorb(station, target, z_grid, sig_grid)
         self.shots.append(record)
         return record
 
@@ -376,6 +389,14 @@ class LiveCampaign:
         if sigmas_rae is not None:
             return np.asarray(sigmas_rae, float)
         return shot_sigmas(self.config, z)
+
+    def _to_grid(self, z: FloatArray, sig: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """A shot as measured, reduced to the grid by the function that reduces a log for ``solve``."""
+        if self.grid is None:
+            return z, sig
+        one = CampaignLog(["station"], ["target"], z[None, :], sig[None, :], {}, {}, {})
+        reduced = reduce_log_to_grid(one, self.grid)
+        return reduced.shots_rae[0], reduced.shot_sigmas_rae[0]
 
     def _check_shot(self, station: str, target: str, z: FloatArray) -> None:
         if station not in self.tilt:
@@ -524,15 +545,70 @@ class LiveCampaign:
             sigma_predicted_rae=np.sqrt(np.diag(S)),
         )
 
+    def shots_agree(self, station: str, shots: list[tuple[str, FloatArray, FloatArray]]) -> Innovation:
+        """Do shots (target, z, sigmas) of one stop, none absorbed, agree with each other and with their
+        targets' current estimates, the stop free (its odometry and every other prediction of it left
+        out)?  Least squares over the stop (x, y, z, yaw) and the targets (priors: iSAM2's joint
+        marginal), T = Σ whitened squared residuals against χ²(3k − 4).  It tells a stop's two shots that
+        agree (a prediction that was off: the odometry) from two that do not (one is a blunder)."""
+        from scipy.optimize import least_squares
+
+        names = [t for t, _, _ in shots]
+        if len(shots) < 2 or len(set(names)) < len(names) or not all(n in self.keys for n in (station, *names)):
+            return Innovation(testable=False)
+        keys = [self.keys[t] for t in names]
+        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+        P = np.block([[joint.at(a, b) for b in keys] for a in keys])
+        # control targets held (sigma 0) have a singular marginal: 1e-7 m keeps them whitened, held
+        L = np.linalg.cholesky(P + (1e-7) ** 2 * np.eye(len(P)))
+        p_hat = np.concatenate([self._point(k) for k in keys])
+        T = self._pose(self.keys[station])
+        u0 = np.concatenate([T.translation(), [float(T.rotation().yaw())], p_hat])
+        reduced = [self._to_grid(np.asarray(zk, float), np.asarray(sk, float)) for _, zk, sk in shots]
+        z, sig = [zk for zk, _ in reduced], [sk for _, sk in reduced]
+
+        def residual(u: FloatArray) -> FloatArray:
+            out = []
+            for k in range(len(shots)):
+                v = z[k] - predict_shot(u[0:3], u[3], u[4 + 3 * k : 7 + 3 * k])
+                v[1] = wrap_angle(v[1])
+                out.append(v / sig[k])
+            out.append(np.linalg.solve(L, u[4:] - p_hat))
+            return np.concatenate(out)
+
+        def jacobian(u: FloatArray) -> FloatArray:
+            J = np.zeros((3 * len(shots) + len(p_hat), len(u)))
+            for k in range(len(shots)):
+                H_position, H_yaw, H_point = shot_jacobians(u[0:3], u[4 + 3 * k : 7 + 3 * k])
+                rows = slice(3 * k, 3 * k + 3)
+                J[rows, 0:3] = -H_position / sig[k][:, None]
+                J[rows, 3:4] = -H_yaw / sig[k][:, None]
+                J[rows, 4 + 3 * k : 7 + 3 * k] = -H_point / sig[k][:, None]
+            J[3 * len(shots) :, 4:] = np.linalg.inv(L)
+            return J
+
+        fit = least_squares(residual, u0, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12)
+        statistic = float(np.sum(fit.fun**2))
+        dof = 3 * len(shots) - 4
+        return Innovation(
+            testable=True,
+            statistic=statistic,
+            dof=dof,
+            p_value=float(chi2.sf(statistic, dof)),
+            passed=bool(statistic <= chi2.ppf(1.0 - self.config.alpha, dof)),
+        )
+
     def predicted_shot(self, station: str, target: str) -> FloatArray | None:
         """The shot (r, az, el) the current estimate predicts (for aiming), None if either is unknown."""
         self._ensure_station(station)
         if station not in self.keys or target not in self.keys:
             return None
         T = self._pose(self.keys[station])
-        return predict_shot(
-            T.translation(), float(T.rotation().yaw()), self._point(self.keys[target])
-        )
+        r, az, el = predict_shot(T.translation(), float(T.rotation().yaw()), self._point(self.keys[target]))
+        if self.grid is not None:  # the instrument measures on the ground: the grid's reduction undone
+            k = self.grid.scale_factor
+            r, el = math.hypot(r * math.cos(el) / k, r * math.sin(el)), math.atan2(k * math.sin(el), math.cos(el))
+        return np.array([r, az, el])
 
     def placed_by_odometry(self, station: str) -> bool:
         """The stop's estimate still leans on its odometry (fewer than two shots to located points)."""
@@ -555,10 +631,15 @@ class LiveCampaign:
         return T.translation().copy(), float(T.rotation().yaw())
 
     def _global_test(self, station: str) -> StopVerdict:
-        """Ω = Σ whitened squared residuals of the shots (2 × GTSAM's error of the graph: pins and fixed
-        control contribute ~0), dof = 3 × shots − unknowns (4 per stop, 3 per point, control held)."""
+        """Ω = Σ whitened squared residuals of the shots (2 × GTSAM's error of the graph without the
+        odometry factors still in: pins and fixed control contribute ~0), dof = 3 × shots − unknowns
+        (4 per stop, 3 per point, control held)."""
         graph = self.isam.getFactorsUnsafe()
-        omega = 2.0 * graph.error(self.estimate_values)  # O(n) in C++: once per stop, not per shot
+        values = self.estimate_values
+        omega = 2.0 * graph.error(values)  # O(n) in C++: once per stop, not per shot
+        # an odometry factor still in (the stop being measured) is the prediction, no shot: its error
+        # left in made a heading 3.4 sigma off fail the test (measured: Ω 17.3 instead of 2.8, dof 2)
+        omega -= sum(2.0 * graph.at(i).error(values) for i in self._odometry_factor.values())
         dof = 3 * len(self.shots) - self._n_unknowns
         here = []  # the stop's shots are the last ones (one stop at a time)
         for i in range(len(self.shots) - 1, -1, -1):

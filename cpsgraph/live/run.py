@@ -19,6 +19,7 @@ import numpy as np
 from pydantic import Field
 from scipy.stats import chi2
 
+from cpsgraph.campaign.crs import GridReduction
 from cpsgraph.campaign.log import CampaignLog, read_log
 from cpsgraph.config import StrictModel
 from cpsgraph.errors import CpsError, GraphError
@@ -98,8 +99,8 @@ class LiveRun:
         self.config = config or RunConfig()
         self.plan = plan or {}
         self.journal = Journal(self.dir, fsync=self.config.fsync)
-        control = _read_control(self.dir)
-        self.live = LiveCampaign(control, self.config.live)
+        control, grid = campaign_grid(self.dir, _read_control(self.dir))
+        self.live = LiveCampaign(control, self.config.live, grid)
         self.robots: dict[str, _Robot] = {}
         self.arrival: list[str] = []  # children in the order they stopped
         self.parent_stop: str | None = None
@@ -374,7 +375,11 @@ class LiveRun:
                     continue
                 start = time.perf_counter()
             confirmed = any(_agree(z, f, self.live, cfg.alpha) for f in failing)
-            if confirmed and self._implicates_provisional(station, target, z, attempt, start):
+            # Only a confirmed failure (the re-measurement agrees with the failing one and fails too) may
+            # implicate the stop's provisional first shot: a false alarm re-measures passing and is one
+            # α-level event, one re-shoot.  Before, any agreeing re-measurement implicated it, passing or
+            # not: 7 of 22 re-shoots in 25 clean runs were such implicated first shots (docs/live.md).
+            if confirmed and not test.passed and self._implicates_provisional(station, target, z, test, attempt, start):
                 return
             if test.passed or not cfg.reshoot or confirmed:
                 self._accept(station, target, z, test, flagged=bool(not test.passed), attempts=attempt, start=start)
@@ -441,16 +446,27 @@ class LiveRun:
         )
         return [z, z2]
 
-    def _implicates_provisional(self, station: str, target: str, z: np.ndarray, attempt: int, start: float) -> bool:
-        """A failing shot confirmed by its re-measurement, while the stop's first shot is provisional:
-        without that first shot, does it pass?  Then the first shot was the blunder: this one enters,
-        the first is rejected and re-shot."""
+    def _implicates_provisional(
+        self, station: str, target: str, z: np.ndarray, test: Innovation, attempt: int, start: float
+    ) -> bool:
+        """A failing shot confirmed by its re-measurement, while the stop's first shot is provisional.
+        Do the two shots agree with each other, the stop free (``LiveCampaign.shots_agree``)?  Then the
+        prediction was off (the odometry), not a shot: both enter as measured, one α-level event.  If
+        they do not and this one passes without the first, the first was the blunder: this one enters,
+        the first is rejected and re-shot.  Measured: a clean stop's second shot is predicted to
+        S_ii ≥ 14 R_ii (the odometry's yaw), so its false alarm is the prediction's and re-measures
+        failing too; implicating the first shot on that alone answered it twice (5 of 21 re-shoots in
+        25 clean runs)."""
         prov = self.provisional
         if prov is None or prov.record.station != station or prov.record.target == target:
             return False
-        self.live.remove_shot(prov.record)
+        first = prov.record
+        self.live.remove_shot(first)
+        sig = self.live._sigmas(z, None)
+        agree = self.live.shots_agree(station, [(first.target, first.measured_rae, first.sigmas_rae), (target, z, sig)])
+        agreed = agree.testable and agree.passed
         retest = self.live.test_shot(station, target, z)
-        if not retest.passed:
+        if agreed or not retest.passed:
             self.live.add_shot(
                 station,
                 prov.record.target,
@@ -460,9 +476,11 @@ class LiveRun:
                 innovation=prov.test,
             )
             self.provisional = _Provisional(self.live.shots[-1], prov.test, prov.attempts, prov.start)
-            return False
+            if not agreed:
+                return False
+            self._accept(station, target, z, test, flagged=False, attempts=attempt, start=start, agreement=agree)
+            return True
         self.provisional = None
-        first = prov.record
         self.journal.rejected(
             station,
             first.target,
@@ -500,6 +518,7 @@ class LiveRun:
         attempts: int,
         start: float,
         may_wait: bool = True,
+        agreement: Innovation | None = None,
     ) -> None:
         provisional = may_wait and self.config.live.reshoot and self._first_of_new_stop(station, target)
         if self.provisional is not None and self.provisional.record.station == station:
@@ -510,10 +529,18 @@ class LiveRun:
         if provisional:
             self.provisional = _Provisional(record, test, attempts, start)
             return
-        self._journal_and_answer(station, target, z, test, flagged, attempts, start)
+        self._journal_and_answer(station, target, z, test, flagged, attempts, start, agreement)
 
     def _journal_and_answer(
-        self, station: str, target: str, z: np.ndarray, test: Innovation, flagged: bool, attempts: int, start: float
+        self,
+        station: str,
+        target: str,
+        z: np.ndarray,
+        test: Innovation,
+        flagged: bool,
+        attempts: int,
+        start: float,
+        agreement: Innovation | None = None,
     ) -> None:
         self._journal_stop(station)
         self.logged_shots[station] = self.logged_shots.get(station, 0) + 1
@@ -529,6 +556,8 @@ class LiveRun:
             "measured_rae": [float(v) for v in z],
             "innovation": test.as_dict(),
         }
+        if agreement is not None:  # failed its innovation test, but agrees with the stop's other shot
+            message["agreement"] = agreement.as_dict()
         message["estimate"] = {n: _estimate(self.live, n) for n in (station, target) if n in self.live.keys}
         self.answer(message)
         self.latencies_s.append(time.perf_counter() - start)
@@ -663,6 +692,25 @@ def _read_control(campaign_dir: Path):
         sig = [0.0 if s is None else s for s in sig]
         control[name] = ControlEntry(name, xyz, None if yaw is None else float(yaw), np.array(sig[:3]), float(sig[3]))
     return control
+
+
+def campaign_grid(campaign_dir: Path, control: dict) -> tuple[dict, GridReduction | None]:
+    """The CRS that ``CAMPAIGN/campaign.yaml`` or ``CAMPAIGN/log/log.yaml`` names (``crs:``), through the
+    one function ``cpsgraph solve`` and ``map`` reduce a log with (``reduce_to_crs``: two files naming
+    different CRSs are one error): the control reduced (its yaws turned by the convergence) and the
+    reduction the shots get as they arrive; ``(control, None)`` when neither names a CRS.  Before, the
+    live run solved such a campaign unreduced, without a word (400 ppm at a UTM zone's edge)."""
+    from cpsgraph.campaign.crs import reduce_to_crs
+    from cpsgraph.campaign.folder import CAMPAIGN_FILE, read_campaign_info
+    from cpsgraph.campaign.settings import read_settings
+
+    log_dir = campaign_dir / "log"
+    no_shots, settings = np.zeros((0, 3)), read_settings(log_dir)
+    empty = CampaignLog([], [], no_shots, no_shots, {}, {}, control, source=str(log_dir), settings=settings)
+    info = read_campaign_info(campaign_dir / CAMPAIGN_FILE)
+    control_yaw = info.control_yaw if "control_yaw" in info.model_fields_set else None
+    reduced, grid = reduce_to_crs(empty, info.crs, control_yaw, str(campaign_dir / CAMPAIGN_FILE))
+    return reduced.control, grid
 
 
 def read_plan(path: Path) -> dict[str, list[str]]:
