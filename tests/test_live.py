@@ -491,8 +491,8 @@ def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference
 
 
 def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
-    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km (scale factor 1.00037, 370 ppm):
-    the live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned
+    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor 1.00009,
+    convergence 2.1°): the live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned
     by the convergence), so its estimate equals `cpsgraph solve`'s (reduce_to_crs, then the batch solve)
     of the journal to 0.1 mm; the same journal solved unreduced is centimetres away (the reduction is
     seen).  Re-shooting off, the instrument answering simulate's shots."""
@@ -520,7 +520,7 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
     assert answers[-1]["answer"] == "end"
     stops = json.loads((tmp_path / "camp" / LIVE_JSON).read_text())["stops"]
     grid_log, grid = reduce_to_crs(journal)
-    assert grid is not None and abs(grid.scale_factor - 1.0) > 3e-4
+    assert grid is not None and abs(grid.scale_factor - 1.0) > 5e-5 and abs(grid.convergence_rad) > 0.03
     batch, unreduced = solve(grid_log, method="batch"), solve(journal, method="batch")
     worst = max(np.linalg.norm(batch.position(n) - stops[n]["xyz_m"]) for n in journal.stations)
     assert worst < 1e-4
