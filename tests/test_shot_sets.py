@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pytest
-from gama_tools import compare, dof_and_sigma0, read_results
+from gama_tools import compare, dof_and_sigma0, read_results, run_gama_local
 
 from cpsgraph import solve
 from cpsgraph.campaign import kinds
+from cpsgraph.campaign.gama import import_gama
 from cpsgraph.campaign.gama_export import export_gama
 from cpsgraph.campaign.log import read_log, write_log
 from cpsgraph.campaign.shot_sets import ShotSet
@@ -61,14 +63,57 @@ def test_the_cov_mat_is_one_set_of_six_parts_and_agrees_with_gama(imported) -> N
 
 
 def test_log_round_trip(imported, tmp_path) -> None:
-    with pytest.raises(LogFormatError, match="correlated shot sets"):  # never written uncorrelated
-        export_gama(imported, tmp_path / "out.gkf")
     again = read_log(write_log(imported, tmp_path / "log"))
     (a,), (b,) = imported.shot_sets, again.shot_sets
     assert a.parts == b.parts and np.array_equal(a.covariance, b.covariance)
     one, two = solve(imported), solve(again)
     for name in imported.points:
         assert np.array_equal(one.position(name), two.position(name))
+
+
+def _exported(log, path: Path) -> Path:
+    ET.ElementTree(export_gama(log, path).getroot()).write(path)
+    return path
+
+
+def test_gama_export_writes_the_set_as_its_obs_cov_mat(imported, tmp_path) -> None:
+    """import -> export -> import: the same set (its parts in the exported element order, the same
+    covariance: Gama's right-handed directions turn the direction-distance signs and back)."""
+    again = import_gama(_exported(imported, tmp_path / "again.gkf"), heights="gama").log
+    (a,), (b,) = imported.shot_sets, again.shot_sets
+    key = {(imported.shot_target[i], k): n for n, (i, k) in enumerate(a.parts)}
+    order = [key[(again.shot_target[i], k)] for i, k in b.parts]
+    assert sorted(order) == list(range(len(a.parts))) and order != list(range(len(a.parts)))  # reordered
+    np.testing.assert_allclose(b.covariance, a.covariance[np.ix_(order, order)], rtol=1e-12, atol=1e-24)
+    n_obs = sum(len(s.parts) for s in again.shot_sets)
+    assert n_obs == 6 and again.n_observations == imported.n_observations
+
+
+def test_gama_local_adjusts_the_exported_set_as_it_adjusts_the_original(imported, tmp_path) -> None:
+    """The real gama-local on the export: Gama's own published result on scale-cov-gon (dof, sigma0,
+    coordinates, sigmas), so the <cov-mat> is written in its units, order and signs."""
+    gama = run_gama_local(_exported(imported, tmp_path / "out.gkf"), tmp_path / "out.xml")
+    published = read_results(SUITE / "results" / "scale-cov-gon.xml")
+    assert gama["dof"] == published["dof"] == 6
+    assert gama["sigma0"] == pytest.approx(published["sigma0"], rel=1e-6)
+    for name, p in published["points"].items():
+        np.testing.assert_allclose(gama["points"][name]["xy"], p["xy"], atol=1e-4)  # Gama prints 0.1 mm
+        np.testing.assert_allclose(gama["points"][name]["sigma_xy"], p["sigma_xy"], rtol=1e-3)
+    # without the <cov-mat> (the same export, the set dropped) Gama's own sigma0 moves: the matrix is read
+    plain = dataclasses.replace(imported, shot_sets=[])
+    other = run_gama_local(_exported(plain, tmp_path / "plain.gkf"), tmp_path / "plain.xml")
+    assert abs(other["sigma0"] / published["sigma0"] - 1.0) > 5e-3
+
+
+def test_a_set_on_a_stop_of_fixed_yaw_is_refused_in_one_line(tmp_path) -> None:
+    """Its directions would be exported as azimuths, and a correlated <azimuth> is not read back."""
+    log = simulate(qc_scenario(3, n_stops=3)).log
+    stop = log.stations[0]
+    shots = [i for i, s in enumerate(log.shot_station) if s == stop]
+    parts = tuple((i, k) for i in shots for k in range(3))
+    C = np.diag([log.shot_sigmas_rae[i, k] ** 2 for i, k in parts])
+    with pytest.raises(LogFormatError, match=f"stop {stop}: a correlated shot set .* yaw is fixed"):
+        export_gama(dataclasses.replace(log, shot_sets=[ShotSet(parts, C)]), tmp_path / "x.gkf")
 
 
 def test_redundancy_sums_to_dof_and_snooping_removes_one_part(imported, tmp_path) -> None:

@@ -34,14 +34,17 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from cpsgraph.campaign import kinds
+from cpsgraph.campaign.gama_kinds import ObsPlace, TieGama
+from cpsgraph.campaign.gama_xml import CC_TO_RAD, read_cov_mat
+from cpsgraph.campaign.gama_xml import angle_rad as _angle_rad
+from cpsgraph.campaign.gama_xml import number as _float
+from cpsgraph.campaign.gama_xml import tag as _tag
 from cpsgraph.campaign.log import CampaignLog, ControlEntry
 from cpsgraph.campaign.settings import LogSettings
 from cpsgraph.campaign.shot_sets import ShotSet
@@ -49,8 +52,6 @@ from cpsgraph.campaign.ties import Tie
 from cpsgraph.errors import LogFormatError
 from cpsgraph.geometry import ARCSEC_TO_RAD, wrap_angle
 
-CC_TO_RAD = math.pi / 2e6  # 1 cc = 1e-4 gon
-GON_TO_RAD = math.pi / 200.0
 FREE_SIGMA_M = 1e4  # a coordinate Gama adjusts on a partly fixed point
 AXES = {"n": (0.0, 1.0), "s": (0.0, -1.0), "e": (1.0, 0.0), "w": (-1.0, 0.0)}
 TILT_SIGMA_RAD = 1e-4  # setups are levelled tripods: the tilt is not used by levelled shots
@@ -189,41 +190,6 @@ def _observed_control(
     return {name: entry for name, entry in control.items() if name in used}
 
 
-def _tag(element: ET.Element) -> str:
-    return element.tag.rsplit("}", 1)[-1]
-
-
-def _angle_rad(path: Path, text: str, what: str) -> tuple[float, bool]:
-    """(value in rad, is_dms) of a gon number or a ``[-]d-m-s`` string."""
-    t = text.strip()
-    sign = -1.0 if t.startswith("-") else 1.0
-    body = t.lstrip("+-")
-    if "-" in body:
-        parts = body.split("-")
-        try:
-            d, m, s = (float(p) for p in parts)
-        except ValueError:
-            raise LogFormatError(f"{path}: {what}: not a d-m-s angle: {text!r}") from None
-        return sign * math.radians(d + m / 60.0 + s / 3600.0), True
-    try:
-        return float(t) * GON_TO_RAD, False
-    except ValueError:
-        raise LogFormatError(f"{path}: {what}: not an angle: {text!r}") from None
-
-
-def _float(path: Path, element: ET.Element, name: str, what: str, default: float | None = None) -> float | None:
-    text = element.get(name)
-    if text is None:
-        return default
-    try:
-        value = float(text)
-    except ValueError:
-        raise LogFormatError(f"{path}: {what}: {name}={text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise LogFormatError(f"{path}: {what}: {name}={text!r} is not finite")
-    return value
-
-
 class _Reader:
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -266,7 +232,7 @@ class _Reader:
         self.datum: dict[str, str] = {}  # constrained points (adj in capitals) -> their datum axes
 
     # -- sigmas ------------------------------------------------------------------------------------
-    def _angle_sigma(self, element: ET.Element, default_name: str, is_dms: bool, what: str) -> float:
+    def angle_sigma(self, element: ET.Element, default_name: str, is_dms: bool, what: str) -> float:
         value = _float(self.path, element, "stdev", what)
         if value is None:
             value = _float(self.path, self.po, default_name, "points-observations")
@@ -274,7 +240,7 @@ class _Reader:
             raise LogFormatError(f"{self.path}: {what}: no positive stdev (and no {default_name})")
         return value * (ARCSEC_TO_RAD if is_dms else CC_TO_RAD)
 
-    def _distance_sigma(self, element: ET.Element, distance_m: float, what: str) -> float:
+    def distance_sigma(self, element: ET.Element, distance_m: float, what: str) -> float:
         value = _float(self.path, element, "stdev", what)
         if value is None:
             model = self.po.get("distance-stdev")
@@ -340,15 +306,17 @@ class _Reader:
             kind = _tag(element)
             if kind == "cov-mat":
                 continue
-            if slots is not None and kind in ("angle", "azimuth"):
+            ties = _in_obs_tie_readers()
+            if slots is not None and (kind == "angle" or kind in ties):
                 raise LogFormatError(f"{self.path}: obs set {index}: a correlated <{kind}> is not supported")
-            if kind == "angle":
+            if kind == "angle":  # two directions of a setup of its own
                 self._read_angle(index, origin, set_dh, element)
                 continue
-            if kind == "azimuth":
-                self._read_azimuth(index, n, origin, element)
+            if kind in ties:
+                ties[kind].read(self, element, ObsPlace(index, n, origin))
                 continue
-            if kind not in kinds.BY_GAMA_ELEMENT:
+            entry = _shot_kinds().get(kind)
+            if entry is None:
                 raise LogFormatError(f"{self.path}: obs set {index}: <{kind}> is not supported by the importer")
             target = element.get("to")
             source = element.get("from", origin)
@@ -363,14 +331,14 @@ class _Reader:
             station = stations.get(source)
             if station is None:
                 station = stations[source] = self._new_station(source, None)
-            if kinds.BY_GAMA_ELEMENT[kind].depends_on_heights:  # else horizontal: no instrument height
+            if entry.depends_on_heights:  # else horizontal: no instrument height
                 height = self.setups[station][1]
                 if height is None:
                     self.setups[station] = (source, dh or 0.0)
                 elif (dh or 0.0) != height:
                     raise LogFormatError(f"{self.path}: {what}: from_dh {dh} differs from the set's {height}")
             to_dh = _float(self.path, element, "to_dh", what)
-            slot = self._read_component(kind, element, station, target, to_dh, what, first_row)
+            slot = self._read_component(entry, element, station, target, to_dh, what, first_row)
             if slots is not None:
                 slots.append(slot)
         if slots is not None:
@@ -380,7 +348,7 @@ class _Reader:
         """A ``<cov-mat>`` over the set's observations (mm^2, cc^2 or ss^2, their products): one
         correlated shot set (cpsgraph.campaign.shot_sets) in SI units, signs as the log's values."""
         scale = np.array([unit for _, _, unit in slots])
-        C = _cov_mat(self, cov, len(slots), 1.0, f"obs set {index}") * np.outer(scale, scale)
+        C = read_cov_mat(self.path, cov, len(slots), 1.0, f"obs set {index}") * np.outer(scale, scale)
         number = len(self.shot_cov)
         self.shot_cov.append(C)
         for position, (row, k, _) in enumerate(slots):
@@ -390,34 +358,23 @@ class _Reader:
             row.sigma[k] = float(np.sqrt(C[position, position]))
 
     def _read_component(
-        self, kind: str, element: ET.Element, station: str, target: str, to_dh: float | None, what: str, first_row: int
+        self,
+        entry: kinds.Kind,
+        element: ET.Element,
+        station: str,
+        target: str,
+        to_dh: float | None,
+        what: str,
+        first_row: int,
     ) -> tuple[_Row, int, float]:
-        """The observation into its shot's row; (row, component, SI value per Gama covariance unit)."""
-        value = element.get("val")
-        if value is None:
+        """The observation into its shot's row (the kind's codec reads it); (row, component, SI value
+        per Gama covariance unit)."""
+        if element.get("val") is None:
             raise LogFormatError(f"{self.path}: {what}: no val")
-        if kind in ("s-distance", "distance"):
-            r = _float(self.path, element, "val", what)
-            if r <= 0:
-                raise LogFormatError(f"{self.path}: {what}: val={r} is not a positive distance")
-            k = kinds.BY_GAMA_ELEMENT[kind].index
-            row = self._slot(station, target, k, (to_dh or 0.0) if k == 0 else None, what, first_row)
-            row.rae[k], row.sigma[k] = r, self._distance_sigma(element, r, what)
-            unit = 1e-3  # mm
-        elif kind == "direction":
-            d, dms = _angle_rad(self.path, value, what)
-            row = self._slot(station, target, 1, None, what, first_row)
-            row.rae[1], row.sigma[1] = (
-                float(wrap_angle(self.sense * d)),
-                self._angle_sigma(element, "direction-stdev", dms, what),
-            )
-            unit = self.sense * (ARCSEC_TO_RAD if dms else CC_TO_RAD)
-        else:
-            z, dms = _angle_rad(self.path, value, what)
-            row = self._slot(station, target, 2, to_dh or 0.0, what, first_row)
-            row.rae[2], row.sigma[2] = math.pi / 2 - z, self._angle_sigma(element, "zenith-angle-stdev", dms, what)
-            unit = -(ARCSEC_TO_RAD if dms else CC_TO_RAD)  # an elevation is 90 deg minus the zenith angle
-        k = kinds.BY_GAMA_ELEMENT[kind].index
+        value, sigma, unit = entry.gama.read(self, element, what)
+        k = entry.index
+        row = self._slot(station, target, k, (to_dh or 0.0) if entry.depends_on_heights else None, what, first_row)
+        row.rae[k], row.sigma[k] = value, sigma
         row.labels[k] = what
         return row, k, unit
 
@@ -428,7 +385,7 @@ class _Reader:
         if not (source and bs and fs and element.get("val")):
             raise LogFormatError(f"{self.path}: {what}: needs from, bs, fs and val")
         angle, dms = _angle_rad(self.path, element.get("val"), what)
-        sigma = self._angle_sigma(element, "angle-stdev", dms, what) / math.sqrt(2.0)
+        sigma = self.angle_sigma(element, "angle-stdev", dms, what) / math.sqrt(2.0)
         station = self._new_station(source, _float(self.path, element, "from_dh", what, set_dh) or 0.0)
         for target, direction in ((bs, 0.0), (fs, angle)):
             row = _Row(
@@ -441,23 +398,6 @@ class _Reader:
             )
             row.labels[1] = what
             self.rows.append(row)
-
-    def _read_azimuth(self, index: int, n: int, origin: str | None, element: ET.Element) -> None:
-        """An azimuth: the direction of the line from -> to counted from north in the sense of the
-        network's angles, with no orientation unknown -> an ``azimuth`` tie, clockwise from grid north.
-        Measured on azimuth-angle: Gama's adjusted 1 -> 2 is atan2 of its (x, y) differences + 200 gon
-        in axes-xy="sw", i.e. from north whatever the axes (Gama works in x north, y east inside)."""
-        source, target = element.get("from", origin), element.get("to")
-        what = f"azimuth {source} -> {target} (obs set {index}, element {n + 1})"
-        if not source or not target or element.get("val") is None:
-            raise LogFormatError(f"{self.path}: {what}: needs from, to and val")
-        if any(_float(self.path, element, h, what) for h in ("from_dh", "to_dh")):
-            raise LogFormatError(
-                f"{self.path}: {what}: an azimuth is between the marks; from_dh/to_dh are not supported"
-            )
-        value, dms = _angle_rad(self.path, element.get("val"), what)
-        sigma = self._angle_sigma(element, "azimuth-stdev", dms, what)
-        self.add_ties([("azimuth", source, target, float(wrap_angle(-self.sense * value)))], [sigma**2], what)
 
     def add_ties(
         self, parts: list[tuple[str, str, str, float]], variances: list[float] | np.ndarray, what: str
@@ -480,11 +420,12 @@ class _Reader:
     def read_observations(self) -> None:
         for index, obs in enumerate((e for e in self.po if _tag(e) == "obs"), start=1):
             self.read_obs_set(index, obs)
+        blocks = _tie_block_readers()
         for element in self.po:
-            reader = TIE_SET_READERS.get(_tag(element))
-            if reader is not None:
-                reader(self, element)
-        others = sorted({_tag(e) for e in self.po if _tag(e) not in ("obs", "point", *TIE_SET_READERS)})
+            codec = blocks.get(_tag(element))
+            if codec is not None:
+                codec.read(self, element, None)
+        others = sorted({_tag(e) for e in self.po if _tag(e) not in ("obs", "point", *blocks)})
         if others:
             raise LogFormatError(f"{self.path}: <{others[0]}> is not supported by the importer")
         if not self.rows and not self.ties:
@@ -540,130 +481,23 @@ class _Reader:
             return
 
 
-def _cov_mat(reader: _Reader, element: ET.Element, dim: int, scale: float, what: str) -> np.ndarray:
-    """A ``<cov-mat dim band>`` (upper band by rows) as a full matrix times ``scale``."""
-    given_dim, band = (_float(reader.path, element, a, what) for a in ("dim", "band"))
-    if given_dim != dim or band is None or not 0 <= band < dim:
-        raise LogFormatError(f"{reader.path}: {what}: cov-mat dim={given_dim} band={band} for {dim} observations")
-    try:
-        values = [float(v) for v in (element.text or "").split()]
-    except ValueError:
-        raise LogFormatError(f"{reader.path}: {what}: cov-mat holds a value that is not a number") from None
-    expected = sum(min(int(band), dim - 1 - i) + 1 for i in range(dim))
-    if len(values) != expected:
-        raise LogFormatError(f"{reader.path}: {what}: cov-mat has {len(values)} values, dim/band need {expected}")
-    C, k = np.zeros((dim, dim)), 0
-    for i in range(dim):
-        for j in range(i, i + min(int(band), dim - 1 - i) + 1):
-            C[i, j] = C[j, i] = values[k]
-            k += 1
-    if np.linalg.eigvalsh(C)[0] <= 0:
-        raise LogFormatError(f"{reader.path}: {what}: cov-mat is not positive definite")
-    return C * scale
+def _shot_kinds() -> dict[str, kinds.Kind]:
+    """gama-local element of an ``<obs>`` -> the shot kind it is read as (the registry's codecs)."""
+    return {e: k for k in kinds.KINDS for e in k.gama.elements}
 
 
-def _children(element: ET.Element, tag: str) -> tuple[list[ET.Element], ET.Element | None]:
-    items = [e for e in element if _tag(e) == tag]
-    cov = next((e for e in element if _tag(e) == "cov-mat"), None)
-    return items, cov
+def _tie_codecs() -> list[TieGama]:
+    return [k.gama for k in kinds.TIE_KIND_BY_NAME.values() if k.gama is not None]
 
 
-def _read_height_differences(reader: _Reader, element: ET.Element) -> None:
-    """``<height-differences>``: each ``<dh>`` a tie (stdev in mm, else sigma-apr sqrt(dist km)); with
-    a ``<cov-mat>`` (mm^2) the block is one correlated set."""
-    items, cov = _children(element, "dh")
-    what = f"height-differences ({len(items)} dh)"
-    parts, variances = [], []
-    for n, dh in enumerate(items):
-        a, b = dh.get("from"), dh.get("to")
-        label = f"dh {a} -> {b} (element {n + 1})"
-        value = _float(reader.path, dh, "val", label)
-        if not a or not b or value is None:
-            raise LogFormatError(f"{reader.path}: {label}: needs from, to and val")
-        stdev = _float(reader.path, dh, "stdev", label)
-        dist = _float(reader.path, dh, "dist", label)
-        if stdev is None and cov is None:
-            if dist is None or dist <= 0:
-                raise LogFormatError(f"{reader.path}: {label}: no stdev and no positive dist (km)")
-            stdev = reader.sigma_apr_mm * math.sqrt(dist)
-        if stdev is not None and stdev <= 0:
-            raise LogFormatError(f"{reader.path}: {label}: stdev must be positive")
-        parts.append(("height_difference", a, b, value))
-        variances.append((1e-3 * (stdev or 0.0)) ** 2)
-    if cov is not None:
-        reader.add_ties(parts, _cov_mat(reader, cov, len(parts), 1e-6, what), what)
-        return
-    for part, variance, dh in zip(parts, variances, items, strict=True):
-        reader.add_ties([part], [variance], f"dh {dh.get('from')} -> {dh.get('to')}")
+def _in_obs_tie_readers() -> dict[str, TieGama]:
+    """Elements of an ``<obs>`` that are ties (an azimuth: no orientation unknown) -> their codec."""
+    return {c.element: c for c in _tie_codecs() if c.in_obs}
 
 
-def _vec_item(reader: _Reader, vec: ET.Element, n: int, _what: str) -> tuple[str, str, list[float | None]]:
-    """One ``<vec from to dx dy dz>``: its ends and its three parts (all required, no heights)."""
-    a, b = vec.get("from"), vec.get("to")
-    label = f"vec {a} -> {b} (element {n + 1})"
-    d = [_float(reader.path, vec, c, label) for c in ("dx", "dy", "dz")]
-    if not a or not b or any(v is None for v in d):
-        raise LogFormatError(f"{reader.path}: {label}: needs from, to, dx, dy and dz")
-    if any(_float(reader.path, vec, h, label) for h in ("from_dh", "to_dh")):
-        raise LogFormatError(f"{reader.path}: {label}: instrument/target heights on vectors are not supported")
-    return a, b, d
-
-
-def _coordinates_item(reader: _Reader, point: ET.Element, _n: int, what: str) -> tuple[str, str, list[float | None]]:
-    """One observed ``<point id x y z>``: its x, y, z (each optional)."""
-    name = point.get("id")
-    if not name:
-        raise LogFormatError(f"{reader.path}: {what}: <point> without id")
-    return name, "", [_float(reader.path, point, c, f"coordinates point {name}") for c in "xyz"]
-
-
-@dataclass(frozen=True)
-class _CorrelatedSet:
-    """A Gama block of x, y, z parts under one ``<cov-mat>`` (mm^2): its items and their tie kind."""
-
-    item: str  # the child element: "vec", "point"
-    component: str  # tie component prefix: "vector", "coordinate"
-    requires: str  # for the message when the cov-mat is missing
-    parts: Callable[[_Reader, ET.Element, int, str], tuple[str, str, list[float | None]]]
-
-
-def _read_correlated_set(reader: _Reader, element: ET.Element, spec: _CorrelatedSet) -> None:
-    """``<vectors>`` (each ``<vec dx dy dz>`` three ties in ENU axes) or ``<coordinates>`` (the x, y, z
-    each ``<point>`` gives, observed): the ``<cov-mat>`` over all their parts makes one correlated set."""
-    items, cov = _children(element, spec.item)
-    what = f"{_tag(element)} ({len(items)} {spec.item})"
-    if cov is None:
-        raise LogFormatError(f"{reader.path}: {what}: no cov-mat (Gama requires one for {spec.requires})")
-    parts, order = [], []
-    axes = reader.enu_axes()
-    for n, item in enumerate(items):
-        a, b, values = spec.parts(reader, item, n, what)
-        for (axis, sign), v in zip(axes, values, strict=True):
-            if v is not None:
-                parts.append((f"{spec.component}_{'xyz'[axis]}", a, b, sign * v))
-                order.append((n, axis, sign))
-    reader.add_ties(*_in_world_order(parts, order, _cov_mat(reader, cov, len(parts), 1e-6, what)), what)
-
-
-VECTORS = _CorrelatedSet("vec", "vector", "vectors", _vec_item)
-COORDINATES = _CorrelatedSet("point", "coordinate", "observed coordinates", _coordinates_item)
-
-
-def _in_world_order(
-    parts: list[tuple[str, str, str, float]], order: list[tuple[int, int, float]], C: np.ndarray
-) -> tuple[list[tuple[str, str, str, float]], np.ndarray]:
-    """Each vector's (point's) parts in world x, y, z order, the covariance permuted and its signs
-    turned alike (axes-xy permutes and turns Gama's x, y): one whole vector is then GTSAM's C++ factor."""
-    perm = sorted(range(len(parts)), key=lambda k: order[k][:2])
-    S = np.diag([order[k][2] for k in perm])
-    return [parts[k] for k in perm], S @ C[np.ix_(perm, perm)] @ S
-
-
-TIE_SET_READERS = {
-    "height-differences": _read_height_differences,
-    "vectors": partial(_read_correlated_set, spec=VECTORS),
-    "coordinates": partial(_read_correlated_set, spec=COORDINATES),
-}
+def _tie_block_readers() -> dict[str, TieGama]:
+    """Blocks of ``<points-observations>`` that are ties (height differences, vectors ...) -> their codec."""
+    return {c.element: c for c in _tie_codecs() if not c.in_obs}
 
 
 def _z_determined(reader: _Reader, point: str) -> bool:

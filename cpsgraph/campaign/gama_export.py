@@ -36,21 +36,22 @@ from pathlib import Path
 import numpy as np
 
 from cpsgraph.campaign import kinds
+from cpsgraph.campaign.gama_xml import write_cov_mat as _cov_mat
 from cpsgraph.campaign.log import CampaignLog
-from cpsgraph.campaign.ties import Tie, set_covariance, tie_sets
+from cpsgraph.campaign.ties import set_covariance, tie_sets
 from cpsgraph.errors import LogFormatError
 
-RAD_TO_GON = 200.0 / math.pi
-RAD_TO_CC = 2e6 / math.pi
 FREE_SIGMA_M = 1e3  # a control sigma from this up stands for an adjusted coordinate
 GAMA_DATUM_AXES = ("xy", "xyz", "z")  # the constrained coordinates gama-local's adj takes (XY, XYZ, Z)
+# A shot's elements in the order the exporter has always written them (direction, s-distance,
+# distance, z-angle): the exports of existing logs stay byte for byte what they were.
+EXPORT_ORDER = tuple(sorted(kinds.KINDS, key=lambda k: k.gama.export_rank))
+Measured = tuple[np.ndarray, np.ndarray]  # (N, kinds) values and sigmas (kinds.measured_values / _sigmas)
 
 
 def _check(log: CampaignLog) -> None:
     if log.shot_frame != "levelled":
         raise LogFormatError(f"{log.source}: instrument-frame shots have no gama-local counterpart (levelled only)")
-    if log.shot_sets:  # written without their <cov-mat> Gama would adjust other (uncorrelated) observations
-        raise LogFormatError(f"{log.source}: correlated shot sets (shots_cov.csv) are not exported to gama-local yet")
     for entry in log.control.values():
         if entry.yaw_rad is not None and entry.sigma_yaw_rad != 0:
             raise LogFormatError(
@@ -120,31 +121,58 @@ def _datum_point(log: CampaignLog, name: str, attributes: dict[str, str]) -> Non
     )
 
 
-def _observation_set(log: CampaignLog, station: str, shots: list[int], parent: ET.Element, yaw: float | None) -> None:
+def _observation_set(
+    log: CampaignLog, station: str, shots: list[int], parent: ET.Element, yaw: float | None, measured: Measured
+) -> None:
+    """One ``<obs>`` of the stop's shots, each kind written by its codec (kinds.Kind.gama); the shot
+    sets among them as the set's ``<cov-mat>``."""
     obs = ET.SubElement(parent, "obs", {"from": _point_of(log, station)})
     hi = repr(float(log.instrument_height_m(station)))
+    values, sigmas = measured
+    written: list[tuple[int, int, float]] = []  # (shot, kind, SI value of one Gama covariance unit)
     for i in shots:
         target, ht = log.shot_target[i], repr(float(log.shot_target_height_m[i]))
-        r, az, el = log.shots_rae[i]
-        s_r, s_az, s_el = log.shot_sigmas_rae[i]
         heights = {"from_dh": hi, "to_dh": ht}
-        if kinds.is_measured(az):
-            value = float((az if yaw is None else yaw + az - math.pi / 2) * RAD_TO_GON) % 400.0
-            kind = "direction" if yaw is None else "azimuth"
-            ET.SubElement(obs, kind, {"to": target, "val": repr(value), "stdev": repr(float(s_az * RAD_TO_CC))})
-        if kinds.is_measured(r):
-            ET.SubElement(
-                obs, "s-distance", {"to": target, "val": repr(float(r)), "stdev": repr(float(s_r * 1e3)), **heights}
-            )
-        hd = float(log.shot_hdist_m[i])
-        if kinds.is_measured(hd):
-            stdev = repr(float(log.shot_sigma_hdist_m[i] * 1e3))
-            ET.SubElement(obs, "distance", {"to": target, "val": repr(hd), "stdev": stdev})
-        if kinds.is_measured(el):
-            zenith = float((math.pi / 2 - el) * RAD_TO_GON)
-            ET.SubElement(
-                obs, "z-angle", {"to": target, "val": repr(zenith), "stdev": repr(float(s_el * RAD_TO_CC)), **heights}
-            )
+        for kind in EXPORT_ORDER:
+            value = values[i, kind.index]
+            if not kinds.is_measured(value):
+                continue
+            element, attributes, unit = kind.gama.write(value, sigmas[i, kind.index], yaw)
+            ET.SubElement(obs, element, {"to": target, **attributes, **(heights if kind.depends_on_heights else {})})
+            written.append((i, kind.index, unit))
+    if any(i in _set_of_shot(log) for i in shots):
+        _obs_cov_mat(log, station, obs, written, sigmas, yaw)
+
+
+def _set_of_shot(log: CampaignLog) -> dict[int, int]:
+    return {i: n for n, shot_set in enumerate(log.shot_sets) for i in shot_set.shots}
+
+
+def _obs_cov_mat(
+    log: CampaignLog,
+    station: str,
+    obs: ET.Element,
+    written: list[tuple[int, int, float]],
+    sigmas: np.ndarray,
+    yaw: float | None,
+) -> None:
+    """The ``<cov-mat>`` of an ``<obs>`` holding shot sets, in the order its elements were written and
+    Gama's units (mm, cc, signed as the codecs say): each set's covariance, the other shots' variances."""
+    if yaw is not None:  # its directions are azimuths: a correlated <azimuth> the importer refuses
+        raise LogFormatError(
+            f"{log.source}: stop {station}: a correlated shot set (shots_cov.csv) on a stop whose yaw is fixed "
+            "is not exported (its directions would be correlated azimuths)"
+        )
+    sets = log.shot_sets
+    of_part = {part: (n, p) for n, shot_set in enumerate(sets) for p, part in enumerate(shot_set.parts)}
+    units = np.array([unit for _, _, unit in written])
+    C = np.diag([float(sigmas[i, k]) ** 2 for i, k, _ in written])
+    for a, (i, k, _) in enumerate(written):
+        for b, (j, m, _) in enumerate(written):
+            (s, p), (t, q) = of_part.get((i, k), (-1, a)), of_part.get((j, m), (-2, b))
+            if s == t:
+                C[a, b] = sets[s].covariance[p, q]
+    _cov_mat(obs, C / np.outer(units, units), 1.0)
 
 
 def export_gama(
@@ -176,8 +204,9 @@ def export_gama(
             runs[-1][1].append(i)
         else:
             runs.append((station, [i]))
+    measured = (kinds.measured_values(log), kinds.measured_sigmas(log))
     for station, shots in _merge_runs(runs):
-        _observation_set(log, station, shots, po, yaws.get(station))
+        _observation_set(log, station, shots, po, yaws.get(station), measured)
     _ties(log, po)
     ET.indent(root)
     return ET.ElementTree(root)
@@ -191,64 +220,19 @@ def _merge_runs(runs: list[tuple[str, list[int]]]) -> list[tuple[str, list[int]]
     return list(merged.items())
 
 
-def _cov_mat(parent: ET.Element, C: np.ndarray, scale: float) -> None:
-    """A full upper band (band = dim - 1) by rows, times ``scale`` (SI -> Gama's units)."""
-    n = len(C)
-    text = "\n".join(" ".join(repr(float(C[i, j] * scale)) for j in range(i, n)) for i in range(n))
-    ET.SubElement(parent, "cov-mat", {"dim": str(n), "band": str(n - 1)}).text = "\n" + text + "\n"
-
-
 def _tie_set(log: CampaignLog, po: ET.Element, members: list[int]) -> None:
+    """One tie set, written by its kind's codec (kinds.TieKind.gama)."""
     ties = [log.ties[i] for i in members]
-    kinds = {t.kind.name for t in ties}
-    if len(kinds) > 1:
-        mixed = ", ".join(sorted(kinds))
+    names = {t.kind.name for t in ties}
+    if len(names) > 1:
+        mixed = ", ".join(sorted(names))
         raise LogFormatError(f"{log.source}: tie set {ties[0].set} mixes {mixed}: no gama-local set does")
     C = set_covariance(log.ties, members, log.tie_covariance)
     correlated = bool(np.count_nonzero(C - np.diag(np.diag(C))))
-    kind = ties[0].kind.name
-    if kind == "azimuth":
-        if correlated:
-            raise LogFormatError(f"{log.source}: tie set {ties[0].set}: correlated azimuths are not exported")
-        for t in ties:
-            obs = ET.SubElement(po, "obs", {"from": t.point_from})
-            value = float(-t.value * RAD_TO_GON) % 400.0
-            stdev = repr(float(t.sigma * RAD_TO_CC))
-            ET.SubElement(obs, "azimuth", {"to": t.point_to, "val": repr(value), "stdev": stdev})
-    elif kind == "height_difference":
-        block = ET.SubElement(po, "height-differences")
-        for t in ties:
-            attributes = {"from": t.point_from, "to": t.point_to, "val": repr(float(t.value))}
-            if not correlated:
-                attributes["stdev"] = repr(float(t.sigma * 1e3))
-            ET.SubElement(block, "dh", attributes)
-        if correlated:
-            _cov_mat(block, C, 1e6)
-    elif kind == "vector":
-        _vectors(log, po, ties, C)
-    else:
-        _coordinates(log, po, ties, C)
-
-
-def _vectors(log: CampaignLog, po: ET.Element, ties: list[Tie], C: np.ndarray) -> None:
-    if len(ties) % 3 or any(t.axis != k % 3 or t.points != ties[k - k % 3].points for k, t in enumerate(ties)):
-        raise LogFormatError(f"{log.source}: tie set {ties[0].set}: a Gama vector has dx, dy, dz, in that order")
-    block = ET.SubElement(po, "vectors")
-    for k in range(0, len(ties), 3):
-        a, b = ties[k].points
-        d = {c: repr(float(ties[k + n].value)) for n, c in enumerate(("dx", "dy", "dz"))}
-        ET.SubElement(block, "vec", {"from": a, "to": b, **d})
-    _cov_mat(block, C, 1e6)
-
-
-def _coordinates(log: CampaignLog, po: ET.Element, ties: list[Tie], C: np.ndarray) -> None:
-    block = ET.SubElement(po, "coordinates")
-    order: list[int] = []
-    for name in dict.fromkeys(t.point_from for t in ties):
-        parts = sorted((t.axis, k) for k, t in enumerate(ties) if t.point_from == name)
-        ET.SubElement(block, "point", {"id": name, **{"xyz"[a]: repr(float(ties[k].value)) for a, k in parts}})
-        order += [k for _, k in parts]
-    _cov_mat(block, C[np.ix_(order, order)], 1e6)
+    codec = ties[0].kind.gama
+    if codec is None:
+        raise LogFormatError(f"{log.source}: tie set {ties[0].set}: {ties[0].kind.name} has no gama-local counterpart")
+    codec.write(str(log.source), po, ties, C, correlated)
 
 
 def _ties(log: CampaignLog, po: ET.Element) -> None:

@@ -3,7 +3,8 @@
 A shot of the log measures some of range, azimuth, elevation and horizontal distance (NaN: not
 measured).  Everything that used to be repeated per kind -- its name in observations.csv, its unit,
 whether it is a length, whether it depends on the instrument/target heights, its shots.csv columns,
-where its default sigma comes from, its gama-local element -- is read from :data:`KINDS`.  The
+where its default sigma comes from, how it reads from and writes to gama-local (its codec in
+``cpsgraph.campaign.gama_kinds``) -- is read from :data:`KINDS`.  The
 measurement functions (a GTSAM pose, hence the estimation layer) are in
 ``cpsgraph.estimation.kinds``, keyed by the same names.
 
@@ -26,6 +27,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
+from cpsgraph.campaign import gama_kinds
+from cpsgraph.campaign.gama_kinds import ShotGama, TieGama
 from cpsgraph.geometry import FloatArray
 
 if TYPE_CHECKING:  # the log imports this module for its facts; only type hints go the other way
@@ -60,10 +63,15 @@ class Kind:
     log_column: str  # shots.csv column of the measured value
     sigma_column: str  # shots.csv column of its sigma
     default_sigma: str  # where an empty sigma cell takes its value (log.yaml total_station / datasheet)
-    gama_elements: tuple[str, ...]  # gama-local element(s) it is read from and exported as
+    gama: ShotGama  # how it reads from and writes to a gama-local <obs> (its element, units)
     field: str  # the CampaignLog array holding its values (NaN: not measured) ...
     sigma_field: str  # ... and its sigmas
     column: int | None  # the column in those arrays when they hold several kinds ((N, 3) shots_rae)
+
+    @property
+    def gama_elements(self) -> tuple[str, ...]:
+        """The gama-local element(s) it is read from."""
+        return self.gama.elements
 
     @property
     def report_scale(self) -> tuple[float, str]:
@@ -103,7 +111,7 @@ KINDS: tuple[Kind, ...] = (
         "range_m",
         "sigma_range_m",
         "total_station sigma_range_constant_m + sigma_range_ppm x range",
-        ("s-distance",),
+        gama_kinds.SLOPE_DISTANCE,
         "shots_rae",
         "shot_sigmas_rae",
         0,
@@ -117,7 +125,7 @@ KINDS: tuple[Kind, ...] = (
         "azimuth_rad",
         "sigma_azimuth_rad",
         "total_station sigma_azimuth_arcsec",
-        ("direction",),  # exported as <azimuth> from a stop whose yaw is fixed (gama_export.py)
+        gama_kinds.DIRECTION,  # exported as <azimuth> from a stop whose yaw is fixed
         "shots_rae",
         "shot_sigmas_rae",
         1,
@@ -131,7 +139,7 @@ KINDS: tuple[Kind, ...] = (
         "elevation_rad",
         "sigma_elevation_rad",
         "total_station sigma_elevation_arcsec",
-        ("z-angle",),
+        gama_kinds.ZENITH_ANGLE,
         "shots_rae",
         "shot_sigmas_rae",
         2,
@@ -145,7 +153,7 @@ KINDS: tuple[Kind, ...] = (
         "hdist_m",
         "sigma_hdist_m",
         "total_station sigma of a range of that length",
-        ("distance",),
+        gama_kinds.HORIZONTAL_DISTANCE,
         "shot_hdist_m",
         "shot_sigma_hdist_m",
         None,
@@ -205,7 +213,7 @@ class TieKind:
     parts: tuple[str, ...]  # component names in observations.csv, one per axis it measures
     unit: str  # SI unit of each part's value: "m" or "rad"
     n_points: int  # 2: from -> to; 1: of one point (``to`` empty)
-    gama_element: str  # the gama-local element it is read from and exported as
+    gama: TieGama | None  # how it reads from and writes to gama-local (None: no gama-local counterpart)
     depends_on_heights: bool = False  # between the marks themselves: no instrument or target height
 
     @property
@@ -218,10 +226,14 @@ class TieKind:
 
 
 TIE_KINDS: tuple[TieKind, ...] = (
-    TieKind("height_difference", ("height_difference",), "m", 2, "dh"),  # z_to - z_from (levelling)
-    TieKind("azimuth", ("azimuth",), "rad", 2, "azimuth"),  # clockwise from grid north (world +y), no orientation
-    TieKind("vector", ("vector_x", "vector_y", "vector_z"), "m", 2, "vec"),  # p_to - p_from, world axes
-    TieKind("coordinate", ("coordinate_x", "coordinate_y", "coordinate_z"), "m", 1, "point"),  # p itself
+    # z_to - z_from (levelling)
+    TieKind("height_difference", ("height_difference",), "m", 2, gama_kinds.HEIGHT_DIFFERENCES),
+    # clockwise from grid north (world +y), no orientation
+    TieKind("azimuth", ("azimuth",), "rad", 2, gama_kinds.AZIMUTH),
+    # p_to - p_from, world axes
+    TieKind("vector", ("vector_x", "vector_y", "vector_z"), "m", 2, gama_kinds.VECTORS),
+    # p itself
+    TieKind("coordinate", ("coordinate_x", "coordinate_y", "coordinate_z"), "m", 1, gama_kinds.COORDINATES),
 )
 TIE_KIND_BY_NAME: dict[str, TieKind] = {k.name: k for k in TIE_KINDS}
 # component name -> (its kind, the axis it measures: 0 x, 1 y, 2 z; 0 for the scalar kinds)
