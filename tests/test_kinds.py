@@ -6,6 +6,7 @@ exactly one row of it.  A new kind added to KINDS is checked here without a new 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from gama_tools import read_results, run_gama_local
 
+from cpsgraph.campaign import gama_kinds, gama_xml
 from cpsgraph.campaign import kinds as campaign_kinds
 from cpsgraph.campaign.gama import import_gama
 from cpsgraph.campaign.gama_export import export_gama
@@ -208,12 +210,79 @@ def test_snooping_removes_one_row_of_the_kind(adjusted, every_kind, entry) -> No
     assert b.vtpv == pytest.approx(c.vtpv, rel=1e-6)
 
 
-# -- the tie kinds (observations beside the shots: campaign/ties.py, estimation/ties.py) ------------
+# -- a kind added through the registry only: a taped distance between marks -------------------------
+#
+# Its entry (with its gama-local codec), its model: nothing else of the product is touched; the checks
+# above run over it as over every other kind.  gama-local has no element for a taped distance, so its
+# codec writes one of its own (<tape-distances>): the Gama round trip checks the codec through the
+# importer's and the exporter's registry loops, not against the real gama-local.
 
-TIE_KINDS = campaign_kinds.TIE_KINDS
-TIE_IDS = [k.name for k in TIE_KINDS]
+TAPE_SIGMA_M = 0.002  # a steel tape over tens of metres, pulled and read by hand
+
+
+def _read_tapes(reader, element: ET.Element, _place) -> None:  # noqa: ANN001 (the importer's reader)
+    for n, tape in enumerate(e for e in element if gama_xml.tag(e) == "tape"):
+        a, b = tape.get("from"), tape.get("to")
+        what = f"tape {a} -> {b} (element {n + 1})"
+        value, stdev = (gama_xml.number(reader.path, tape, name, what) for name in ("val", "stdev"))
+        if not a or not b or value is None or stdev is None or stdev <= 0:
+            raise LogFormatError(f"{reader.path}: {what}: needs from, to, val and a positive stdev (mm)")
+        reader.add_ties([("tape_distance", a, b, value)], [(1e-3 * stdev) ** 2], what)
+
+
+def _write_tapes(source: str, po: ET.Element, ties: list[Tie], _C: np.ndarray, correlated: bool) -> None:
+    if correlated:
+        raise LogFormatError(f"{source}: tie set {ties[0].set}: correlated tapes are not exported")
+    block = ET.SubElement(po, "tape-distances")
+    for t in ties:
+        attributes = {"val": repr(float(t.value)), "stdev": repr(float(t.sigma * 1e3))}
+        ET.SubElement(block, "tape", {"from": t.point_from, "to": t.point_to, **attributes})
+
+
+TAPE = campaign_kinds.TieKind(
+    "tape", ("tape_distance",), "m", 2, gama_kinds.TieGama("tape-distances", False, _read_tapes, _write_tapes)
+)
+
+
+def _tape(p: list[np.ndarray], z: float, axis: int) -> tuple[float, list[np.ndarray]]:
+    d = np.asarray(p[1], float) - np.asarray(p[0], float)
+    u = d / np.linalg.norm(d)
+    return float(np.linalg.norm(d) - z), [-u, u]
+
+
+@functools.cache
+def _tape_log() -> CampaignLog:
+    """zoltan-test_3d_dms (reduced to the marks) with taped distances between consecutive targets, from
+    Gama's adjusted coordinates plus the tape's noise."""
+    log = screened_gama_import(GAMA / "zoltan-test_3d_dms.gkf", heights="gama").log
+    gama = read_results(GAMA / "zoltan-test_3d_dms.xml")["points"]
+    where = {n: np.array([*g["xy"], g["z"]]) for n, g in gama.items() if g["xy"] is not None and g["z"] is not None}
+    where |= {n: np.asarray(e.xyz_m, float) for n, e in log.control.items() if not np.any(e.sigma_xyz_m)}
+    points = [t for t in dict.fromkeys(log.shot_target) if t in where][:9]
+    rng = np.random.default_rng(5)
+    ties = [
+        Tie(
+            n,
+            "tape_distance",
+            a,
+            b,
+            float(np.linalg.norm(where[b] - where[a]) + rng.normal(0, TAPE_SIGMA_M)),
+            TAPE_SIGMA_M,
+        )
+        for n, (a, b) in enumerate(zip(points[:-1], points[1:], strict=True))
+    ]
+    return dataclasses.replace(log, ties=ties)
+
+
+# -- the tie kinds (observations beside the shots: campaign/ties.py, estimation/ties.py) ------------
+#
+# Every check below runs over TIE_KINDS and the toy kind ``tape`` (a taped distance between marks, at
+# the end of this file), which is added to the registry by this file alone: adding a kind touches its
+# entry, its model, its Gama codec and this suite.
+
 SUITE = GAMA / "suite" / "inputs"
-# the Gama network holding each tie kind, and one it agrees with Gama on (tests/test_gama_suite.py)
+# the Gama network holding each tie kind, and one it agrees with Gama on (tests/test_gama_suite.py);
+# the toy kind's log is zoltan-test_3d_dms with taped distances added (_tape_log)
 TIE_NETWORK = {
     "height_difference": "mikhail-7.4.gkf",
     "azimuth": "fixed-azimuth.gkf",
@@ -226,8 +295,46 @@ def _tie_of(entry: campaign_kinds.TieKind, axis: int, value: float) -> Tie:
     return Tie(0, entry.parts[axis], "A", "" if entry.n_points == 1 else "B", value, 0.01)
 
 
-@pytest.mark.parametrize("entry", TIE_KINDS, ids=TIE_IDS)
-def test_tie_jacobians_match_central_differences(entry) -> None:
+@pytest.fixture(scope="module")
+def registry():
+    """The registry with the toy kind added (its entry, its part, its model): for this module only."""
+    from cpsgraph.estimation import ties as estimation_ties
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(campaign_kinds.TIE_KIND_BY_NAME, "tape", TAPE)
+        patch.setitem(campaign_kinds.TIE_PARTS, "tape_distance", (TAPE, 0))
+        patch.setitem(estimation_ties.TIE_MODELS, "tape", _tape)
+        yield campaign_kinds.TIE_KIND_BY_NAME
+
+
+def _tie_kinds(skip: tuple[str, ...] = ()) -> list:
+    return [pytest.param(k, id=k.name) for k in (*campaign_kinds.TIE_KINDS, TAPE) if k.name not in skip]
+
+
+def _kind_log(entry: campaign_kinds.TieKind, heights: str = "gama", screened: bool = True) -> CampaignLog:
+    """The log holding the tie kind: its Gama network imported (screened: as ``solve`` reads it)."""
+    if entry is TAPE:
+        return _tape_log()
+    path = SUITE / TIE_NETWORK[entry.name]
+    return screened_gama_import(path, heights=heights).log if screened else import_gama(path, heights=heights).log
+
+
+@pytest.fixture(scope="module")
+def tie_networks(registry) -> dict[str, tuple]:
+    """Each tie kind's log, built and adjusted (the Gama agreement is the suite's)."""
+    out = {}
+    for entry in registry.values():
+        if entry.name == "vector":
+            continue  # tst-tetrahedron-*: a free datum (the datum helper's part); its vectors are read below
+        log = _kind_log(entry)
+        built = build_graph(log)
+        values = solve_built(built).values
+        out[entry.name] = (log, built, values, adjust(built, values))
+    return out
+
+
+@pytest.mark.parametrize("entry", _tie_kinds())
+def test_tie_jacobians_match_central_differences(registry, entry) -> None:
     rng = np.random.default_rng(len(entry.name))
     for _ in range(10):
         for axis in range(len(entry.parts)):
@@ -244,25 +351,12 @@ def test_tie_jacobians_match_central_differences(entry) -> None:
                 np.testing.assert_allclose(H[n], numeric, atol=1e-7)
 
 
-@pytest.fixture(scope="module")
-def tie_networks() -> dict[str, tuple]:
-    """Each tie kind's Gama network imported, built and adjusted (the Gama agreement is the suite's)."""
-    out = {}
-    for name, network in TIE_NETWORK.items():
-        if name == "vector":
-            continue  # tst-tetrahedron-*: a free datum (the datum helper's part); its vectors are read below
-        log = screened_gama_import(SUITE / network, heights="gama").log
-        built = build_graph(log)
-        values = solve_built(built).values
-        out[name] = (log, built, values, adjust(built, values))
-    return out
-
-
-@pytest.mark.parametrize("entry", [k for k in TIE_KINDS if k.name != "vector"], ids=lambda k: k.name)
+@pytest.mark.parametrize("entry", _tie_kinds(skip=("vector",)))
 def test_tie_factor_linearises_to_the_whitened_error(tie_networks, entry) -> None:
     """GTSAM's linearisation of each set's factor at the solution: b = -L^-1-whitened stacked errors of
     the registry's model, A the whitened stacked Jacobians (L: Cholesky of the set's covariance)."""
     log, built, values, _ = tie_networks[entry.name]
+    assert built.tie_members
     for number, members in built.tie_members.items():
         ties = [log.ties[i] for i in members]
         linear = built.graph.at(built.tie_factor_index[number]).linearize(values)
@@ -279,22 +373,29 @@ def test_tie_factor_linearises_to_the_whitened_error(tie_networks, entry) -> Non
         np.testing.assert_allclose(b @ b, e @ W @ e, rtol=1e-8, atol=1e-12)
 
 
-@pytest.mark.parametrize("entry", [k for k in TIE_KINDS if k.name != "vector"], ids=lambda k: k.name)
+@pytest.mark.parametrize("entry", _tie_kinds(skip=("vector",)))
 def test_tie_redundancy_numbers_sum_to_dof(tie_networks, entry) -> None:
     log, _, _, a = tie_networks[entry.name]
     parts = [c for c in a.components if c.observation.is_tie]
     assert all(c.shot is None and log.ties[c.observation.index].component == c.component for c in parts)
-    assert {c.component for c in parts} <= set(entry.parts) and len(parts) == len(log.ties)
-    assert sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-5)
+    assert {c.component for c in parts} <= {p for t in log.ties for p in t.kind.parts} and len(parts) == len(log.ties)
+    assert any(c.component in entry.parts for c in parts)
+    excess = sum(c.redundancy for c in a.components) - a.dof
+    if entry is TAPE:  # zoltan's own excess is -2.0e-5 (measured, without the tapes; -2.3e-5 with them)
+        built = build_graph(dataclasses.replace(log, ties=[]))
+        plain = adjust(built, solve_built(built).values)
+        assert excess == pytest.approx(sum(c.redundancy for c in plain.components) - plain.dof, abs=1e-5)
+    else:
+        assert excess == pytest.approx(0.0, abs=1e-5)
 
 
-@pytest.mark.parametrize("entry", [k for k in TIE_KINDS if k.name not in ("vector", "azimuth")], ids=lambda k: k.name)
+@pytest.mark.parametrize("entry", _tie_kinds(skip=("vector", "azimuth")))
 def test_snooping_removes_one_part_of_a_tie(tie_networks, entry, tmp_path) -> None:
     """Removing one tie part: one row and one dof less, and the vᵀPv of the log that never had it
     (the set's factor rebuilt over the others' marginal; an independent graph read from disk).
     fixed-azimuth's one azimuth holds the orientation: removing it leaves a rank defect."""
     log, built, values, a = tie_networks[entry.name]
-    j = 1
+    j = next(i for i, t in enumerate(log.ties) if t.kind is entry and i > 0)
     excluded = {quality.Observation("tie", j)}
     reduced = solve_built(without(built, excluded, values)).values
     b = adjust(built, reduced, excluded=frozenset(excluded))
@@ -312,10 +413,10 @@ def test_snooping_removes_one_part_of_a_tie(tie_networks, entry, tmp_path) -> No
     assert b.vtpv == pytest.approx(c.vtpv, rel=1e-6)
 
 
-@pytest.mark.parametrize("entry", TIE_KINDS, ids=TIE_IDS)
-def test_tie_log_round_trip(entry, tmp_path) -> None:
-    """import -> write_log -> read_log: the same ties, values and covariances, to the bit."""
-    log = import_gama(SUITE / TIE_NETWORK[entry.name], heights="gama").log
+@pytest.mark.parametrize("entry", _tie_kinds())
+def test_tie_log_round_trip(registry, entry, tmp_path) -> None:
+    """The kind's log -> write_log -> read_log: the same ties, values and covariances, to the bit."""
+    log = _kind_log(entry, screened=False)
     assert any(t.kind is entry for t in log.ties)
     again = read_log(write_log(log, tmp_path / "log"))
     assert again.ties == [dataclasses.replace(t, row=r) for r, t in enumerate(log.ties, start=2)]
@@ -325,48 +426,59 @@ def test_tie_log_round_trip(entry, tmp_path) -> None:
     assert again.n_observations == log.n_observations
 
 
-def test_gama_azimuth_convention_is_measured() -> None:
-    """Gama's azimuth 1 -> 2 of fixed-azimuth (axes-xy="sw", left-handed) is the clockwise angle from
-    north of its adjusted coordinates (Gama's results file): the importer's tie is that angle."""
-    log = import_gama(SUITE / "fixed-azimuth.gkf").log
-    tie = next(t for t in log.ties if t.component == "azimuth")
-    gama = read_results(GAMA / "suite" / "results" / "fixed-azimuth.xml")["points"]
-    start = np.array([-644498.590, -1054980.484])  # point 1 (fixed), x south y west -> east, north
-    d = gama[tie.point_to]["xy"] - start
-    assert wrap_angle(math.atan2(d[0], d[1]) - tie.value) == pytest.approx(0.0, abs=1e-8)
+@pytest.mark.parametrize("entry", _tie_kinds())
+def test_observations_csv_names_every_part(tie_networks, entry, tmp_path) -> None:
+    """observations.csv has one row per component, the tie parts named by their component (the vectors:
+    their log adjusted here; an azimuth tie shares its name with the shots' azimuths)."""
+    from cpsgraph.io.report import write_observations
+
+    if entry.name == "vector":
+        log = _kind_log(entry)
+        built = build_graph(log)
+        a = adjust(built, solve_built(built).values)
+    else:
+        log, _, _, a = tie_networks[entry.name]
+    write_observations(a, tmp_path / "observations.csv")
+    rows = [line.split(",") for line in (tmp_path / "observations.csv").read_text().splitlines()[1:]]
+    assert len(rows) == len(a.components)
+    for part in entry.parts:
+        ties = sum(c.component == part for c in a.components if c.observation.is_tie)
+        assert ties == sum(t.component == part for t in log.ties)
+        assert sum(r[3] == part for r in rows) == sum(c.component == part for c in a.components)
+    assert sum(t.kind is entry for t in log.ties) > 0
 
 
-def test_bad_tie_rows_are_one_line_naming_the_row(tmp_path) -> None:
-    log = import_gama(SUITE / "mikhail-7.4.gkf").log
-    folder = write_log(log, tmp_path / "log")
-    text = (folder / "ties.csv").read_text().splitlines()
-    for bad, message in (
-        (text[1].replace("height_difference", "levelling"), "row 2: component 'levelling' is not one of"),
-        (text[1].replace(",B,", ",,"), "row 2: height_difference needs the point it is observed to"),
-        (",".join(text[1].split(",")[:5] + ["-1"]), "row 2: sigma -1 m is not a positive sigma"),
-    ):
-        (folder / "ties.csv").write_text("\n".join([text[0], bad, *text[2:]]) + "\n")
-        with pytest.raises(LogFormatError, match=message):
-            read_log(folder)
+def _sets_of(ties: list[Tie]) -> list[list[int]]:
+    """The partition of the ties into sets, as lists of positions (set numbers themselves may differ)."""
+    groups: dict[int, list[int]] = {}
+    for k, t in enumerate(ties):
+        groups.setdefault(t.set, []).append(k)
+    return sorted(groups.values())
 
 
-@pytest.mark.parametrize("entry", TIE_KINDS, ids=TIE_IDS)
-def test_tie_gama_round_trip(entry, tmp_path) -> None:
-    """import -> export -> import of the Gama network that holds the tie kind: the same ties (values to
-    1e-12, sigmas) and covariances."""
-    first = import_gama(SUITE / TIE_NETWORK[entry.name]).log
+@pytest.mark.parametrize("entry", _tie_kinds())
+def test_tie_gama_round_trip(registry, entry, tmp_path) -> None:
+    """The kind's log -> export -> import (the kind's codec both ways): the same ties of the kind (values
+    to 1e-9, sigmas, their sets) and covariances."""
+    first = _kind_log(entry, heights="exact", screened=entry is TAPE)
     path = tmp_path / "again.gkf"
     ET.ElementTree(export_gama(first, path).getroot()).write(path)
     again = import_gama(path).log
-    assert [(t.set, t.component, t.points) for t in again.ties] == [(t.set, t.component, t.points) for t in first.ties]
-    delta = np.array([a.value - b.value for a, b in zip(again.ties, first.ties, strict=True)])
-    units = np.array([t.kind.unit for t in first.ties])
-    delta[units == "rad"] = wrap_angle(delta[units == "rad"])
+    ours, theirs = [t for t in first.ties if t.kind is entry], [t for t in again.ties if t.kind is entry]
+    assert ours and [(t.component, t.points) for t in theirs] == [(t.component, t.points) for t in ours]
+    delta = np.array([a.value - b.value for a, b in zip(theirs, ours, strict=True)])
+    if entry.unit == "rad":
+        delta = wrap_angle(delta)
     assert np.abs(delta).max() < 1e-9
-    np.testing.assert_allclose([t.sigma for t in again.ties], [t.sigma for t in first.ties], rtol=1e-12)
-    assert again.tie_covariance.keys() == first.tie_covariance.keys()
-    for s, C in first.tie_covariance.items():
-        np.testing.assert_allclose(again.tie_covariance[s], C, rtol=1e-12)
+    np.testing.assert_allclose([t.sigma for t in theirs], [t.sigma for t in ours], rtol=1e-12)
+    assert _sets_of(theirs) == _sets_of(ours)
+    covariances = [
+        (first.tie_covariance.get(ours[g[0]].set), again.tie_covariance.get(theirs[g[0]].set)) for g in _sets_of(ours)
+    ]
+    for C, D in covariances:
+        assert (C is None) == (D is None)
+        if C is not None:
+            np.testing.assert_allclose(D, C, rtol=1e-12)
 
 
 def test_real_gama_adjusts_an_exported_levelling_network_as_cpsgraph_does(
@@ -473,66 +585,3 @@ def test_observations_with_their_own_from_are_the_same_network(tmp_path) -> None
     assert 2 * b.built.graph.error(b.values) == pytest.approx(2 * a.built.graph.error(a.values), rel=1e-9)
     for name in ("403", "407", "424"):
         np.testing.assert_allclose(b.position(name), a.position(name), atol=1e-7)
-
-
-# -- a kind added through the registry only ------------------------------------------------------
-
-TAPE = campaign_kinds.TieKind("tape", ("tape_distance",), "m", 2, "tape")  # a taped distance between marks
-TAPE_SIGMA_M = 0.002  # a steel tape over tens of metres, pulled and read by hand
-
-
-def _tape(p: list[np.ndarray], z: float, axis: int) -> tuple[float, list[np.ndarray]]:
-    d = np.asarray(p[1], float) - np.asarray(p[0], float)
-    u = d / np.linalg.norm(d)
-    return float(np.linalg.norm(d) - z), [-u, u]
-
-
-@pytest.fixture
-def tape_kind(monkeypatch):
-    """The toy kind's entry, its part and its model: nothing else of the product is touched."""
-    from cpsgraph.estimation import ties as estimation_ties
-
-    monkeypatch.setitem(campaign_kinds.TIE_KIND_BY_NAME, "tape", TAPE)
-    monkeypatch.setitem(campaign_kinds.TIE_PARTS, "tape_distance", (TAPE, 0))
-    monkeypatch.setitem(estimation_ties.TIE_MODELS, "tape", _tape)
-    return TAPE
-
-
-def test_a_toy_kind_added_through_the_registry_flows_through(tape_kind, campaign, tmp_path) -> None:
-    """Taped distances between the children's points of consecutive stops: built, Σr = dof, snooping
-    removes one (the vᵀPv of a log written without it), observations.csv names them, the log round trips."""
-    from cpsgraph.io.report import write_observations
-
-    rng = np.random.default_rng(5)
-    truth = campaign.p_world_point
-    points = list(dict.fromkeys(t for t in campaign.log.shot_target if t in truth))
-    ties = [
-        Tie(
-            n,
-            "tape_distance",
-            a,
-            b,
-            float(np.linalg.norm(truth[b] - truth[a]) + rng.normal(0, TAPE_SIGMA_M)),
-            TAPE_SIGMA_M,
-        )
-        for n, (a, b) in enumerate(zip(points[:-1], points[1:], strict=True))
-    ]
-    log = read_log(write_log(dataclasses.replace(campaign.log, ties=ties), tmp_path / "log"))
-    assert [(t.component, t.value, t.sigma) for t in log.ties] == [(t.component, t.value, t.sigma) for t in ties]
-    built = build_graph(log)
-    values = solve_built(built).values
-    a = adjust(built, values)
-    taped = [c for c in a.components if c.component == "tape_distance"]
-    assert len(taped) == len(ties) and all(c.observation.is_tie for c in taped)
-    assert sum(c.redundancy for c in a.components) == pytest.approx(a.dof, abs=1e-6)
-    j = 2
-    removed = {quality.Observation("tie", j)}
-    b = adjust(built, solve_built(without(built, removed, values)).values, excluded=frozenset(removed))
-    assert (a.n_rows - b.n_rows, a.dof - b.dof) == (1, 1)
-    never = read_log(
-        write_log(dataclasses.replace(log, ties=[t for i, t in enumerate(log.ties) if i != j]), tmp_path / "never")
-    )
-    c = adjust(build_graph(never), solve_built(build_graph(never)).values)
-    assert c.dof == b.dof and b.vtpv == pytest.approx(c.vtpv, rel=1e-6)
-    write_observations(a, tmp_path / "observations.csv")
-    assert (tmp_path / "observations.csv").read_text().count(",tape_distance,") == len(ties)

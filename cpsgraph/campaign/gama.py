@@ -1,6 +1,8 @@
 """Import a GNU Gama ``gama-local`` network (XML, ``.gkf``) as a campaign log (format 2).
 
-What maps to what (units and conventions from Gama's input manual, folded into docs/campaign_log.md):
+What maps to what (units and conventions from Gama's input manual, folded into docs/campaign_log.md;
+each kind's element is read by its entry's codec, ``kinds.Kind.gama`` / ``kinds.TieKind.gama`` in
+cpsgraph/campaign/gama_kinds.py, and this module loops over the registry):
 
 * points: ``x``/``y`` along the axes named by ``axes-xy`` (``ne`` = x north, y east; any of the eight
   orientations) -> ENU (x east, y north, z up); ``fix`` coordinates -> control with sigma 0;
@@ -59,6 +61,12 @@ TILT_SIGMA_RAD = 1e-4  # setups are levelled tripods: the tilt is not used by le
 # axis reproduces all 59 reduced distances of zoltan-test_3d_dms to 0.3 um).
 GAMA_EARTH_RADIUS_M = 6378137.0
 HEIGHT_MODELS = ("exact", "gama")
+_ALL = range(len(kinds.KINDS))  # a row's components: every shot kind, in registry order
+_DIRECTION = kinds.BY_NAME["azimuth"].index  # the kind that orients a setup (its yaw's unknown)
+
+
+def _unmeasured() -> list[float]:
+    return [kinds.NOT_MEASURED] * len(kinds.KINDS)
 
 
 @dataclass
@@ -69,7 +77,7 @@ class _Row:
     sigma: list[float]
     target_height_m: float | None
     element: str  # for messages: "z-angle 1003 -> 04-1125 (obs set 33)"
-    labels: list[str] = field(default_factory=lambda: ["", "", "", ""])
+    labels: list[str] = field(default_factory=lambda: [""] * len(kinds.KINDS))
     set_part: dict[int, tuple[int, int]] = field(default_factory=dict)  # component -> (<cov-mat> set, position)
 
 
@@ -134,7 +142,7 @@ class GamaImport:
         for name in singular:
             notes.append(f"point {name}: left out, the observations left cannot determine its x, y (Gama: singular)")
             for row in (r for r in rows if name in (r.target, self._reader.setups[r.station][0])):
-                for k in (k for k in range(4) if kinds.is_measured(row.rae[k])):
+                for k in (k for k in _ALL if kinds.is_measured(row.rae[k])):
                     row.rae[k] = math.nan
                     notes.append(f"{row.labels[k]}: left out with point {name}")
         kept = _orient_or_leave_out([r for r in rows if any(kinds.is_measured(v) for v in r.rae)], self._reader, notes)
@@ -151,7 +159,7 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
     solve: alex-2015-05-17's setup at 49).  Its horizontal distances (and slope distances without
     heights) are symmetric: they join a setup at the target that has directions, as the reverse
     shot; its other components are left out, one note each."""
-    oriented = {r.station for r in rows if kinds.is_measured(r.rae[1])}
+    oriented = {r.station for r in rows if kinds.is_measured(r.rae[_DIRECTION])}
     out: list[_Row] = []
     for row in rows:
         if row.station in oriented:
@@ -159,9 +167,11 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
             continue
         point, height = reader.setups[row.station]
         host = next((s for s in reader.setups if s in oriented and reader.setups[s][0] == row.target), None)
-        symmetric = [3] + ([0] if not (height or row.target_height_m) else [])
-        reverse = _Row(host or "", point, [math.nan] * 4, [math.nan] * 4, 0.0 if 0 in symmetric else None, row.element)
-        for k in range(4):
+        heights = bool(height or row.target_height_m)
+        symmetric = [k.index for k in kinds.KINDS if k.reversible and not (heights and k.depends_on_heights)]
+        prism = 0.0 if any(kinds.KINDS[k].depends_on_heights for k in symmetric) else None
+        reverse = _Row(host or "", point, _unmeasured(), _unmeasured(), prism, row.element)
+        for k in _ALL:
             if not kinds.is_measured(row.rae[k]):
                 continue
             if host is not None and k in symmetric:
@@ -291,7 +301,7 @@ class _Reader:
             if height is not None:
                 row.target_height_m = height
             return row
-        row = _Row(station, target, [math.nan] * 4, [math.nan] * 4, height, what)
+        row = _Row(station, target, _unmeasured(), _unmeasured(), height, what)
         self.rows.append(row)
         return row
 
@@ -387,16 +397,10 @@ class _Reader:
         angle, dms = _angle_rad(self.path, element.get("val"), what)
         sigma = self.angle_sigma(element, "angle-stdev", dms, what) / math.sqrt(2.0)
         station = self._new_station(source, _float(self.path, element, "from_dh", what, set_dh) or 0.0)
-        for target, direction in ((bs, 0.0), (fs, angle)):
-            row = _Row(
-                station,
-                target,
-                [math.nan, float(wrap_angle(self.sense * direction)), math.nan, math.nan],
-                [math.nan, sigma, math.nan, math.nan],
-                None,
-                what,
-            )
-            row.labels[1] = what
+        for target, direction in ((bs, 0.0), (fs, angle)):  # two directions of the direction kind
+            row = _Row(station, target, _unmeasured(), _unmeasured(), None, what)
+            row.rae[_DIRECTION], row.sigma[_DIRECTION] = float(wrap_angle(self.sense * direction)), sigma
+            row.labels[_DIRECTION] = what
             self.rows.append(row)
 
     def add_ties(
@@ -436,7 +440,7 @@ class _Reader:
         """A set of distances and zenith angles without directions has no orientation unknown in
         Gama, but a setup here has a yaw: its shots join another setup over the same point (one with
         directions or angles, at the same instrument height), which orients them; none is refused."""
-        oriented = {r.station for r in self.rows if kinds.is_measured(r.rae[1])}
+        oriented = {r.station for r in self.rows if kinds.is_measured(r.rae[_DIRECTION])}
         for station in [s for s in self.setups if s not in oriented]:
             point, height = self.setups[station]
             host = next(
@@ -465,13 +469,14 @@ class _Reader:
     def _fold_into_host_row(self, row: _Row) -> None:
         """Put a moved row's components into the host's row to the same target that lacks them (one
         shot: the azimuth and the horizontal distance of a point together locate it at the start)."""
-        measured = [k for k in range(4) if kinds.is_measured(row.rae[k])]
+        measured = [k for k in _ALL if kinds.is_measured(row.rae[k])]
         for other in self.rows:
             if other is row or other.station != row.station or other.target != row.target:
                 continue
             if any(kinds.is_measured(other.rae[k]) for k in measured):
                 continue
-            if any(k in (0, 2) for k in measured) and other.target_height_m not in (None, row.target_height_m):
+            heights = any(kinds.KINDS[k].depends_on_heights for k in measured)
+            if heights and other.target_height_m not in (None, row.target_height_m):
                 continue
             for k in measured:
                 other.rae[k], other.sigma[k], other.labels[k] = row.rae[k], row.sigma[k], row.labels[k]
@@ -505,14 +510,15 @@ def _z_determined(reader: _Reader, point: str) -> bool:
     horizontal: a point reached by directions only has no height)."""
     for row in reader.rows:
         at_end = row.target == point or reader.setups[row.station][0] == point
-        if at_end and (kinds.is_measured(row.rae[0]) or kinds.is_measured(row.rae[2])):
+        if at_end and any(kinds.is_measured(row.rae[k.index]) for k in kinds.KINDS if k.depends_on_heights):
             return True
-    return any(point in t.points and t.component in _Z_TIES for t in reader.ties)
+    return any(point in t.points and "z" in _determines(t) for t in reader.ties)
 
 
-# Tie parts that determine a height, and the ones that determine x, y
-_Z_TIES = ("height_difference", "vector_z", "coordinate_z")
-_XY_TIES = ("azimuth", "vector_x", "vector_y", "coordinate_x", "coordinate_y")
+def _determines(tie: Tie) -> str:
+    """The coordinates a tie part determines ("xy", "z": its kind's entry)."""
+    kind, axis = kinds.TIE_PARTS[tie.component]
+    return kind.determines[axis] if kind.determines else ""
 
 
 def _xy_determined(reader: _Reader, point: str) -> bool:
@@ -520,7 +526,7 @@ def _xy_determined(reader: _Reader, point: str) -> bool:
     height differences alone is a levelling benchmark: Gama adjusts its z only)."""
     if any(row.target == point or reader.setups[row.station][0] == point for row in reader.rows):
         return True
-    return any(point in t.points and t.component in _XY_TIES for t in reader.ties)
+    return any(point in t.points and "xy" in _determines(t) for t in reader.ties)
 
 
 def _used_points(reader: _Reader, rows: list[_Row]) -> set[str]:

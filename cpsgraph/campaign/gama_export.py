@@ -3,9 +3,13 @@
 Written with ``axes-xy="en"`` and ``angles="right-handed"`` (x east, y north, directions counter-
 clockwise: a log azimuth is a Gama direction as it is), angles in gon with sigmas in cc, distances
 in m with sigmas in mm.  Each stop becomes one ``<obs>`` set (its yaw is the set's orientation
-unknown) from the point it stands over (or from a point named after the stop); a shot's range,
-azimuth and elevation become ``s-distance``, ``direction`` and ``z-angle`` with ``from_dh``/``to_dh``.
-A horizontal distance (``hdist_m``) becomes a ``distance``.  Control with sigma 0 is ``fix``ed, a
+unknown) from the point it stands over (or from a point named after the stop); each kind a shot
+measured is written by its codec (``kinds.Kind.gama``, cpsgraph/campaign/gama_kinds.py): range,
+azimuth and elevation become ``s-distance``, ``direction`` and ``z-angle`` (a kind that depends on
+heights with ``from_dh``/``to_dh``), a horizontal distance (``hdist_m``) a ``distance``.  A stop
+holding a correlated shot set (shots_cov.csv) gets the ``<cov-mat>`` of its ``<obs>``: the set's
+covariance and the other shots' variances, in Gama's units and signs (the codecs' covariance units).
+Control with sigma 0 is ``fix``ed, a
 coordinate under a prior of sigma >= 1 km (the importer's stand-in for "adjusted") is ``adj``usted;
 other sigmas (weighted control) and instrument-frame shots have no gama-local counterpart and are refused.
 
@@ -20,10 +24,11 @@ angle and drops the ones it cannot reduce, silently (measured: 11 mm and dof 151
 carry the log's approximate coordinates (approximate.csv), if any, as Gama's; a free network's datum
 points (approximate.csv's datum column) are Gama's constrained points (``adj="XY"`` etc.).
 
-Ties (ties.csv): a set of height differences becomes ``<height-differences>`` (its ``<cov-mat>`` in mm^2
-when correlated), an azimuth an ``<azimuth>`` in an ``<obs>`` of its own (counter-clockwise from north
-here: the negated log azimuth, which is clockwise), a set of whole vectors ``<vectors>`` and a set of
-observed coordinates ``<coordinates>``, each with its ``<cov-mat>`` (mm^2).  A set that mixes kinds, or
+Ties (ties.csv), each set written by its kind's codec (``kinds.TieKind.gama``): a set of height
+differences becomes ``<height-differences>`` (its ``<cov-mat>`` in mm^2 when correlated), an azimuth
+an ``<azimuth>`` in an ``<obs>`` of its own (counter-clockwise from north here: the negated log
+azimuth, which is clockwise), a set of whole vectors ``<vectors>`` and a set of observed coordinates
+``<coordinates>``, each with its ``<cov-mat>`` (mm^2).  A set that mixes kinds, or
 vectors without all of dx, dy, dz in order, has no gama-local counterpart and is refused.
 """
 

@@ -67,6 +67,9 @@ class Kind:
     field: str  # the CampaignLog array holding its values (NaN: not measured) ...
     sigma_field: str  # ... and its sigmas
     column: int | None  # the column in those arrays when they hold several kinds ((N, 3) shots_rae)
+    # the same value measured from either end (a distance between the marks): an importer may keep it as
+    # the reverse shot of a setup at the target (a stop whose directions were all left out)
+    reversible: bool = False
 
     @property
     def gama_elements(self) -> tuple[str, ...]:
@@ -115,6 +118,7 @@ KINDS: tuple[Kind, ...] = (
         "shots_rae",
         "shot_sigmas_rae",
         0,
+        reversible=True,
     ),
     Kind(
         "azimuth",
@@ -157,6 +161,7 @@ KINDS: tuple[Kind, ...] = (
         "shot_hdist_m",
         "shot_sigma_hdist_m",
         None,
+        reversible=True,
     ),
 )
 NAMES: tuple[str, ...] = tuple(k.name for k in KINDS)
@@ -215,6 +220,9 @@ class TieKind:
     n_points: int  # 2: from -> to; 1: of one point (``to`` empty)
     gama: TieGama | None  # how it reads from and writes to gama-local (None: no gama-local counterpart)
     depends_on_heights: bool = False  # between the marks themselves: no instrument or target height
+    # per part, the coordinates of its points it determines ("xy", "z"; an importer's check that
+    # something determines a point: gama.py)
+    determines: tuple[str, ...] = ()
 
     @property
     def is_length(self) -> bool:
@@ -227,13 +235,20 @@ class TieKind:
 
 TIE_KINDS: tuple[TieKind, ...] = (
     # z_to - z_from (levelling)
-    TieKind("height_difference", ("height_difference",), "m", 2, gama_kinds.HEIGHT_DIFFERENCES),
+    TieKind("height_difference", ("height_difference",), "m", 2, gama_kinds.HEIGHT_DIFFERENCES, determines=("z",)),
     # clockwise from grid north (world +y), no orientation
-    TieKind("azimuth", ("azimuth",), "rad", 2, gama_kinds.AZIMUTH),
+    TieKind("azimuth", ("azimuth",), "rad", 2, gama_kinds.AZIMUTH, determines=("xy",)),
     # p_to - p_from, world axes
-    TieKind("vector", ("vector_x", "vector_y", "vector_z"), "m", 2, gama_kinds.VECTORS),
+    TieKind("vector", ("vector_x", "vector_y", "vector_z"), "m", 2, gama_kinds.VECTORS, determines=("xy", "xy", "z")),
     # p itself
-    TieKind("coordinate", ("coordinate_x", "coordinate_y", "coordinate_z"), "m", 1, gama_kinds.COORDINATES),
+    TieKind(
+        "coordinate",
+        ("coordinate_x", "coordinate_y", "coordinate_z"),
+        "m",
+        1,
+        gama_kinds.COORDINATES,
+        determines=("xy", "xy", "z"),
+    ),
 )
 TIE_KIND_BY_NAME: dict[str, TieKind] = {k.name: k for k in TIE_KINDS}
 # component name -> (its kind, the axis it measures: 0 x, 1 y, 2 z; 0 for the scalar kinds)
