@@ -297,16 +297,47 @@ def _checked_cells(path: str | os.PathLike[str], header: list[str], rows: list[l
             kind = type(value)
             if kind is float and math.isfinite(value):  # type: ignore[arg-type]
                 line.append(repr(value))
-            elif kind is str and value.strip().lower() not in _NON_FINITE_TEXT:  # type: ignore[union-attr]
-                starts_plain = not value or value[0] not in _FORMULA_START  # type: ignore[index]
-                line.append(value if starts_plain else neutralise_cell(value))  # type: ignore[arg-type]
-            elif _non_finite(value):
-                column = header[j] if j < len(header) else f"column {j + 1}"
-                raise OutputError(f"{path}: row {i + 2}, {column} would be {value}; refusing to write it")
             else:
-                line.append(_cell(value))
+                line.append(_checked_cell(path, header[j] if j < len(header) else f"column {j + 1}", i, value))
         out.append(line)
     return out
+
+
+def _checked_cell(path: str | os.PathLike[str], column: str, i: int, value: object) -> object:
+    """One cell of :func:`_checked_cells` (row ``i`` of the data) other than a finite float."""
+    if type(value) is str and value.strip().lower() not in _NON_FINITE_TEXT:
+        starts_plain = not value or value[0] not in _FORMULA_START
+        return value if starts_plain else neutralise_cell(value)
+    if _non_finite(value):
+        raise OutputError(f"{path}: row {i + 2}, {column} would be {value}; refusing to write it")
+    return _cell(value)
+
+
+def _checked_column(path: str | os.PathLike[str], column: str, values: object, blank: bool) -> list[object]:
+    """One column of :func:`atomic_write_columns`, checked and spelled as :func:`_checked_cells`
+    would its cells.  A float array at once: its floats go to the writer, which spells a float with
+    ``repr`` as :func:`_checked_cells` does; a non-finite one is refused (``blank``: written empty)."""
+    if isinstance(values, np.ndarray) and values.dtype.kind == "f":
+        out: list[object] = values.tolist()
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad) and not blank:
+            raise OutputError(f"{path}: row {int(bad[0]) + 2}, {column} would be {out[bad[0]]}; refusing to write it")
+        for i in bad.tolist():
+            out[i] = ""
+        return out
+    seen: dict[str, object] = {}  # a text column repeats its names: each distinct one checked once
+    cells = []
+    for i, value in enumerate(values):  # type: ignore[call-overload]
+        if type(value) is str:
+            cell = seen.get(value)
+            if cell is None:
+                cell = seen[value] = _checked_cell(path, column, i, value)
+            cells.append(cell)
+        elif type(value) is float and math.isfinite(value):
+            cells.append(value)
+        else:
+            cells.append(_checked_cell(path, column, i, value))
+    return cells
 
 
 def atomic_write_rows(path: str | os.PathLike[str], header: list[str], rows: list[list[object]]) -> None:
@@ -318,6 +349,27 @@ def atomic_write_rows(path: str | os.PathLike[str], header: list[str], rows: lis
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(header)
         writer.writerows(cells)
+
+
+def atomic_write_columns(
+    path: str | os.PathLike[str],
+    header: list[str],
+    columns: list[object],
+    blank_non_finite: Iterable[str] = (),
+) -> None:
+    """:func:`atomic_write_rows` of data held column by column (one sequence or float array per
+    header name), the same bytes and the same refusals; the columns named in ``blank_non_finite``
+    write a non-finite number empty.  A float array is checked at once and a text column once per
+    distinct text (the cell-by-cell check was 0.3 s of the 12 000 rows of a 1000-cycle
+    observations.csv)."""
+    blank = set(blank_non_finite)
+    if len(columns) != len(header) or len({len(c) for c in columns}) > 1:  # type: ignore[arg-type]
+        raise OutputError(f"{path}: {len(columns)} columns of unequal length for {len(header)} names")
+    checked = [_checked_column(path, name, values, name in blank) for name, values in zip(header, columns, strict=True)]
+    with atomic_path(path) as tmp, tmp.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(header)
+        writer.writerows(zip(*checked, strict=True))
 
 
 def _first_non_finite(data: object, where: str = "") -> str | None:

@@ -158,7 +158,8 @@ def _write_solution(
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as scratch:
         drawn = None
         if adjustment is not None and figures is not None:
-            figures.submit(figures_of(solution, adjustment))  # drawn there while the files below are written
+            if not figures.submitted:  # the command may have handed them over earlier
+                figures.submit(figures_of(solution, adjustment))  # drawn there while the files below are written
             drawn = figures.result
         write_estimates(solution, scratch / "estimates.csv")
         if adjustment is not None:

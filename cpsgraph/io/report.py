@@ -20,7 +20,7 @@ from cpsgraph.campaign import kinds
 from cpsgraph.estimation.quality import Adjustment, Component
 from cpsgraph.estimation.solve import Solution
 from cpsgraph.geometry import FloatArray
-from cpsgraph.io.atomic import atomic_path, atomic_write_rows
+from cpsgraph.io.atomic import atomic_path, atomic_write_columns, atomic_write_rows  # noqa: F401 (observation_rows)
 from cpsgraph.io.report_figures import (  # noqa: F401 (_figure, _png: the drawing's, named here as before)
     HistogramFigure,
     PlanFigure,
@@ -87,9 +87,23 @@ def observation_rows(adjustment: Adjustment) -> list[list[object]]:
     ]
 
 
+# observations.csv's number columns: a non-finite one written empty (w and mdb where r = 0).
+_OBSERVATION_NUMBERS = ("observed", "residual", "sigma", "redundancy", "w", "mdb")
+
+
+def observation_columns(adjustment: Adjustment) -> list[object]:
+    """:func:`observation_rows` column by column (numbers as float arrays), for
+    :func:`~cpsgraph.io.atomic.atomic_write_columns`: the same file."""
+    components = adjustment.components
+    texts = [[c.row for c in components], [c.station for c in components], [c.target for c in components]]
+    texts.append([c.component for c in components])
+    numbers = [np.array([getattr(c, name) for c in components], float) for name in _OBSERVATION_NUMBERS]
+    return [*texts, *numbers, ["true" if c.flagged else "false" for c in components]]
+
+
 def write_observations(adjustment: Adjustment, path: Path) -> None:
     """observations.csv: one line per measured component (w and mdb empty where r = 0)."""
-    atomic_write_rows(path, OBSERVATION_COLUMNS, observation_rows(adjustment))
+    atomic_write_columns(path, OBSERVATION_COLUMNS, observation_columns(adjustment), _OBSERVATION_NUMBERS)
 
 
 def error_ellipses(covariances_xy: FloatArray, probability: float = 0.95) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -65,6 +65,11 @@ class FigureWorker:
         self._sender = threading.Thread(target=send, name="report figures", daemon=True)
         self._sender.start()
 
+    @property
+    def submitted(self) -> bool:
+        """True once :meth:`submit` has handed the figures' data over."""
+        return self._sender is not None
+
     def result(self) -> tuple[str, str]:
         """The plan's and the histogram's base64 PNGs; an OutputError (one line) if the worker failed."""
         try:
