@@ -419,8 +419,7 @@ def apply_budget(solution: Solution, adjustment: Adjustment, budget: ErrorBudget
     from cpsgraph.estimation.variance_components import excluded_of
 
     built = solution.built
-    D = quality.design(built, solution.values, excluded_of(built, adjustment))
-    normal = quality._Normal(D, built.keys)
+    D, normal = _linearised(solution, adjustment, excluded_of(built, adjustment))
     effects = systematic_effects(solution.log, D.components, solved_xyz(solution), budget)
     sigma = np.array([c.sigma for c in D.components])
     g = np.zeros((D.A.shape[0], effects.G.shape[1]))
@@ -441,6 +440,20 @@ def apply_budget(solution: Solution, adjustment: Adjustment, budget: ErrorBudget
         math.sqrt(adjustment.vtpv / expected) if expected > 0 else float("nan"),
         consider=consider,
     )
+
+
+def _linearised(
+    solution: Solution, adjustment: Adjustment, excluded: frozenset[quality.Key]
+) -> tuple[quality._Design, quality._Normal]:
+    """The design and elimination of ``solution``'s graph at its values less ``excluded``: the
+    adjustment's own (:class:`~cpsgraph.estimation.quality.Linearised`) when it was computed there,
+    else made here (one design and one elimination less on every ``cpsgraph solve`` of a log with a
+    budget)."""
+    linear = adjustment.linear
+    if linear is not None and linear.serves(solution.built, solution.values, excluded):
+        return linear.D, linear.normal
+    D = quality.design(solution.built, solution.values, excluded)
+    return D, quality._Normal(D, solution.built.keys)
 
 
 def _shifts_by_variable(D: quality._Design, X: FloatArray) -> dict[str, FloatArray]:

@@ -51,6 +51,7 @@ from cpsgraph.estimation.quality import (
     Adjustment,
     Component,
     Key,
+    Linearised,
     _Design,
     _Group,
     _Normal,
@@ -240,13 +241,21 @@ def _linear_residuals(normal: _Normal, D_s: _Design) -> FloatArray:
 
 
 def _group_statistics(
-    built: BuiltGraph, D: _Design, labels: list[str | None], factors: dict[str, float]
+    built: BuiltGraph,
+    D: _Design,
+    labels: list[str | None],
+    factors: dict[str, float],
+    logged: _Normal | None = None,
 ) -> tuple[dict[str, float], dict[str, float], FloatArray]:
     """Per group, at the weights ``factors``: r_k, the re-weighted v_kᵀP_kv_k, and the residuals
-    (whitened by the logged sigmas)."""
+    (whitened by the logged sigmas).  ``logged``: D's own elimination, which serves as it is when
+    every factor is 1 (the first iteration: the logged weights)."""
     s = np.array([1.0 / math.sqrt(factors[label]) if label is not None else 1.0 for label in labels])
-    D_s = _scaled(D, s)
-    normal = _Normal(D_s, built.keys)
+    if logged is not None and np.all(s == 1.0):
+        D_s, normal = D, logged
+    else:
+        D_s = _scaled(D, s)
+        normal = _Normal(D_s, built.keys)
     e_s = _linear_residuals(normal, D_s)
     r = np.zeros(len(labels))
     for g in D_s.groups:
@@ -267,11 +276,16 @@ def estimate_variance_components(
     *,
     max_iterations: int = VCE_MAX_ITERATIONS,
     tolerance: float = VCE_TOLERANCE,
+    linear: Linearised | None = None,
 ) -> VarianceComponents:
     """Förstner's iterated estimate of every group's variance factor at the solution ``values``
     (the components ``excluded`` left out, as the adjustment did).  ``max_iterations=1`` gives the
-    one-step estimate with the logged weights (Σ r_k σ̂²_k = vᵀPv there)."""
-    D = design(built, values, excluded)
+    one-step estimate with the logged weights (Σ r_k σ̂²_k = vᵀPv there).  ``linear``: the
+    adjustment's design and elimination, used instead of new ones when they are of this graph,
+    values and exclusions (:meth:`~cpsgraph.estimation.quality.Linearised.serves`)."""
+    serves = linear is not None and linear.serves(built, values, excluded)
+    D = linear.D if serves else design(built, values, excluded)  # type: ignore[union-attr]
+    logged = linear.normal if serves else None  # type: ignore[union-attr]
     labels = row_labels(built, D)
     groups = list(dict.fromkeys(label for label in labels if label is not None))
     if not groups:
@@ -282,7 +296,7 @@ def estimate_variance_components(
     converged = False
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
-        redundancy, vtpv, _ = _group_statistics(built, D, labels, factors)
+        redundancy, vtpv, _ = _group_statistics(built, D, labels, factors, logged)
         low = {k: redundancy[k] for k in estimable if redundancy[k] < MIN_GROUP_REDUNDANCY}
         if low:
             # Held at 1 for good (never re-admitted: re-deciding every iteration is what cycled),
@@ -299,7 +313,7 @@ def estimate_variance_components(
         if change <= tolerance:
             converged = True
             break
-    redundancy, _, e = _group_statistics(built, D, labels, factors)
+    redundancy, _, e = _group_statistics(built, D, labels, factors, logged)
     sigmas = _row_sigmas(D, labels)
     out = []
     for k in groups:
@@ -338,7 +352,7 @@ def _row_sigmas(D: _Design, labels: list[str | None]) -> FloatArray:
 
 def variance_components_of(built: BuiltGraph, values: gtsam.Values, adjustment: Adjustment) -> VarianceComponents:
     """The estimate for a quality-controlled solution: the components its adjustment left out too."""
-    return estimate_variance_components(built, values, excluded_of(built, adjustment))
+    return estimate_variance_components(built, values, excluded_of(built, adjustment), linear=adjustment.linear)
 
 
 def one_step_from_adjustment(adjustment: Adjustment, log: CampaignLog) -> VarianceComponents:
