@@ -3,7 +3,10 @@
 Whole command: the installed ``cpsgraph`` in a fresh process (imports, reading, quality control,
 estimates.csv, observations.csv, report.html), wall clock from start to exit.  Core: ``read_log`` +
 ``solve`` + the last stop's covariance in a fresh process, as ``bench_solve.py`` times it (imports not
-timed).  Floor: the interpreter alone, and with the imports the core needs, each in a fresh process:
+timed): what issue 23 calls the solver core (its "0.81x an all-C++ graph" is bench_solve's ratio;
+benchmarks/README.md, "Issue 23's core").  Printed beside it: the whole command over the core's own
+process (python, imports, read, solve, covariance).  Floor: the interpreter alone, and with the
+imports the core needs, each in a fresh process:
 what no whole command can go below (printed beside "5 x core").  ``--repeats N``: each timed N times,
 the fastest kept (the machine is shared; the spread is the neighbours').  Each run's peak RSS comes
 from ``wait4``; each runs under an address-space limit so that a size the quality control cannot hold
@@ -219,7 +222,12 @@ def print_table(rows: list[dict]) -> None:
         print(f"{r['cycles']:7d} {r['shots']:6d} | {core_cell:>26} | {cli_cell:>26} | {report}")
         if r["core"]["ok"] and r["cli"]["ok"]:
             print(
-                f"{'':15}whole / core = {r['cli']['wall_s'] / r['core']['solve_s']:.1f}x; "
+                f"{'':15}whole / core = {r['cli']['wall_s'] / r['core']['solve_s']:.1f}x (issue 23's definition); "
+                f"whole / core process = {r['cli']['wall_s'] / r['core']['wall_s']:.1f}x (its fresh process, "
+                f"{r['core']['wall_s']:.2f} s: python, imports, read, solve, covariance)"
+            )
+            print(
+                f"{'':15}"
                 f"CPU: whole {r['cli']['cpu_s']:.2f} s (its figure worker included), "
                 f"core process {r['core']['cpu_s']:.2f} s (imports included)"
             )

@@ -90,7 +90,7 @@ def test_the_budget_reuses_the_adjustments_design_and_gives_the_same_figures(bud
     assert [c.flagged for c in a.components] == [c.flagged for c in b.components]
 
 
-def test_the_variance_components_reuse_the_adjustments_elimination_and_give_the_same_factors(vce_log, monkeypatch) -> None:  # noqa: ANN001
+def test_the_variance_components_reuse_the_adjustments_elimination_and_the_same_factors(vce_log, monkeypatch) -> None:  # noqa: ANN001
     def figures(solution) -> list[tuple[str, float, float, float]]:  # noqa: ANN001
         groups = solution.variance_components.groups + list(solution.variance_components.after or [])
         return [(g.group, g.sigma_factor, g.redundancy, g.vtpv) for g in groups]
