@@ -26,10 +26,11 @@ from cpsgraph.io.atomic import atomic_path  # noqa: E402
 
 
 def per_cycle_pair(scene: Path, plan_config: Path, plan_yaml: Path) -> dict:
+    from cpsgraph.studies.planner.candidate import child_candidates, scenario_and_scanner
     from cpsgraph.studies.planner.consider import consider_budget
     from cpsgraph.studies.planner.dance import experiment_config
     from cpsgraph.studies.planner.formation import _cycle_candidates, _per_cycle
-    from cpsgraph.studies.planner.plan import child_candidates, load_plan_config, scenario_and_scanner
+    from cpsgraph.studies.planner.plan import load_plan_config
     from cpsgraph.studies.planner.site import load_site
 
     config = load_plan_config(plan_config)

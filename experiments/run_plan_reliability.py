@@ -5,10 +5,10 @@ additions reach, and what ``--snoop`` locates before and after them.
    the product's quality control (``quality.adjust``) with the children on opposite sides of the stops (the
    planner's formation) and both ahead subtending an angle, at 20-300 m.
 2. A planned campaign (``cpsgraph plan`` on the scene, the reduced search of run_plan_replan.py): the plan and
-   every addition the planner tries for a reliability constraint (``plan.reliability_options``: 1-4 landmark
-   prisms, a third and fourth child, both), plus a leapfrog dance (one child moves a cycle: every child
-   point is shot from three stops, a backsight) - smallest redundancy per kind, share of azimuths at 0.2 or
-   more, largest MDB effect, duration.
+   every addition the planner tries for a reliability constraint (``additions.reliability_options``: 1-4
+   landmark prisms, a third and fourth child, children holding still 2 or 3 parent moves so that every child
+   point is shot from 3 or 4 stops - backsights -, combinations) - smallest redundancy per kind, share of
+   azimuths at 0.2 or more, largest MDB effect, duration.
 3. ``--snoop`` on ``--trials`` seeded runs of the plan and of the addition with the highest smallest
    redundancy: one +0.5 m range or 0.01 rad azimuth blunder a run (``studies.quality_control.inject``), the
    share the global test detects and the share whose first adapted hypothesis names the wrong shot (located).
@@ -19,7 +19,6 @@ additions reach, and what ``--snoop`` locates before and after them.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 from pathlib import Path
@@ -70,26 +69,6 @@ def open_ground_case(placement: str, distance_m: float, angle_deg: float = 0.0) 
     }
 
 
-def leapfrog(experiment: dict) -> dict:
-    """The plan's dance with one child moving a cycle (after the first): a child point is shot from three stops."""
-    out = copy.deepcopy(experiment)
-    scenario = out["scenario"]
-    names = [c["name"] for c in scenario["formation"]["children"]]
-    n_cycles = len(scenario["route"]["stops_xy_m"]) - 1
-    kept: dict[str, list] = {name: [] for name in names}
-    dance = []
-    for k in range(n_cycles):
-        movers = names if k == 0 else [names[k % len(names)]]
-        for name, child in zip(names, scenario["formation"]["children"], strict=True):
-            if name in movers:
-                kept[name].append(child["stops_xy_m"][k])
-        dance += [{"move": movers}, {"shoot": movers}, {"move": ["parent"]}, dict(scenario["dance"][4 * k + 3])]
-    for name, child in zip(names, scenario["formation"]["children"], strict=True):
-        child["stops_xy_m"] = kept[name]
-    scenario["dance"] = dance
-    return out
-
-
 def reliability_row(label: str, campaign, duration_s: float) -> dict:  # noqa: ANN001 (a SimulatedCampaign)
     from cpsgraph.studies.planner.reliability import predicted_reliability
 
@@ -132,25 +111,18 @@ def snoop_study(scenario, sight, trials: int, kind: str) -> dict:  # noqa: ANN00
 
 
 def planned_variants(name: str, runs: Path) -> tuple[list[tuple[str, object, float, dict]], object]:
-    """(label, noise-free campaign, duration, experiment) of the plan, its additions and its leapfrog dance."""
+    """(label, noise-free campaign, duration, experiment) of the plan and of every addition the planner tries."""
     from run_plan_replan import plan_config
 
-    from cpsgraph.errors import SimulationError
-    from cpsgraph.studies.planner.plan import load_plan_config, make_plan, reliability_options, replay
+    from cpsgraph.studies.planner.additions import reliability_options
+    from cpsgraph.studies.planner.plan import load_plan_config, make_plan
 
     config = load_plan_config(plan_config(name, runs))
     plan = make_plan(HERE.parent / "datasets" / f"{name}.yaml", config, runs / f"reliability_{name}")
     chosen = plan.chosen
     rows = [("plan", chosen.campaign, chosen.duration_s, chosen.experiment)]
-    for c in reliability_options(chosen, plan.site, plan.config):
-        label = f"{c.config.robots.n_children} children, {len(c.experiment['scenario'].get('landmarks', []))} landmarks"
-        rows.append((label, c.campaign, c.duration_s, c.experiment))
-    frog = leapfrog(chosen.experiment)
-    try:
-        campaign, _, summary = replay(dict(frog, scene_file=str(plan.site.source.resolve())), plan.site, plan.config)
-        rows.append(("leapfrog (one child moves a cycle)", campaign, summary["campaign_duration_s"], frog))
-    except SimulationError as exc:  # a child that stays is out of sight of the third stop
-        print(f"leapfrog dance not feasible on this route: {exc}", flush=True)
+    for a in reliability_options(chosen, plan.site, plan.config):
+        rows.append((a.text, a.candidate.campaign, a.candidate.duration_s, a.candidate.experiment))
     return rows, plan.site
 
 
@@ -160,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=HERE / "plan_reliability.json")
     parser.add_argument("--scene", default="outdoor_building")
     parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument(
+        "--snoop-only-best", action="store_true", help="snoop the best addition only (the plan's figures are known)"
+    )
     args = parser.parse_args(argv)
     args.runs.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(HERE))
@@ -174,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     from cpsgraph.studies.mapping_run import load_mapping_experiment
 
     result["snoop"] = {}
-    for i in (0, best):
+    for i in (best,) if args.snoop_only_best else (0, best):
         label, _, _, experiment = rows[i]
         scenario = load_mapping_experiment(dict(experiment, scene_file=str(site.source.resolve())), None)[0].scenario
         result["snoop"][label] = [

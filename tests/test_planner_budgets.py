@@ -16,8 +16,9 @@ import yaml
 from cpsgraph.errors import ConfigError
 from cpsgraph.studies.planner import run_plan
 from cpsgraph.studies.planner.budgets import BudgetsConfig
+from cpsgraph.studies.planner.candidate import candidate_consider
 from cpsgraph.studies.planner.front import choose, coverage_floor, evaluate_consider
-from cpsgraph.studies.planner.plan import candidate_consider, candidate_plans, load_plan_config
+from cpsgraph.studies.planner.plan import candidate_plans, load_plan_config
 from cpsgraph.studies.planner.site import load_site
 
 from helpers import small_plan_config
@@ -188,7 +189,9 @@ def test_reliability_is_the_quality_controls_on_the_planned_log(budget_plan):
 def test_a_reliability_constraint_no_crew_addition_meets_is_one_line(tmp_path):
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(PLAN_CONFIG))
     with pytest.raises(
-        ConfigError, match=r"no addition \(4 landmark prisms, 4 children, or both\) meets --min-redundancy 0.9"
+        ConfigError,
+        match=r"no addition \(4 landmark prisms, 4 children, children holding 2/3 moves, or combinations\) meets "
+        r"--min-redundancy 0.9",
     ):
         run_plan(
             SCENE, tmp_path / "out", tmp_path / "c.yaml", budgets={"max_duration_s": "7min", "min_redundancy": 0.9}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,19 +20,21 @@ import numpy as np
 
 from cpsgraph.config import read_yaml, validate_config
 from cpsgraph.errors import ConfigError
-from cpsgraph.estimation.analytic import sequential_information_covariances
 from cpsgraph.geometry import FloatArray
-from cpsgraph.mapping.coverage import CoverageAccumulator
-from cpsgraph.sim.scan import simulate_scan
-from cpsgraph.sim.simulate import SimulatedCampaign, simulate
-from cpsgraph.studies.mapping_run import deep_update, load_mapping_experiment
-from cpsgraph.studies.planner.additions import LANDMARK_SETUP_S, MAX_LANDMARKS, landmark_sites, with_landmarks
+from cpsgraph.studies.mapping_run import deep_update
+from cpsgraph.studies.planner.additions import meet_reliability
 from cpsgraph.studies.planner.budgets import BudgetsConfig
+from cpsgraph.studies.planner.candidate import (
+    candidate_consider,
+    child_candidates,
+    plan_candidate,
+    scenario_and_scanner,
+    site_formations,
+)
 from cpsgraph.studies.planner.config import REMOVED_OBJECTIVE_KEYS, PlanConfig, StartConfig
 from cpsgraph.studies.planner.consider import ConsiderBudget, consider_budget
 from cpsgraph.studies.planner.dance import experiment_config
-from cpsgraph.studies.planner.duration import campaign_duration_s
-from cpsgraph.studies.planner.formation import FormationPlan, candidate_formations, move_factor
+from cpsgraph.studies.planner.formation import FormationPlan, move_factor
 from cpsgraph.studies.planner.front import (
     Candidate,
     choose,
@@ -43,21 +45,13 @@ from cpsgraph.studies.planner.front import (
     unique,
     variants,
 )
-from cpsgraph.studies.planner.reliability import (
-    MAX_EXTRA_CHILDREN,
-    Reliability,
-    constraint_text,
-    predicted_reliability,
-)
-from cpsgraph.studies.planner.replan import RESTART, Restart, completed_experiment
-from cpsgraph.studies.planner.route import nearest_free_cell, plan_route
+from cpsgraph.studies.planner.replan import RESTART, Restart
+from cpsgraph.studies.planner.route import nearest_free_cell
 from cpsgraph.studies.planner.site import Site, load_site
-from cpsgraph.studies.planner.stations import StationChoice, choose_stations, station_order
-from cpsgraph.studies.planner.surfaces import scene_target_samples
+from cpsgraph.studies.planner.stations import choose_stations, station_order
 
 logger = logging.getLogger(__name__)
 
-CHILD_GRID_M = 2.0  # child stops are chosen among drivable cells this far apart
 SCENE_YAML = "scene.yaml"  # the scene file a plan of a bare mesh writes (its mesh file relative to it)
 
 
@@ -124,30 +118,6 @@ def start_xy(site: Site, config: PlanConfig) -> FloatArray:
     return site.cells_xy[nearest_free_cell(site, corner)].copy()
 
 
-def child_candidates(site: Site) -> FloatArray:
-    stride = max(1, round(CHILD_GRID_M / site.grid_m))
-    nx, ny = site.shape
-    i, j = np.divmod(np.arange(nx * ny), ny)
-    return site.cells_xy[site.free & (i % stride == 0) & (j % stride == 0)]
-
-
-def _formations(
-    stops_xy: FloatArray, site: Site, config: PlanConfig, objective: Any, n_constant: int
-) -> list[FormationPlan]:
-    """The children's candidate formations along ``stops_xy`` on ``site`` (the per-cycle plan first)."""
-    return candidate_formations(
-        stops_xy,
-        child_candidates(site),
-        site.ground_z,
-        site.raycaster.line_of_sight_many,
-        config.robots,
-        config.instruments,
-        config.errors,
-        objective,
-        n_constant=n_constant,
-    )
-
-
 def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path, restart: Restart | None = None) -> Plan:
     """Candidate plans (greedy station prefixes x longest legs), their front, and the budgets' choice."""
     site = load_site(Path(scene_path), config)
@@ -197,181 +167,6 @@ def candidate_plans(
             f">= {config.objective.min_child_range_m:g} m); lower objective.narrow_clearance_m / min_child_range_m"
         )
     return unique(candidates)
-
-
-def plan_candidate(
-    site: Site,
-    config: PlanConfig,
-    stations: StationChoice,
-    k: int,
-    scene_path: Path,
-    scene_file: str,
-    formation: FormationPlan | None = None,
-    restart: Restart | None = None,
-) -> Candidate | None:
-    """Route, children (the best by the white score) and the noise-free replay of one candidate; None when
-    its stations make no route (the start alone) or a move has too few child stops in sight."""
-    objective = config.objective
-    stops_xy, station_stop, _ = plan_route(
-        site,
-        stations.xy_m,
-        config.robots.footprint_radius_m,
-        objective.max_leg_m,
-        objective.narrow_clearance_m,
-        objective.narrow_penalty,
-    )
-    if len(stops_xy) < 2:
-        return None
-    if formation is None:
-        try:
-            formation = _formations(stops_xy, site, config, objective, n_constant=1)[0]
-        except (ConfigError, np.linalg.LinAlgError) as exc:  # a move without children in sight; a degenerate geometry
-            logger.info("candidate of %d stations, legs %.1f m dropped: %s", k, objective.max_leg_m, exc)
-            return None
-    scan_stops = set(station_stop)
-    experiment = experiment_config(config, scene_file, stops_xy, formation.children_xy, scan_stops)
-    done = [] if restart is None else restart.T_world_scans
-    campaign, coverage, summary = replay(dict(experiment, scene_file=str(scene_path.resolve())), site, config, done)
-    return Candidate(
-        k, config, stations, stops_xy, scan_stops, formation, experiment, campaign, coverage, summary, restart=restart
-    )
-
-
-def meet_reliability(chosen: Candidate, site: Site, config: PlanConfig) -> tuple[Candidate, dict[str, Any]]:
-    """The chosen plan's reliability; with constraints, the crew's addition (``additions.py``: landmark prisms,
-    a third or fourth child, both) that meets them at the least extra duration, or one ConfigError line
-    saying the best reached when none does."""
-    b = config.budgets
-    own = predicted_reliability(chosen.campaign, config.method)
-    record: dict[str, Any] = {"predicted": own.summary(), "n_children": config.robots.n_children, "n_landmarks": 0}
-    if b.min_redundancy is None and b.max_mdb_effect_m is None:
-        return chosen, record
-    record["constraints"] = {"min_redundancy": b.min_redundancy, "max_mdb_effect_m": b.max_mdb_effect_m}
-    if own.meets(b.min_redundancy, b.max_mdb_effect_m):
-        return chosen, record | {"met": True, "extra_duration_s": 0.0}
-    tried = [(c, predicted_reliability(c.campaign, config.method)) for c in reliability_options(chosen, site, config)]
-    options = [addition_record(c, r) for c, r in tried]
-    meeting = [(c, r) for c, r in tried if r.meets(b.min_redundancy, b.max_mdb_effect_m)]
-    if not meeting:
-        raise ConfigError(
-            f"plan: no addition ({MAX_LANDMARKS} landmark prisms, {config.robots.n_children + MAX_EXTRA_CHILDREN} "
-            f"children, or both) meets {constraint_text(b.min_redundancy, b.max_mdb_effect_m)}: {_best_reached(tried)}"
-        )
-    other, reliability = min(meeting, key=lambda t: t[0].duration_s)
-    other.consider = candidate_consider(other, site, config)
-    unconstrained = chosen.point() | {"predicted_final_sigma_xy_consider_m": chosen.sigma_m}
-    return other, {
-        "predicted": reliability.summary(),
-        "n_children": other.config.robots.n_children,
-        "n_landmarks": len(_landmarks(other)),
-        "landmarks_xy_m": [lm["xy_m"] for lm in _landmarks(other)],
-        "constraints": record["constraints"],
-        "met": True,
-        "extra_duration_s": other.duration_s - chosen.duration_s,
-        "without_constraints": unconstrained | {"reliability": own.summary()},
-        "options": options,
-    }
-
-
-def reliability_options(chosen: Candidate, site: Site, config: PlanConfig) -> list[Candidate]:
-    """The crew's additions to the chosen plan, each replayed: 1..MAX_LANDMARKS landmark prisms, a third and a
-    fourth child (the same stations, its children planned again), and each of those with the landmarks too."""
-    bases = [chosen]
-    for extra in range(1, MAX_EXTRA_CHILDREN + 1):
-        robots = config.robots.model_copy(update={"n_children": config.robots.n_children + extra})
-        more = chosen.config.model_copy(update={"robots": robots})
-        scene_file = chosen.experiment["scene_file"]
-        other = plan_candidate(
-            site, more, chosen.stations, chosen.n_stations, site.source, scene_file, None, chosen.restart
-        )
-        if other is not None:
-            bases.append(other)
-    options = [c for c in bases if c is not chosen]
-    for base in bases:
-        taken = np.vstack([base.stops_xy, *base.formation.children_xy])
-        cells = child_candidates(site)
-        cells = cells[np.min(np.linalg.norm(cells[:, None] - taken[None], axis=2), axis=1) >= 2 * CHILD_GRID_M]
-        sites = landmark_sites(site, base.stops_xy, cells, config, MAX_LANDMARKS)
-        options += [with_landmark_prisms(base, sites[:k], site, config) for k in range(1, len(sites) + 1)]
-    return options
-
-
-def with_landmark_prisms(base: Candidate, landmarks_xy: FloatArray, site: Site, config: PlanConfig) -> Candidate:
-    """The candidate with landmark prisms at ``landmarks_xy``, replayed; their setup time is in its duration."""
-    experiment = with_landmarks(base.experiment, landmarks_xy)
-    done = [] if base.restart is None else base.restart.T_world_scans
-    campaign, coverage, summary = replay(dict(experiment, scene_file=str(site.source.resolve())), site, config, done)
-    summary["campaign_duration_s"] += len(landmarks_xy) * LANDMARK_SETUP_S
-    return replace(base, experiment=experiment, campaign=campaign, coverage=coverage, summary=summary, consider=None)
-
-
-def _best_reached(tried: list[tuple[Candidate, Reliability]]) -> str:
-    by_r = max(tried, key=lambda t: t[1].summary()["min_redundancy"])
-    by_mdb = min(tried, key=lambda t: t[1].summary()["max_mdb_effect_m"] or np.inf)
-    mdb = by_mdb[1].summary()["max_mdb_effect_m"] or np.inf
-    return (
-        f"best min redundancy {by_r[1].summary()['min_redundancy']:.3f} ({_addition_text(by_r[0])}), "
-        f"largest MDB effect {mdb * 1000:.1f} mm ({_addition_text(by_mdb[0])})"
-    )
-
-
-def _landmarks(candidate: Candidate) -> list[dict[str, Any]]:
-    return list(candidate.experiment["scenario"].get("landmarks", []))
-
-
-def _addition_text(candidate: Candidate) -> str:
-    return f"{candidate.config.robots.n_children} children, {len(_landmarks(candidate))} landmarks"
-
-
-def addition_record(candidate: Candidate, reliability: Reliability) -> dict[str, Any]:
-    """One addition tried: what it adds, its duration and reliability (plan.json ``reliability.options``)."""
-    return {
-        "n_children": candidate.config.robots.n_children,
-        "n_landmarks": len(_landmarks(candidate)),
-        "campaign_duration_s": candidate.duration_s,
-        "predicted_final_sigma_xy_m": candidate.white_sigma_m,
-        "reliability": reliability.summary(),
-    }
-
-
-def candidate_consider(candidate: Candidate, site: Site, config: PlanConfig) -> ConsiderBudget:
-    """The consider budget of the candidate's last stop; with ``--from``, of the completed campaign (the measured
-    dance, then the candidate's), or where the log is no CPS dance the rest's plus the restart stop's white error."""
-    experiment = dict(candidate.experiment, scene_file=str(site.source.resolve()))
-    restart = candidate.restart
-    done = None if restart is None else measured_experiment(restart, config, experiment["scene_file"])
-    sight = site.raycaster.line_of_sight
-    if done is not None:
-        experiment = completed_experiment(done, experiment)
-        sight = shots_made_from(restart.done_stops_xy_m, sight)
-    scenario, _ = scenario_and_scanner(experiment, site)
-    budget = consider_budget(scenario, sight, config.method)
-    if restart is not None and done is None:  # the restart stop's own error, carried to the rest's last stop
-        budget.source_cov[RESTART] = restart.cov_xy_at(candidate.stops_xy[-1])
-    return budget
-
-
-def shots_made_from(stops_xy: FloatArray, sight: Any) -> Any:
-    """``sight``, except that a shot from one of the measured stops is clear: it was made.  (Their solved xy,
-    off the true ones by the restart's sigma - decimetres on the long route - may graze a wall the true
-    sight line cleared; the rest's shots were checked by its replay.)"""
-    measured = np.asarray(stops_xy, float)
-
-    def clear(a_xyz: FloatArray, b_xyz: FloatArray) -> bool:
-        if np.min(np.linalg.norm(measured - np.asarray(a_xyz, float)[:2], axis=1)) < 2e-3:  # plan.yaml: mm
-            return True
-        return bool(sight(a_xyz, b_xyz))
-
-    return clear
-
-
-def measured_experiment(restart: Restart, config: PlanConfig, scene_file: str) -> dict[str, Any] | None:
-    """The measured part of a campaign as a planned experiment (its solved stops), None when it is no CPS dance
-    of ``robots.n_children`` children."""
-    children = restart.done_children_xy_m
-    if children is None or len(children[0]) != config.robots.n_children:
-        return None
-    return experiment_config(config, scene_file, restart.done_stops_xy_m, children, set())
 
 
 def restart_record(restart: Restart, chosen: Candidate) -> dict[str, Any]:
@@ -435,7 +230,7 @@ def choose_formation(
     plan and the ``objective.consider_candidates`` best constant formations."""
     objective = config.objective
     n_constant = objective.consider_candidates if objective.select_by == "consider" else 1
-    candidates = _formations(stops_xy, site, config, objective, n_constant=n_constant)
+    candidates = site_formations(stops_xy, site, config, objective, n_constant=n_constant)
     if objective.select_by == "white" or len(candidates) == 1 or not config.errors.any_enabled():
         return candidates[0], []
     ranking = []
@@ -457,55 +252,3 @@ def choose_formation(
         r["chosen"] = i == best
     logger.info("formation by consider sigma: candidate %d of %d (%s)", best, len(ranking), ranking)
     return candidates[best], ranking
-
-
-def scenario_and_scanner(experiment: dict[str, Any], site: Site) -> tuple[Any, Any]:
-    """The validated scenario and scanner of a planned experiment (a bare mesh: on the fitted terrain)."""
-    if site.scene is not None:
-        mapping, _, _ = load_mapping_experiment(experiment, None)
-        return mapping.scenario, mapping.scanner
-    from cpsgraph.sensors.laser_scanner import LaserScannerConfig
-    from cpsgraph.sim.scenario import ScenarioConfig
-
-    data = dict(experiment["scenario"], terrain=site.terrain.model_dump())
-    return ScenarioConfig.model_validate(data), LaserScannerConfig.model_validate(experiment["scanner"])
-
-
-def replay(
-    experiment: dict[str, Any], site: Site, config: PlanConfig, done_scans: list[FloatArray] | None = None
-) -> tuple[SimulatedCampaign, CoverageAccumulator, dict[str, float | int]]:
-    """Replay the plan noise-free as ``cpsgraph run`` would: predicted (white) sigma, coverage, duration;
-    ``done_scans`` (T_world_body of scans a restarted campaign took) count as covered too."""
-    scenario, scanner = scenario_and_scanner(experiment, site)
-    campaign = simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
-    positions, yaws = campaign.truth_geometry()
-    last = campaign.parent_stops[-1]
-    C = sequential_information_covariances(campaign.log, positions, yaws)[last]
-    coverage = CoverageAccumulator(*target_samples(site, config), config.target_spacing_m)
-    noiseless = scanner.model_copy(update={"range_sigma_m": 0.0})
-    rng = np.random.default_rng(0)
-    from cpsgraph.mapping.assemble import scan_to_world
-
-    for T in [*(done_scans or []), *(campaign.T_world_station[n].matrix() for n in campaign.scan_stations)]:
-        scan = simulate_scan(site.raycaster, T, noiseless, rng)
-        coverage.add(scan_to_world(scan.points_scanner_xyz, T, scan.T_body_scanner))
-    summary = {
-        "predicted_final_sigma_xy_m": float(np.sqrt(C[0, 0] + C[1, 1])),
-        "coverage_fraction": coverage.fraction,
-        "n_stops": len(campaign.parent_stops),
-        "n_scans": len(campaign.scan_stations),
-        "travel_m": campaign.distance_traveled_m,
-        "campaign_duration_s": campaign_duration_s(campaign, config.robots.speed_m_s, scanner.scan_duration_s),
-    }
-    return campaign, coverage, summary
-
-
-def target_samples(site: Site, config: PlanConfig) -> tuple[FloatArray, FloatArray]:
-    """The coverage samples and their areas, as a run counts them (cached on the site: every candidate's)."""
-    if site.coverage_targets is None:
-        if site.scene is not None:
-            site.coverage_targets = scene_target_samples(site.scene, site.terrain, config.surfaces)
-        else:
-            samples, weights, _ = site.target_samples()
-            site.coverage_targets = (samples, weights)
-    return site.coverage_targets

@@ -1,6 +1,6 @@
 """Reliability by design: the plan's internal and external reliability, by the product's own quality control.
 
-The planned campaign is replayed noise-free (``plan.replay``), solved, and given to
+The planned campaign is replayed noise-free (``candidate.replay``), solved, and given to
 ``cpsgraph.estimation.quality.adjust`` - the same adjustment statistics ``cpsgraph solve`` reports
 - so every shot component's redundancy number r, its MDB and the largest position shift one
 undetected MDB-sized blunder causes (external reliability; over every stop and child point, so a
