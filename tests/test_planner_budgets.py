@@ -190,7 +190,7 @@ def test_a_reliability_constraint_no_crew_addition_meets_is_one_line(tmp_path):
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(PLAN_CONFIG))
     with pytest.raises(
         ConfigError,
-        match=r"no addition \(4 landmark prisms, 4 children, children holding 2/3 moves, or combinations\) meets "
+        match=r"no addition \(6 landmark prisms, 4 children, children holding 2/3 moves, or combinations\) meets "
         r"--min-redundancy 0.9",
     ):
         run_plan(

@@ -55,7 +55,7 @@ LANDMARK_HEIGHT_M = 1.0  # a 360-degree prism on a tripod
 # Assumed (no document gives it): a crew member carries a tripod with a 360-degree prism to its mark, sets it
 # up and levels it while the robots dance; counted once per landmark in the plan's duration.
 LANDMARK_SETUP_S = 120.0
-MAX_LANDMARKS = 4
+MAX_LANDMARKS = 6  # tripods with 360-degree prisms a crew brings (assumed); the indoor hall needs six (docs/planner.md)
 MIN_LANDMARK_SPACING_M = 4.0
 
 
@@ -230,11 +230,18 @@ def addition_bases(chosen: Candidate, site: Site, config: PlanConfig) -> list[Ad
             bases.append(Addition.of(other))
     held = []
     for base in bases:
+        dances: list[Any] = []
         for hold in HOLDS:
             experiment = held_experiment(base.candidate.experiment, site, child_candidates(site), config, hold)
-            if experiment is not None:
+            if experiment is not None and _dance_of(experiment) not in dances:  # a short route: all holds alike
+                dances.append(_dance_of(experiment))
                 held.append(Addition.of(replayed(base.candidate, experiment, site, config), hold))
     return bases + held
+
+
+def _dance_of(experiment: dict[str, Any]) -> tuple[Any, Any]:
+    scenario = experiment["scenario"]
+    return scenario["dance"], scenario["formation"]
 
 
 def _free_cells(candidate: Candidate, site: Site) -> FloatArray:

@@ -126,6 +126,7 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path, restart: Rest
     else:
         scene_file = os.path.relpath(Path(scene_path).resolve(), Path(out_dir).resolve())
     if restart is not None:  # the rest of a campaign: it starts at the campaign's last stop
+        restart.check_on_site(np.array([site.cells_xy.min(axis=0), site.cells_xy.max(axis=0)]), Path(scene_path))
         start = StartConfig(xy_m=(float(restart.xy_m[0]), float(restart.xy_m[1])), yaw_rad=restart.yaw_rad)
         config = config.model_copy(update={"start": start})
     candidates = candidate_plans(site, config, Path(scene_path), scene_file, restart)

@@ -47,6 +47,25 @@ class Restart:
     T_world_scans: list[FloatArray]  # solved body poses of the stops that scanned
     done_stops_xy_m: FloatArray | None = None  # (K + 1, 2) the measured parent stops, solved; None: not a CPS dance
     done_children_xy_m: list[FloatArray] | None = None  # per measured cycle: (n_children, 2), solved
+    crs_name: str = ""  # the CRS the log was reduced to (campaign/crs.py), "" for a local frame
+
+    def check_on_site(self, extent_xy_m: FloatArray, scene: Path) -> None:
+        """One ConfigError line when the restart stop is off the scene (``extent_xy_m``: (2, 2) min, max): a log in
+        a CRS solves in its grid coordinates, which a scene in a local frame does not share."""
+        lo, hi = np.asarray(extent_xy_m, float)
+        if np.all(self.xy_m >= lo) and np.all(self.xy_m <= hi):
+            return
+        frame = (
+            f"; the log is reduced to its CRS ({self.crs_name}) and solved in its coordinates, which the scene must "
+            "share"
+            if self.crs_name
+            else ""
+        )
+        raise ConfigError(
+            f"plan: --from {self.source}: its last stop {self.stop} solves at ({self.xy_m[0]:.3f}, "
+            f"{self.xy_m[1]:.3f}) m, off the scene {scene} (x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} m)"
+            f"{frame}"
+        )
 
     def cov_xy_at(self, final_xy_m: FloatArray) -> FloatArray:
         """2x2: what the restart's error does to a stop at ``final_xy_m`` (first order)."""
@@ -57,16 +76,17 @@ class Restart:
 
 def read_restart(path: Path, method: str = "batch") -> Restart:
     """Solve the campaign measured so far; its last parent stop and the scans taken."""
+    from cpsgraph.campaign.crs import reduce_to_crs
     from cpsgraph.campaign.folder import LOG_DIR, read_campaign
     from cpsgraph.campaign.log import read_log
     from cpsgraph.estimation.solve import solve
 
     path = Path(path)
-    if (path / LOG_DIR).is_dir():
+    if (path / LOG_DIR).is_dir():  # read_campaign reduces to the CRS campaign.yaml or log.yaml names
         folder = read_campaign(path)
-        log, scans = folder.log, folder.scan_stations
-    elif path.is_dir():
-        log, scans = read_log(path), []
+        log, scans, grid = folder.log, folder.scan_stations, folder.grid
+    elif path.is_dir():  # a bare log: as ``cpsgraph solve LOG`` reads it, reduced to the CRS log.yaml names
+        (log, grid), scans = reduce_to_crs(read_log(path)), []
     else:
         raise ConfigError(f"{path}: --from: campaign folder not found")
     solution = solve(log, method=method)
@@ -91,6 +111,7 @@ def read_restart(path: Path, method: str = "batch") -> Restart:
         [solution.pose(s).matrix() for s in scans if s in set(stations)],
         np.array([solution.position(s)[:2] for s in stations]),
         None if cycles is None else [np.array([solution.position(c)[:2] for c in cycle]) for cycle in cycles],
+        "" if grid is None else grid.crs_name,
     )
 
 
