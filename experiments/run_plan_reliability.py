@@ -126,6 +126,16 @@ def planned_variants(name: str, runs: Path) -> tuple[list[tuple[str, object, flo
     return rows, plan.site
 
 
+def snoop_variants(planned: list[dict], which: list[str]) -> list[int]:
+    """Row indices of the variants to snoop (``--snoop``); "meeting" falls back to "best" when none meets."""
+    smallest = [min(row["min_redundancy_by_component"].values()) for row in planned]
+    best = max(range(len(planned)), key=lambda i: smallest[i])
+    meeting = [i for i in range(len(planned)) if smallest[i] >= 0.2]
+    shortest = min(meeting, key=lambda i: planned[i]["campaign_duration_s"]) if meeting else best
+    picks = {"plan": 0, "meeting": shortest, "best": best}
+    return list(dict.fromkeys(picks[w] for w in which))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, default=HERE.parent / "runs")
@@ -133,7 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene", default="outdoor_building")
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument(
-        "--snoop-only-best", action="store_true", help="snoop the best addition only (the plan's figures are known)"
+        "--snoop",
+        nargs="+",
+        choices=("plan", "meeting", "best"),
+        default=["plan", "meeting"],
+        help="variants snooped: the plan, the shortest addition with every redundancy >= 0.2, the one with the "
+        "highest smallest redundancy",
     )
     args = parser.parse_args(argv)
     args.runs.mkdir(parents=True, exist_ok=True)
@@ -145,16 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     result["planned"] = [reliability_row(label, c, t) for label, c, t, _ in rows]
     for row in result["planned"]:
         print(json.dumps(row), flush=True)
-    best = max(range(len(rows)), key=lambda i: min(result["planned"][i]["min_redundancy_by_component"].values()))
+    chosen = snoop_variants(result["planned"], args.snoop)
     from cpsgraph.studies.mapping_run import load_mapping_experiment
 
     result["snoop"] = {}
-    for i in (best,) if args.snoop_only_best else (0, best):
+    for i in chosen:
         label, _, _, experiment = rows[i]
         scenario = load_mapping_experiment(dict(experiment, scene_file=str(site.source.resolve())), None)[0].scenario
         result["snoop"][label] = [
             snoop_study(scenario, site.raycaster.line_of_sight, args.trials, kind) for kind in ("range", "azimuth")
         ]
+        result["snoop"][label].append({"campaign_duration_s": rows[i][2], "extra_duration_s": rows[i][2] - rows[0][2]})
         print(label, json.dumps(result["snoop"][label]), flush=True)
     with atomic_path(args.out) as tmp:
         tmp.write_text(json.dumps(result, indent=2) + "\n")

@@ -47,13 +47,11 @@ def plan_config(name: str, runs: Path) -> Path:
 
 
 def replan_figures(name: str, runs: Path, seeds: int) -> dict:
-    from cpsgraph.estimation.solve import solve
     from cpsgraph.sim.scene import SceneRaycaster
-    from cpsgraph.sim.simulate import simulate
     from cpsgraph.studies.mapping_run import load_mapping_experiment, simulate_campaign_folder
     from cpsgraph.studies.planner import run_plan
     from cpsgraph.studies.planner.consider import consider_budget
-    from cpsgraph.studies.planner.replan import completed_experiment, stopped_experiment
+    from cpsgraph.studies.planner.replan import completed_campaign_errors, stopped_experiment
 
     scene = HERE.parent / "datasets" / f"{name}.yaml"
     config = plan_config(name, runs)
@@ -74,15 +72,9 @@ def replan_figures(name: str, runs: Path, seeds: int) -> dict:
     run_plan(scene, root / "rest", config, overwrite=True, from_campaign=root / "campaign")
     rest_yaml = read_yaml(root / "rest" / "plan.yaml")
     rest = json.loads((root / "rest" / "plan.json").read_text())
-    whole, _, _ = load_mapping_experiment(completed_experiment(half, rest_yaml), root / "plan" / "plan.yaml")
-    errors = []
-    for seed in range(seeds):
-        campaign = simulate(whole.scenario, line_of_sight=raycaster.line_of_sight, seed=100 + seed)
-        solution = solve(campaign.log, method=whole.method)
-        last = campaign.parent_stops[-1]
-        errors.append(solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2])
+    errors, solved_sigma = completed_campaign_errors(half, rest_yaml, root / "plan" / "plan.yaml", seeds)
     rest_only, _, _ = load_mapping_experiment(rest_yaml, root / "rest" / "plan.yaml")
-    rest_consider = consider_budget(rest_only.scenario, raycaster.line_of_sight, whole.method).sigma_xy_m
+    rest_consider = consider_budget(rest_only.scenario, raycaster.line_of_sight, rest_only.method).sigma_xy_m
     term = rest["restart"]["restart_term_at_last_stop_m"]
     predicted = rest["predicted_final_sigma_xy_consider_m"]
     rms = float(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))
@@ -96,7 +88,7 @@ def replan_figures(name: str, runs: Path, seeds: int) -> dict:
         "completed_mean_error_xy_m": np.mean(errors, axis=0).tolist(),
         "seeds": seeds,
         "rms_over_predicted": rms / predicted,
-        "completed_solved_sigma_xy_m": solution.sigma_xy_m(last),
+        "completed_solved_sigma_xy_m": solved_sigma,
         "rest_white_and_restart_term_m": float(np.hypot(rest["predicted_final_sigma_xy_m"], term)),
         "before_quadrature_prediction_m": float(np.hypot(rest_consider, term)),
         "wall_s": time.perf_counter() - t0,

@@ -103,3 +103,45 @@ def run_cli(*args: str) -> int:
         return exc.code if isinstance(exc.code, int) else 1
     finally:
         sys.argv = argv
+
+
+# Every systematic error source of cpsgraph/sim/error_sources.py on (test_budget.py, test_planner_consider.py).
+ALL_SOURCES_ON = {
+    "edm": {"additive_constant_sigma_m": 0.002, "cyclic_amplitude_m": 0.002, "cyclic_period_m": 10.0},
+    "prism": {
+        "tilt_effects": True,
+        "aim_sigma_deg": 2.0,
+        "eccentricity_sigma_m": 0.001,
+        "constant_error_sigma_m": 0.001,
+    },
+    "pointing": {"sigma_at_target_m": 0.001},
+    "inclinometer": {"levels_shots": True, "offset_sigma_arcsec": 30.0, "drift_arcsec_per_stop": 2.0},
+}
+
+
+def line_scenario(
+    errors: dict,
+    length_m: float,
+    step_m: float,
+    children: dict[str, tuple[float, float]],
+    seed: int = 0,
+    name: str = "scenario",
+) -> ScenarioConfig:
+    """A straight campaign along x (stops every ``step_m``) with children at (forward, left) of each stop."""
+    return ScenarioConfig.model_validate(
+        {
+            "name": name,
+            "seed": seed,
+            "route": {"waypoints_xy_m": [[0.0, 0.0], [length_m, 0.0]], "step_m": step_m},
+            "formation": {
+                "children": [{"name": c, "forward_m": f, "left_m": left} for c, (f, left) in children.items()]
+            },
+            "errors": errors,
+        }
+    )
+
+
+def last_stop_error_m(campaign: SimulatedCampaign, solution) -> np.ndarray:  # noqa: ANN001 (a Solution)
+    """(3,) solved minus true position of the campaign's last parent stop."""
+    last = campaign.parent_stops[-1]
+    return solution.position(last) - campaign.T_world_station[last].translation()

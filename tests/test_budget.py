@@ -24,38 +24,15 @@ from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.error_sources import INSIDE_3SIGMA_CHI2_3, cell_stats
 from cpsgraph.studies.planner.consider import ScriptedDraws
 
-from helpers import run_cli
+from helpers import ALL_SOURCES_ON, last_stop_error_m, line_scenario, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 ALWAYS_VISIBLE = lambda a, b: True  # noqa: E731
-ALL_ON = {
-    "edm": {"additive_constant_sigma_m": 0.002, "cyclic_amplitude_m": 0.002, "cyclic_period_m": 10.0},
-    "prism": {
-        "tilt_effects": True,
-        "aim_sigma_deg": 2.0,
-        "eccentricity_sigma_m": 0.001,
-        "constant_error_sigma_m": 0.001,
-    },
-    "pointing": {"sigma_at_target_m": 0.001},
-    "inclinometer": {"levels_shots": True, "offset_sigma_arcsec": 30.0, "drift_arcsec_per_stop": 2.0},
-}
+ALL_ON = ALL_SOURCES_ON
 
 
 def scenario(errors: dict, seed: int = 0, length_m: float = 64.0) -> ScenarioConfig:
-    return ScenarioConfig.model_validate(
-        {
-            "name": "budget",
-            "seed": seed,
-            "route": {"waypoints_xy_m": [[0, 0], [length_m, 0]], "step_m": 8.0},
-            "formation": {
-                "children": [
-                    {"name": "child1", "forward_m": 0, "left_m": 6},
-                    {"name": "child2", "forward_m": 0, "left_m": -9},
-                ]
-            },
-            "errors": errors,
-        }
-    )
+    return line_scenario(errors, length_m, 8.0, {"child1": (0.0, 6.0), "child2": (0.0, -9.0)}, seed, "budget")
 
 
 def noise_free(errors: dict, systematic: ScriptedDraws | None = None):  # noqa: ANN201
@@ -63,9 +40,7 @@ def noise_free(errors: dict, systematic: ScriptedDraws | None = None):  # noqa: 
     return simulate(scenario(errors), ALWAYS_VISIBLE, generators=(ScriptedDraws(), systematic or ScriptedDraws()))
 
 
-def last_error(campaign, solution) -> np.ndarray:  # noqa: ANN001
-    last = campaign.parent_stops[-1]
-    return solution.position(last) - campaign.T_world_station[last].translation()
+last_error = last_stop_error_m
 
 
 def test_the_simulator_writes_its_budget_and_log_yaml_reads_it_back(tmp_path: Path) -> None:

@@ -9,35 +9,35 @@ import pytest
 from cpsgraph.estimation.solve import solve
 from cpsgraph.sim.scenario import ScenarioConfig
 from cpsgraph.sim.simulate import simulate
+from cpsgraph.studies.mapping_run import deep_update
 from cpsgraph.studies.planner.consider import ScriptedDraws, consider_budget, label_draws
 
-ROUTE = {"waypoints_xy_m": [(0.0, 0.0), (60.0, 0.0)], "step_m": 10.0}
-# The indoor experiment's sources, the prism constant and EDM zero raised so the systematic part dominates.
-ERRORS = {
-    "edm": {"additive_constant_sigma_m": 0.004, "cyclic_amplitude_m": 0.003, "cyclic_period_m": 10.0},
-    "prism": {
-        "tilt_effects": True,
-        "aim_sigma_deg": 2.0,
-        "eccentricity_sigma_m": 0.002,
-        "constant_error_sigma_m": 0.004,
+from helpers import ALL_SOURCES_ON, last_stop_error_m, line_scenario
+
+# Every source on, the prism constant, eccentricity and EDM zero and cyclic error raised so the systematic part
+# dominates.
+ERRORS = deep_update(
+    ALL_SOURCES_ON,
+    {
+        "edm": {"additive_constant_sigma_m": 0.004, "cyclic_amplitude_m": 0.003},
+        "prism": {"eccentricity_sigma_m": 0.002, "constant_error_sigma_m": 0.004},
     },
-    "pointing": {"sigma_at_target_m": 0.001},
-    "inclinometer": {"levels_shots": True, "offset_sigma_arcsec": 30.0, "drift_arcsec_per_stop": 2.0},
-}
-FORMATION = {
-    "children": [{"name": "c1", "forward_m": 3.0, "left_m": 6.0}, {"name": "c2", "forward_m": 8.0, "left_m": -5.0}]
-}
+)
+CHILDREN = {"c1": (3.0, 6.0), "c2": (8.0, -5.0)}
+
+
+def line(errors: dict | None = None) -> ScenarioConfig:
+    return line_scenario(errors or {}, 60.0, 10.0, CHILDREN)
 
 
 def _final_error(scenario: ScenarioConfig, **kw) -> np.ndarray:
     campaign = simulate(scenario, **kw)
-    last = campaign.parent_stops[-1]
-    return solve(campaign.log).position(last)[:2] - campaign.T_world_station[last].translation()[:2]
+    return last_stop_error_m(campaign, solve(campaign.log))[:2]
 
 
 def test_finite_differences_through_the_solver_reproduce_the_marginal():
     """Perturb every WHITE draw by one sigma (scripted stream), solve, sum g g^T: GTSAM's marginal of the last stop."""
-    scenario = ScenarioConfig.model_validate({"route": ROUTE, "formation": FORMATION})
+    scenario = line()
     base_draws = ScriptedDraws()
     campaign = simulate(scenario, generators=(base_draws, ScriptedDraws()))
     last = campaign.parent_stops[-1]
@@ -53,7 +53,7 @@ def test_finite_differences_through_the_solver_reproduce_the_marginal():
 
 
 def test_consider_sigma_predicts_the_monte_carlo_error():
-    scenario = ScenarioConfig.model_validate({"route": ROUTE, "formation": FORMATION, "errors": ERRORS})
+    scenario = line(ERRORS)
     budget = consider_budget(scenario)
     white_m = np.sqrt(np.trace(budget.white_cov))
     assert budget.sigma_xy_m > 1.5 * white_m, budget.budget_m()  # the systematic part matters
@@ -71,7 +71,7 @@ def test_consider_sigma_predicts_the_monte_carlo_error():
 
 def test_draws_are_labelled_by_source():
     draws = ScriptedDraws()
-    scenario = ScenarioConfig.model_validate({"route": ROUTE, "formation": FORMATION, "errors": ERRORS})
+    scenario = line(ERRORS)
     campaign = simulate(scenario, generators=(ScriptedDraws(), draws))
     labels = label_draws(draws.calls, ["c1", "c2"])
     assert labels[:4] == ["edm_additive_constant", "edm_cyclic", "inclinometer_offset", "inclinometer_offset"]

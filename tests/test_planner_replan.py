@@ -17,10 +17,14 @@ from cpsgraph.config import read_yaml
 from cpsgraph.errors import ConfigError
 from cpsgraph.estimation.solve import solve
 from cpsgraph.sim.scene import SceneRaycaster
-from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.mapping_run import load_mapping_experiment, simulate_campaign_folder
 from cpsgraph.studies.planner import run_plan
-from cpsgraph.studies.planner.replan import completed_experiment, dance_cycles, read_restart, stopped_experiment
+from cpsgraph.studies.planner.replan import (
+    completed_campaign_errors,
+    dance_cycles,
+    read_restart,
+    stopped_experiment,
+)
 
 from helpers import small_plan_config
 
@@ -77,20 +81,13 @@ def test_the_rest_starts_at_the_campaigns_last_stop(replanned):
     assert np.sqrt(np.trace(np.cov(moved.T))) == pytest.approx(restart["restart_term_at_last_stop_m"], rel=0.02)
 
 
-def completed_runs(root: Path, seeds: int) -> tuple[list[np.ndarray], float, dict]:
-    """The completed campaign (the measured half, then the rest as planned) run with ``seeds`` seeds (white noise
-    and every systematic draw), each log solved whole: the last stop's errors, its solved sigma, the rest's plan."""
+def completed_runs(root: Path, seeds: int) -> tuple[np.ndarray, float, dict]:
+    """The completed campaign (the measured half, then the rest as planned) run with ``seeds`` seeds, each log
+    solved whole (``replan.completed_campaign_errors``): the last stop's errors, its solved sigma, the rest's plan."""
     data, _ = stopped_half_way(root / "plan" / "plan.yaml")
-    whole = completed_experiment(data, read_yaml(root / "rest" / "plan.yaml"))
-    config, scene, terrain = load_mapping_experiment(whole, root / "plan" / "plan.yaml")
-    raycaster = SceneRaycaster.from_scene(scene, terrain)
-    errors = []
-    for seed in range(seeds):
-        campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=100 + seed)
-        solution = solve(campaign.log, method=config.method)
-        last = campaign.parent_stops[-1]
-        errors.append(solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2])
-    return errors, solution.sigma_xy_m(last), json.loads((root / "rest" / "plan.json").read_text())
+    rest = read_yaml(root / "rest" / "plan.yaml")
+    errors, sigma = completed_campaign_errors(data, rest, root / "plan" / "plan.yaml", seeds)
+    return errors, sigma, json.loads((root / "rest" / "plan.json").read_text())
 
 
 def test_the_completed_campaign_meets_the_sigma_predicted_at_the_restart(replanned):

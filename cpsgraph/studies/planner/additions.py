@@ -57,11 +57,15 @@ LANDMARK_HEIGHT_M = 1.0  # a 360-degree prism on a tripod
 LANDMARK_SETUP_S = 120.0
 MAX_LANDMARKS = 6  # tripods with 360-degree prisms a crew brings (assumed); the indoor hall needs six (docs/planner.md)
 MIN_LANDMARK_SPACING_M = 4.0
+# A point shot from two stops only is intersected by its two azimuths, which nothing then checks (hold.py):
+# a landmark is placed where at least three stops see it.
+MIN_LANDMARK_VIEWERS = 3
 
 
 def landmark_sites(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, config: PlanConfig, n: int) -> FloatArray:
     """Up to ``n`` landmark positions (k, 2) among ``cells_xy``: each the one the most parent stops see in range
-    (ties: the farthest from those chosen, for well-spread directions), at least two stops, spaced apart."""
+    (ties: the farthest from those chosen, for well-spread directions), at least MIN_LANDMARK_VIEWERS stops, spaced
+    apart."""
     stops_xyz = site.lift(np.asarray(stops_xy, float), config.robots.parent_instrument_height_m)
     prisms = site.lift(cells_xy, LANDMARK_HEIGHT_M)
     ts = config.instruments.total_station
@@ -79,7 +83,8 @@ def landmark_sites(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, confi
             if chosen
             else np.full(len(cells_xy), extent)
         )
-        score = np.where((count >= 2) & (gap >= MIN_LANDMARK_SPACING_M), count + gap / extent, -np.inf)
+        ok = (count >= MIN_LANDMARK_VIEWERS) & (gap >= MIN_LANDMARK_SPACING_M)
+        score = np.where(ok, count + gap / extent, -np.inf)
         if not np.isfinite(score.max()):
             break
         chosen.append(int(np.argmax(score)))

@@ -22,7 +22,7 @@ from cpsgraph.geometry import FloatArray
 from cpsgraph.sim.error_sources import measurable
 from cpsgraph.sim.scenario import ErrorSourcesConfig, InstrumentsConfig
 from cpsgraph.studies.planner.config import ObjectiveConfig, RobotsConfig
-from cpsgraph.studies.planner.objective import cycle_covariances, cycle_maps, cycle_score
+from cpsgraph.studies.planner.objective import cycle_maps, cycle_score
 from cpsgraph.studies.planner.systematics import carried_sources, carry, with_shifts
 
 logger = logging.getLogger(__name__)
@@ -265,7 +265,7 @@ def _constant_plan(params: FloatArray, route: _Route) -> FormationPlan:
         c_xy = points[k] if open_ground else xy[idx]
         c_xyz = np.column_stack([c_xy, ground_z(c_xy) + robots.prism_height_m])
         children.append(c_xy)
-        Sigma = cycle_covariances(Sigma, stops_xyz[k], stops_xyz[k + 1], list(c_xyz), instruments, errors)[0]
+        Sigma = cycle_maps(Sigma, stops_xyz[k], stops_xyz[k + 1], list(c_xyz), instruments, errors)[0][0]
         covariances.append(Sigma)
     logger.info("constant formation: forward %.1f m, lateral %.1f m", f0, l0)
     return FormationPlan(children, covariances)
@@ -311,9 +311,9 @@ def _score_constant(params: FloatArray, route: _Route, max_move_m: float = np.in
             feasible &= (np.linalg.norm(p - previous, axis=2) <= max_move_m).all(axis=1)
         previous = p
         pxyz[~feasible] = stops_xyz[k + 1] + np.array([0.0, 10.0, 0.0]) * np.linspace(1, -1, robots.n_children)[:, None]
-        Sigma = cycle_covariances(
+        Sigma = cycle_maps(
             Sigma, stops_xyz[k], stops_xyz[k + 1], [pxyz[:, j] for j in range(robots.n_children)], instruments, errors
-        )
+        )[0]
     return np.where(feasible, Sigma[:, 0, 0] + Sigma[:, 1, 1], np.inf)
 
 

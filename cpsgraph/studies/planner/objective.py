@@ -55,22 +55,6 @@ def _jacobians(station_xyz: FloatArray, target_xyz: FloatArray) -> tuple[FloatAr
     return H_s, H_p
 
 
-def cycle_covariances(
-    Sigma_k: FloatArray,
-    stop_k_xyz: FloatArray,
-    stop_next_xyz: FloatArray,
-    children_xyz: list[FloatArray],
-    instruments: InstrumentsConfig,
-    errors: ErrorSourcesConfig,
-) -> FloatArray:
-    """(N, 4, 4) covariance of stop k + 1 for N alternatives; each child is (3,) fixed or (N, 3) varying.
-
-    The paper's recursion in covariance form (analytic.py's _locate / _resect, batched): children
-    located from stop k (Eqs. 17-24), stop k + 1 resected from them (Eqs. 7-16).
-    """
-    return cycle_maps(Sigma_k, stop_k_xyz, stop_next_xyz, children_xyz, instruments, errors)[0]
-
-
 def cycle_maps(
     Sigma_k: FloatArray,
     stop_k_xyz: FloatArray,
@@ -79,9 +63,14 @@ def cycle_maps(
     instruments: InstrumentsConfig,
     errors: ErrorSourcesConfig,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`cycle_covariances` and the cycle's linear maps: stop k + 1's error is ``G dx_k + K_loc e_loc +
-    K_res e_res`` (G (N, 4, 4); K_loc, K_res (N, 4, 3n)) for errors ``e`` of the shots (range, azimuth,
-    elevation per child, in child order) from stop k (locating) and from stop k + 1 (resection)."""
+    """(N, 4, 4) covariance of stop k + 1 for N alternatives (each child is (3,) fixed or (N, 3) varying), and the
+    cycle's linear maps: stop k + 1's error is ``G dx_k + K_loc e_loc + K_res e_res`` (G (N, 4, 4); K_loc, K_res
+    (N, 4, 3n)) for errors ``e`` of the shots (range, azimuth, elevation per child, in child order) from stop k
+    (locating) and from stop k + 1 (resection).
+
+    The paper's recursion in covariance form (analytic.py's _locate / _resect, batched): children
+    located from stop k (Eqs. 17-24), stop k + 1 resected from them (Eqs. 7-16).
+    """
     n_alt = max([len(c) for c in children_xyz if np.ndim(c) == 2] or [1])
     n = len(children_xyz)
     Sk = np.broadcast_to(np.asarray(Sigma_k, float), (n_alt, 4, 4))

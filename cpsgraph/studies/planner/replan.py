@@ -183,3 +183,27 @@ def completed_experiment(done: dict, rest: dict) -> dict:
         dance=[*a["dance"], *b["dance"]],
     )
     return dict(done, scenario=scenario)
+
+
+def completed_campaign_errors(
+    done: dict, rest: dict, base: Path, seeds: int, first_seed: int = 100
+) -> tuple[FloatArray, float]:
+    """The completed campaign - ``done`` (a plan.yaml stopped after a cycle), then ``rest`` (``plan --from``'s
+    plan.yaml) - run with ``seeds`` seeds (white noise and every systematic draw) on its scene (relative to
+    ``base``), each log solved whole: (seeds, 2) errors of the last stop's solved xy, and the solver's sigma_xy
+    of it (the same for every seed to first order)."""
+    from cpsgraph.estimation.solve import solve
+    from cpsgraph.sim.scene import SceneRaycaster
+    from cpsgraph.sim.simulate import simulate
+    from cpsgraph.studies.mapping_run import load_mapping_experiment
+
+    config, scene, terrain = load_mapping_experiment(completed_experiment(done, rest), base)
+    sight = SceneRaycaster.from_scene(scene, terrain).line_of_sight
+    errors, sigma = [], float("nan")
+    for seed in range(first_seed, first_seed + seeds):
+        campaign = simulate(config.scenario, line_of_sight=sight, seed=seed)
+        solution = solve(campaign.log, method=config.method)
+        last = campaign.parent_stops[-1]
+        errors.append(solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2])
+        sigma = solution.sigma_xy_m(last)
+    return np.array(errors), sigma
