@@ -81,7 +81,7 @@ def hand_made_figures(path: Path) -> dict:
     from cpsgraph.sim.scene import SceneRaycaster
     from cpsgraph.sim.simulate import simulate
     from cpsgraph.studies.planner.consider import consider_budget
-    from cpsgraph.studies.planner.duration import campaign_duration_s
+    from cpsgraph.studies.planner.duration import campaign_duration_s, duration_parts
     from cpsgraph.studies.planner.surfaces import scene_target_samples
 
     config, scene, terrain = load_mapping_experiment(read_yaml(path), path)
@@ -100,7 +100,20 @@ def hand_made_figures(path: Path) -> dict:
         "consider_sigma_xy_m": budget.sigma_xy_m,
         "n_scans": len(campaign.scan_stations),
         "n_stops": len(campaign.parent_stops),
+        "duration_parts": duration_parts(campaign, scan_duration_s=config.scanner.scan_duration_s),
     }
+
+
+def planned_parts(plan_yaml: Path) -> dict:
+    """:func:`duration_parts` of a written plan, replayed noise-free on its scene."""
+    from cpsgraph.sim.scene import SceneRaycaster
+    from cpsgraph.sim.simulate import simulate
+    from cpsgraph.studies.planner.duration import duration_parts
+
+    config, scene, terrain = load_mapping_experiment(read_yaml(plan_yaml), plan_yaml)
+    sight = SceneRaycaster.from_scene(scene, terrain).line_of_sight
+    campaign = simulate(config.scenario.model_copy(update={"noise": False}), line_of_sight=sight)
+    return duration_parts(campaign, scan_duration_s=config.scanner.scan_duration_s)
 
 
 def plan_with(scene: Path, config: Path, out: Path, budgets: dict) -> dict:
@@ -115,6 +128,7 @@ def plan_with(scene: Path, config: Path, out: Path, budgets: dict) -> dict:
         front_points=len(front["front"]),
         n_candidates=front["n_candidates"],
         n_consider_evaluated=front["n_consider_evaluated"],
+        duration_parts=planned_parts(out / "plan.yaml"),
     )
 
 
@@ -129,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=Path, default=HERE.parent / "runs")
     parser.add_argument("--out", type=Path, default=HERE / "plan_budgets.json")
     parser.add_argument("--scenes", nargs="*", default=SCENES)
+    parser.add_argument("--legs", nargs="+", choices=("duration", "sigma"), default=["duration", "sigma"])
     args = parser.parse_args(argv)
     table: dict[str, dict] = {}
     for name in args.scenes:
@@ -136,26 +151,28 @@ def main(argv: list[str] | None = None) -> int:
         hand = hand_made_figures(hand_path)
         row: dict = {"hand_made": hand}
         floor = hand["coverage_fraction"]
-        by_time = plan_with(
-            scene,
-            plan_config,
-            args.runs / f"plan_{name}_duration",
-            {"max_duration_s": hand["campaign_duration_s"], "min_coverage": floor},
-        )
-        row["max_duration"] = by_time | {
-            "sigma_over_hand_made": by_time["predicted_final_sigma_xy_consider_m"] / hand["consider_sigma_xy_m"],
-            "coverage_at_least_hand_made": by_time["coverage_fraction"] >= floor,
-        }
-        by_sigma = plan_with(
-            scene,
-            plan_config,
-            args.runs / f"plan_{name}_sigma",
-            {"target_sigma_m": hand["consider_sigma_xy_m"], "min_coverage": floor},
-        )
-        row["target_sigma"] = by_sigma | {
-            "duration_over_hand_made": by_sigma["campaign_duration_s"] / hand["campaign_duration_s"],
-            "coverage_at_least_hand_made": by_sigma["coverage_fraction"] >= floor,
-        }
+        if "duration" in args.legs:
+            by_time = plan_with(
+                scene,
+                plan_config,
+                args.runs / f"plan_{name}_duration",
+                {"max_duration_s": hand["campaign_duration_s"], "min_coverage": floor},
+            )
+            row["max_duration"] = by_time | {
+                "sigma_over_hand_made": by_time["predicted_final_sigma_xy_consider_m"] / hand["consider_sigma_xy_m"],
+                "coverage_at_least_hand_made": by_time["coverage_fraction"] >= floor,
+            }
+        if "sigma" in args.legs:
+            by_sigma = plan_with(
+                scene,
+                plan_config,
+                args.runs / f"plan_{name}_sigma",
+                {"target_sigma_m": hand["consider_sigma_xy_m"], "min_coverage": floor},
+            )
+            row["target_sigma"] = by_sigma | {
+                "duration_over_hand_made": by_sigma["campaign_duration_s"] / hand["campaign_duration_s"],
+                "coverage_at_least_hand_made": by_sigma["coverage_fraction"] >= floor,
+            }
         table[name] = row
         print(f"{name}: {json.dumps(row)}", flush=True)
     with atomic_path(args.out) as tmp:

@@ -43,3 +43,31 @@ def campaign_duration_s(
 ) -> float:
     moving = sum(max(lengths) for lengths in step_move_lengths(campaign).values()) / speed_m_s
     return float(moving + len(campaign.scan_stations) * scan_duration_s)
+
+
+def duration_parts(
+    campaign: SimulatedCampaign, speed_m_s: float = DEFAULT_SPEED_M_S, scan_duration_s: float = REAL_SCAN_DURATION_S
+) -> dict[str, float]:
+    """Where a campaign's time goes (:func:`campaign_duration_s` is ``scans_s + parent_moves_s + child_moves_s``):
+    the scans, the steps in which the parent moves, the steps in which children move alone; and two figures for
+    the question what a plan's duration could be: ``floor_s`` (scans and the parent's travel: children that took
+    no time) and ``scan_overlap_s``, the child-move time that falls within the parent's preceding scan (the
+    children driving on while it scans, which the dance does not do)."""
+    moves = step_move_lengths(campaign)
+    parent_steps = {campaign.cps_step[s] for s in campaign.parent_stops[1:]}
+    step_s = {k: max(lengths) / speed_m_s for k, lengths in moves.items()}
+    scans = sorted(campaign.cps_step[s] for s in campaign.scan_stations)
+    child_steps = sorted(k for k in step_s if k not in parent_steps)
+    overlap = 0.0
+    for scan in scans:  # the first children's move after a scan, before the parent moves again
+        after = [k for k in child_steps if k > scan and not any(scan < p < k for p in parent_steps)]
+        overlap += min(step_s[after[0]], scan_duration_s) if after else 0.0
+    scans_s = len(campaign.scan_stations) * scan_duration_s
+    parent_s = sum(step_s[k] for k in parent_steps if k in step_s)
+    return {
+        "scans_s": scans_s,
+        "parent_moves_s": parent_s,
+        "child_moves_s": sum(step_s[k] for k in child_steps),
+        "floor_s": scans_s + campaign.distance_traveled_m / speed_m_s,
+        "scan_overlap_s": overlap,
+    }
