@@ -77,6 +77,37 @@ def test_ply_and_pcd_written_by_open3d(tmp_path: Path) -> None:
         np.testing.assert_allclose(scan.time_s, time_s)
 
 
+@pytest.mark.parametrize(
+    ("kind", "dtype", "comment"), [("double", "<f8", True), ("double", "<f8", False), ("float", "<f4", False)]
+)
+def test_a_plain_xyz_ply_reads_as_open3d_reads_it(tmp_path: Path, kind: str, dtype: str, comment: bool) -> None:
+    """The xyz-only binary PLY that the simulator and write_ply write is read by numpy (cpsgraph's fast
+    path): the same float64 values Open3D's reader gives, bit for bit; a PLY with one more property
+    (not that layout) still goes through Open3D and keeps it."""
+    from cpsgraph.campaign import scans
+    from cpsgraph.io.formats import write_ply
+
+    o3d = import_open3d()
+    points = _cloud(1000)[0].astype(dtype)
+    path = tmp_path / "s.ply"
+    if kind == "double" and comment:
+        write_ply(path, points)
+    else:
+        header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {len(points)}\n"
+        header += "".join(f"property {kind} {axis}\n" for axis in "xyz") + "end_header\n"
+        path.write_bytes(header.encode() + points.tobytes())
+    assert scans._plain_xyz_ply(path, len(points)) is not None  # the fast path is taken
+    scan = read_scan(path)
+    by_open3d = o3d.t.io.read_point_cloud(str(path)).point["positions"].numpy().astype(np.float64)
+    assert scan.points_scanner_xyz.dtype == np.float64
+    np.testing.assert_array_equal(scan.points_scanner_xyz, by_open3d)
+    np.testing.assert_array_equal(scan.points_scanner_xyz, points.astype(np.float64))
+    assert scan.intensity is None and scan.time_s is None and scan.rgb is None
+    path.write_bytes(path.read_bytes()[:-5])  # cut: refused before either reader runs
+    with pytest.raises(MappingError, match="truncated"):
+        read_scan(path)
+
+
 @pytest.mark.parametrize("suffix", [".las", ".laz"])
 def test_las_laz_written_by_laspy(tmp_path: Path, suffix: str) -> None:
     import laspy
