@@ -255,3 +255,37 @@ def test_writer_thread_error_reaches_the_caller_and_no_file_appears(
     with pytest.raises(MappingError, match=f"disk full while writing scan {fail_at}"):
         stream_campaign_map(stops, poses, RigConfig(), 0.5, out / "map.laz", out / "map.e57")
     assert list(out.iterdir()) == []
+
+
+def test_the_evaluation_runs_beside_the_writers_not_in_the_callers_thread(tmp_path: Path) -> None:
+    """The issue's case: the indoor run spent 13 of its 27 s on the accuracy evaluation in the main
+    thread.  ``evaluate`` sees every scan, in order, in a thread of its own, and a slow evaluation does
+    not hold the caller: the caller has read three scans while the evaluation still holds the first (its
+    queue holds two)."""
+    import threading
+
+    points = np.random.default_rng(7).uniform(-5, 5, (300, 3))
+    stops = []
+    for i in range(4):
+        write_scan(tmp_path / f"S{i}.ply", Scan(points))
+        stops.append((f"S{i}", tmp_path / f"S{i}.ply"))
+    poses = {f"S{i}": _pose(0.0, (float(i), 0.0, 0.0)) for i in range(4)}
+    caller, seen, read, held = threading.get_ident(), [], [], []
+    release = threading.Event()
+
+    def evaluate(item: tuple) -> None:
+        scan_id, station, scan, points_world, _ = item
+        if scan_id == 0:
+            assert release.wait(30.0)  # held until the caller has streamed the third scan
+            held.append(list(read))
+        seen.append((threading.get_ident(), station, len(points_world)))
+
+    def on_scan(station: str, scan: Scan, points_world: np.ndarray) -> None:
+        read.append(station)
+        if station == "S2":
+            release.set()
+
+    stream_campaign_map(stops, poses, RigConfig(), 0.5, on_scan=on_scan, evaluate=evaluate)
+    assert read == ["S0", "S1", "S2", "S3"] and held[0][:3] == ["S0", "S1", "S2"]
+    assert [s for _, s, _ in seen] == ["S0", "S1", "S2", "S3"] and all(n == 300 for _, _, n in seen)
+    assert {thread for thread, _, _ in seen} != {caller} and len({thread for thread, _, _ in seen}) == 1
