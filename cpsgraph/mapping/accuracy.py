@@ -77,9 +77,11 @@ class MeshDistance:
         if len(points) == 0:
             return np.empty(0)
         centred = points - self._origin_xyz
-        found = self._scene.compute_closest_points(self._o3c.Tensor(centred.astype(np.float32)))
+        centred32 = centred.astype(np.float32)  # kept alive here: from_numpy shares it (Tensor() copied it again)
+        found = self._scene.compute_closest_points(self._o3c.Tensor.from_numpy(centred32))
         triangle_ids = found["primitive_ids"].numpy().astype(np.int64)
-        margin_m = self.INTERIOR_MARGIN_M + self.FLOAT32_REACH * float(np.abs(centred).max())
+        reach_m = max(float(centred.max()), -float(centred.min()))  # max |coordinate|, no |.| array
+        margin_m = self.INTERIOR_MARGIN_M + self.FLOAT32_REACH * reach_m
         inside = self._planes.inside(triangle_ids, found["primitive_uvs"].numpy(), margin_m)
         distances = self._planes.distance(centred, triangle_ids)
         near_edge = np.flatnonzero(~inside)
