@@ -14,10 +14,13 @@ User text (names, paths) is printed as text, never as rich markup.
 from __future__ import annotations
 
 import contextlib
+import functools
+import gc
 import logging
 import os
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -192,7 +195,30 @@ def _exit_on_test(block: dict | None) -> None:
         raise typer.Exit(EXIT_CODES[block["status"]])
 
 
+# Python's cyclic collector every GC_ALLOCATIONS allocations instead of every 700 while `solve` runs:
+# its passes over the objects the imports, the design and the quality control make were 0.43-0.47 s of
+# CPU of a 1000-cycle solve (gc.callbacks, 519 passes), 0.10 s so (15 passes); reference counting frees
+# everything else as before, and nothing it computes depends on when a cycle is collected.
+GC_ALLOCATIONS = 20_000
+
+
+def _fewer_gc_passes(command: Callable[..., None]) -> Callable[..., None]:
+    """``command`` run with the collector's first threshold at :data:`GC_ALLOCATIONS` (restored after)."""
+
+    @functools.wraps(command)
+    def run(*args: Any, **kwargs: Any) -> None:
+        previous = gc.get_threshold()
+        gc.set_threshold(max(previous[0], GC_ALLOCATIONS), *previous[1:])
+        try:
+            command(*args, **kwargs)
+        finally:
+            gc.set_threshold(*previous)
+
+    return run
+
+
 @app.command()
+@_fewer_gc_passes
 def solve(
     log_dir: Annotated[Path, typer.Argument(help="campaign log folder")],
     out: Annotated[Path, typer.Option("--out", help="output folder for estimates.csv")],

@@ -76,3 +76,32 @@ def test_observations_csv_is_the_row_writers_file(tmp_path) -> None:  # noqa: AN
     write_observations(adjustment, tmp_path / "observations.csv")
     atomic_write_rows(tmp_path / "rows.csv", OBSERVATION_COLUMNS, observation_rows(adjustment))
     assert (tmp_path / "observations.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+
+
+def test_solve_runs_with_fewer_collector_passes_and_restores_them(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    """cpsgraph solve raises the collector's first threshold while it runs (cli.GC_ALLOCATIONS) and
+    puts it back after, also when the command fails."""
+    import gc
+
+    from cpsgraph import cli
+    from cpsgraph.campaign.log import write_log
+    from cpsgraph.estimation import adjusted
+    from cpsgraph.sim.simulate import simulate
+
+    from helpers import run_cli, scenario
+
+    log_dir = write_log(simulate(scenario(n_stops=4, seed=1)).log, tmp_path / "log")
+    seen: list[tuple[int, int, int]] = []
+    solve_adjusted = adjusted.solve_adjusted
+
+    def recorded(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        seen.append(gc.get_threshold())
+        return solve_adjusted(*args, **kwargs)
+
+    monkeypatch.setattr(adjusted, "solve_adjusted", recorded)
+    before = gc.get_threshold()
+    assert run_cli("solve", str(log_dir), "--out", str(tmp_path / "out")) in (0, 3)  # 3: its test failed
+    assert seen[0][0] == max(before[0], cli.GC_ALLOCATIONS) and seen[0][1:] == before[1:]
+    assert gc.get_threshold() == before
+    assert run_cli("solve", str(tmp_path / "missing"), "--out", str(tmp_path / "out2")) == 2
+    assert gc.get_threshold() == before
