@@ -3,7 +3,9 @@ and the completed campaign (run with 40 seeds, solved whole) meets the sigma pre
 
 from __future__ import annotations
 
+import csv
 import json
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,10 +17,14 @@ from cpsgraph.config import read_yaml
 from cpsgraph.errors import ConfigError
 from cpsgraph.estimation.solve import solve
 from cpsgraph.sim.scene import SceneRaycaster
-from cpsgraph.sim.simulate import simulate
 from cpsgraph.studies.mapping_run import load_mapping_experiment, simulate_campaign_folder
 from cpsgraph.studies.planner import run_plan
-from cpsgraph.studies.planner.replan import completed_experiment, dance_cycles, read_restart, stopped_experiment
+from cpsgraph.studies.planner.replan import (
+    completed_campaign_errors,
+    dance_cycles,
+    read_restart,
+    stopped_experiment,
+)
 
 from helpers import small_plan_config
 
@@ -75,20 +81,13 @@ def test_the_rest_starts_at_the_campaigns_last_stop(replanned):
     assert np.sqrt(np.trace(np.cov(moved.T))) == pytest.approx(restart["restart_term_at_last_stop_m"], rel=0.02)
 
 
-def completed_runs(root: Path, seeds: int) -> tuple[list[np.ndarray], float, dict]:
-    """The completed campaign (the measured half, then the rest as planned) run with ``seeds`` seeds (white noise
-    and every systematic draw), each log solved whole: the last stop's errors, its solved sigma, the rest's plan."""
+def completed_runs(root: Path, seeds: int) -> tuple[np.ndarray, float, dict]:
+    """The completed campaign (the measured half, then the rest as planned) run with ``seeds`` seeds, each log
+    solved whole (``replan.completed_campaign_errors``): the last stop's errors, its solved sigma, the rest's plan."""
     data, _ = stopped_half_way(root / "plan" / "plan.yaml")
-    whole = completed_experiment(data, read_yaml(root / "rest" / "plan.yaml"))
-    config, scene, terrain = load_mapping_experiment(whole, root / "plan" / "plan.yaml")
-    raycaster = SceneRaycaster.from_scene(scene, terrain)
-    errors = []
-    for seed in range(seeds):
-        campaign = simulate(config.scenario, line_of_sight=raycaster.line_of_sight, seed=100 + seed)
-        solution = solve(campaign.log, method=config.method)
-        last = campaign.parent_stops[-1]
-        errors.append(solution.position(last)[:2] - campaign.T_world_station[last].translation()[:2])
-    return errors, solution.sigma_xy_m(last), json.loads((root / "rest" / "plan.json").read_text())
+    rest = read_yaml(root / "rest" / "plan.yaml")
+    errors, sigma = completed_campaign_errors(data, rest, root / "plan" / "plan.yaml", seeds)
+    return errors, sigma, json.loads((root / "rest" / "plan.json").read_text())
 
 
 def test_the_completed_campaign_meets_the_sigma_predicted_at_the_restart(replanned):
@@ -131,3 +130,44 @@ def test_the_scans_already_taken_count_as_covered(replanned):
 def test_a_missing_campaign_is_one_line(tmp_path):
     with pytest.raises(ConfigError, match="campaign folder not found"):
         run_plan(SCENE, tmp_path / "out", None, from_campaign=tmp_path / "nowhere")
+
+
+def _shift_csv(path: Path, shift_m: np.ndarray) -> None:
+    """Add ``shift_m`` to the x_m, y_m, z_m cells of a log CSV (a campaign moved into a CRS's coordinates)."""
+    with path.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        fields, rows = list(reader.fieldnames or []), list(reader)
+    for row in rows:
+        for axis, column in enumerate(("x_m", "y_m", "z_m")):
+            if row.get(column):
+                row[column] = repr(float(row[column]) + float(shift_m[axis]))
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_a_log_naming_a_crs_is_reduced_as_solve_reduces_it(replanned, tmp_path):
+    """--from a log whose log.yaml names a CRS: the restart is solved as ``cpsgraph solve LOG`` solves it, reduced
+    to the grid (campaign/crs.py reduce_to_crs: at E 700 km the scale factor is ~1 + 9e-5 and the control yaw turns
+    by the convergence, so the unreduced solve differs); a scene in a local frame then is one line, nothing written."""
+    from cpsgraph.campaign.crs import reduce_to_crs
+    from cpsgraph.campaign.log import read_log
+
+    root, _, _ = replanned
+    log_dir = Path(shutil.copytree(root / "campaign" / "log", tmp_path / "log"))
+    for name in ("control.csv", "approximate.csv"):
+        if (log_dir / name).is_file():
+            _shift_csv(log_dir / name, np.array([700_000.0, 4_000_000.0, 250.0]))
+    settings = yaml.safe_load((log_dir / "log.yaml").read_text(encoding="utf-8"))
+    (log_dir / "log.yaml").write_text(yaml.safe_dump({**settings, "crs": "EPSG:32633"}), encoding="utf-8")
+    state = read_restart(log_dir)
+    reduced, grid = reduce_to_crs(read_log(log_dir))
+    assert grid is not None and state.crs_name == grid.crs_name
+    assert np.allclose(state.xy_m, solve(reduced).position(state.stop)[:2], rtol=0.0, atol=1e-9)
+    unreduced = solve(read_log(log_dir)).position(state.stop)[:2]
+    assert np.linalg.norm(unreduced - state.xy_m) > 1e-4
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(PLAN_CONFIG))
+    with pytest.raises(ConfigError, match=r"off the scene .* reduced to its CRS \(WGS 84 / UTM zone 33N\)") as err:
+        run_plan(SCENE, tmp_path / "rest", tmp_path / "c.yaml", from_campaign=log_dir)
+    assert "\n" not in str(err.value) and not (tmp_path / "rest").exists()
