@@ -491,11 +491,12 @@ def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference
 
 
 def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
-    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor 1.00009,
-    convergence 2.1°): the live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned
-    by the convergence), so its estimate equals `cpsgraph solve`'s (reduce_to_crs, then the batch solve)
-    of the journal to 0.1 mm; the same journal solved unreduced is centimetres away (the reduction is
-    seen).  Re-shooting off, the instrument answering simulate's shots."""
+    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor
+    1.00009, convergence 2.1°): the live run reduces every shot and odometry leg to the grid as it
+    arrives (the control's yaw turned by the convergence), so its estimate equals `cpsgraph solve`'s
+    (reduce_to_crs, then the batch solve) of the journal to 0.1 mm; the same journal solved unreduced
+    is centimetres away (the reduction is seen).  Re-shooting off, the instrument answering simulate's
+    shots."""
     import dataclasses
 
     import gtsam
