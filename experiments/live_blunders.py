@@ -38,6 +38,7 @@ from scipy.stats import binomtest
 from cpsgraph.campaign.log import read_log
 from cpsgraph.config import load_config
 from cpsgraph.estimation.adjusted import solve_adjusted
+from cpsgraph.estimation.solve import NotConvergedError
 from cpsgraph.geometry import predict_shot, wrap_angle
 from cpsgraph.live import LiveConfig
 from cpsgraph.live.instrument import Measurement
@@ -139,10 +140,14 @@ def live_run(campaign, alpha: float, blunder, seed: int) -> tuple[list[dict], st
     return answers, shots, final
 
 
-def snooped(log, alpha: float) -> list[tuple[str, tuple[str, ...]]]:
+def snooped(log, alpha: float) -> list[tuple[str, tuple[str, ...]]] | None:
     """What `cpsgraph solve --snoop` adapts in ``log`` (its library call: the DIA of solve_adjusted):
-    (station, targets) of each hypothesis; [] when the global test passes as it stands."""
-    hypotheses = solve_adjusted(log, "batch", "fast", alpha=alpha, snoop=True).adjustment.hypotheses
+    (station, targets) of each hypothesis; [] when the global test passes as it stands; None when no
+    adapted network converges (the CLI: exit 2, nothing written; met on a blundered log, no live run)."""
+    try:
+        hypotheses = solve_adjusted(log, "batch", "fast", alpha=alpha, snoop=True).adjustment.hypotheses
+    except NotConvergedError:
+        return None
     return [(h["station"], tuple(h["targets"])) for h in hypotheses]
 
 
@@ -167,7 +172,15 @@ def study(trials: int, alpha: float) -> dict:
     clean_snooped: dict[int, list] = {}  # trial -> what --snoop adapts in the clean simulated log
     for kind in KINDS:
         counts = {"first": [0, 0, 0, 0], "later": [0, 0, 0, 0]}  # [at the shot, kept out, n, before the move]
-        snoop = {"as_clean_as_snoop": 0, "snoop_finds_blunder_in_live_log": 0, "snoop_finds_blunder_without_live": 0}
+        snoop = dict.fromkeys(
+            (
+                "as_clean_as_snoop",
+                "snoop_finds_blunder_in_live_log",
+                "snoop_finds_blunder_without_live",
+                "snoop_no_answer_without_live",
+            ),
+            0,
+        )
         for trial in range(trials):
             campaign = simulate(config, seed=1000 + trial)
             log = campaign.log
@@ -202,11 +215,14 @@ def study(trials: int, alpha: float) -> dict:
             # adapts in the clean simulated log (nothing, unless the global test fails there at α), and
             # never the blundered shot; the baseline: --snoop alone on the log with the blunder finds it
             live_snoop = snooped(final, alpha)
-            blamed = [h for h in live_snoop if h[0] == station and target in h[1]]
-            snoop["as_clean_as_snoop"] += int(live_snoop == clean_snooped[trial] and not blamed)
+            blamed = [h for h in live_snoop or [] if h[0] == station and target in h[1]]
+            same = live_snoop is not None and live_snoop == clean_snooped[trial]
+            snoop["as_clean_as_snoop"] += int(same and not blamed)
             snoop["snoop_finds_blunder_in_live_log"] += int(bool(blamed))
             without = snooped(with_shot(log, i, z), alpha)
-            snoop["snoop_finds_blunder_without_live"] += int(any(h[0] == station and target in h[1] for h in without))
+            found = without is not None and any(h[0] == station and target in h[1] for h in without)
+            snoop["snoop_finds_blunder_without_live"] += int(found)
+            snoop["snoop_no_answer_without_live"] += int(without is None)
         n = sum(c[2] for c in counts.values())
         flagged = sum(c[0] for c in counts.values())
         result[kind] = {
