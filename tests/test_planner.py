@@ -19,7 +19,7 @@ from cpsgraph.sim.simulate import route_stops, simulate
 from cpsgraph.studies.mapping_run import load_mapping_experiment, run_mapping
 from cpsgraph.studies.planner import run_plan
 from cpsgraph.studies.planner.config import ObjectiveConfig, RobotsConfig
-from cpsgraph.studies.planner.duration import campaign_duration_s, step_move_lengths
+from cpsgraph.studies.planner.duration import campaign_duration_s, duration_parts, step_move_lengths
 from cpsgraph.studies.planner.formation import plan_children
 from cpsgraph.studies.planner.outputs import PLAN_JSON_KEYS
 
@@ -172,6 +172,13 @@ def test_duration_counts_moves_in_parallel_and_scans(planned):
     by_hand = sum(max(v) for v in moves.values()) / 0.5 + 37.8 * len(campaign.scan_stations)
     assert campaign_duration_s(campaign) == pytest.approx(by_hand)
     assert summary["campaign_duration_s"] == pytest.approx(by_hand)
+    # where the time goes: the parent's steps (its moves) and the children's, by the planned dance's order
+    parts = duration_parts(campaign)
+    parent = sum(max(moves[campaign.cps_step[s]]) for s in campaign.parent_stops[1:]) / 0.5
+    assert parts["parent_moves_s"] == pytest.approx(parent)
+    assert parts["scans_s"] + parts["parent_moves_s"] + parts["child_moves_s"] == pytest.approx(by_hand)
+    assert parts["floor_s"] == pytest.approx(parts["scans_s"] + campaign.distance_traveled_m / 0.5)
+    assert 0.0 < parts["scan_overlap_s"] <= min(parts["scans_s"], parts["child_moves_s"])
 
 
 def test_bad_plan_input_is_one_clear_error(tmp_path):
