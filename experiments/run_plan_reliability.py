@@ -5,7 +5,7 @@ additions reach, and what ``--snoop`` locates before and after them.
    the product's quality control (``quality.adjust``) with the children on opposite sides of the stops (the
    planner's formation) and both ahead subtending an angle, at 20-300 m.
 2. A planned campaign (``cpsgraph plan`` on the scene, the reduced search of run_plan_replan.py): the plan and
-   every addition the planner tries for a reliability constraint (``additions.reliability_options``: 1-4
+   every addition the planner tries for a reliability constraint (``additions.reliability_options``: 1-6
    landmark prisms, a third and fourth child, children holding still 2 or 3 parent moves so that every child
    point is shot from 3 or 4 stops - backsights -, combinations) - smallest redundancy per kind, share of
    azimuths at 0.2 or more, largest MDB effect, duration.
