@@ -24,6 +24,8 @@ from gama_tools import (
 )
 
 from cpsgraph import GraphError, LogFormatError, solve
+from cpsgraph.campaign.gama import import_gama
+from cpsgraph.campaign.gama_export import export_gama
 from cpsgraph.estimation import factors
 from cpsgraph.estimation import solve as solve_module
 from cpsgraph.estimation.screening import screened_gama_import
@@ -286,3 +288,17 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+@pytest.mark.parametrize("name", ["azimuth-angle", "fixed-constrained", "skorepa-dusek"])
+def test_raw_import_of_a_2d_network_exports_no_nan_coordinate(name: str) -> None:
+    """A 2-D network's points have no z: the export leaves the attribute out (``z="nan"`` was written,
+    which gama-local refuses), and every x, y the file gave survives the round trip."""
+    gkf = SUITE / "inputs" / f"{name}.gkf"
+    log = import_gama(gkf).log
+    points = export_gama(log, gkf).getroot().iter("point")
+    written = {p.get("id"): p.attrib for p in points}
+    assert not [i for i, a in written.items() if any(v.lower() == "nan" for v in a.values())]
+    for name_, entry in log.control.items():
+        assert float(written[name_]["x"]) == entry.xyz_m[0] and float(written[name_]["y"]) == entry.xyz_m[1]
+        assert ("z" in written[name_]) == (not np.isnan(entry.xyz_m[2]))

@@ -99,7 +99,7 @@ def _points(log: CampaignLog, network: ET.Element, approximate: dict[str, np.nda
         attributes = {"id": name}
         entry = log.control.get(name)
         if entry is not None:
-            attributes.update({c: repr(float(v)) for c, v in zip("xyz", entry.xyz_m, strict=True)})
+            attributes.update(_coordinates(entry.xyz_m))
             fixed = np.asarray(entry.sigma_xyz_m) == 0
             fix = ("xy" if fixed[0] and fixed[1] else "") + ("z" if fixed[2] else "")
             adj = ("" if fixed[0] and fixed[1] else "xy") + ("" if fixed[2] else "z")
@@ -107,7 +107,7 @@ def _points(log: CampaignLog, network: ET.Element, approximate: dict[str, np.nda
         else:
             attributes["adj"] = "xyz"
             if name in approximate:
-                attributes.update({c: repr(float(v)) for c, v in zip("xyz", approximate[name], strict=True)})
+                attributes.update(_coordinates(approximate[name]))
         if name in log.datum_axes:
             _datum_point(log, name, attributes)
         ET.SubElement(network, "point", attributes)
@@ -121,9 +121,13 @@ def _datum_point(log: CampaignLog, name: str, attributes: dict[str, str]) -> Non
         raise LogFormatError(f"datum point {name}: datum {axes!r}: gama-local constrains only xy, xyz or z")
     adj = attributes.get("adj", "")
     attributes["adj"] = "".join(c.upper() if c in axes else c for c in adj)
-    attributes.update(
-        {c: repr(float(v)) for c, v in zip("xyz", log.approximate_xyz_m[name], strict=True) if not math.isnan(v)}
-    )
+    attributes.update(_coordinates(log.approximate_xyz_m[name]))
+
+
+def _coordinates(xyz_m: np.ndarray | tuple[float, float, float]) -> dict[str, str]:
+    """The known coordinates as point attributes; an unknown one (NaN: a 2-D network's z) is left out,
+    since gama-local refuses ``z="nan"``."""
+    return {c: repr(float(v)) for c, v in zip("xyz", xyz_m, strict=True) if not math.isnan(v)}
 
 
 def _observation_set(
