@@ -310,7 +310,9 @@ def _score_constant(params: FloatArray, route: _Route, max_move_m: float = np.in
         if k > 0:
             feasible &= (np.linalg.norm(p - previous, axis=2) <= max_move_m).all(axis=1)
         previous = p
-        pxyz[~feasible] = stops_xyz[k + 1] + np.array([0.0, 10.0, 0.0]) * np.linspace(1, -1, robots.n_children)[:, None]
+        # Stand-ins for the infeasible (masked at the end): 10, 20, ... m beside the stop, so no stand-in sits on the
+        # stop itself (a middle child of an odd formation did: a zero range, NaN Jacobians, RuntimeWarnings).
+        pxyz[~feasible] = stops_xyz[k + 1] + np.array([0.0, 10.0, 0.0]) * np.arange(1, robots.n_children + 1)[:, None]
         Sigma = cycle_maps(
             Sigma, stops_xyz[k], stops_xyz[k + 1], [pxyz[:, j] for j in range(robots.n_children)], instruments, errors
         )[0]
