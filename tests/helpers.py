@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import csv
+from pathlib import Path
 
 import numpy as np
 
@@ -145,3 +147,21 @@ def last_stop_error_m(campaign: SimulatedCampaign, solution) -> np.ndarray:  # n
     """(3,) solved minus true position of the campaign's last parent stop."""
     last = campaign.parent_stops[-1]
     return solution.position(last) - campaign.T_world_station[last].translation()
+
+
+def shift_csv(path: Path, shift_m: np.ndarray) -> None:
+    """Add ``shift_m`` to the x_m, y_m, z_m cells of a log CSV, if it exists (a campaign moved into a
+    CRS's coordinates; floats as repr: exact where the sum is)."""
+    if not path.is_file():
+        return
+    with path.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        fields, rows = list(reader.fieldnames or []), list(reader)
+    for row in rows:
+        for axis, column in enumerate(("x_m", "y_m", "z_m")):
+            if row.get(column):
+                row[column] = repr(float(row[column]) + float(shift_m[axis]))
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fields)
+        writer.writeheader()
+        writer.writerows(rows)

@@ -26,6 +26,8 @@ from cpsgraph.io.recording import read_recording_origin, write_recording
 from cpsgraph.pipeline import map_campaign
 from cpsgraph.studies.mapping_run import run_mapping
 
+from helpers import shift_csv
+
 TOLERANCE_M = 1e-4  # the issue's 0.1 mm
 LAS_STEP_M = 1e-4  # map.laz rounds to 0.1 mm steps: two files on the same grid differ by 0 or 1 step
 SHIFTS_M = {
@@ -33,23 +35,6 @@ SHIFTS_M = {
     "ecef": np.array([6_400_000.0, -6_400_000.0, 50_000.0]),  # log.py bounds control z to 1e5 m
 }
 CAMPAIGN_PARTS = ("log", "scans", "truth", "rig.yaml", "campaign.yaml")
-
-
-def _shift_csv(path: Path, shift_m: np.ndarray) -> None:
-    """Add ``shift_m`` to the x_m, y_m, z_m cells of a CSV (floats as repr: exact where the sum is)."""
-    if not path.is_file():
-        return
-    with path.open(newline="", encoding="utf-8") as handle:
-        reader = csv.DictReader(handle)
-        fields, rows = list(reader.fieldnames or []), list(reader)
-    for row in rows:
-        for axis, column in enumerate(("x_m", "y_m", "z_m")):
-            if row.get(column):
-                row[column] = repr(float(row[column]) + float(shift_m[axis]))
-    with path.open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fields)
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def shifted_campaign(source: Path, target: Path, shift_m: np.ndarray) -> Path:
@@ -60,7 +45,7 @@ def shifted_campaign(source: Path, target: Path, shift_m: np.ndarray) -> Path:
         copy = shutil.copytree if (source / part).is_dir() else shutil.copy
         copy(source / part, target / part)
     for name in ("log/control.csv", "log/approximate.csv", "truth/poses.csv"):
-        _shift_csv(target / name, shift_m)
+        shift_csv(target / name, shift_m)
     o3d = import_open3d()
     mesh = o3d.io.read_triangle_mesh(str(target / "truth/scene.ply"))
     mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices) + shift_m)

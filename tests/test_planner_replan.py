@@ -3,7 +3,6 @@ and the completed campaign (run with 40 seeds, solved whole) meets the sigma pre
 
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 from pathlib import Path
@@ -26,7 +25,7 @@ from cpsgraph.studies.planner.replan import (
     stopped_experiment,
 )
 
-from helpers import small_plan_config
+from helpers import shift_csv, small_plan_config
 
 DATA = Path(__file__).parent / "data"
 SCENE = DATA / "plan_small_hall.yaml"
@@ -132,21 +131,6 @@ def test_a_missing_campaign_is_one_line(tmp_path):
         run_plan(SCENE, tmp_path / "out", None, from_campaign=tmp_path / "nowhere")
 
 
-def _shift_csv(path: Path, shift_m: np.ndarray) -> None:
-    """Add ``shift_m`` to the x_m, y_m, z_m cells of a log CSV (a campaign moved into a CRS's coordinates)."""
-    with path.open(newline="", encoding="utf-8") as handle:
-        reader = csv.DictReader(handle)
-        fields, rows = list(reader.fieldnames or []), list(reader)
-    for row in rows:
-        for axis, column in enumerate(("x_m", "y_m", "z_m")):
-            if row.get(column):
-                row[column] = repr(float(row[column]) + float(shift_m[axis]))
-    with path.open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fields)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def test_a_log_naming_a_crs_is_reduced_as_solve_reduces_it(replanned, tmp_path):
     """--from a log whose log.yaml names a CRS: the restart is solved as ``cpsgraph solve LOG`` solves it, reduced
     to the grid (campaign/crs.py reduce_to_crs: at E 700 km the scale factor is ~1 + 9e-5 and the control yaw turns
@@ -158,7 +142,7 @@ def test_a_log_naming_a_crs_is_reduced_as_solve_reduces_it(replanned, tmp_path):
     log_dir = Path(shutil.copytree(root / "campaign" / "log", tmp_path / "log"))
     for name in ("control.csv", "approximate.csv"):
         if (log_dir / name).is_file():
-            _shift_csv(log_dir / name, np.array([700_000.0, 4_000_000.0, 250.0]))
+            shift_csv(log_dir / name, np.array([700_000.0, 4_000_000.0, 250.0]))
     settings = yaml.safe_load((log_dir / "log.yaml").read_text(encoding="utf-8"))
     (log_dir / "log.yaml").write_text(yaml.safe_dump({**settings, "crs": "EPSG:32633"}), encoding="utf-8")
     state = read_restart(log_dir)
