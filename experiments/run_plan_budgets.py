@@ -151,27 +151,19 @@ def main(argv: list[str] | None = None) -> int:
         hand = hand_made_figures(hand_path)
         row: dict = {"hand_made": hand}
         floor = hand["coverage_fraction"]
-        if "duration" in args.legs:
-            by_time = plan_with(
-                scene,
-                plan_config,
-                args.runs / f"plan_{name}_duration",
-                {"max_duration_s": hand["campaign_duration_s"], "min_coverage": floor},
-            )
-            row["max_duration"] = by_time | {
-                "sigma_over_hand_made": by_time["predicted_final_sigma_xy_consider_m"] / hand["consider_sigma_xy_m"],
-                "coverage_at_least_hand_made": by_time["coverage_fraction"] >= floor,
-            }
-        if "sigma" in args.legs:
-            by_sigma = plan_with(
-                scene,
-                plan_config,
-                args.runs / f"plan_{name}_sigma",
-                {"target_sigma_m": hand["consider_sigma_xy_m"], "min_coverage": floor},
-            )
-            row["target_sigma"] = by_sigma | {
-                "duration_over_hand_made": by_sigma["campaign_duration_s"] / hand["campaign_duration_s"],
-                "coverage_at_least_hand_made": by_sigma["coverage_fraction"] >= floor,
+        # leg -> (the budget given, the row's key, the ratio to the hand-made campaign: (figure, hand-made figure))
+        legs = {
+            "duration": ({"max_duration_s": hand["campaign_duration_s"]}, "max_duration",
+                         ("sigma_over_hand_made", "predicted_final_sigma_xy_consider_m", "consider_sigma_xy_m")),
+            "sigma": ({"target_sigma_m": hand["consider_sigma_xy_m"]}, "target_sigma",
+                      ("duration_over_hand_made", "campaign_duration_s", "campaign_duration_s")),
+        }
+        for leg in args.legs:
+            budget, key, (ratio, figure, hand_figure) = legs[leg]
+            plan = plan_with(scene, plan_config, args.runs / f"plan_{name}_{leg}", budget | {"min_coverage": floor})
+            row[key] = plan | {
+                ratio: plan[figure] / hand[hand_figure],
+                "coverage_at_least_hand_made": plan["coverage_fraction"] >= floor,
             }
         table[name] = row
         print(f"{name}: {json.dumps(row)}", flush=True)
