@@ -27,6 +27,7 @@ prediction only, the *second* against odometry + the first shot.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import tempfile
@@ -164,12 +165,37 @@ def exact_ci(k: int, n: int) -> list[float]:
     return [float(ci.low), float(ci.high)]
 
 
-def study(trials: int, alpha: float) -> dict:
+def reshoot_paths(log, clean, answers: list[dict]) -> collections.Counter:
+    """Re-shoot answers of a clean run by what raised them and the shot's place among its stop's testable
+    shots (first: the odometry predicts it; second: odometry + the first; later): ``check`` (the new
+    stop's check measurement disagrees), ``implicated`` (a later failing shot implicated it),
+    ``innovation`` (its innovation test failed: ``innovation_again`` on a re-measurement)."""
+    places, seen, out = {}, collections.Counter(), collections.Counter()
+    for i, testable, _, _ in clean:
+        if testable:
+            station = log.shot_station[i]
+            n = sum(1 for (s, _t) in places if s == station)
+            places[(station, log.shot_target[i])] = ("first", "second")[n] if n < 2 else "later"
+    for a in answers:
+        if a["answer"] != "reshoot":
+            continue
+        key = (a["station"], a["target"])
+        seen[key] += 1
+        reason = a.get("reason", "")
+        path = "check" if "check" in reason else "implicated" if "implicated" in reason else "innovation"
+        if path == "innovation" and seen[key] > 1:
+            path = "innovation_again"
+        out[f"{path}/{places.get(key, 'untestable')}"] += 1
+    return out
+
+
+def study(trials: int, alpha: float, clean_only: bool = False) -> dict:
     config = load_config(builtin_scenario_path("default"), ScenarioConfig)
     rng = np.random.default_rng(2026)
     result: dict = {"alpha": alpha, "trials": trials}
     clean_reshoots = clean_reshot = clean_testable = 0
     clean_snooped: dict[int, list] = {}  # trial -> what --snoop adapts in the clean simulated log
+    clean_paths: collections.Counter = collections.Counter()
     for kind in KINDS:
         counts = {"first": [0, 0, 0, 0], "later": [0, 0, 0, 0]}  # [at the shot, kept out, n, before the move]
         snoop = dict.fromkeys(
@@ -190,7 +216,10 @@ def study(trials: int, alpha: float) -> dict:
                 clean_testable += sum(r[1] for r in clean)
                 clean_reshoots += sum(a["answer"] == "reshoot" for a in answers)
                 clean_reshot += len({(a["station"], a["target"]) for a in answers if a["answer"] == "reshoot"})
+                clean_paths.update(reshoot_paths(log, clean, answers))
                 clean_snooped[trial] = snooped(log, alpha)
+            if clean_only:
+                continue
             testable = [r for r in clean if r[1]]
             i, _, _, place = testable[int(rng.integers(len(testable)))]
             z = blundered(log, i, kind)
@@ -223,6 +252,8 @@ def study(trials: int, alpha: float) -> dict:
             found = without is not None and any(h[0] == station and target in h[1] for h in without)
             snoop["snoop_finds_blunder_without_live"] += int(found)
             snoop["snoop_no_answer_without_live"] += int(without is None)
+        if clean_only:
+            break
         n = sum(c[2] for c in counts.values())
         flagged = sum(c[0] for c in counts.values())
         result[kind] = {
@@ -247,6 +278,7 @@ def study(trials: int, alpha: float) -> dict:
     result["clean_shots_reshot"] = clean_reshot / clean_testable  # shots re-shot at least once
     result["clean_shots_reshot_ci95"] = exact_ci(clean_reshot, clean_testable)
     result["clean_testable_shots"] = clean_testable
+    result["clean_reshoots_by_path"] = dict(sorted(clean_paths.items()))
     result["clean_logs_snoop_adapts_nothing"] = sum(not h for h in clean_snooped.values()) / trials
     return result
 
@@ -255,8 +287,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument("--alpha", type=float, default=0.01)
+    parser.add_argument("--clean-only", action="store_true", help="only the clean runs: the false re-shoot rate")
     args = parser.parse_args()
-    print(json.dumps(study(args.trials, args.alpha), indent=2))
+    print(json.dumps(study(args.trials, args.alpha, args.clean_only), indent=2))
 
 
 if __name__ == "__main__":

@@ -526,3 +526,94 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
     worst = max(np.linalg.norm(batch.position(n) - stops[n]["xyz_m"]) for n in journal.stations)
     assert worst < 1e-4
     assert max(np.linalg.norm(unreduced.position(n) - stops[n]["xyz_m"]) for n in journal.stations) > 1e-2
+
+
+def _live_before(log, n: int):
+    """A LiveCampaign fed the log's first n shots as replay_log feeds them (the stop of shot n not released)."""
+    from cpsgraph.live import LiveCampaign
+
+    live = LiveCampaign(log.control)
+    odometry = {b: (a, f, left, d) for a, b, f, left, d in log.odometry}
+    for i in range(n + 1):
+        s = log.shot_station[i]
+        if i == 0 or s != log.shot_station[i - 1]:
+            if i > 0:
+                live.release_stop(log.shot_station[i - 1])
+            live.add_attitude(s, *log.station_tilt[s])
+            if s in odometry:
+                live.add_odometry(odometry[s][0], s, *odometry[s][1:])
+        if i < n:
+            live.add_shot(s, log.shot_target[i], log.shots_rae[i], log.shot_sigmas_rae[i])
+    return live
+
+
+@pytest.mark.parametrize("sigmas_off", [0.0, 1.5, 3.0])
+def test_second_shot_statistic_is_the_batch_increment(reference, sigmas_off):
+    """A new stop's second shot (odometry + the first shot predict it): its statistic is the shot's χ²
+    increment of the whole graph, 2 × (error with the shot − without it), each Levenberg-Marquardt to
+    convergence on every factor iSAM2 holds (GTSAM batch: the independent reference), with the stop's
+    odometry heading ``sigmas_off`` of its assumed sigma off.  The linear vᵀS⁻¹v of the old rule read
+    (measured) 2.90 / 5.53 / 11.25 against the increment's 2.74 / 4.23 / 6.98: the 0.02 rad heading bends
+    the stop's posterior about the first target (docs/live.md); over 200 clean campaigns it put 1.43 %
+    of second shots above the 1 % critical value."""
+    import dataclasses
+
+    import gtsam
+
+    from cpsgraph.estimation import factors
+
+    log = reference.log
+    first, second = _checked_stop(log)
+    station = log.shot_station[first]
+    _, _, forward, left, _ = next(o for o in log.odometry if o[1] == station)
+    sigma_yaw = 0.002 * math.hypot(forward, left) / 1.02  # OdometryPredictionConfig: rad per metre, slip removed
+    odometry = [(*o[:4], o[4] + sigmas_off * sigma_yaw if o[1] == station else o[4]) for o in log.odometry]
+    log = dataclasses.replace(log, odometry=odometry)
+    live = _live_before(log, second)
+    z, sig = log.shots_rae[second], log.shot_sigmas_rae[second]
+    test = live.test_shot(station, log.shot_target[second], z, sig)
+
+    graph = gtsam.NonlinearFactorGraph()
+    all_factors = live.isam.getFactorsUnsafe()
+    for i in range(all_factors.size()):
+        if all_factors.at(i) is not None:
+            graph.add(all_factors.at(i))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    without = graph.error(gtsam.LevenbergMarquardtOptimizer(graph, live.estimate_values, params).optimize())
+    graph.add(factors.level_shot_factor(live.keys[station], live.keys[log.shot_target[second]], z, sig))
+    with_shot = graph.error(gtsam.LevenbergMarquardtOptimizer(graph, live.estimate_values, params).optimize())
+    assert test.testable and live.placed_by_odometry(station)
+    # the local problem holds the previous stop and the targets by iSAM2's marginal: 0.3 % (measured)
+    assert test.statistic == pytest.approx(2.0 * (with_shot - without), rel=5e-3)
+
+
+def test_shots_agree_jacobian_is_the_numerical_derivative(reference):
+    """``shots_agree``'s hand-written Jacobian (scipy least_squares' ``jac``) equals central differences
+    of its residual at perturbed states of a real stop (two shots, correlated target priors)."""
+    from cpsgraph.live.campaign import agreement_residuals
+
+    log = reference.log
+    first, second = _checked_stop(log)
+    live = _live_before(log, first)
+    station = log.shot_station[first]
+    live.station_pose(station)
+    targets = [log.shot_target[first], log.shot_target[second]]
+    z = [log.shots_rae[first], log.shots_rae[second]]
+    sig = [log.shot_sigmas_rae[first], log.shot_sigmas_rae[second]]
+    p_hat = np.concatenate([live.position(t) for t in targets])
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6)) * 1e-3
+    L = np.linalg.cholesky(A @ A.T + 1e-6 * np.eye(6))
+    residual, jacobian = agreement_residuals(z, sig, L, p_hat)
+    xyz, yaw = live.station_pose(station)
+    for _ in range(3):
+        u = np.concatenate([xyz, [yaw], p_hat]) + rng.normal(size=10) * np.r_[[0.1] * 3, 0.02, [0.01] * 6]
+        numerical = np.empty((len(residual(u)), len(u)))
+        for j in range(len(u)):
+            h = np.zeros(len(u))
+            h[j] = 1e-6 if j != 3 else 1e-8
+            numerical[:, j] = (residual(u + h) - residual(u - h)) / (2 * h[j])
+        scale = np.abs(numerical).max(axis=1, keepdims=True)  # per residual row (sigmas differ by 1e5)
+        assert np.all(np.abs(jacobian(u) - numerical) <= 1e-5 * np.abs(numerical) + 1e-6 * scale)

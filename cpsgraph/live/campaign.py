@@ -16,6 +16,7 @@ prediction (zero redundancy at the shot): it enters untested, verdict ``untestab
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -534,6 +535,8 @@ class LiveCampaign:
         H = np.hstack([H_position, H_yaw, H_point])
         S = H @ (A @ P @ A.T) @ H.T + np.diag(sig**2)
         statistic = float(v @ np.linalg.solve(S, v))
+        if self.placed_by_odometry(station):
+            statistic = self._iterated_statistic(station, target, z, sig)
         w = v / np.sqrt(np.diag(S))
         return Innovation(
             testable=True,
@@ -544,6 +547,39 @@ class LiveCampaign:
             predicted_rae=h,
             sigma_predicted_rae=np.sqrt(np.diag(S)),
         )
+
+    def _iterated_statistic(self, station: str, target: str, z: FloatArray, sig: FloatArray) -> float:
+        """The shot's χ² increment, iterated: 2 × (least-squares error with the shot − without it) over the
+        stop's own factors (its odometry, pin and absorbed shots to located points), the previous stop and
+        the targets held by a Gaussian prior (iSAM2's joint marginal), Levenberg-Marquardt to convergence.
+
+        The linear vᵀS⁻¹v is wrong here: the odometry leaves the stop's heading 0.02 rad loose, and the
+        first shot makes the stop's posterior a banana about its target (13 m × 0.02² ≈ 5 mm of sag
+        against a 0.3 mm cross-range sigma).  Measured (200 clean ``default`` campaigns, the stop's
+        second shot): linear, mean 2.84 but 1.43 % above the 1 % critical value (KS p 2e-12)."""
+        odometry = self.isam.getFactorsUnsafe().at(self._odometry_factor[station])
+        ks = self.keys[station]
+        previous = next(k for k in odometry.keys() if k != ks)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(odometry)
+        graph.add(factors.level_pin_factor(ks))
+        held = [previous]
+        for record in self.shots:
+            if record.station == station and record.tied and record.factor_index >= 0:
+                graph.add(self.isam.getFactorsUnsafe().at(record.factor_index))
+                held.append(self.keys[record.target])
+        kt = self.keys[target]
+        if kt not in held:
+            held.append(kt)
+        values = gtsam.Values()
+        values.insert(ks, self._pose(ks))
+        values.insert(previous, self._pose(previous))
+        for k in held[1:]:
+            values.insert(k, self._point(k))
+        graph.push_back(_joint_prior(self.isam.jointMarginalCovariance(gtsam.KeyVector(held)), held, values))
+        without = _minimum(graph, values)
+        graph.add(factors.level_shot_factor(ks, kt, z, sig))
+        return 2.0 * (_minimum(graph, values) - without)
 
     def shots_agree(self, station: str, shots: list[tuple[str, FloatArray, FloatArray]]) -> Innovation:
         """Do shots (target, z, sigmas) of one stop, none absorbed, agree with each other and with their
@@ -567,26 +603,7 @@ class LiveCampaign:
         reduced = [self._to_grid(np.asarray(zk, float), np.asarray(sk, float)) for _, zk, sk in shots]
         z, sig = [zk for zk, _ in reduced], [sk for _, sk in reduced]
 
-        def residual(u: FloatArray) -> FloatArray:
-            out = []
-            for k in range(len(shots)):
-                v = z[k] - predict_shot(u[0:3], u[3], u[4 + 3 * k : 7 + 3 * k])
-                v[1] = wrap_angle(v[1])
-                out.append(v / sig[k])
-            out.append(np.linalg.solve(L, u[4:] - p_hat))
-            return np.concatenate(out)
-
-        def jacobian(u: FloatArray) -> FloatArray:
-            J = np.zeros((3 * len(shots) + len(p_hat), len(u)))
-            for k in range(len(shots)):
-                H_position, H_yaw, H_point = shot_jacobians(u[0:3], u[4 + 3 * k : 7 + 3 * k])
-                rows = slice(3 * k, 3 * k + 3)
-                J[rows, 0:3] = -H_position / sig[k][:, None]
-                J[rows, 3:4] = -H_yaw / sig[k][:, None]
-                J[rows, 4 + 3 * k : 7 + 3 * k] = -H_point / sig[k][:, None]
-            J[3 * len(shots) :, 4:] = np.linalg.inv(L)
-            return J
-
+        residual, jacobian = agreement_residuals(z, sig, L, p_hat)
         fit = least_squares(residual, u0, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12)
         statistic = float(np.sum(fit.fun**2))
         dof = 3 * len(shots) - 4
@@ -650,6 +667,66 @@ class LiveCampaign:
         passed = None if dof <= 0 else bool(omega <= chi2.ppf(1.0 - self.config.alpha, dof))
         n_here = len(here)
         return StopVerdict(station, n_here, float(omega), int(dof), passed, flagged)
+
+
+def agreement_residuals(
+    z: list[FloatArray], sig: list[FloatArray], L: FloatArray, p_hat: FloatArray
+) -> tuple[Callable[[FloatArray], FloatArray], Callable[[FloatArray], FloatArray]]:
+    """``shots_agree``'s least-squares problem over u = (stop x, y, z, yaw, target 1 xyz, ...): the
+    residual (shots whitened by their sigmas, the targets by the Cholesky factor L of their prior
+    covariance about ``p_hat``) and its analytic Jacobian (tests/test_live.py checks it against
+    central differences)."""
+    n = len(z)
+
+    def residual(u: FloatArray) -> FloatArray:
+        out = []
+        for k in range(n):
+            v = z[k] - predict_shot(u[0:3], u[3], u[4 + 3 * k : 7 + 3 * k])
+            v[1] = wrap_angle(v[1])
+            out.append(v / sig[k])
+        out.append(np.linalg.solve(L, u[4:] - p_hat))
+        return np.concatenate(out)
+
+    def jacobian(u: FloatArray) -> FloatArray:
+        J = np.zeros((3 * n + len(p_hat), len(u)))
+        for k in range(n):
+            H_position, H_yaw, H_point = shot_jacobians(u[0:3], u[4 + 3 * k : 7 + 3 * k])
+            rows = slice(3 * k, 3 * k + 3)
+            J[rows, 0:3] = -H_position / sig[k][:, None]
+            J[rows, 3:4] = -H_yaw / sig[k][:, None]
+            J[rows, 4 + 3 * k : 7 + 3 * k] = -H_point / sig[k][:, None]
+        J[3 * n :, 4:] = np.linalg.inv(L)
+        return J
+
+    return residual, jacobian
+
+
+def _joint_prior(joint: gtsam.JointMarginal, keys: list[int], values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """A Gaussian prior N(values, joint marginal) on ``keys`` (each in its tangent at ``values``), as
+    LinearContainerFactors: the information's Cholesky factor R (δᵀΛδ = |Rδ|²), one block row each."""
+    P = np.block([[joint.at(a, b) for b in keys] for a in keys])
+    # held control (sigma 0) has a near-singular marginal: 1e-7 m keeps it whitened, held (as shots_agree)
+    R = np.linalg.cholesky(np.linalg.inv(P + (1e-7) ** 2 * np.eye(len(P)))).T  # upper: row i has keys i..n
+    sizes = [joint.at(k, k).shape[0] for k in keys]
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(len(keys)):
+        rows = slice(edges[i], edges[i + 1])
+        blocks = []
+        for j in range(i, len(keys)):
+            blocks += [keys[j], R[rows, edges[j] : edges[j + 1]]]
+        unit = gtsam.noiseModel.Unit.Create(sizes[i])
+        factor = gtsam.JacobianFactor(*blocks, np.zeros(sizes[i]), unit)
+        out.add(gtsam.LinearContainerFactor(factor, values))
+    return out
+
+
+def _minimum(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
+    """The least-squares error of ``graph`` at its minimum (Levenberg-Marquardt from ``values``)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    return float(graph.error(gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()))
 
 
 def _unknowns(control: ControlEntry | None, stop: bool) -> int:
