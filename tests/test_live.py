@@ -422,33 +422,47 @@ def _checked_stop(log) -> tuple[int, int]:
 
 
 def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
-    """Clean shots, a prediction that is off: the new stop's odometry heading is δ off (the smallest
-    δ in 5 mrad steps, 3-4 of its assumed sigmas, at which the stop's first shot passes its tests and the
-    second fails at α: found by replaying the log).  The second shot fails and re-measures failing
-    too (the same clean value: the prediction's error, not the shot's); the two shots agree with each other
-    (``LiveCampaign.shots_agree``), so both enter as measured: one re-shoot answer, of the second shot,
-    not two (the rule before this change implicated the first shot as well and re-shot it)."""
+    """Clean shots, a prediction that is off where the first shot cannot see it: the new stop's odometry
+    turned by φ about the stop's first target (position and heading together: the shot to it reads the
+    same; the smallest φ in 5 mrad steps at which the stop's second shot fails at α while the first
+    passes its tests, found by replaying the log).  A heading alone off is no longer such a case: the
+    iterated test sees it at the first shot as much as at the second (measured: never the second alone).
+    The second shot fails and re-measures failing too (the same clean value: the prediction's error,
+    not the shot's); the two shots agree with each other (``LiveCampaign.shots_agree``), so both enter
+    as measured: one re-shoot answer, of the second shot, not two (the rule before session 4
+    implicated the first shot as well and re-shot it)."""
     import dataclasses
 
     from scipy.stats import chi2
 
+    from cpsgraph.geometry import rot_z
     from cpsgraph.live.replay import replay_log
     from cpsgraph.live.run import sidak_alpha
 
     log = reference.log
     first, second = _checked_stop(log)
     station = log.shot_station[first]
+    centre = reference.p_world_point[log.shot_target[first]][:2]
 
-    def heading_off(delta: float):
-        odometry = [(a, b, f, left, d + delta if b == station else d) for a, b, f, left, d in log.odometry]
+    def turned(phi: float):
+        odometry = []
+        for a, b, f, left, d in log.odometry:
+            if b == station:  # the odometry's end point turned by phi about the first target (horizontal)
+                T0 = reference.T_world_station[a]
+                yaw0 = T0.rotation().yaw()
+                end = T0.translation()[:2] + rot_z(yaw0)[:2, :2] @ np.array([f, left])
+                moved = centre + rot_z(phi)[:2, :2] @ (end - centre)
+                f, left = rot_z(yaw0)[:2, :2].T @ (moved - T0.translation()[:2])
+                d += phi
+            odometry.append((a, b, float(f), float(left), d))
         return dataclasses.replace(log, odometry=odometry)
 
-    for delta in np.arange(0.005, 0.2, 0.005):
-        tests = replay_log(heading_off(delta))
+    for phi in np.arange(0.005, 0.3, 0.005):
+        tests = replay_log(turned(phi))
         if tests[second].test.statistic > chi2.ppf(0.99, 3):
             break
     assert tests[first].test.statistic < chi2.ppf(1 - sidak_alpha(0.01), 3)
-    campaign = dataclasses.replace(reference, log=heading_off(delta))
+    campaign = dataclasses.replace(reference, log=turned(phi))
     again = {(station, log.shot_target[second]): lambda n, run: log.shots_rae[second]}  # re-measured as clean
     answers, live_log, rejected, instrument = _scripted_run(tmp_path, campaign, again)
     reshoots = [a["target"] for a in answers if a["answer"] == "reshoot" and a["station"] == station]
@@ -458,10 +472,12 @@ def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
     assert not entered["innovation"]["passed"] and not entered["flagged"]  # failed twice, then vindicated
     assert entered["agreement"]["passed"] and entered["agreement"]["dof"] == 2
     # the stop's first two shots are the campaign's first redundancy: their agreement (scipy least
-    # squares, the stop free) is the running global test of the graph iSAM2 then holds (GTSAM's error)
+    # squares, the stop free) is the running global test of the graph iSAM2 then holds (GTSAM's error),
+    # which is taken at the estimate the stop's odometry factor still pulls: not below it, 0.1 % above here
     released = next(a for a in here if a["answer"] == "released")["global_test"]
     assert released["dof"] == 2 and released["global_test_passed"]
-    assert entered["agreement"]["statistic"] == pytest.approx(released["chi2"], rel=1e-3)
+    assert entered["agreement"]["statistic"] <= released["chi2"] * (1 + 1e-9)
+    assert entered["agreement"]["statistic"] == pytest.approx(released["chi2"], rel=3e-3)
     k = _row(live_log, station, log.shot_target[first])
     np.testing.assert_allclose(live_log.shots_rae[k], log.shots_rae[first], rtol=0, atol=1e-12)  # as measured
     assert instrument.count[(station, log.shot_target[first])] == 2  # the shot and its check, no re-shoot
