@@ -22,7 +22,6 @@ q)``: a child point is still intersected from two stops only.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -32,7 +31,6 @@ import numpy as np
 
 from cpsgraph.errors import ConfigError
 from cpsgraph.geometry import FloatArray
-from cpsgraph.sim.error_sources import measurable
 from cpsgraph.studies.planner.candidate import (
     CHILD_GRID_M,
     candidate_consider,
@@ -43,6 +41,7 @@ from cpsgraph.studies.planner.candidate import (
 from cpsgraph.studies.planner.config import PlanConfig
 from cpsgraph.studies.planner.front import Candidate
 from cpsgraph.studies.planner.hold import HOLDS, held_experiment
+from cpsgraph.studies.planner.landmarks import LandmarkSites, with_landmarks
 from cpsgraph.studies.planner.reliability import (
     MAX_EXTRA_CHILDREN,
     Reliability,
@@ -51,60 +50,12 @@ from cpsgraph.studies.planner.reliability import (
 )
 from cpsgraph.studies.planner.site import Site
 
-LANDMARK_HEIGHT_M = 1.0  # a 360-degree prism on a tripod
 # Assumed (no document gives it): a crew member carries a tripod with a 360-degree prism to its mark, sets it
 # up and levels it while the robots dance; counted once per landmark in the plan's duration.
 LANDMARK_SETUP_S = 120.0
 MAX_LANDMARKS = 6  # tripods with 360-degree prisms a crew brings (assumed); the indoor hall needs six (docs/planner.md)
-MIN_LANDMARK_SPACING_M = 4.0
-# A point shot from two stops only is intersected by its two azimuths, which nothing then checks (hold.py):
-# a landmark is placed where at least three stops see it.
-MIN_LANDMARK_VIEWERS = 3
-
-
-def landmark_sites(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, config: PlanConfig, n: int) -> FloatArray:
-    """Up to ``n`` landmark positions (k, 2) among ``cells_xy``: each the one the most parent stops see in range
-    (ties: the farthest from those chosen, for well-spread directions), at least MIN_LANDMARK_VIEWERS stops, spaced
-    apart."""
-    stops_xyz = site.lift(np.asarray(stops_xy, float), config.robots.parent_instrument_height_m)
-    prisms = site.lift(cells_xy, LANDMARK_HEIGHT_M)
-    ts = config.instruments.total_station
-    seen = np.zeros((len(stops_xyz), len(prisms)), bool)
-    for s, a in enumerate(stops_xyz):
-        ok = measurable(np.linalg.norm(prisms - a, axis=1), ts, config.errors)
-        ok[ok] = site.raycaster.line_of_sight_many(np.broadcast_to(a, prisms[ok].shape), prisms[ok])
-        seen[s] = ok
-    count = seen.sum(axis=0).astype(float)
-    chosen: list[int] = []
-    extent = float(np.ptp(cells_xy, axis=0).max()) + 1.0
-    for _ in range(n):
-        gap = (
-            np.min(np.linalg.norm(cells_xy[:, None, :] - cells_xy[chosen][None, :, :], axis=2), axis=1)
-            if chosen
-            else np.full(len(cells_xy), extent)
-        )
-        ok = (count >= MIN_LANDMARK_VIEWERS) & (gap >= MIN_LANDMARK_SPACING_M)
-        score = np.where(ok, count + gap / extent, -np.inf)
-        if not np.isfinite(score.max()):
-            break
-        chosen.append(int(np.argmax(score)))
-    return cells_xy[chosen]
-
-
-def with_landmarks(experiment: dict[str, Any], landmarks_xy: FloatArray) -> dict[str, Any]:
-    """The experiment config with 360-degree landmark prisms L1.. at ``landmarks_xy``, shot from every stop in
-    sight (``landmark_rule: all_in_sight``, the simulator's default)."""
-    out = copy.deepcopy(experiment)
-    out["scenario"]["landmarks"] = [
-        {
-            "name": f"L{i + 1}",
-            "xy_m": [round(float(x), 3), round(float(y), 3)],
-            "height_m": LANDMARK_HEIGHT_M,
-            "reflector": "prism_360",
-        }
-        for i, (x, y) in enumerate(np.asarray(landmarks_xy, float))
-    ]
-    return out
+# The shortfall below which a landmark is placed when only --max-mdb-effect is set (the redundancy the issue names).
+DEFAULT_REDUNDANCY_TARGET = 0.2
 
 
 @dataclass
@@ -200,14 +151,15 @@ def additions_by_duration(chosen: Candidate, site: Site, config: PlanConfig) -> 
         if base.candidate is not chosen:
             out.append(base)
         c = base.candidate
-        sites = landmark_sites(site, c.stops_xy, _free_cells(c, site), config, MAX_LANDMARKS)
+        target = config.budgets.min_redundancy or DEFAULT_REDUNDANCY_TARGET
+        sites = LandmarkSites(c.experiment, site, _free_cells(c, site), config, target)
         out += [
             Addition(
                 c.duration_s + k * LANDMARK_SETUP_S,
-                partial(with_landmark_prisms, c, sites[:k], site, config),
+                partial(_with_first_landmarks, c, sites, k, site, config),
                 base.hold,
             )
-            for k in range(1, len(sites) + 1)
+            for k in range(1, min(MAX_LANDMARKS, int(sites.eligible.sum())) + 1)
         ]
     return sorted(out, key=lambda a: a.duration_s)
 
@@ -265,6 +217,10 @@ def replayed(base: Candidate, experiment: dict[str, Any], site: Site, config: Pl
     done = [] if base.restart is None else base.restart.T_world_scans
     campaign, coverage, summary = replay(dict(experiment, scene_file=str(site.source.resolve())), site, config, done)
     return replace(base, experiment=experiment, campaign=campaign, coverage=coverage, summary=summary, consider=None)
+
+
+def _with_first_landmarks(base: Candidate, sites: LandmarkSites, k: int, site: Site, config: PlanConfig) -> Candidate:
+    return with_landmark_prisms(base, sites.first(k), site, config)
 
 
 def with_landmark_prisms(base: Candidate, landmarks_xy: FloatArray, site: Site, config: PlanConfig) -> Candidate:
