@@ -57,6 +57,7 @@ class Candidate:
     summary: dict[str, float | int]
     consider: ConsiderBudget | None = None
     restart: Restart | None = None  # plan --from: the measured part of the campaign
+    hold: int = 1  # parent moves the children hold still (1: they move every cycle; still.py)
 
     @property
     def max_leg_m(self) -> float:
@@ -90,6 +91,7 @@ class Candidate:
             "max_leg_m": self.max_leg_m,
             "child_move_weight_per_m": self.config.objective.child_move_weight_per_m,
             "n_stations_asked": self.n_stations,
+            "children_hold_moves": self.hold,
         }
 
 
@@ -131,7 +133,7 @@ def unique(candidates: list[Candidate]) -> list[Candidate]:
     """One candidate per distinct plan (two legs often give the same stops)."""
     seen: dict[bytes, Candidate] = {}
     for c in candidates:
-        key = np.round(np.vstack([c.stops_xy, *c.formation.children_xy]), 3).tobytes()
+        key = np.round(np.vstack([c.stops_xy, *c.formation.children_xy]), 3).tobytes() + bytes([c.hold])
         seen.setdefault(key, c)
     return list(seen.values())
 

@@ -43,15 +43,18 @@ def stop_sight(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, config: P
 
 
 def held_experiment(
-    experiment: dict[str, Any], site: Site, cells_xy: FloatArray, config: PlanConfig, hold: int
+    experiment: dict[str, Any], site: Site, cells_xy: FloatArray, config: PlanConfig, hold: int, stagger: bool = True
 ) -> dict[str, Any] | None:
     """The planned experiment danced with children holding still ``hold`` parent moves (None: at some cycle no
-    child stop is in sight of both ends of the parent's move)."""
+    child stop is in sight of both ends of the parent's move); ``stagger``: the children take turns (one moves
+    while the other is a backsight), otherwise they move together (paper §5: the parent moves, stops and measures
+    repeatedly while the children stay - fewer children's steps)."""
     out = copy.deepcopy(experiment)
     scenario = out["scenario"]
     stops_xy = np.asarray(scenario["route"]["stops_xy_m"], float)
     names = [c["name"] for c in scenario["formation"]["children"]]
-    schedule = hold_schedule(stops_xy, stop_sight(site, stops_xy, cells_xy, config), cells_xy, len(names), hold, config)
+    seen = stop_sight(site, stops_xy, cells_xy, config)
+    schedule = hold_schedule(stops_xy, seen, cells_xy, len(names), hold, config, stagger)
     if schedule is None:
         return None
     points, movers = schedule
@@ -64,19 +67,27 @@ def held_experiment(
         dance += [{"move": moving}, {"shoot": moving}] if moving else []
         dance += [{"move": [PARENT]}, dict(arrive)]
     scenario["dance"] = dance
-    out["description"] = out["description"].replace("moving every cycle", f"holding still {hold} parent moves")
+    held = f"holding still {hold} parent moves" + ("" if stagger else ", together")
+    out["description"] = out["description"].replace("moving every cycle", held)
     return out
 
 
 def hold_schedule(
-    stops_xy: FloatArray, seen: np.ndarray, cells_xy: FloatArray, n_children: int, hold: int, config: PlanConfig
+    stops_xy: FloatArray,
+    seen: np.ndarray,
+    cells_xy: FloatArray,
+    n_children: int,
+    hold: int,
+    config: PlanConfig,
+    stagger: bool = True,
 ) -> tuple[list[list[FloatArray]], list[list[int]]] | None:
     """Each child's points and the children moving at each cycle.  A child moving at cycle k takes the span of
     stops k .. e with e the farthest of k + hold (the second child's first span one longer, so the children
-    take turns), or the campaign's end when one more move would leave a point of two stops only; a shorter
-    span where no cell sees it (one move, an unchecked point, only where no cell sees three stops).  Its cell is
-    the one seen from the whole span whose shortest shot is longest (an azimuth's share of a check grows with
-    ``q``, i.e. the range squared), no farther than ``child_max_offset_m + max_leg_m`` from any of the span's stops."""
+    take turns; not with ``stagger`` False), or the campaign's end when one more move would leave a point of two
+    stops only; a shorter span where no cell sees it (one move, an unchecked point, only where no cell sees three
+    stops).  Its cell is the one seen from the whole span whose shortest shot is longest (an azimuth's share of a
+    check grows with ``q``, i.e. the range squared), no farther than ``child_max_offset_m + max_leg_m`` from any of
+    the span's stops."""
     n_cycles = len(stops_xy) - 1
     reach = config.objective.child_max_offset_m + config.objective.max_leg_m
     ends = [0] * n_children
@@ -87,7 +98,7 @@ def hold_schedule(
         for j in range(n_children):
             if k < ends[j]:
                 continue
-            want = min(k + hold + (1 if k == 0 and j % 2 else 0), n_cycles)
+            want = min(k + hold + (1 if stagger and k == 0 and j % 2 else 0), n_cycles)
             if n_cycles - want == 1:  # one more move would leave the last point shot from two stops
                 want = n_cycles
             spans = [want, *range(min(want, k + hold), k, -1)]

@@ -49,6 +49,7 @@ from cpsgraph.studies.planner.replan import RESTART, Restart
 from cpsgraph.studies.planner.route import nearest_free_cell
 from cpsgraph.studies.planner.site import Site, load_site
 from cpsgraph.studies.planner.stations import choose_stations, station_order
+from cpsgraph.studies.planner.still import still_children_candidates
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +133,8 @@ def make_plan(scene_path: Path, config: PlanConfig, out_dir: Path, restart: Rest
     candidates = candidate_plans(site, config, Path(scene_path), scene_file, restart)
     budgets = config.budgets
     floor = coverage_floor(candidates, budgets)
+    if budgets.target_sigma_m is not None:  # precision to spend: children that stay still for fewer steps
+        candidates += still_children_candidates(candidates, site, config, floor)
     evaluate_consider(
         candidates, lambda c: candidate_consider(c, site, config), budgets, floor, config.objective.front_points
     )
