@@ -57,8 +57,8 @@ def with_hdist(campaign: SimulatedCampaign, seed: int = 3):  # noqa: ANN201 (a C
         float(np.hypot(*(campaign.p_world_point[t] - campaign.T_world_station[s].translation())[:2]))
         for s, t in zip(log.shot_station, log.shot_target, strict=True)
     ]
-    log.shot_hdist_m = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
-    log.shot_sigma_hdist_m = np.full(log.n_shots, SIGMA_HDIST_M)
+    hdist = np.asarray(true) + rng.normal(size=log.n_shots) * SIGMA_HDIST_M
+    log.shot_parts = {**log.shot_parts, "hdistance": np.column_stack([hdist, np.full(log.n_shots, SIGMA_HDIST_M)])}
     return log
 
 

@@ -16,6 +16,7 @@ import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
 from cpsgraph import LogFormatError, read_log, solve
+from cpsgraph.campaign.kinds import BY_NAME
 from cpsgraph.campaign.log import write_log
 from cpsgraph.estimation import factors
 from cpsgraph.estimation.quality import adjust
@@ -26,6 +27,8 @@ DATA = Path(__file__).parent / "data" / "gama"
 NETWORK = DATA / "gama-local.gkf"
 NS = "{http://www.gnu.org/software/gama/gama-local-adjustment}"
 NS_IN = "{http://www.gnu.org/software/gama/gama-local}"
+
+HD = BY_NAME["hdistance"]  # the kind under test
 
 
 def test_hdist_jacobians_match_numerical_derivatives() -> None:
@@ -102,7 +105,7 @@ def solution(imported):
 def test_gama_local_imports_directions_and_horizontal_distances(imported) -> None:
     log = imported.log
     assert log.measured.sum(axis=0).tolist() == [0, 46, 0]  # Gama's summary: 46 directions, 23 distances
-    assert int(np.isfinite(log.shot_hdist_m).sum()) == 23
+    assert int(np.isfinite(HD.values(log)).sum()) == 23
     assert len(imported.notes) == 12  # the 12 points' heights: a 2-D network
     assert all("held at z = 0 m" in n for n in imported.notes)
 
@@ -149,15 +152,14 @@ def test_gama_local_redundancy_and_w_of_horizontal_distances(imported, solution)
 def test_snooping_removes_a_blundered_horizontal_distance(imported) -> None:
     """+0.5 m on one horizontal distance: the global test fails, its w is the largest, snooping
     removes exactly it and the solution returns to Gama's within 3 sigma."""
-    from dataclasses import replace
 
     from cpsgraph.estimation.build import build_graph
 
     log = imported.log
-    hd = np.asarray(log.shot_hdist_m, float).copy()
+    hd = HD.values(log).copy()
     shot = int(np.flatnonzero(np.isfinite(hd))[5])
     hd[shot] += 0.5
-    built = build_graph(replace(log, shot_hdist_m=hd))
+    built = build_graph(HD.with_values(log, hd))
     before = adjust(built, solve(built.log).values)
     assert not before.global_test.passed
     assert (before.suspected[0].shot, before.suspected[0].component) == (shot, "hdistance")
@@ -172,15 +174,14 @@ def test_snooping_removes_a_blundered_horizontal_distance(imported) -> None:
 
 
 def test_robust_down_weights_the_blundered_horizontal_distance(imported) -> None:
-    from dataclasses import replace
 
     from cpsgraph.estimation.build import build_graph
 
     log = imported.log
-    hd = np.asarray(log.shot_hdist_m, float).copy()
+    hd = HD.values(log).copy()
     shot = int(np.flatnonzero(np.isfinite(hd))[5])
     hd[shot] += 0.5
-    built = build_graph(replace(log, shot_hdist_m=hd))
+    built = build_graph(HD.with_values(log, hd))
     plain = solve(built.log)
     robust = solve_with_quality_control(built, robust="huber")
     gama = gama_local_results()
@@ -196,9 +197,9 @@ def test_log_round_trip_keeps_horizontal_distances(tmp_path, imported, solution)
     header = (out / "shots.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["hdist_m", "sigma_hdist_m"]
     again = read_log(out)
-    np.testing.assert_array_equal(np.isnan(again.shot_hdist_m), np.isnan(imported.log.shot_hdist_m))
-    np.testing.assert_allclose(again.shot_hdist_m, imported.log.shot_hdist_m, equal_nan=True)
-    np.testing.assert_allclose(again.shot_sigma_hdist_m, imported.log.shot_sigma_hdist_m, equal_nan=True)
+    np.testing.assert_array_equal(np.isnan(HD.values(again)), np.isnan(HD.values(imported.log)))
+    np.testing.assert_allclose(HD.values(again), HD.values(imported.log), equal_nan=True)
+    np.testing.assert_allclose(HD.sigmas(again), HD.sigmas(imported.log), equal_nan=True)
     solved = solve(again)
     for n in ("403", "418", "424"):
         assert np.abs(solved.position(n) - solution.position(n)).max() < 1e-7
@@ -250,7 +251,6 @@ def test_bad_hdist_cell_gives_one_line(tmp_path, imported, cell: str, message: s
 def test_complete_shots_with_horizontal_distances_get_their_factors() -> None:
     """A simulated levelled log (complete shots, no setups: the straight-line build path) with a
     horizontal distance on every shot: every one becomes a factor and an 'hdistance' row."""
-    from dataclasses import replace
 
     from cpsgraph.sim.simulate import simulate
 
@@ -258,9 +258,9 @@ def test_complete_shots_with_horizontal_distances_get_their_factors() -> None:
 
     log = simulate(scenario(n_stops=3)).log
     r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
-    with_hd = replace(log, shot_hdist_m=r * np.cos(el), shot_sigma_hdist_m=np.full(log.n_shots, 0.003))
+    with_hd = HD.with_values(log, r * np.cos(el), np.full(log.n_shots, 0.003))
     solution = solve(with_hd)
-    assert len(solution.built.hdist_factor_index) == log.n_shots
+    assert len(solution.built.part_factor_index) == log.n_shots
     a = adjust(solution.built, solution.values)
     assert sum(c.component == "hdistance" for c in a.components) == log.n_shots
     assert a.dof == adjust(solve(log).built, solve(log).values).dof + log.n_shots

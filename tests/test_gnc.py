@@ -62,7 +62,7 @@ def test_gnc_rejects_a_horizontal_distance_and_a_tie(campaign) -> None:
     is the least squares without them (an independent solve of the graph without the two)."""
     log = with_ties(dataclasses.replace(campaign, log=with_hdist(campaign)), seed=7)
     shot, tie = 5, 1
-    log.shot_hdist_m[shot] += HDIST_BLUNDER_M
+    log.shot_parts["hdistance"][shot, 0] += HDIST_BLUNDER_M
     log.ties[tie] = dataclasses.replace(log.ties[tie], value=log.ties[tie].value + DH_BLUNDER_M)
     built = build_graph(log)
     least_squares = solve_built(built)

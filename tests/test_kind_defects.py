@@ -68,11 +68,11 @@ def test_gnc_may_reject_horizontal_distances_of_complete_shots(campaign) -> None
     complete shot (its own factor beside the shot's) is an observation GNC may reject (rejected in
     tests/test_gnc.py)."""
     built = build_graph(with_hdist(campaign))
-    separate = [i for i, f in built.hdist_factor_index.items() if built.shot_factor_index[i] != f]
+    separate = [i for (i, _), f in built.part_factor_index.items() if built.shot_factor_index[i] != f]
     assert len(separate) == built.log.n_shots  # every shot complete: each hd is a factor of its own
     observations = observation_factor_ids(built)
-    assert set(built.hdist_factor_index.values()) <= observations
-    assert observations == set(built.shot_factor_index.values()) | set(built.hdist_factor_index.values())
+    assert set(built.part_factor_index.values()) <= observations
+    assert observations == set(built.shot_factor_index.values()) | set(built.part_factor_index.values())
 
 
 def test_mdb_trial_biases_a_horizontal_distance() -> None:
@@ -92,7 +92,7 @@ def test_calibration_keeps_horizontal_distances_and_target_heights(campaign) -> 
     plain.shots_rae[:, 0] += k_true
     log = with_hdist(campaign)
     log.shots_rae[:, 0] += k_true
-    log.shot_hdist_m = log.shot_hdist_m + k_true * np.cos(log.shots_rae[:, 2])
+    log.shot_parts["hdistance"][:, 0] += k_true * np.cos(log.shots_rae[:, 2])
     cal, without_hd = solve_with_calibration(log), solve_with_calibration(plain)
     sigma_k = float(np.sqrt(cal.calibration_covariance[0, 0]))
     assert abs(cal.calibration[0] - k_true) < 4 * sigma_k

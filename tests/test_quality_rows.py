@@ -113,7 +113,7 @@ def test_levelled_rows_equal_the_shot_model_shot_by_shot(campaign) -> None:  # n
 
 def test_partial_shots_heights_repeats_and_horizontal_distances(campaign) -> None:  # noqa: ANN001
     log = _awkward(with_hdist(campaign))
-    log.shot_hdist_m[[4, 8]] = np.nan
+    log.shot_parts["hdistance"][[4, 8], 0] = np.nan
     built, values = _solved(log)
     n = _compare(built, values)
     assert n == int(np.isfinite(log_kinds.measured_values(log)).sum())

@@ -128,8 +128,7 @@ def test_redundancy_sums_to_dof_and_snooping_removes_one_part(imported, tmp_path
     assert (a.n_rows - b.n_rows, a.dof - b.dof) == (1, 1)
     kept = [p for p in shot_set.parts if p != part]
     log = dataclasses.replace(imported, shot_sets=[ShotSet(tuple(kept), shot_set.marginal(kept))])
-    log.shot_hdist_m = np.array(log.shot_hdist_m, float)
-    log.shot_hdist_m[part[0]] = kinds.NOT_MEASURED
+    log = kinds.KINDS[part[1]].with_value(log, part[0], kinds.NOT_MEASURED)
     never = read_log(write_log(log, tmp_path / "log"))
     c = adjust(build_graph(never), solve_built(build_graph(never)).values)
     assert c.dof == b.dof and b.vtpv == pytest.approx(c.vtpv, rel=1e-6)

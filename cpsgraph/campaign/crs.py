@@ -214,16 +214,19 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
         for name, entry in log.control.items()
     }
     odometry = [(a, b, k * forward_m, k * left_m, dyaw) for a, b, forward_m, left_m, dyaw in log.odometry]
-    hdist = None if log.shot_hdist_m is None else k * np.asarray(log.shot_hdist_m, dtype=np.float64)
-    sigma_hdist = None if log.shot_sigma_hdist_m is None else k * np.asarray(log.shot_sigma_hdist_m, dtype=np.float64)
+    # a part that is a length (the horizontal distance) is a grid length times k, its sigma too; a part
+    # that is an angle is not changed by the scale
+    parts = {
+        name: k * np.asarray(part, dtype=np.float64) if kinds.BY_NAME[name].is_length else part
+        for name, part in log.shot_parts.items()
+    }
     return replace(
         log,
         shots_rae=rae,
         shot_sigmas_rae=sigmas,
         control=control,
         odometry=odometry,
-        shot_hdist_m=hdist,
-        shot_sigma_hdist_m=sigma_hdist,
+        shot_parts=parts,
         settings=log.settings.model_copy(update={"crs": ""}),  # reduced: written out, it is not reduced again
     )
 

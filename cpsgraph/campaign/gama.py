@@ -12,7 +12,7 @@ cpsgraph/campaign/gama_kinds.py, and this module loops over the registry):
   slope distances and zenith angles to one target (same ``to_dh``) form one shot row;
 * direction ``d`` -> azimuth ``-d`` for clockwise (``angles="left-handed"``, the default) or ``+d``;
   zenith angle ``z`` -> elevation ``90 deg - z``; slope distance -> range; horizontal distance
-  (``<distance>``) -> the shot's fourth component ``hdist_m``; ``to_dh`` -> target height;
+  (``<distance>``) -> the shot's horizontal-distance part (``hdist_m``); ``to_dh`` -> target height;
 * ``<angle bs fs>`` -> a setup of its own with two directions of sigma/sqrt(2) each (the same
   information: the free orientation takes one of the two equations);
 * angles in gon (sigmas in cc) or ``d-m-s`` strings (sigmas in arcseconds); distances in m, their
@@ -61,7 +61,14 @@ TILT_SIGMA_RAD = 1e-4  # setups are levelled tripods: the tilt is not used by le
 # axis reproduces all 59 reduced distances of zoltan-test_3d_dms to 0.3 um).
 GAMA_EARTH_RADIUS_M = 6378137.0
 HEIGHT_MODELS = ("exact", "gama")
-_ALL = range(len(kinds.KINDS))  # a row's components: every shot kind, in registry order
+
+
+def _all() -> range:
+    """A row's components: every shot kind, in registry order (read at call time: a kind registered
+    later is a component too)."""
+    return range(len(kinds.KINDS))
+
+
 _DIRECTION = kinds.BY_NAME["azimuth"].index  # the kind that orients a setup (its yaw's unknown)
 
 
@@ -142,7 +149,7 @@ class GamaImport:
         for name in singular:
             notes.append(f"point {name}: left out, the observations left cannot determine its x, y (Gama: singular)")
             for row in (r for r in rows if name in (r.target, self._reader.setups[r.station][0])):
-                for k in (k for k in _ALL if kinds.is_measured(row.rae[k])):
+                for k in (k for k in _all() if kinds.is_measured(row.rae[k])):
                     row.rae[k] = math.nan
                     notes.append(f"{row.labels[k]}: left out with point {name}")
         kept = _orient_or_leave_out([r for r in rows if any(kinds.is_measured(v) for v in r.rae)], self._reader, notes)
@@ -171,7 +178,7 @@ def _orient_or_leave_out(rows: list[_Row], reader: _Reader, notes: list[str]) ->
         symmetric = [k.index for k in kinds.KINDS if k.reversible and not (heights and k.depends_on_heights)]
         prism = 0.0 if any(kinds.KINDS[k].depends_on_heights for k in symmetric) else None
         reverse = _Row(host or "", point, _unmeasured(), _unmeasured(), prism, row.element)
-        for k in _ALL:
+        for k in _all():
             if not kinds.is_measured(row.rae[k]):
                 continue
             if host is not None and k in symmetric:
@@ -469,7 +476,7 @@ class _Reader:
     def _fold_into_host_row(self, row: _Row) -> None:
         """Put a moved row's components into the host's row to the same target that lacks them (one
         shot: the azimuth and the horizontal distance of a point together locate it at the start)."""
-        measured = [k for k in _ALL if kinds.is_measured(row.rae[k])]
+        measured = [k for k in _all() if kinds.is_measured(row.rae[k])]
         for other in self.rows:
             if other is row or other.station != row.station or other.target != row.target:
                 continue
@@ -638,13 +645,16 @@ def _control(reader: _Reader, notes: list[str]) -> dict[str, ControlEntry]:
 
 def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row]) -> CampaignLog:
     stations = list(dict.fromkeys(r.station for r in rows))
-    rae = np.array([r.rae for r in rows], float).reshape(-1, 4)
-    sigma = np.array([r.sigma for r in rows], float).reshape(-1, 4)
+    n_kinds = len(kinds.KINDS)
+    shots = kinds.shot_fields(
+        np.array([r.rae for r in rows], float).reshape(-1, n_kinds),
+        np.array([r.sigma for r in rows], float).reshape(-1, n_kinds),
+    )
     return CampaignLog(
         [r.station for r in rows],
         [r.target for r in rows],
-        rae[:, :3],
-        np.nan_to_num(sigma[:, :3], nan=1.0),
+        shots["shots_rae"],
+        np.nan_to_num(shots["shot_sigmas_rae"], nan=1.0),
         {s: (0.0, 0.0) for s in stations},
         {s: (TILT_SIGMA_RAD, TILT_SIGMA_RAD) for s in stations},
         control,
@@ -653,8 +663,7 @@ def _to_log(reader: _Reader, control: dict[str, ControlEntry], rows: list[_Row])
         shot_target_height_m=np.array([r.target_height_m or 0.0 for r in rows], float),
         station_point={s: reader.setups[s][0] for s in stations},
         station_instrument_height_m={s: reader.setups[s][1] or 0.0 for s in stations},
-        shot_hdist_m=rae[:, 3],
-        shot_sigma_hdist_m=sigma[:, 3],
+        shot_parts=shots["shot_parts"],
         approximate_xyz_m=_approximate(reader, control, rows),
         ties=list(reader.ties),
         tie_covariance=dict(reader.tie_cov),

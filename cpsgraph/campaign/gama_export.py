@@ -48,9 +48,16 @@ from cpsgraph.errors import LogFormatError
 
 FREE_SIGMA_M = 1e3  # a control sigma from this up stands for an adjusted coordinate
 GAMA_DATUM_AXES = ("xy", "xyz", "z")  # the constrained coordinates gama-local's adj takes (XY, XYZ, Z)
+
+
 # A shot's elements in the order the exporter has always written them (direction, s-distance,
 # distance, z-angle): the exports of existing logs stay byte for byte what they were.
-EXPORT_ORDER = tuple(sorted(kinds.KINDS, key=lambda k: k.gama.export_rank))
+def export_order() -> list[kinds.Kind]:
+    """The shot kinds in the order a shot's elements are written (the codecs' ``export_rank``; read at
+    call time, so a kind registered later is written too)."""
+    return sorted(kinds.KINDS, key=lambda k: k.gama.export_rank)
+
+
 Measured = tuple[np.ndarray, np.ndarray]  # (N, kinds) values and sigmas (kinds.measured_values / _sigmas)
 
 
@@ -142,7 +149,7 @@ def _observation_set(
     for i in shots:
         target, ht = log.shot_target[i], repr(float(log.shot_target_height_m[i]))
         heights = {"from_dh": hi, "to_dh": ht}
-        for kind in EXPORT_ORDER:
+        for kind in export_order():
             value = values[i, kind.index]
             if not kinds.is_measured(value):
                 continue

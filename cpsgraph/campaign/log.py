@@ -2,7 +2,7 @@
 
 * ``log.yaml``     (optional, format 2) settings: shot frame, instrument defaults, test settings
 * ``shots.csv``    station,target,range_m,azimuth_rad,elevation_rad[,sigma_range_m,sigma_azimuth_rad,
-  sigma_elevation_rad][,target_height_m][,hdist_m[,sigma_hdist_m]][,prism_turned]
+  sigma_elevation_rad][,target_height_m][,<part>[,sigma_<part>] for every part kind: hdist_m][,prism_turned]
 * ``stations.csv`` station,roll_rad,pitch_rad[,sigma_roll_rad,sigma_pitch_rad][,point,instrument_height_m]
 * ``control.csv``  name,x_m,y_m,z_m,yaw_rad[,sigma_x_m,sigma_y_m,sigma_z_m,sigma_yaw_rad]
 * ``odometry.csv`` (optional) from_station,to_station,forward_m,left_m,dyaw_rad
@@ -52,8 +52,15 @@ from cpsgraph.sensors.total_station import TotalStationConfig
 SHOT_COLUMNS = ["station", "target", "range_m", "azimuth_rad", "elevation_rad"]
 SHOT_SIGMA_COLUMNS = ["sigma_range_m", "sigma_azimuth_rad", "sigma_elevation_rad"]
 SHOT_HEIGHT_COLUMNS = ["target_height_m"]
-# Format 2: a fourth measured component, the horizontal distance (empty = not measured)
-SHOT_HDIST_COLUMNS = ["hdist_m", "sigma_hdist_m"]
+# Format 2: the columns of every shot kind beyond the polar shot (the registry's parts: the horizontal
+# distance's hdist_m, sigma_hdist_m; empty = not measured), read and written by looping over the registry
+
+
+def shot_part_columns() -> list[str]:
+    """The value and sigma columns of every registered part kind, in registry order."""
+    return [c for k in kinds.parts() for c in (k.log_column, k.sigma_column)]
+
+
 # Format 2: the crew's record that it turned the target prism to this station before the shot
 # (1 turned, 0 not, empty not recorded; the error budget's corner-cube correction reads it)
 SHOT_TURN_COLUMNS = ["prism_turned"]
@@ -125,8 +132,9 @@ class CampaignLog:
     station_point: dict[str, str] = field(default_factory=dict)  # station -> point it is set up over
     station_instrument_height_m: dict[str, float] = field(default_factory=dict)
     shot_rows: list[int] | None = None  # shots.csv row of each shot (header = row 1)
-    shot_hdist_m: FloatArray | None = None  # (N,) horizontal distance; NaN = not measured
-    shot_sigma_hdist_m: FloatArray | None = None  # (N,)
+    # kind name -> (N, 2) value and sigma of a shot kind beyond the polar shot (kinds.parts(): the
+    # horizontal distance...); NaN = not measured; a kind no shot measured may be absent
+    shot_parts: dict[str, FloatArray] = field(default_factory=dict)
     shot_prism_turned: FloatArray | None = None  # (N,) 1 prism turned to the station, 0 not, NaN not recorded
     # point -> approximate (x, y, z) m (z NaN: not given): initial values only (approximate.csv)
     approximate_xyz_m: dict[str, FloatArray] = field(default_factory=dict)
@@ -143,13 +151,12 @@ class CampaignLog:
         n = len(self.shot_station)
         if self.shot_target_height_m is None:
             self.shot_target_height_m = np.zeros(n)
-        if self.shot_hdist_m is None:
-            self.shot_hdist_m = np.full(n, np.nan)
-        if self.shot_sigma_hdist_m is None:
-            self.shot_sigma_hdist_m = np.full(n, np.nan)
         if self.shot_prism_turned is None:
             self.shot_prism_turned = np.full(n, np.nan)
-        if len(self.shot_hdist_m) != n or len(self.shot_sigma_hdist_m) != n or len(self.shot_prism_turned) != n:
+        unknown = [name for name in self.shot_parts if name not in kinds.BY_NAME or not kinds.BY_NAME[name].is_part]
+        if unknown:
+            raise ValueError(f"shot_parts of {', '.join(unknown)}: no part kind of that name (kinds.parts())")
+        if any(np.shape(a) != (n, 2) for a in self.shot_parts.values()) or len(self.shot_prism_turned) != n:
             raise ValueError("per-shot fields of different lengths: slice shots with CampaignLog.with_shots")
         missing = [n for n in self.datum_axes if n not in self.approximate_xyz_m]
         if missing:
@@ -211,8 +218,7 @@ class CampaignLog:
             shot_sigmas_rae=np.asarray(self.shot_sigmas_rae)[keep].reshape(-1, 3),
             shot_target_height_m=np.asarray(self.shot_target_height_m)[keep],
             shot_rows=[self.shot_rows[i] for i in keep],
-            shot_hdist_m=np.asarray(self.shot_hdist_m)[keep],
-            shot_sigma_hdist_m=np.asarray(self.shot_sigma_hdist_m)[keep],
+            shot_parts={name: np.asarray(a, float)[keep].reshape(-1, 2) for name, a in self.shot_parts.items()},
             shot_prism_turned=np.asarray(self.shot_prism_turned)[keep],
             shot_sets=sliced_shot_sets(self.shot_sets, keep),
             **changes,
@@ -254,52 +260,47 @@ class _Shots:
     sigmas: FloatArray
     rows: list[int]
     target_height_m: FloatArray
-    hdist_m: FloatArray
-    sigma_hdist_m: FloatArray
+    parts: dict[str, FloatArray]  # every part kind's (N, 2) value and sigma (NaN: not measured)
     prism_turned: FloatArray | None = None
 
 
-def _shot_values(path: Path, body: list, col: dict[str, int], partial: bool, hdist: FloatArray) -> FloatArray:
+def _shot_values(
+    path: Path, body: list, col: dict[str, int], partial: bool, parts: dict[str, FloatArray]
+) -> FloatArray:
     """(N, 3) range/azimuth/elevation; in format 2 empty cells are NaN (not measured)."""
     shots = np.column_stack([float_column(path, body, col[c], c, allow_empty=partial) for c in SHOT_COLUMNS[2:]])
     if partial:
-        empty = ~kinds.measured(shots).any(axis=1) & ~kinds.measured(hdist)
+        empty = ~kinds.measured(shots).any(axis=1)
+        for part in parts.values():
+            empty &= ~kinds.measured(part[:, 0])
+        given = [k.log_column for k in kinds.parts() if k.log_column in col]
+        also = f" (and {', '.join(given)})" if given else ""
         first_bad(
             path,
             [row for row, _ in body],
             empty,
-            lambda i: (
-                "range_m, azimuth_rad and elevation_rad are all empty" + (" (and hdist_m)" if "hdist_m" in col else "")
-            ),
+            lambda i: "range_m, azimuth_rad and elevation_rad are all empty" + also,
         )
     return shots
 
 
-def _shot_hdist(path: Path, body: list, col: dict[str, int], ts: TotalStationConfig) -> tuple[FloatArray, FloatArray]:
-    """(hdist_m, sigma_hdist_m) columns (format 2; NaN = not measured); the default sigma is the
-    instrument's range sigma at that distance."""
+def _shot_part(path: Path, body: list, col: dict[str, int], ts: TotalStationConfig, entry: kinds.Kind) -> FloatArray:
+    """(N, 2) value and sigma of the part kind ``entry`` (its two columns; format 2; NaN = not
+    measured); an empty sigma takes the entry's default, each column passes the entry's checks."""
     rows = [row for row, _ in body]
-    hdist = np.full(len(body), np.nan)
-    if "hdist_m" in col:
-        hdist = float_column(path, body, col["hdist_m"], "hdist_m", allow_empty=True)
-        with np.errstate(invalid="ignore"):
-            first_bad(path, rows, hdist <= 0, lambda i: f"hdist_m {hdist[i]} is not a positive distance")
-        # A horizontal distance is never longer than the slope distance the instrument measured.
-        _check_bound(
-            path,
-            rows,
-            hdist,
-            ts.max_range_m,
-            lambda v: f"hdist_m {v:g} m is beyond the total station's {ts.max_range_m:g} m range",
-        )
-    sigma = np.where(kinds.measured(hdist), ts.sigma_range_m(np.nan_to_num(hdist)), kinds.NOT_MEASURED)
-    if "sigma_hdist_m" in col:
-        given = float_column(path, body, col["sigma_hdist_m"], "sigma_hdist_m", allow_empty=True)
-        with np.errstate(invalid="ignore"):
-            first_bad(path, rows, given <= 0, lambda i: f"sigma_hdist_m {given[i]} is not a positive sigma")
-            _check_bound(path, rows, given, ts.max_range_m, lambda v: _no_distance_sigma("sigma_hdist_m", v, ts))
-        sigma = np.where(kinds.measured(given) & kinds.measured(hdist), given, sigma)
-    return hdist, sigma
+    value = np.full(len(body), np.nan)
+    if entry.log_column in col:
+        value = float_column(path, body, col[entry.log_column], entry.log_column, allow_empty=True)
+        for bad, message in entry.value_checks(value, ts) if entry.value_checks else []:
+            first_bad(path, rows, bad, message)
+    default = entry.default_sigma_of(ts, value) if entry.default_sigma_of else np.full(len(body), np.nan)
+    sigma = np.where(kinds.measured(value), default, kinds.NOT_MEASURED)
+    if entry.sigma_column in col:
+        given = float_column(path, body, col[entry.sigma_column], entry.sigma_column, allow_empty=True)
+        for bad, message in entry.sigma_checks(given, ts) if entry.sigma_checks else []:
+            first_bad(path, rows, bad, message)
+        sigma = np.where(kinds.measured(given) & kinds.measured(value), given, sigma)
+    return np.column_stack([value, sigma])
 
 
 def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: TotalStationConfig) -> None:
@@ -325,11 +326,7 @@ def _check_shot_values(path: Path, rows: list[int], shots: FloatArray, ts: Total
         )
 
 
-def _no_distance_sigma(name: str, value: float, ts: TotalStationConfig) -> str:
-    return (
-        f"{name} {value:g} m is no distance sigma (<= the total station's {ts.max_range_m:g} m range: "
-        "a distance that uncertain was not measured; leave the distance empty)"
-    )
+_no_distance_sigma = kinds.no_distance_sigma
 
 
 def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray, ts: TotalStationConfig) -> FloatArray:
@@ -362,7 +359,7 @@ def _shot_sigmas(path: Path, body: list, col: dict[str, int], shots: FloatArray,
 
 def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _Shots:
     optional = SHOT_SIGMA_COLUMNS + (
-        SHOT_HEIGHT_COLUMNS + SHOT_HDIST_COLUMNS + SHOT_TURN_COLUMNS if settings.format_version >= 2 else []
+        SHOT_HEIGHT_COLUMNS + shot_part_columns() + SHOT_TURN_COLUMNS if settings.format_version >= 2 else []
     )
     header, body = read_table(path, SHOT_COLUMNS, optional, must_exist=not with_ties)
     if not body and not with_ties:  # a log of ties alone (a levelling network) needs no shots
@@ -370,7 +367,7 @@ def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _
     col = {name: header.index(name) for name in header}
     if not body:
         empty = np.zeros((0, 3))
-        return _Shots([], [], empty, empty, [], np.zeros(0), np.zeros(0), np.zeros(0))
+        return _Shots([], [], empty, empty, [], np.zeros(0), {k.name: np.zeros((0, 2)) for k in kinds.parts()})
     stations = [cells[col["station"]] for _, cells in body]
     targets = [cells[col["target"]] for _, cells in body]
     row_numbers = [row for row, _ in body]
@@ -379,8 +376,8 @@ def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _
             raise fail(path, f"row {row}: {'station' if station == '' else 'target'} is empty")
         if station == target:
             raise fail(path, f"row {row}: station {station} shoots itself")
-    hdist, sigma_hdist = _shot_hdist(path, body, col, settings.total_station)
-    shots = _shot_values(path, body, col, settings.format_version >= 2, hdist)
+    parts = {k.name: _shot_part(path, body, col, settings.total_station, k) for k in kinds.parts()}
+    shots = _shot_values(path, body, col, settings.format_version >= 2, parts)
     _check_shot_values(path, row_numbers, shots, settings.total_station)
     sigmas = _shot_sigmas(path, body, col, shots, settings.total_station)
     heights = np.zeros(len(body))
@@ -399,7 +396,7 @@ def _read_shots(path: Path, settings: LogSettings, with_ties: bool = False) -> _
     if both:
         raise fail(path, f"name(s) used both as station and as target: {', '.join(sorted(both))}")
     turned = _prism_turned(path, body, col)
-    return _Shots(stations, targets, shots, sigmas, row_numbers, heights, hdist, sigma_hdist, turned)
+    return _Shots(stations, targets, shots, sigmas, row_numbers, heights, parts, turned)
 
 
 def _prism_turned(path: Path, body: list, col: dict[str, int]) -> FloatArray | None:
@@ -628,9 +625,9 @@ def read_log(
     settings = settings.model_copy(update=overrides)
     ties, tie_covariance = read_ties(root)
     shots = _read_shots(root / "shots.csv", settings, with_ties=bool(ties))
-    measured = np.column_stack([kinds.measured(shots.rae), kinds.measured(shots.hdist_m)])
+    measured = kinds.measured(_by_kind(shots.rae, shots.parts))
     shot_sets = read_shot_sets(root, shots.rows, measured, shots.stations)
-    with_set_sigmas(shots.sigmas, shots.sigma_hdist_m, shot_sets)
+    with_set_sigmas(shots.sigmas, shots.parts, shot_sets)
     stations = _read_stations(root / "stations.csv", shots, settings)
     points = set(shots.targets) | set(stations.point.values()) | set(tie_points(ties))
     _check_tie_points(root, ties, stations)
@@ -655,8 +652,7 @@ def read_log(
         station_point=stations.point,
         station_instrument_height_m=stations.instrument_height_m,
         shot_rows=shots.rows,
-        shot_hdist_m=shots.hdist_m,
-        shot_sigma_hdist_m=shots.sigma_hdist_m,
+        shot_parts={name: a for name, a in shots.parts.items() if kinds.measured(a[:, 0]).any()},
         shot_prism_turned=shots.prism_turned,
         approximate_xyz_m=approximate,
         ties=ties,
@@ -664,6 +660,11 @@ def read_log(
         datum_axes=datum,
         shot_sets=shot_sets,
     )
+
+
+def _by_kind(rae: FloatArray, parts: dict[str, FloatArray]) -> FloatArray:
+    """(N, len(KINDS)) the values of every kind in registry order (the polar shot's, then the parts')."""
+    return np.column_stack([parts[k.name][:, 0] if k.is_part else rae[:, k.column] for k in kinds.KINDS])
 
 
 def _check_tie_points(root: Path, ties: list[Tie], stations: _Stations) -> None:
@@ -707,9 +708,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     with_heights = bool(np.any(heights != 0))
     if with_heights:
         header = header + SHOT_HEIGHT_COLUMNS
-    with_hdist = _has_hdist(log)
-    if with_hdist:
-        header = header + SHOT_HDIST_COLUMNS
+    with_parts = _measured_parts(log)
+    for entry in with_parts:
+        header = header + [entry.log_column, entry.sigma_column]
     with_turns = _has_turns(log)
     if with_turns:
         header = header + SHOT_TURN_COLUMNS
@@ -724,9 +725,9 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
         ]
         if with_heights:
             row.append(_fmt(heights[i]))
-        if with_hdist:
-            measured = kinds.is_measured(log.shot_hdist_m[i])
-            row += [_fmt(log.shot_hdist_m[i]), _fmt(log.shot_sigma_hdist_m[i]) if measured else ""]
+        for entry in with_parts:
+            value, sigma = log.shot_parts[entry.name][i]
+            row += [_fmt(value), _fmt(sigma) if kinds.is_measured(value) else ""]
         if with_turns:
             turned = log.shot_prism_turned[i]
             row.append("" if math.isnan(turned) else str(int(turned)))
@@ -748,8 +749,9 @@ def _station_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     return header, rows
 
 
-def _has_hdist(log: CampaignLog) -> bool:
-    return bool(kinds.measured(log.shot_hdist_m).any())
+def _measured_parts(log: CampaignLog) -> list[kinds.Kind]:
+    """The part kinds some shot measured, in registry order (their shots.csv columns are written)."""
+    return [k for k in kinds.parts() if k.name in log.shot_parts and kinds.measured(k.values(log)).any()]
 
 
 def _has_turns(log: CampaignLog) -> bool:
@@ -761,7 +763,7 @@ def _needs_version_2(log: CampaignLog) -> bool:
         bool(log.station_point)
         or bool(np.any(log.shot_target_height_m != 0))
         or not bool(kinds.measured(log.shots_rae).all())
-        or _has_hdist(log)
+        or bool(_measured_parts(log))
         or _has_turns(log)
         or bool(log.ties)
         or bool(log.shot_sets)

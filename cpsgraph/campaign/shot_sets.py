@@ -119,14 +119,16 @@ def sliced_shot_sets(sets: list[ShotSet], keep: list[int]) -> list[ShotSet]:
     return out
 
 
-def with_set_sigmas(sigmas_rae: FloatArray, sigma_hdist_m: FloatArray, sets: list[ShotSet]) -> None:
-    """Every part's sigma (in place) = the square root of its set's diagonal entry (what the report shows)."""
+def with_set_sigmas(sigmas_rae: FloatArray, parts: dict[str, FloatArray], sets: list[ShotSet]) -> None:
+    """Every part's sigma (in place) = the square root of its set's diagonal entry (what the report
+    shows): in ``sigmas_rae`` for the polar shot's kinds, in ``parts[name][:, 1]`` for the others."""
     for shot_set in sets:
         for (i, k), variance in zip(shot_set.parts, np.diag(shot_set.covariance), strict=True):
-            if k == kinds.HDISTANCE.index:
-                sigma_hdist_m[i] = np.sqrt(variance)
+            entry = kinds.KINDS[k]
+            if entry.is_part:
+                parts[entry.name][i, 1] = np.sqrt(variance)
             else:
-                sigmas_rae[i, k] = np.sqrt(variance)
+                sigmas_rae[i, entry.column] = np.sqrt(variance)
 
 
 def shot_set_table(sets: list[ShotSet], shot_rows: list[int]) -> dict[str, tuple[list[str], list[list[object]]]]:

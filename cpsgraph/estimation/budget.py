@@ -67,6 +67,9 @@ _PRISM_STOP = re.compile(r"^(.+)_\d+$")  # child stops are named PRISM_NNNN (one
 _H = 1e-6  # finite-difference step (rad) of the aiming and inclinometer effects
 _KIND = {"range": 0, "azimuth": 1, "elevation": 2, "hdistance": 3}
 
+# The horizontal-distance kind's values (read through its entry)
+_HDIST = kinds.BY_NAME["hdistance"]
+
 
 def budget_of(log: CampaignLog) -> ErrorBudget | None:
     settings = getattr(log, "settings", None)
@@ -189,8 +192,8 @@ def corrected_log(log: CampaignLog, offsets: FloatArray) -> CampaignLog:
     """The log with the corner-cube offsets taken off its shots (and its horizontal distances)."""
     rae = np.asarray(log.shots_rae, float) - offsets
     rae[:, 1] = (rae[:, 1] + math.pi) % (2 * math.pi) - math.pi
-    hd = np.asarray(log.shot_hdist_m, float) - offsets[:, 0] * np.cos(np.nan_to_num(log.shots_rae[:, 2]))
-    return replace(log, shots_rae=rae, shot_hdist_m=hd)
+    hd = _HDIST.values(log) - offsets[:, 0] * np.cos(np.nan_to_num(log.shots_rae[:, 2]))
+    return _HDIST.with_values(replace(log, shots_rae=rae), hd)
 
 
 # --------------------------------------------------------------------------- systematic effects
@@ -241,7 +244,7 @@ def _shot_effects(
     shot = np.array([c.shot for c in components], int)
     kind = np.array([_KIND[c.component] for c in components], int)
     rae = np.asarray(log.shots_rae, float)
-    r = np.where(kinds.measured(rae[shot, 0]), rae[shot, 0], np.asarray(log.shot_hdist_m, float)[shot])
+    r = np.where(kinds.measured(rae[shot, 0]), rae[shot, 0], _HDIST.values(log)[shot])
     el = np.nan_to_num(rae[shot, 2])
     per_range = np.select([kind == 0, kind == 3], [1.0, np.cos(el)], 0.0)  # a range term in each row
     b = _Builder(len(components))
@@ -345,7 +348,7 @@ def _tilt_derivatives(log: CampaignLog, c: quality.Component) -> tuple[float, fl
     """d(component)/d(roll reading), d/d(pitch reading) of a levelled shot (body vector fixed)."""
     rae = np.nan_to_num(np.asarray(log.shots_rae[c.shot], float), nan=0.0)
     if not kinds.is_measured(log.shots_rae[c.shot, 0]):
-        rae[0] = float(np.nan_to_num(log.shot_hdist_m[c.shot], nan=10.0))
+        rae[0] = float(np.nan_to_num(_HDIST.values(log)[c.shot], nan=10.0))
     roll, pitch = log.station_tilt.get(c.station, (0.0, 0.0))
     v = offset_from_shot(rae)
     body = rot_from_yaw_pitch_roll(0.0, pitch, roll).matrix().T @ v

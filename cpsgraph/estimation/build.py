@@ -14,6 +14,7 @@ from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.campaign.ties import tie_sets
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation import factors
+from cpsgraph.estimation import kinds as estimation_kinds
 from cpsgraph.estimation.initialise import InitialGuess, initialise, level_offsets
 from cpsgraph.estimation.shot_sets import shot_set_factor
 from cpsgraph.estimation.ties import tie_set_factor
@@ -63,9 +64,10 @@ class BuiltGraph:
     # factor index -> (tied variable, point it is tied to): a prism at a target height above its point,
     # or a setup's position above the point it stands on.  Exact constraints held by a tight sigma.
     ties: dict[int, tuple[int, int]] = field(default_factory=dict)
-    # shot -> index in graph of its horizontal-distance factor (the shot's own factor if it measured
-    # nothing else)
-    hdist_factor_index: dict[int, int] = field(default_factory=dict)
+    # (shot, kind index) -> index in graph of the factor of a part kind the shot measured (the
+    # horizontal distance...; one factor per part; the first is the shot's own factor if the shot
+    # measured no polar-shot component)
+    part_factor_index: dict[tuple[int, int], int] = field(default_factory=dict)
     # tie set number -> index in graph of its one factor, and its members (indices into log.ties)
     tie_factor_index: dict[int, int] = field(default_factory=dict)
     tie_members: dict[int, list[int]] = field(default_factory=dict)
@@ -259,7 +261,7 @@ def build_graph(
         built.shots_of_station.setdefault(station, []).append(i)
         built.shots_of_target.setdefault(target, []).append(i)
     order = [i for run in guess.update_order for i in run.shot_indices]
-    has_rae = kinds.measured(log.shots_rae).any(axis=1)  # else the shot measured a horizontal distance only
+    has_rae = kinds.measured(log.shots_rae).any(axis=1)  # else the shot measured parts only (hdistance...)
     in_set = built.set_of_shot  # a set's shots are its factor's (estimation/shot_sets.py)
     shot_factors = _shot_factor_list(log, model, keys, shot_end, [i for i in order if has_rae[i] and i not in in_set])
     if not _add_common_case(built, shot_factors):
@@ -334,6 +336,7 @@ def _add_common_case(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearF
 def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFactor]) -> None:
     """Any log: prisms, setups, partial shots, body poses, the reference model."""
     graph, shot_end = built.graph, built.shot_end
+    parts = _measured_parts(built.log)
     adder = _Adder(built, built.prisms)
     in_set = built.set_of_shot
     waiting = {s: len(shot_set.shots) for s, shot_set in enumerate(built.log.shot_sets)}
@@ -351,10 +354,15 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
                 if not waiting[in_set[i]]:
                     _add_shot_set(built, in_set[i], factor_ids)
                 continue
-            graph.add(shot_factors[i] if i in shot_factors else _hdist_factor(built, i))
-            if i in shot_factors and kinds.is_measured(built.log.shot_hdist_m[i]):
+            own = parts.get(i, [])
+            if i in shot_factors:
+                graph.add(shot_factors[i])
+            else:  # a shot of parts only: its first part's factor is the shot's
+                graph.add(_part_factor(built, i, own[0]))
+                own = own[1:]
+            for entry in own:
                 factor_ids.append(graph.size())
-                graph.add(_hdist_factor(built, i))
+                graph.add(_part_factor(built, i, entry))
         built.updates.append((factor_ids, new_names))
     if built.log.ties:
         _add_ties(built, adder)
@@ -383,12 +391,23 @@ def _add_ties(built: BuiltGraph, adder: _Adder) -> None:
     built.updates.append((factor_ids, new_names))
 
 
-def _hdist_factor(built: BuiltGraph, i: int) -> gtsam.NonlinearFactor:
-    """Shot ``i``'s horizontal distance (the fourth component), recorded in ``hdist_factor_index``."""
+def _measured_parts(log: CampaignLog) -> dict[int, list[kinds.Kind]]:
+    """Shot -> the part kinds it measured (registry order), for the shots that measured any."""
+    out: dict[int, list[kinds.Kind]] = {}
+    for entry in kinds.parts():
+        if entry.name in log.shot_parts:
+            for i in np.flatnonzero(kinds.measured(entry.values(log))).tolist():
+                out.setdefault(i, []).append(entry)
+    return {i: out[i] for i in sorted(out)}
+
+
+def _part_factor(built: BuiltGraph, i: int, entry: kinds.Kind) -> gtsam.NonlinearFactor:
+    """Shot ``i``'s part ``entry`` (its model's factor), recorded in ``part_factor_index``."""
     log = built.log
-    built.hdist_factor_index[i] = built.graph.size()
+    built.part_factor_index[(i, entry.index)] = built.graph.size()
     station, end = built.keys[log.shot_station[i]], built.keys[built.shot_end[i]]
-    return factors.hdist_factor(station, end, float(log.shot_hdist_m[i]), float(log.shot_sigma_hdist_m[i]))
+    value, sigma = log.shot_parts[entry.name][i]
+    return estimation_kinds.part_model(entry).factor(station, end, float(value), float(sigma))
 
 
 def _add_extra_factors(built: BuiltGraph, extra_factors: list[ExtraFactor]) -> None:

@@ -189,6 +189,13 @@ def solve_with_calibration(
     return CalibratedSolution(values, gtsam.Marginals(graph, values), dict(built.keys))
 
 
+# The part kinds the calibration acts on, with their calibrated factor: a horizontal distance carries
+# the prism constant and the EDM scale as a range does.
+CALIBRATED_PARTS: dict[str, Callable[[int, int, float, float], gtsam.NonlinearFactor]] = {
+    "hdistance": calibrated_hdist_factor,
+}
+
+
 def _calibrated_factors(built: BuiltGraph, shot: int) -> dict[int, gtsam.NonlinearFactor]:
     """Shot ``shot``'s factors (index in ``built.graph`` -> replacement) with the calibration joined:
     its polar shot's factor (on the prism variable when it has a target height) and its horizontal
@@ -199,8 +206,9 @@ def _calibrated_factors(built: BuiltGraph, shot: int) -> dict[int, gtsam.Nonline
     rae = np.asarray(log.shots_rae[shot], float)
     if kinds.measured(rae).any():
         out[built.shot_factor_index[shot]] = calibrated_shot_factor(station, end, rae, log.shot_sigmas_rae[shot])
-    f = built.hdist_factor_index.get(shot)
-    if f is not None:
-        hd, sigma = float(log.shot_hdist_m[shot]), float(log.shot_sigma_hdist_m[shot])
-        out[f] = calibrated_hdist_factor(station, end, hd, sigma)
+    for (i, k), f in built.part_factor_index.items():
+        entry = kinds.KINDS[k]
+        if i == shot and entry.name in CALIBRATED_PARTS:  # another part kind keeps its own factor
+            value, sigma = log.shot_parts[entry.name][shot]
+            out[f] = CALIBRATED_PARTS[entry.name](station, end, float(value), float(sigma))
     return out

@@ -336,7 +336,7 @@ def point_prior_factor(point_key: int, xyz_m: FloatArray, sigmas_xyz_m: FloatArr
     return gtsam.PriorFactorPoint3(point_key, np.asarray(xyz_m, float), gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
-# -- horizontal distance (a fourth shot component, e.g. gama-local's <distance>) -------------------
+# -- horizontal distance (a part of the shot, e.g. gama-local's <distance>) ----------------------
 
 
 def hdist_error_and_jacobians(
@@ -356,14 +356,41 @@ def hdist_error_and_jacobians(
     return np.array([horizontal - float(measured_hdist_m)]), H_pose, H_point
 
 
+def part_factor(
+    error_and_jacobians: Callable[[gtsam.Pose3, FloatArray, float], tuple[FloatArray, FloatArray, FloatArray]],
+    station_key: int,
+    target_key: int,
+    value: float,
+    sigma: float,
+    noise: gtsam.noiseModel.Base | None = None,
+) -> gtsam.CustomFactor:
+    """A one-row CustomFactor on (stop Pose3, point) of a shot's part kind measured ``value`` with
+    ``sigma``: its scalar model ``error_and_jacobians(pose, point, value)``; ``noise`` overrides the
+    isotropic ``sigma`` (robust)."""
+    noise = noise or gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    callback = partial(_pose_point_callback, error_and_jacobians, float(value))
+    return gtsam.CustomFactor(noise, [station_key, target_key], callback)
+
+
 def hdist_factor(
     station_key: int, target_key: int, hdist_m: float, sigma_m: float, noise: gtsam.noiseModel.Base | None = None
 ) -> gtsam.CustomFactor:
     """A horizontal distance from a stop (Pose3: level or body pose) to a point (or its prism: the
     target height does not change it); ``noise`` overrides the isotropic ``sigma_m`` (robust)."""
-    noise = noise or gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
-    callback = partial(_pose_point_callback, hdist_error_and_jacobians, float(hdist_m))
-    return gtsam.CustomFactor(noise, [station_key, target_key], callback)
+    return part_factor(hdist_error_and_jacobians, station_key, target_key, hdist_m, sigma_m, noise)
+
+
+def hdist_errors_and_jacobians(R: FloatArray, t: FloatArray, p: FloatArray, z: FloatArray) -> tuple[FloatArray, ...]:
+    """Errors (n,) and Jacobians (n, 6), (n, 3) of n horizontal distances at once
+    (:func:`hdist_error_and_jacobians` over stacked poses: rotations (n, 3, 3), translations (n, 3))."""
+    d = p - t
+    horizontal = np.hypot(d[:, 0], d[:, 1])
+    if (horizontal < 1e-9).any():
+        raise GraphError("horizontal distance between coincident points: no direction to linearise along")
+    H_point = np.column_stack([d[:, 0] / horizontal, d[:, 1] / horizontal, np.zeros(len(d))])
+    H_pose = np.zeros((len(d), 6))
+    H_pose[:, 3:6] = -np.einsum("nj,njk->nk", H_point, R)
+    return horizontal - z, H_pose, H_point
 
 
 def void_factor(station_key: int, target_key: int) -> gtsam.CustomFactor:

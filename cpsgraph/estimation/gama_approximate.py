@@ -38,6 +38,9 @@ from cpsgraph.campaign.log import CampaignLog
 SMALL_ANGLE_RAD = 0.15  # Gama's limit for an intersection's angle (g2d_cogo: "< 10 gon")
 SELECT_DISTANCE_M = 1.0  # a distance decides between two solutions only when off by more than this
 
+# The horizontal-distance kind's values (read through its entry)
+_HDIST = kinds.BY_NAME["hdistance"]
+
 
 def gama_order(name: str) -> tuple[int, int, str]:
     """Gama's point order: positive integer ids by value first, then the others as strings."""
@@ -52,11 +55,12 @@ class _Observations:
         self.log = log
         self.directions: dict[str, list[tuple[str, float]]] = defaultdict(list)  # station -> (target, az)
         self.distances: dict[frozenset, list[float]] = defaultdict(list)
+        hdist = _HDIST.values(log)
         for i, (s, t) in enumerate(zip(log.shot_station, log.shot_target, strict=True)):
             r, az, el = log.shots_rae[i]
             if kinds.is_measured(az):
                 self.directions[s].append((t, float(az)))
-            hd = log.shot_hdist_m[i] if kinds.is_measured(log.shot_hdist_m[i]) else r * math.cos(el)
+            hd = hdist[i] if kinds.is_measured(hdist[i]) else r * math.cos(el)
             if kinds.is_measured(hd) and self.point(s) != t:
                 self.distances[frozenset((self.point(s), t))].append(float(hd))
 

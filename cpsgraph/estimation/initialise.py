@@ -94,6 +94,9 @@ def locate_point(station_xyz: FloatArray, station_yaw: float, offset_level_xyz: 
 
 UP = np.array([0.0, 0.0, 1.0])
 
+# The horizontal-distance kind's values (read through its entry)
+_HDIST = kinds.BY_NAME["hdistance"]
+
 
 def level_offsets(log: CampaignLog) -> tuple[FloatArray, FloatArray]:
     """Level-frame offsets instrument -> prism of complete shots (NaN rows for partial ones) and the
@@ -128,7 +131,7 @@ def _from_horizontal_distances(log: CampaignLog, offsets: FloatArray) -> FloatAr
     """Offsets of the shots that measured an azimuth and a horizontal distance but no complete
     (range, azimuth, elevation): horizontal part from them, height from the elevation if measured,
     else 0 (a start; instrument-frame azimuths taken as level)."""
-    hd = np.asarray(log.shot_hdist_m, float)
+    hd = _HDIST.values(log)
     az, el = log.shots_rae[:, 1], log.shots_rae[:, 2]
     use = ~kinds.measured(offsets[:, 0]) & kinds.measured(hd) & kinds.measured(az)
     if use.any():
@@ -437,8 +440,8 @@ def level_measurements(log: CampaignLog, azimuth: FloatArray) -> tuple[FloatArra
             kinds.NOT_MEASURED,
             np.arctan2(level[:, 2], np.hypot(*level[:, :2].T)),
         )
-    z = np.column_stack([rae[:, 0], azimuth, elevation, log.shot_hdist_m])
-    sigma = np.column_stack([log.shot_sigmas_rae, log.shot_sigma_hdist_m])
+    z = np.column_stack([rae[:, 0], azimuth, elevation, _HDIST.values(log)])
+    sigma = np.column_stack([log.shot_sigmas_rae, _HDIST.sigmas(log)])
     return z, sigma
 
 
@@ -699,10 +702,11 @@ def _shot_distance(log: CampaignLog) -> Callable[[str, str], float | None]:
     """The horizontal distance between two points from the shots (a horizontal distance, or a range
     with its elevation, from a stop set up over one point to the other), for an azimuth tie's start."""
     found: dict[frozenset[str], float] = {}
+    hdist = _HDIST.values(log)
     for i, station in enumerate(log.shot_station):
         mark = log.station_point.get(station)
         r, _, el = log.shots_rae[i]
-        d = log.shot_hdist_m[i] if kinds.is_measured(log.shot_hdist_m[i]) else r * math.cos(el)
+        d = hdist[i] if kinds.is_measured(hdist[i]) else r * math.cos(el)
         if mark is not None and math.isfinite(d):
             found.setdefault(frozenset((mark, log.shot_target[i])), float(d))
     return lambda a, b: found.get(frozenset((a, b)))

@@ -44,8 +44,7 @@ from cpsgraph.estimation.shot_sets import shot_set_factor
 from cpsgraph.estimation.ties import tie_set_factor
 from cpsgraph.geometry import FloatArray
 
-COMPONENTS = kinds.NAMES  # the registry's kinds: range, azimuth, elevation, hdistance (format 2)
-HDISTANCE = kinds.HDISTANCE.index
+COMPONENTS = kinds.NAMES  # the registry's kinds (the list itself: a kind registered later is in it)
 POWER_BETA = 0.8  # Baarda's usual power of the w-test (the issue's β = 0.8)
 DEFAULT_ALPHA = 0.05  # global test
 DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
@@ -437,7 +436,7 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key] = f
     components = _shot_rows(built, values, excluded, rows)
     components += _tie_rows(built, values, excluded, rows)
     components += _shot_set_rows(built, values, excluded, rows)
-    shot_set = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+    shot_set = set(shot_factor_ids(built)) | set(built.part_factor_index.values())
     shot_set |= set(built.tie_factor_index.values()) | set(built.shot_set_factor_index.values())
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
@@ -595,21 +594,8 @@ def _rae_all(frame: str, R: FloatArray, t: FloatArray, p: FloatArray, z: FloatAr
     return error, H_pose, H_point
 
 
-def _hdist_all(R: FloatArray, t: FloatArray, p: FloatArray, z: FloatArray) -> tuple[FloatArray, ...]:
-    """Errors (n,) and Jacobians (n, 6), (n, 3) of n horizontal distances
-    (``factors.hdist_error_and_jacobians`` over stacked poses)."""
-    d = p - t
-    horizontal = np.hypot(d[:, 0], d[:, 1])
-    if (horizontal < 1e-9).any():
-        raise GraphError("horizontal distance between coincident points: no direction to linearise along")
-    H_point = np.column_stack([d[:, 0] / horizontal, d[:, 1] / horizontal, np.zeros(len(d))])
-    H_pose = np.zeros((len(d), 6))
-    H_pose[:, 3:6] = -np.einsum("nj,njk->nk", H_point, R)
-    return horizontal - z, H_pose, H_point
-
-
 def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key], rows: _Rows) -> list[Component]:
-    """One row per measured shot component (range, azimuth, elevation, horizontal distance), a
+    """One row per measured shot component (range, azimuth, elevation and every part kind), a
     group per shot, from the shot model of the log's frame, all shots at once (numpy over stacked
     poses: 60x faster than shot by shot at 1000 cycles)."""
     log = built.log
@@ -622,22 +608,24 @@ def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]
     p_target = _stack_points(values, keys[:, 1])
     lift = np.where(keys[:, 1] == target_key, target_heights(built), 0.0)  # a prism variable holds its height
     p_prism = p_target + np.column_stack([np.zeros((n, 2)), lift])
-    observed = np.asarray(log.shots_rae, float).reshape(n, 3)
-    error = np.zeros((n, 4))
-    H_pose = np.zeros((n, 4, 6))
-    H_point = np.zeros((n, 4, 3))
-    error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, np.nan_to_num(observed))
-    hdist = np.asarray(log.shot_hdist_m, float)
-    measured = np.column_stack([kinds.measured(observed), kinds.measured(hdist)])
+    value, sigma = kinds.measured_values(log), kinds.measured_sigmas(log)  # (n, kinds), registry order
+    n_kinds = value.shape[1]
+    error = np.zeros((n, n_kinds))
+    H_pose = np.zeros((n, n_kinds, 6))
+    H_point = np.zeros((n, n_kinds, 3))
+    polar = np.ascontiguousarray(np.nan_to_num(value[:, : len(kinds.SHOT_RAE)]))
+    error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, polar)
+    measured = kinds.measured(value)
     for key in excluded:
-        if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < len(COMPONENTS):
+        if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < n_kinds:
             measured[key] = False
     measured[list(built.set_of_shot)] = False  # rows of their set's factor (_shot_set_rows)
-    h = np.flatnonzero(measured[:, HDISTANCE])
-    if h.size:
-        error[h, 3], H_pose[h, 3], H_point[h, 3] = _hdist_all(R[h], t[h], p_target[h], hdist[h])
-    sigma = np.column_stack([np.asarray(log.shot_sigmas_rae, float).reshape(n, 3), log.shot_sigma_hdist_m])
-    value = np.column_stack([observed, hdist])
+    for entry in kinds.parts():  # each part kind over the shots that measured it, by its model
+        h = np.flatnonzero(measured[:, entry.index])
+        if h.size:
+            seen = p_prism if entry.depends_on_heights else p_target
+            e, Hp, Hq = kinds.part_errors_and_jacobians(entry, R[h], t[h], seen[h], value[h, entry.index])
+            error[h, entry.index], H_pose[h, entry.index], H_point[h, entry.index] = e, Hp, Hq
     shot, comp = np.nonzero(measured)
     s = sigma[shot, comp]
     rows.add_pose_point_rows(

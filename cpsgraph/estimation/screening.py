@@ -16,6 +16,9 @@ from cpsgraph.estimation.gama_approximate import approximate_xy
 from cpsgraph.estimation.initialise import initialise
 from cpsgraph.geometry import wrap_angle
 
+# The horizontal-distance kind's values (read through its entry)
+_HDIST = kinds.BY_NAME["hdistance"]
+
 
 def gross_absolute_terms(
     log: CampaignLog, tol_abs_m: float, axes: tuple[float, int] = (0.0, 1)
@@ -42,11 +45,12 @@ def gross_absolute_terms(
     ]
     yaw = _mean_orientations(log, offsets) | gama_yaw
     out = []
+    hdist = _HDIST.values(log)
     for i, station in enumerate(log.shot_station):
         d = offsets[i]
         r, horizontal = float(np.linalg.norm(d)), float(math.hypot(d[0], d[1]))
         computed = (r, math.atan2(d[1], d[0]) - yaw[station], math.atan2(d[2], horizontal))
-        z = [*log.shots_rae[i], log.shot_hdist_m[i]]
+        z = [*log.shots_rae[i], hdist[i]]
         deviation = (
             abs(z[0] - computed[0]),
             abs(float(wrap_angle(z[1] - computed[1]))) * horizontal,
@@ -79,7 +83,7 @@ def _xy_equations(
     log: CampaignLog, p: str, kept: list[int], gone: set[tuple[int, int]], at: list[tuple[str, str]]
 ) -> int:
     """How many of the kept observations bear on the x, y of ``p`` (see :func:`singular_points`)."""
-    z = np.column_stack([log.shots_rae, log.shot_hdist_m])
+    z = np.column_stack([log.shots_rae, _HDIST.values(log)])
     has = [[kinds.is_measured(z[i, k]) and (i, k) not in gone for k in range(4)] for i in range(log.n_shots)]
     directions: dict[str, int] = {}
     for i in kept:

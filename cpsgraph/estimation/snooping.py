@@ -21,12 +21,11 @@ import numpy as np
 from cpsgraph.errors import CpsError, GraphError
 from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph, build_graph
-from cpsgraph.estimation.factors import hdist_factor, void_factor
+from cpsgraph.estimation.factors import void_factor
 from cpsgraph.estimation.gnc import gnc_tls
 from cpsgraph.estimation.quality import (
     DEFAULT_ALPHA,
     DEFAULT_ALPHA_W,
-    HDISTANCE,
     POWER_BETA,
     SHOT_MODELS,
     Adjustment,
@@ -149,7 +148,7 @@ def without(built: BuiltGraph, excluded: set[Key], values: gtsam.Values) -> Buil
     for shot in sorted({s for s, _ in shots}):
         keep = tuple(c for c in measured_components(built, shot) if (shot, c) not in excluded)
         out.graph.replace(ids[shot], component_factor(built, shot, keep))
-    _without_hdist(built, out, shots)
+    _without_parts(built, out, shots)
     ties = {k.index for k in excluded if isinstance(k, Observation)}
     if ties:
         _without_ties(built, out, ties)
@@ -185,16 +184,14 @@ def _without_ties(built: BuiltGraph, out: BuiltGraph, removed: set[int]) -> None
         out.graph.replace(f, factor)
 
 
-def _without_hdist(built: BuiltGraph, out: BuiltGraph, excluded: set[tuple[int, int]]) -> None:
-    """Removed horizontal distances (component 3) leave a row with no information in their slot;
-    kept ones of touched hdist-only shots are put back (their slot is the shot's)."""
-    hdist_ids = built.hdist_factor_index
-    for shot in sorted({s for s, _ in excluded}):
-        f = hdist_ids.get(shot)
-        if f is None:
-            continue
-        keys = shot_keys(built, shot)
-        out.graph.replace(f, void_factor(*keys) if (shot, HDISTANCE) in excluded else built.graph.at(f))
+def _without_parts(built: BuiltGraph, out: BuiltGraph, excluded: set[tuple[int, int]]) -> None:
+    """Removed parts (the horizontal distance...: one factor each) leave a row with no information in
+    their slot; kept ones of touched shots are put back (a parts-only shot's slot is its first part's)."""
+    touched = {s for s, _ in excluded}
+    for (shot, k), f in built.part_factor_index.items():
+        if shot in touched:
+            keys = shot_keys(built, shot)
+            out.graph.replace(f, void_factor(*keys) if (shot, k) in excluded else built.graph.at(f))
 
 
 def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
@@ -213,10 +210,12 @@ def robustified(built: BuiltGraph, robust: Robust) -> BuiltGraph:
         for c in components[1:]:
             out.updates[update_of[f]][0].append(out.graph.size())
             out.graph.add(component_factor(built, shot, (c,), robust))
-    for shot, f in built.hdist_factor_index.items():
-        log = built.log
-        noise = _robust_noise(robust, np.array([log.shot_sigma_hdist_m[shot]]))
-        out.graph.replace(f, hdist_factor(*shot_keys(built, shot), float(log.shot_hdist_m[shot]), 1.0, noise))
+    for (shot, k), f in built.part_factor_index.items():  # each part its own factor, robust
+        entry = kinds.KINDS[k]
+        value, sigma = built.log.shot_parts[entry.name][shot]
+        noise = _robust_noise(robust, np.array([sigma]))
+        factor = kinds.part_model(entry).factor(*shot_keys(built, shot), float(value), 1.0, noise)
+        out.graph.replace(f, factor)
     return out
 
 
@@ -260,7 +259,7 @@ def observation_factor_ids(built: BuiltGraph) -> set[int]:
     """Index in ``built.graph`` of every factor that carries observations: each shot's own factor, its
     separate horizontal-distance factor, each tie set's and correlated shot set's factor (every other factor is a prior,
     a pin, or a prism or setup tie held by a tight sigma)."""
-    ids = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values()) | set(built.tie_factor_index.values())
+    ids = set(shot_factor_ids(built)) | set(built.part_factor_index.values()) | set(built.tie_factor_index.values())
     return ids | set(built.shot_set_factor_index.values())
 
 

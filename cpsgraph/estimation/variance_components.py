@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from cpsgraph.campaign.kinds import BY_NAME as KINDS_BY_NAME
 from cpsgraph.campaign.kinds import TIE_KINDS, TIE_PARTS
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
@@ -71,7 +72,7 @@ VCE_MAX_ITERATIONS = 300
 MIN_GROUP_REDUNDANCY = 1.0
 ATTITUDE = "attitude"
 # Units the summary and the report give each group's sigma in (SI: the log's own units).
-GROUP_UNITS = {"range": "m", "azimuth": "rad", "elevation": "rad", "hdistance": "m", ATTITUDE: "rad"}
+GROUP_UNITS = {k.name: k.unit for k in KINDS_BY_NAME.values()} | {ATTITUDE: "rad"}
 GROUP_UNITS |= {f"tie {k.name}": k.unit for k in TIE_KINDS}
 TIE_GROUP = "tie "  # a tie kind's group: "tie azimuth" is not the shots' azimuths
 
@@ -123,7 +124,8 @@ class VarianceComponent:
 
     @property
     def unit(self) -> str:
-        return GROUP_UNITS.get(self.group.removeprefix("landmark "), "")
+        group = self.group.removeprefix("landmark ")
+        return GROUP_UNITS.get(group) or (KINDS_BY_NAME[group].unit if group in KINDS_BY_NAME else "")
 
     def summary(self) -> dict[str, object]:
         return {
@@ -204,7 +206,7 @@ def row_labels(built: BuiltGraph, D: _Design) -> list[str | None]:
 
 def _attitude_keys(built: BuiltGraph) -> set[int]:
     """Keys that carry an attitude factor (the non-shot single-key factors whose class says so)."""
-    shots = set(shot_factor_ids(built)) | set(built.hdist_factor_index.values())
+    shots = set(shot_factor_ids(built)) | set(built.part_factor_index.values())
     out: set[int] = set()
     for f in range(built.graph.size()):
         factor = built.graph.at(f)
@@ -381,13 +383,13 @@ def reweighted_log(log: CampaignLog, components: VarianceComponents) -> Campaign
     factors = {g.group: g.sigma_factor for g in components.groups if g.estimated}
     control = set(log.control)
     sigmas = np.array(log.shot_sigmas_rae, float, copy=True)
-    hdist = None if log.shot_sigma_hdist_m is None else np.array(log.shot_sigma_hdist_m, float, copy=True)
+    parts = {name: np.array(part, float, copy=True) for name, part in log.shot_parts.items()}
     for i, target in enumerate(log.shot_target):
         prefix = "landmark " if target in control else ""
         for k, name in enumerate(COMPONENTS[:3]):
             sigmas[i, k] *= factors.get(prefix + name, 1.0)
-        if hdist is not None:
-            hdist[i] *= factors.get(prefix + "hdistance", 1.0)
+        for name, part in parts.items():  # each part kind's sigma column (the horizontal distance...)
+            part[i, 1] *= factors.get(prefix + name, 1.0)
     tilt = log.station_tilt_sigma
     if ATTITUDE in factors:
         f = factors[ATTITUDE]
@@ -397,7 +399,7 @@ def reweighted_log(log: CampaignLog, components: VarianceComponents) -> Campaign
     return dataclasses.replace(
         log,
         shot_sigmas_rae=sigmas,
-        shot_sigma_hdist_m=hdist,
+        shot_parts=parts,
         station_tilt_sigma=tilt,
         ties=ties,
         tie_covariance=covariance,
