@@ -65,7 +65,7 @@ def _pose_and_point(rng: np.random.Generator) -> tuple[gtsam.Pose3, np.ndarray]:
 
 def test_registry_facts_are_consistent() -> None:
     assert [k.index for k in KINDS] == list(range(len(KINDS)))
-    assert quality.COMPONENTS == campaign_kinds.NAMES == tuple(IDS)
+    assert quality.COMPONENTS == campaign_kinds.NAMES == list(IDS)
     assert {k.name for k in KINDS if k.is_length} == {"range", "hdistance"}
     assert {k.name for k in KINDS if k.depends_on_heights} == {"range", "elevation"}
     assert all(k.unit == ("m" if k.is_length else "rad") for k in KINDS)
