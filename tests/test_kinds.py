@@ -1,7 +1,9 @@
 """Every observation kind of the registry (cpsgraph/campaign/kinds.py, cpsgraph/estimation/kinds.py)
 through the same checks: its Jacobians against central differences, the graph's factor linearising
-to the registry's whitened error, the log and the Gama round trips, Σr = dof, and snooping removing
-exactly one row of it.  A new kind added to KINDS is checked here without a new test."""
+to the registry's whitened error, the log and the Gama round trips, Σr = dof, observations.csv, and
+snooping removing exactly one row of it.  A new kind added to the registry is checked here without a
+new test; two toy kinds are added by this file alone: a shot kind (a height difference measured with
+the shot, ``dz``) and a tie kind (a taped distance, ``tape``)."""
 
 from __future__ import annotations
 
@@ -36,12 +38,88 @@ from cpsgraph.studies.quality_control import qc_scenario
 
 from helpers import with_hdist
 
-KINDS = kinds.KINDS
+# -- a shot kind added by this file only: the height difference of the shot (trigonometric levelling) --
+#
+# dz = z(prism) - z(instrument's axis), as a total station's display gives it (range x sin(elevation)
+# reduced by the instrument): a part of the shot that depends on both heights.  Its entry (shots.csv
+# columns dz_m, sigma_dz_m, its default sigma and read checks, a Gama codec), its model (error and
+# Jacobians) and its factor are all here; nothing of the product is touched.  gama-local 2.03 has no
+# height difference inside an <obs> (its schema 0.91 moved <dh> to <height-differences>, the levelling
+# tie kind's), so the codec writes an element of its own (<shot-dz>): the Gama round trip checks the
+# importer's and exporter's registry loops, not the real gama-local.
+
+# sigma of dz over the tens of metres of the qc scenario: 1 arcsec of elevation at 50 m is 0.24 mm,
+# the range's 2 mm x sin(elevation) under 0.5 mm; 1 mm is a cautious figure for both with the heights
+DZ_SIGMA_M = 1e-3
+
+
+def _dz_error_and_jacobians(T: gtsam.Pose3, p: np.ndarray, z: float) -> tuple[np.ndarray, ...]:
+    """dz - z: the up component of the offset from the pose's origin to the point; the Pose3 tangent's
+    translation is in the body frame (t + R dt), so d(t_z)/d(dt) is R's third row."""
+    H_pose = np.zeros((1, 6))
+    H_pose[0, 3:] = -T.rotation().matrix()[2]
+    return np.array([float(p[2] - T.translation()[2]) - z]), H_pose, np.array([[0.0, 0.0, 1.0]])
+
+
+def _dz_factor(a: int, b: int, value: float, sigma: float, noise=None) -> gtsam.NonlinearFactor:  # noqa: ANN001
+    return factors.part_factor(_dz_error_and_jacobians, a, b, value, sigma, noise)
+
+
+def _read_dz(reader, element: ET.Element, what: str) -> tuple[float, float, float]:  # noqa: ANN001
+    value, stdev = (gama_xml.number(reader.path, element, name, what) for name in ("val", "stdev"))
+    if stdev is None or stdev <= 0:
+        raise LogFormatError(f"{reader.path}: {what}: needs a positive stdev (mm)")
+    return value, 1e-3 * stdev, 1e-3
+
+
+def _write_dz(value: float, sigma: float, _yaw: float | None) -> tuple[str, dict[str, str], float]:
+    return "shot-dz", {"val": repr(float(value)), "stdev": repr(float(sigma * 1e3))}, 1e-3
+
+
+def _dz_checks(dz: np.ndarray, ts) -> list:  # noqa: ANN001
+    with np.errstate(invalid="ignore"):
+        return [(np.abs(dz) > ts.max_range_m, lambda i: f"dz_m {dz[i]:g} m is beyond the total station's range")]
+
+
+def _dz_sigma_checks(given: np.ndarray, ts) -> list:  # noqa: ANN001
+    with np.errstate(invalid="ignore"):
+        return [(given <= 0, lambda i: f"sigma_dz_m {given[i]} is not a positive sigma")]
+
+
+DZ = campaign_kinds.Kind(
+    "dz",
+    len(campaign_kinds.KINDS),
+    "m",
+    True,
+    True,
+    "dz_m",
+    "sigma_dz_m",
+    "1 mm (the toy's own)",
+    gama_kinds.ShotGama(("shot-dz",), _read_dz, _write_dz, 4),
+    None,
+    default_sigma_of=lambda ts, v: np.full(len(v), DZ_SIGMA_M),
+    value_checks=_dz_checks,
+    sigma_checks=_dz_sigma_checks,
+)
+DZ_MODEL = kinds.PartModel(_dz_error_and_jacobians, _dz_factor)  # no bulk form: per shot in the QC
+
+
+@pytest.fixture(scope="module", autouse=True)
+def shot_registry():
+    """The registry with the toy shot kind added, for this module only."""
+    campaign_kinds.register(DZ)
+    kinds.register_model(DZ.name, DZ_MODEL)
+    yield campaign_kinds.KINDS
+    kinds.unregister_model(DZ.name)
+    campaign_kinds.unregister(DZ)
+
+
+KINDS = [*kinds.KINDS, DZ]
 IDS = [k.name for k in KINDS]
 FRAMES = ("levelled", "instrument")
 GAMA = Path(__file__).parent / "data" / "gama"
 # the network holding each kind: zoltan's slope distances, directions and zenith angles; gama-local's
-# horizontal distances (and directions)
+# horizontal distances (and directions); the toy's: the simulated log with every kind, exported
 GAMA_NETWORK = {"range": "zoltan-test_3d_dms.gkf", "elevation": "zoltan-test_3d_dms.gkf"}
 
 
@@ -51,8 +129,18 @@ def campaign() -> SimulatedCampaign:
 
 
 @pytest.fixture(scope="module")
-def every_kind(campaign) -> CampaignLog:
-    return with_hdist(campaign)
+def every_kind(campaign, shot_registry) -> CampaignLog:
+    """The simulated log with every kind: its polar shots, horizontal distances and the toy's dz (from
+    the simulation's truth plus DZ_SIGMA_M noise)."""
+    log = with_hdist(campaign)
+    rng = np.random.default_rng(8)
+    heights = np.asarray(log.shot_target_height_m, float)
+    true = [
+        float(campaign.p_world_point[t][2] + h - campaign.T_world_station[s].translation()[2])
+        for s, t, h in zip(log.shot_station, log.shot_target, heights, strict=True)
+    ]
+    dz = np.asarray(true) + rng.normal(size=log.n_shots) * DZ_SIGMA_M
+    return DZ.with_values(log, dz, np.full(log.n_shots, DZ_SIGMA_M))
 
 
 def _pose_and_point(rng: np.random.Generator) -> tuple[gtsam.Pose3, np.ndarray]:
@@ -66,8 +154,9 @@ def _pose_and_point(rng: np.random.Generator) -> tuple[gtsam.Pose3, np.ndarray]:
 def test_registry_facts_are_consistent() -> None:
     assert [k.index for k in KINDS] == list(range(len(KINDS)))
     assert quality.COMPONENTS == campaign_kinds.NAMES == list(IDS)
-    assert {k.name for k in KINDS if k.is_length} == {"range", "hdistance"}
-    assert {k.name for k in KINDS if k.depends_on_heights} == {"range", "elevation"}
+    assert campaign_kinds.KINDS == KINDS and [k.name for k in campaign_kinds.parts()] == ["hdistance", "dz"]
+    assert {k.name for k in KINDS if k.is_length} == {"range", "hdistance", "dz"}
+    assert {k.name for k in KINDS if k.depends_on_heights} == {"range", "elevation", "dz"}
     assert all(k.unit == ("m" if k.is_length else "rad") for k in KINDS)
     assert all(k.log_column.endswith("_" + k.unit) and k.sigma_column == "sigma_" + k.log_column for k in KINDS)
 
@@ -163,7 +252,14 @@ def test_log_round_trip(every_kind, tmp_path, entry) -> None:
 @pytest.mark.parametrize("entry", KINDS, ids=IDS)
 def test_gama_round_trip(tmp_path, entry) -> None:
     """import -> export -> import of the Gama network that holds the kind: the same values."""
-    first = import_gama(GAMA / GAMA_NETWORK.get(entry.name, "gama-local.gkf"))
+    network = GAMA / GAMA_NETWORK.get(entry.name, "gama-local.gkf")
+    if entry is DZ:  # no Gama network has it: zoltan's with each shot's range x sin(elevation), exported
+        log = import_gama(GAMA / "zoltan-test_3d_dms.gkf").log
+        r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
+        network = tmp_path / "with-dz.gkf"
+        log = DZ.with_values(log, r * np.sin(el), np.full(log.n_shots, DZ_SIGMA_M))
+        ET.ElementTree(export_gama(log, network).getroot()).write(network)
+    first = import_gama(network)
     values = entry.values(first.log)
     assert np.isfinite(values).sum() > 10
     path = tmp_path / "again.gkf"
@@ -207,6 +303,35 @@ def test_snooping_removes_one_row_of_the_kind(adjusted, every_kind, entry) -> No
     c = adjust(never, solve_built(never).values)
     assert c.dof == b.dof
     assert b.vtpv == pytest.approx(c.vtpv, rel=1e-6)
+
+
+@pytest.mark.parametrize("entry", KINDS, ids=IDS)
+def test_observations_csv_names_every_kind(adjusted, entry, tmp_path) -> None:
+    """observations.csv: one row per component, this kind's rows named by it, one per shot that measured it."""
+    from cpsgraph.io.report import write_observations
+
+    built, _, a = adjusted
+    write_observations(a, tmp_path / "observations.csv")
+    rows = [line.split(",") for line in (tmp_path / "observations.csv").read_text().splitlines()[1:]]
+    assert len(rows) == len(a.components)
+    measured = int(campaign_kinds.measured(entry.values(built.log)).sum())
+    assert measured > 0 and sum(r[3] == entry.name for r in rows) == measured
+
+
+def test_a_new_shot_kinds_columns_are_read_and_checked(every_kind, tmp_path) -> None:
+    """The toy's shots.csv columns are read by the log's loop over the registry: written, read back, its
+    empty sigma takes its entry's default, and a bad cell is refused naming the row and the column."""
+    folder = write_log(every_kind, tmp_path / "log")
+    header, *lines = (folder / "shots.csv").read_text().splitlines()
+    assert header.split(",")[-4:] == ["hdist_m", "sigma_hdist_m", "dz_m", "sigma_dz_m"]
+    cells = [line.split(",") for line in lines]
+    cells[3][-1] = ""  # empty sigma: the entry's default
+    (folder / "shots.csv").write_text("\n".join([header, *(",".join(c) for c in cells)]) + "\n")
+    assert DZ.sigmas(read_log(folder))[3] == DZ_SIGMA_M
+    cells[5][-1] = "-1"
+    (folder / "shots.csv").write_text("\n".join([header, *(",".join(c) for c in cells)]) + "\n")
+    with pytest.raises(LogFormatError, match=r"shots.csv: row 7: sigma_dz_m -1.0 is not a positive sigma"):
+        read_log(folder)
 
 
 # -- a kind added through the registry only: a taped distance between marks -------------------------
