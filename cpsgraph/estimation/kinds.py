@@ -6,6 +6,12 @@ both) and the measured value(s), it returns the error h - z (angles wrapped) and
 the Pose3 tangent and the point.  The graph's factors, the quality control's design rows and
 snooping's per-component factors all read these, so an observation is the same equation in all
 three (tests/test_kinds.py: against numerical derivatives and GTSAM's own linearisation).
+
+The polar shot (range, azimuth, elevation) is one model per frame (:data:`RAE_MODELS`, the fast
+path's C++ factors agree with it to the bit: tests/test_fast_path.py).  Every other shot kind is a
+part with a :class:`PartModel` in :data:`PART_MODELS` (its scalar model, its factor, optionally a
+model over stacked shots), keyed by the kind's name: the horizontal distance's is here, a new part
+registers its own (:func:`register_model`).
 """
 
 from __future__ import annotations
