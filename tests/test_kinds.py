@@ -161,6 +161,20 @@ def test_registry_facts_are_consistent() -> None:
     assert all(k.log_column.endswith("_" + k.unit) and k.sigma_column == "sigma_" + k.log_column for k in KINDS)
 
 
+def test_no_module_outside_the_entries_names_a_shot_kind_constant() -> None:
+    """The product reads a shot kind through the registry: no module names the horizontal distance's
+    entry (the ``HDISTANCE`` constant the log, the graph and the quality control once used) or its
+    arrays (``shot_hdist_m``); the log holds every part in ``shot_parts``."""
+    root = Path(__file__).parent.parent / "cpsgraph"
+    named = [
+        f"{path.relative_to(root.parent)}:{n}"
+        for path in sorted(root.rglob("*.py"))
+        for n, line in enumerate(path.read_text().splitlines(), start=1)
+        if "HDISTANCE" in line or "shot_hdist_m" in line or "hdist_factor_index" in line
+    ]
+    assert named == []
+
+
 def test_one_instrument_shot_model() -> None:
     """The quality control's instrument-frame model is the graph's (one function), and on a level
     pose it equals the levelled model in the error and in every column but roll and pitch (which the
