@@ -384,24 +384,31 @@ class _Scripted:
         pass
 
 
-def _scripted_run(tmp_path: Path, campaign, script: dict, **live):  # noqa: ANN003
-    """The whole LiveRun (re-shooting on) of ``campaign``'s dance against a scripted instrument."""
+def _scripted_run(tmp_path: Path, campaign, script: dict, resume_at: int | None = None, **live):  # noqa: ANN003
+    """The whole LiveRun (re-shooting on) of ``campaign``'s dance against a scripted instrument;
+    ``resume_at``: the run stops after that many phases (closed, no ``end``: what a kill leaves) and a
+    ``--resume`` run continues with the robots' state (the simulated robots' resume events) and the rest."""
     from cpsgraph.live import LiveConfig
     from cpsgraph.live.run import LiveRun, RunConfig
-    from cpsgraph.sim.instrument_server import build_phases, write_control
+    from cpsgraph.sim.instrument_server import _resume_events, build_phases, write_control
 
-    events = [e for phase in build_phases(campaign, np.random.default_rng(0)) for e in phase.events]
-    for e in events:
+    phases = build_phases(campaign, np.random.default_rng(0))
+    for e in (e for phase in phases for e in phase.events):
         if e["event"] == "stop" and e["robot"] == "parent":
             e["roll_rad"], e["pitch_rad"] = campaign.log.station_tilt[e["stop"]]
+    cut = len(phases) if resume_at is None else resume_at
+    sessions = [[e for phase in phases[:cut] for e in phase.events]]
+    if resume_at is not None:
+        sessions.append(_resume_events(phases, cut) + [e for phase in phases[cut + 1 :] for e in phase.events])
     write_control(campaign, tmp_path / "camp")
     answers: list[dict] = []
     instrument = _Scripted(campaign, script)
     config = RunConfig(live=LiveConfig(**live), fsync=False, recording=False)
-    run = LiveRun(tmp_path / "camp", instrument, answers.append, config)
-    instrument.run = run
-    run.run([json.dumps(e) for e in events] + ['{"event": "end"}'])
-    run.close()
+    for n, events in enumerate(sessions):
+        run = LiveRun(tmp_path / "camp", instrument, answers.append, config, resume=n > 0)
+        instrument.run = run
+        run.run([json.dumps(e) for e in events] + (['{"event": "end"}'] if n == len(sessions) - 1 else []))
+        run.close()
     rejected = (tmp_path / "camp" / "live" / "rejected.csv").read_text().splitlines()[1:]
     return answers, read_log(tmp_path / "camp" / "log"), rejected, instrument
 
@@ -506,13 +513,16 @@ def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference
         assert abs(wrap_angle(live_log.shots_rae[k, 1] - az)) < 1e-4
 
 
-def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
-    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor
-    1.00009, convergence 2.1°): the live run reduces every shot and odometry leg to the grid as it
-    arrives (the control's yaw turned by the convergence), so its estimate equals `cpsgraph solve`'s
-    (reduce_to_crs, then the batch solve) of the journal to 0.1 mm; the same journal solved unreduced
-    is centimetres away (the reduction is seen).  Re-shooting off, the instrument answering simulate's
-    shots."""
+@pytest.mark.parametrize("named_in", ["log/log.yaml", "campaign.yaml, resumed"])
+def test_live_reduces_a_crs_as_solve_does(tmp_path, reference, named_in):
+    """``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor 1.00009, convergence
+    2.1°), named in ``log/log.yaml`` or in ``campaign.yaml`` only (then the run is also stopped halfway,
+    without ``end``, and continued by ``--resume``: the replayed journal is reduced as it is read): the
+    live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned by
+    the convergence), so its estimate equals `cpsgraph solve`'s (reduce_to_crs, then the batch solve)
+    of the journal to 0.1 mm; the same journal solved unreduced is centimetres away (the reduction is
+    seen), and the journal holds simulate's shots as measured.  Re-shooting off, the instrument answering
+    simulate's shots."""
     import dataclasses
 
     import gtsam
@@ -524,6 +534,15 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
     east_north = np.array([700_000.0, 5_500_000.0, 0.0])
     log = reference.log
     control = {n: dataclasses.replace(c, xyz_m=c.xyz_m + east_north) for n, c in log.control.items()}
+    # the simulated world's x, y are the grid's: a yaw counted from true north (the control's, as the
+    # CRS file says) is the world's minus the convergence.  Before, the fixture gave the world's yaw as
+    # the true-north one: the live run then aimed 2.1° off and ATR locked onto the wrong child (swaps
+    # that solve and live both absorbed alike)
+    _, grid = reduce_to_crs(dataclasses.replace(log, control=control), "EPSG:32633")
+    control = {
+        n: c if c.yaw_rad is None else dataclasses.replace(c, yaw_rad=c.yaw_rad - grid.convergence_rad)
+        for n, c in control.items()
+    }
     moved = gtsam.Pose3(gtsam.Rot3(), east_north)
     campaign = dataclasses.replace(
         reference,
@@ -532,11 +551,20 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
         p_world_point={n: p + east_north for n, p in reference.p_world_point.items()},
     )
     (tmp_path / "camp" / "log").mkdir(parents=True)
-    (tmp_path / "camp" / "log" / "log.yaml").write_text(yaml.safe_dump({"format_version": 1, "crs": "EPSG:32633"}))
-    answers, journal, _, _ = _scripted_run(tmp_path, campaign, {}, reshoot=False)
+    resume_at = None
+    if named_in == "log/log.yaml":
+        (tmp_path / "camp" / "log" / "log.yaml").write_text(yaml.safe_dump({"format_version": 1, "crs": "EPSG:32633"}))
+    else:
+        (tmp_path / "camp" / "campaign.yaml").write_text(yaml.safe_dump({"crs": "EPSG:32633"}))
+        resume_at = 12
+    answers, journal, _, _ = _scripted_run(tmp_path, campaign, {}, resume_at=resume_at, reshoot=False)
     assert answers[-1]["answer"] == "end"
+    measured = dict(zip(zip(log.shot_station, log.shot_target, strict=True), log.shots_rae, strict=True))
+    assert journal.n_shots == log.n_shots  # every shot once, as measured (nothing lost or doubled)
+    for s, t, z in zip(journal.shot_station, journal.shot_target, journal.shots_rae, strict=True):
+        np.testing.assert_allclose(z, measured[(s, t)], rtol=0, atol=1e-12)  # Hz/V round trip: 4e-16 rad
     stops = json.loads((tmp_path / "camp" / LIVE_JSON).read_text())["stops"]
-    grid_log, grid = reduce_to_crs(journal)
+    grid_log, grid = reduce_to_crs(journal, "EPSG:32633" if resume_at else "")
     assert grid is not None and abs(grid.scale_factor - 1.0) > 5e-5 and abs(grid.convergence_rad) > 0.03
     batch, unreduced = solve(grid_log, method="batch"), solve(journal, method="batch")
     worst = max(np.linalg.norm(batch.position(n) - stops[n]["xyz_m"]) for n in journal.stations)

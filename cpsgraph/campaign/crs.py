@@ -196,19 +196,7 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
     control: kept)."""
     turn_rad = reduction.convergence_rad if control_yaw == "true_north" else 0.0
     k = reduction.scale_factor
-    rae = np.array(log.shots_rae, dtype=np.float64, copy=True)
-    sigmas = np.array(log.shot_sigmas_rae, dtype=np.float64, copy=True)
-    r, el = log.shots_rae[:, 0], log.shots_rae[:, 2]
-    # an elevation (with or without its range) is the grid's: tan(el_grid) = tan(el) / k
-    has_el = kinds.measured(el)
-    rae[has_el, 2] = np.arctan2(np.sin(el[has_el]), k * np.cos(el[has_el]))
-    both = kinds.measured(r) & has_el
-    rae[both, 0] = r[both] * np.hypot(k * np.cos(el[both]), np.sin(el[both]))
-    # a slope distance without an elevation: its split is unknown, it is scaled whole (an error of
-    # (k - 1) sin^2(elevation) of it: 4e-4 x 0.03 at 10 degrees, 0.01 mm at 100 m)
-    alone = kinds.measured(r) & ~has_el
-    rae[alone, 0] = k * r[alone]
-    sigmas[:, 0] = k * sigmas[:, 0]
+    rae, sigmas = reduce_shots_to_grid(log.shots_rae, log.shot_sigmas_rae, reduction)
     control = {
         name: entry if entry.yaw_rad is None else replace(entry, yaw_rad=_wrap(entry.yaw_rad + turn_rad))
         for name, entry in log.control.items()
@@ -229,6 +217,29 @@ def reduce_log_to_grid(log: CampaignLog, reduction: GridReduction, control_yaw: 
         shot_parts=parts,
         settings=log.settings.model_copy(update={"crs": ""}),  # reduced: written out, it is not reduced again
     )
+
+
+def reduce_shots_to_grid(
+    shots_rae: np.ndarray, sigmas_rae: np.ndarray, reduction: GridReduction
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shots (n, 3) (range, azimuth, elevation) as measured on the ground and their sigmas, reduced to
+    the grid: the one reduction of a shot, for a whole log (:func:`reduce_log_to_grid`) and for one shot
+    as it arrives (``cpsgraph live``).  The azimuth is kept (the convergence turns the control's yaws)."""
+    k = reduction.scale_factor
+    rae = np.array(shots_rae, dtype=np.float64, copy=True).reshape(-1, 3)
+    sigmas = np.array(sigmas_rae, dtype=np.float64, copy=True).reshape(-1, 3)
+    r, el = rae[:, 0].copy(), rae[:, 2].copy()
+    # an elevation (with or without its range) is the grid's: tan(el_grid) = tan(el) / k
+    has_el = kinds.measured(el)
+    rae[has_el, 2] = np.arctan2(np.sin(el[has_el]), k * np.cos(el[has_el]))
+    both = kinds.measured(r) & has_el
+    rae[both, 0] = r[both] * np.hypot(k * np.cos(el[both]), np.sin(el[both]))
+    # a slope distance without an elevation: its split is unknown, it is scaled whole (an error of
+    # (k - 1) sin^2(elevation) of it: 4e-4 x 0.03 at 10 degrees, 0.01 mm at 100 m)
+    alone = kinds.measured(r) & ~has_el
+    rae[alone, 0] = k * r[alone]
+    sigmas[:, 0] = k * sigmas[:, 0]
+    return rae, sigmas
 
 
 def _wrap(angle_rad: float) -> float:

@@ -25,8 +25,8 @@ from pydantic import Field
 from scipy.stats import chi2
 
 from cpsgraph.campaign import kinds
-from cpsgraph.campaign.crs import GridReduction, reduce_log_to_grid
-from cpsgraph.campaign.log import CampaignLog, ControlEntry
+from cpsgraph.campaign.crs import GridReduction, reduce_shots_to_grid
+from cpsgraph.campaign.log import ControlEntry
 from cpsgraph.config import StrictModel
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation import factors
@@ -395,9 +395,8 @@ class LiveCampaign:
         """A shot as measured, reduced to the grid by the function that reduces a log for ``solve``."""
         if self.grid is None:
             return z, sig
-        one = CampaignLog(["station"], ["target"], z[None, :], sig[None, :], {}, {}, {})
-        reduced = reduce_log_to_grid(one, self.grid)
-        return reduced.shots_rae[0], reduced.shot_sigmas_rae[0]
+        rae, sigmas = reduce_shots_to_grid(z, sig, self.grid)
+        return rae[0], sigmas[0]
 
     def _check_shot(self, station: str, target: str, z: FloatArray) -> None:
         if station not in self.tilt:
