@@ -488,6 +488,21 @@ def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
     k = _row(live_log, station, log.shot_target[first])
     np.testing.assert_allclose(live_log.shots_rae[k], log.shots_rae[first], rtol=0, atol=1e-12)  # as measured
     assert instrument.count[(station, log.shot_target[first])] == 2  # the shot and its check, no re-shoot
+    # the cleared shot's QC is the same after --resume: its test failed, it entered unflagged (before,
+    # resume read it back as passed); the run stopped after the stop's phase, then resumed
+    from cpsgraph.sim.instrument_server import build_phases
+
+    def qc(run) -> dict:  # noqa: ANN001
+        return next(
+            v for v in run.live.verdicts()["shots"] if (v["station"], v["target"]) == (station, log.shot_target[second])
+        )
+
+    phase = next(i for i, p in enumerate(build_phases(campaign, np.random.default_rng(0))) if p.station == station)
+    resumed = _scripted_run(tmp_path / "resumed", campaign, again, resume_at=phase + 1)
+    assert [(a["answer"], a.get("target")) for a in resumed[0]].count(("end", None)) == 1
+    assert qc(resumed[3].run) == qc(instrument.run)
+    assert not qc(resumed[3].run)["passed"] and not qc(resumed[3].run)["flagged"]
+    assert qc(resumed[3].run)["statistic"] == entered["innovation"]["statistic"]
 
 
 def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference):

@@ -47,6 +47,7 @@ QC_COLUMNS = [
     "w_elevation",
     "flagged",
     "attempts",
+    "passed",  # the innovation test's verdict: a shot the stop's agreement cleared failed it, unflagged
 ]
 
 HEADERS = {
@@ -126,7 +127,7 @@ class Journal:
             if odometry and odometry[-1][1] == orphan:
                 odometry.pop()
                 _drop_last_line(self.log_dir / ODOMETRY)
-        qc = _rows(self.live_dir / QC, QC_COLUMNS)
+        qc = _rows(self.live_dir / QC, QC_COLUMNS[:-1])  # a journal from before the passed column reads too
         while len(qc) > len(shots):
             qc.pop()
             _drop_last_line(self.live_dir / QC)

@@ -546,6 +546,7 @@ class LiveRun:
         self.logged_shots[station] = self.logged_shots.get(station, 0) + 1
         sig = self.live._sigmas(z, None)
         qc = [test.testable, _fmt(test.statistic), _fmt(test.p_value), *(_fmt(w) for w in test.w), flagged, attempts]
+        qc.append(test.passed)  # not `not flagged`: a shot the agreement cleared failed its test, unflagged
         self.journal.shot(station, target, z, sig, qc)
         message = {
             "answer": "shot",
@@ -662,11 +663,14 @@ def _innovation_from_qc(qc: list[str] | None) -> Innovation:
     def num(s: str) -> float:
         return float(s) if s else math.nan
 
+    # the test's own verdict (column passed); a journal from before it: a failed test was flagged, except
+    # a shot the stop's agreement cleared (read back as passed then)
+    passed = qc[10] == "True" if len(qc) > 10 and qc[10] else not (qc[2] == "True" and qc[8] == "True")
     return Innovation(
         testable=qc[2] == "True",
         statistic=num(qc[3]),
         p_value=num(qc[4]),
-        passed=not (qc[2] == "True" and qc[8] == "True"),
+        passed=passed,
         w=(num(qc[5]), num(qc[6]), num(qc[7])),
     )
 
