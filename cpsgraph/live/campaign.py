@@ -563,8 +563,10 @@ class LiveCampaign:
         graph.add(odometry)
         graph.add(factors.level_pin_factor(ks))
         held = [previous]
-        for record in self.shots:
-            if record.station == station and record.tied and record.factor_index >= 0:
+        for record in reversed(self.shots):  # the stop's shots are the last ones (not O(campaign) per shot)
+            if record.station != station:
+                break
+            if record.tied and record.factor_index >= 0:
                 graph.add(self.isam.getFactorsUnsafe().at(record.factor_index))
                 held.append(self.keys[record.target])
         kt = self.keys[target]
