@@ -314,11 +314,13 @@ def solve(
     )
     adjustment = solution.adjustment
     assert adjustment is not None
-    solution.keep_marginals()  # estimates.csv's sigmas from the same elimination (no second factorisation)
-    if figures is not None:  # drawn there while the relative precision and the files are computed here
-        from cpsgraph.io.report import figures_of
+    if figures is not None:  # drawn there while the marginals, the relative precision and the files are computed here
+        from cpsgraph.io.report import histogram_figure, plan_of
 
-        figures.submit(figures_of(solution, adjustment))
+        figures.submit_histogram(histogram_figure(adjustment))
+    solution.keep_marginals()  # estimates.csv's sigmas from the same elimination (no second factorisation)
+    if figures is not None:
+        figures.submit_plan(plan_of(solution, adjustment))
     relative = solution.relative_precision(named_pairs, allowed)
     adjustment.linear = None  # its last user: the elimination freed before the outputs (peak memory)
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))

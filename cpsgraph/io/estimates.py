@@ -11,8 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cpsgraph.geometry import FloatArray
-from cpsgraph.io.atomic import atomic_output_dir, atomic_write_json, atomic_write_rows
-from cpsgraph.io.formats import write_tum
+from cpsgraph.io.atomic import atomic_output_dir, atomic_write_columns, atomic_write_json, atomic_write_rows
 
 if TYPE_CHECKING:
     from cpsgraph.estimation.quality import Adjustment
@@ -75,10 +74,44 @@ def estimate_rows(solution: Solution) -> list[list[object]]:
     return rows
 
 
+def _sigmas(covariances: list[FloatArray], width: int) -> FloatArray:
+    """(n, width) square roots of the covariances' diagonals, negatives clipped to 0 (as per row)."""
+    if not covariances:
+        return np.zeros((0, width))
+    return np.sqrt(np.clip(np.array([np.diag(C) for C in covariances]).reshape(-1, width), 0.0, None))
+
+
+def estimate_columns(solution: Solution) -> list[object]:
+    """:func:`estimate_rows` column by column (the same cells: the stops' rows, then the points'):
+    the sigmas one array each, the rest one list each (a stop's yaw, roll and pitch, a point's blank)."""
+    stations, points = solution.stations, solution.points
+    blank = [""] * len(points)
+    xyz = np.array([solution.position(n) for n in stations + points], dtype=float).reshape(-1, 3)
+    ypr = [solution.pose(n).rotation().ypr() for n in stations]
+    station_sigmas = _sigmas([solution.covariance(n) for n in stations], 4)
+    point_sigmas = _sigmas([solution.covariance(n) for n in points], 3)
+    sigmas = np.vstack([station_sigmas[:, :3], point_sigmas])
+    columns: list[object] = [
+        stations + points,
+        ["station"] * len(stations) + ["point"] * len(points),
+        *xyz.T,
+        [solution.yaw(n) for n in stations] + blank,
+        *sigmas[:, :3].T,
+        [*station_sigmas[:, 3].tolist(), *blank],
+        [float(v[2]) for v in ypr] + blank,
+        [float(v[1]) for v in ypr] + blank,
+    ]
+    if getattr(solution, "budget", None) is not None:
+        consider = [_consider_sigmas(solution, n) for n in stations + points]
+        columns += [[row[j] for row in consider] for j in range(len(CONSIDER_COLUMNS))]
+    return columns
+
+
 def write_estimates(solution: Solution, path: str | os.PathLike[str]) -> None:
-    """estimates.csv; a NaN or infinite estimate or sigma is refused (naming its row and column)."""
+    """estimates.csv; a NaN or infinite estimate or sigma is refused (naming its row and column).
+    Written column by column (:func:`estimate_columns`; 1.7 s of a 20 000-cycle solve row by row)."""
     columns = ESTIMATE_COLUMNS + (CONSIDER_COLUMNS if getattr(solution, "budget", None) is not None else [])
-    atomic_write_rows(path, columns, estimate_rows(solution))
+    atomic_write_columns(path, columns, estimate_columns(solution))
 
 
 def solution_summary(
@@ -153,6 +186,7 @@ def _write_solution(
     relative: RelativePrecisions | None,
     figures: FigureWorker | None,
 ) -> Path:
+    from cpsgraph.io.formats import write_tum  # scipy's rotations (0.1 s to import): paid while the figures draw
     from cpsgraph.io.report import figures_of, write_observations, write_report
 
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as scratch:

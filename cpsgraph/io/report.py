@@ -240,8 +240,12 @@ def histogram_figure(adjustment: Adjustment) -> HistogramFigure:
 
 def figures_of(solution: Solution, adjustment: Adjustment) -> tuple[PlanFigure, HistogramFigure]:
     """The report's two figures as data (:mod:`cpsgraph.io.report_worker` draws them beside the rest)."""
-    plan = plan_figure(solution, ellipses(solution), _flagged_shots(adjustment))
-    return plan, histogram_figure(adjustment)
+    return plan_of(solution, adjustment), histogram_figure(adjustment)
+
+
+def plan_of(solution: Solution, adjustment: Adjustment) -> PlanFigure:
+    """The plan's data: :func:`plan_figure` with the solution's ellipses and the flagged shots."""
+    return plan_figure(solution, ellipses(solution), _flagged_shots(adjustment))
 
 
 def _flagged_shots(adjustment: Adjustment) -> set[int]:

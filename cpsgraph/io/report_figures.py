@@ -224,7 +224,16 @@ def histogram_png(histogram: HistogramFigure) -> str:
 
 def render(plan: PlanFigure, histogram: HistogramFigure) -> tuple[str, str]:
     """Both figures (base64 PNGs): the plan's and the histogram's."""
-    return plan_png(plan), histogram_png(histogram)
+    return draw(plan), draw(histogram)
+
+
+def draw(figure: PlanFigure | HistogramFigure) -> str:
+    """One figure's base64 PNG: :func:`plan_png` or :func:`histogram_png` by its data's type."""
+    if isinstance(figure, PlanFigure):
+        return plan_png(figure)
+    if isinstance(figure, HistogramFigure):
+        return histogram_png(figure)
+    raise TypeError(f"no figure is drawn from a {type(figure).__name__}")
 
 
 def warm_up() -> None:

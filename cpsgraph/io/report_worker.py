@@ -4,7 +4,8 @@ Measured on a 1000-cycle chain (load ~1): matplotlib's import 0.4 s, the plan 0.
 histogram 0.2 s, all on the command's critical path when drawn in line.  The worker is forked early
 (:meth:`FigureWorker.start`, after the log is read): it imports matplotlib while this process solves,
 then draws the figures from plain data (:mod:`cpsgraph.io.report_figures`) while this process writes
-estimates.csv, observations.csv and the report's text.  The machine's second core does it.
+estimates.csv, observations.csv and the report's text: the histogram as soon as the adjustment is
+known, the plan once the marginals give its ellipses.  The machine's second core does it.
 
 The outputs stay atomic and all-or-nothing: the worker only returns the PNGs; report.html is written
 here, inside the command's scratch folder, after them.  A worker that fails or dies is the command's
@@ -33,6 +34,7 @@ class FigureWorker:
         self.pid: int | None = pid
         self._to_child, self._from_child = to_child, from_child
         self._sender: threading.Thread | None = None
+        self._histogram_sent = self._plan_sent = False
 
     @classmethod
     def start(cls) -> FigureWorker | None:
@@ -51,24 +53,50 @@ class FigureWorker:
         return cls(pid, os.fdopen(task_write, "wb"), os.fdopen(result_read, "rb"))
 
     def submit(self, figures: tuple[Any, Any]) -> None:
-        """Hand the worker the figures' data (:func:`cpsgraph.io.report.figures_of`).  Sent from a
-        thread: the pipe holds 64 kB and a large network's data is megabytes, which a worker still
-        importing would make this process wait for."""
-        payload = pickle.dumps(figures, protocol=pickle.HIGHEST_PROTOCOL)
+        """Hand the worker the figures' data (:func:`cpsgraph.io.report.figures_of`): the histogram
+        (unless :meth:`submit_histogram` sent it already), then the plan."""
+        plan, histogram = figures
+        if not self._histogram_sent:
+            self.submit_histogram(histogram)
+        self.submit_plan(plan)
+
+    def submit_histogram(self, histogram: Any) -> None:
+        """The histogram's data (:func:`cpsgraph.io.report.histogram_figure`), which the adjustment
+        alone gives: the worker draws it while this process computes the plan's ellipses (the
+        marginals, 0.06-1.3 s from 1000 to 20 000 cycles), then the plan."""
+        self._histogram_sent = True
+        self._send(histogram, last=False)
+
+    def submit_plan(self, plan: Any) -> None:
+        """The plan's data (:func:`cpsgraph.io.report.plan_figure`), after the histogram's."""
+        if not self._histogram_sent:
+            raise ValueError("the histogram's data go to the worker first")
+        self._plan_sent = True
+        self._send(plan, last=True)
+
+    def _send(self, figure: Any, last: bool) -> None:
+        """Sent from a thread, in order: the pipe holds 64 kB and a large network's data is megabytes,
+        which a worker still importing would make this process wait for."""
+        payload = pickle.dumps(figure, protocol=pickle.HIGHEST_PROTOCOL)
+        previous = self._sender
 
         def send() -> None:
+            if previous is not None:
+                previous.join()
             with contextlib.suppress(OSError):  # a dead worker: result() says so
                 self._to_child.write(payload)
-            with contextlib.suppress(OSError):
-                self._to_child.close()
+                self._to_child.flush()
+            if last:
+                with contextlib.suppress(OSError):
+                    self._to_child.close()
 
         self._sender = threading.Thread(target=send, name="report figures", daemon=True)
         self._sender.start()
 
     @property
     def submitted(self) -> bool:
-        """True once :meth:`submit` has handed the figures' data over."""
-        return self._sender is not None
+        """True once :meth:`submit` (or :meth:`submit_plan`) has handed the figures' data over."""
+        return self._plan_sent
 
     def result(self) -> tuple[str, str]:
         """The plan's and the histogram's base64 PNGs; an OutputError (one line) if the worker failed."""
@@ -119,12 +147,13 @@ def _serve(task_fd: int, result_fd: int) -> None:
     _close_other_descriptors(task_fd, result_fd)
     answer: tuple[str, object]
     try:
-        from cpsgraph.io.report_figures import render, warm_up
+        from cpsgraph.io import report_figures
 
-        warm_up()
+        report_figures.warm_up()
         with os.fdopen(task_fd, "rb") as tasks:
-            plan, histogram = pickle.load(tasks)
-        answer = ("ok", render(plan, histogram))
+            histogram = report_figures.draw(pickle.load(tasks))  # drawn while the plan's data are computed
+            plan = report_figures.draw(pickle.load(tasks))
+        answer = ("ok", (plan, histogram))
     except EOFError:  # the command ended (an error) before asking
         os._exit(0)
     except BaseException as exc:  # noqa: BLE001 (any failure is the command's, in one line)
