@@ -54,7 +54,7 @@ def test_a_failing_worker_is_one_line(network, monkeypatch: pytest.MonkeyPatch) 
     def broken(*_: object) -> None:
         raise RuntimeError("no font\nsecond line")
 
-    monkeypatch.setattr(report_figures, "render", broken)  # before the fork: the child has it
+    monkeypatch.setattr(report_figures, "draw", broken)  # before the fork: the child has it
     worker = _started()
     worker.submit(report.figures_of(solution, adjustment))
     with pytest.raises(OutputError) as raised:
@@ -83,7 +83,7 @@ def test_cpsgraph_solve_with_a_failing_worker_writes_nothing(
     network, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:  # noqa: ANN001
     log_dir, _, _ = network
-    monkeypatch.setattr(report_figures, "render", lambda *_: 1 / 0)
+    monkeypatch.setattr(report_figures, "draw", lambda *_: 1 / 0)
     out = tmp_path / "out"
     assert run_cli("solve", str(log_dir), "--out", str(out)) == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
