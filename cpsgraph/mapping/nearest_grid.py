@@ -28,6 +28,7 @@ Cells are computed on first use (the hall's 24 scans touch ~5 % of the cells of 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -68,6 +69,7 @@ class NearestTriangleGrid:
         self._upper_bound = upper_bound
         self._affine = _edge_and_plane_functions(corners)
         self._box_lo, self._box_hi = corners.min(axis=1), corners.max(axis=1)
+        self._lock = threading.Lock()  # cells are added on first use: one caller at a time
         lo, hi = corners.reshape(-1, 3).min(axis=0) - self.PAD_M, corners.reshape(-1, 3).max(axis=0) + self.PAD_M
         cell_m = max(self.CELL_M, float(np.cbrt(np.prod(hi - lo) / self.MAX_CELLS)) * 1.01)
         self.cell_m, self._lo = cell_m, lo
@@ -87,6 +89,13 @@ class NearestTriangleGrid:
         ids = np.full(len(centred_xyz), -1, np.int64)
         if gap_m > self.gap_m:  # the lists do not prove so large a gap: Open3D for all
             return ids
+        with self._lock:
+            self._certified(centred_xyz, margin_m, slack_m, gap_m, ids)
+        return ids
+
+    def _certified(
+        self, centred_xyz: FloatArray, margin_m: float, slack_m: float, gap_m: float, ids: np.ndarray
+    ) -> None:
         cell = self._cells(centred_xyz)
         points = np.flatnonzero(cell >= 0)
         rows = self._row[cell[points]]
@@ -105,7 +114,6 @@ class NearestTriangleGrid:
         ids[points[sure]] = single[sure]
         some = np.flatnonzero((single < 0) & (self._count[rows] <= self.MAX_CANDIDATES))
         ids[points[some]] = self._certify(centred_xyz[points[some]], rows[some], margin_m, slack_m, gap_m)
-        return ids
 
     def _cells(self, centred_xyz: FloatArray) -> np.ndarray:
         """Linear cell index of each point, -1 outside the grid."""
