@@ -4,9 +4,15 @@ Runs the command in this process with its main stages wrapped (the wrappers only
 and prints each stage's start and end (seconds since this process started), its wall and its CPU
 time, in the command's process (P) and in its figure worker (W).  Under load compare the CPU
 columns: the wall clock is the neighbours'.  The worker's stages are written by the child itself
-(it is forked, so it inherits the wrappers).
+(it is forked, so it inherits the wrappers).  The stages' modules are imported before the command
+starts (to wrap them), so the command's own imports are the gap printed before its first stage.
 
     python benchmarks/solve_timeline.py LOG OUT [solve options...]
+
+The bench's 1000-cycle log (``bench_cli.py``'s campaign), made once beforehand:
+
+    python -c "import sys; sys.path.insert(0, 'benchmarks'); from bench_solve import campaign_for; \
+from cpsgraph import write_log; write_log(campaign_for(1000).log, 'log1000')"
 """
 
 from __future__ import annotations
@@ -76,7 +82,7 @@ def install(marks: list, child_file: str) -> None:
 
 def main() -> None:
     if len(sys.argv) < 3:
-        sys.exit(__doc__.strip().splitlines()[-1].strip())
+        sys.exit("usage: python benchmarks/solve_timeline.py LOG OUT [solve options...]")
     import cpsgraph.cli as cli
 
     imported = time.perf_counter() - START
