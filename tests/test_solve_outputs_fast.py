@@ -109,3 +109,16 @@ def test_solve_imports_scipys_rotations_only_after_the_figures_are_handed_over(t
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False"]
+
+
+def test_integer_cells_by_columns_are_the_bytes_written_by_rows(tmp_path: Path) -> None:
+    """An int (observations.csv's row numbers) goes straight to the writer: the same text as the row
+    writer's, beside a bool, a NumPy integer, a float and a formula-like name."""
+    from cpsgraph.io.atomic import atomic_write_columns
+
+    header = ["row", "flag", "count", "value", "name"]
+    columns = [[2, 10**20, -7], [True, False, True], list(np.arange(3)), [0.1, 1e-300, -2.5], ["a", "=b", "-1.5"]]
+    atomic_write_columns(tmp_path / "columns.csv", header, columns)
+    atomic_write_rows(tmp_path / "rows.csv", header, [list(row) for row in zip(*columns, strict=True)])
+    assert (tmp_path / "columns.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+    assert (tmp_path / "columns.csv").read_text().splitlines()[2] == "100000000000000000000,False,1,1e-300,'=b"

@@ -333,7 +333,9 @@ def _checked_column(path: str | os.PathLike[str], column: str, values: object, b
             if cell is None:
                 cell = seen[value] = _checked_cell(path, column, i, value)
             cells.append(cell)
-        elif type(value) is float and math.isfinite(value):
+        elif (type(value) is float and math.isfinite(value)) or type(value) is int:
+            # as _checked_cell returns them (an int: observations.csv's row numbers, 60 000 cells and
+            # 0.19 s through _checked_cell at 5000 cycles)
             cells.append(value)
         else:
             cells.append(_checked_cell(path, column, i, value))
