@@ -711,6 +711,7 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
     with_parts = _measured_parts(log)
     for entry in with_parts:
         header = header + [entry.log_column, entry.sigma_column]
+    part_columns = [(entry.values(log).tolist(), entry.sigmas(log).tolist()) for entry in with_parts]
     with_turns = _has_turns(log)
     if with_turns:
         header = header + SHOT_TURN_COLUMNS
@@ -725,9 +726,8 @@ def _shot_table(log: CampaignLog) -> tuple[list[str], list[list[object]]]:
         ]
         if with_heights:
             row.append(_fmt(heights[i]))
-        for entry in with_parts:
-            value, sigma = log.shot_parts[entry.name][i]
-            row += [_fmt(value), _fmt(sigma) if kinds.is_measured(value) else ""]
+        for values, sigmas in part_columns:
+            row += [_fmt(values[i]), _fmt(sigmas[i]) if kinds.is_measured(values[i]) else ""]
         if with_turns:
             turned = log.shot_prism_turned[i]
             row.append("" if math.isnan(turned) else str(int(turned)))

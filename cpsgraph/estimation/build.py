@@ -360,9 +360,9 @@ def _add_general(built: BuiltGraph, shot_factors: dict[int, gtsam.NonlinearFacto
             else:  # a shot of parts only: its first part's factor is the shot's
                 graph.add(_part_factor(built, i, own[0]))
                 own = own[1:]
-            for entry in own:
+            for part in own:
                 factor_ids.append(graph.size())
-                graph.add(_part_factor(built, i, entry))
+                graph.add(_part_factor(built, i, part))
         built.updates.append((factor_ids, new_names))
     if built.log.ties:
         _add_ties(built, adder)
@@ -391,23 +391,30 @@ def _add_ties(built: BuiltGraph, adder: _Adder) -> None:
     built.updates.append((factor_ids, new_names))
 
 
-def _measured_parts(log: CampaignLog) -> dict[int, list[kinds.Kind]]:
-    """Shot -> the part kinds it measured (registry order), for the shots that measured any."""
-    out: dict[int, list[kinds.Kind]] = {}
+# A part a shot measured: its kind, its model's factor maker, its value and its sigma.
+_Part = tuple[kinds.Kind, Callable[..., gtsam.NonlinearFactor], float, float]
+
+
+def _measured_parts(log: CampaignLog) -> dict[int, list[_Part]]:
+    """Shot -> the parts it measured (registry order), for the shots that measured any (the values as
+    Python floats, read once: read shot by shot, build_graph took 0.134 s instead of 0.122 s at 6000
+    shots with horizontal distances, CPU)."""
+    out: dict[int, list[_Part]] = {}
     for entry in kinds.parts():
-        if entry.name in log.shot_parts:
-            for i in np.flatnonzero(kinds.measured(entry.values(log))).tolist():
-                out.setdefault(i, []).append(entry)
+        if entry.name not in log.shot_parts:
+            continue
+        make = estimation_kinds.part_model(entry).factor
+        values, sigmas = entry.values(log), entry.sigmas(log)
+        for i in np.flatnonzero(kinds.measured(values)).tolist():
+            out.setdefault(i, []).append((entry, make, float(values[i]), float(sigmas[i])))
     return {i: out[i] for i in sorted(out)}
 
 
-def _part_factor(built: BuiltGraph, i: int, entry: kinds.Kind) -> gtsam.NonlinearFactor:
-    """Shot ``i``'s part ``entry`` (its model's factor), recorded in ``part_factor_index``."""
-    log = built.log
+def _part_factor(built: BuiltGraph, i: int, part: _Part) -> gtsam.NonlinearFactor:
+    """Shot ``i``'s part (its model's factor), recorded in ``part_factor_index``."""
+    entry, make, value, sigma = part
     built.part_factor_index[(i, entry.index)] = built.graph.size()
-    station, end = built.keys[log.shot_station[i]], built.keys[built.shot_end[i]]
-    value, sigma = log.shot_parts[entry.name][i]
-    return estimation_kinds.part_model(entry).factor(station, end, float(value), float(sigma))
+    return make(built.keys[built.log.shot_station[i]], built.keys[built.shot_end[i]], value, sigma)
 
 
 def _add_extra_factors(built: BuiltGraph, extra_factors: list[ExtraFactor]) -> None:
