@@ -145,11 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", nargs="*", default=SCENES)
     parser.add_argument("--legs", nargs="+", choices=("duration", "sigma"), default=["duration", "sigma"])
     args = parser.parse_args(argv)
-    table: dict[str, dict] = {}
+    # The rows of scenes and legs not run now are kept (a leg per scene fits a short CPU slot).
+    table: dict[str, dict] = json.loads(args.out.read_text()) if args.out.exists() else {}
     for name in args.scenes:
         scene, hand_path, plan_config = scene_inputs(name, args.runs)
         hand = hand_made_figures(hand_path)
-        row: dict = {"hand_made": hand}
+        row: dict = dict(table.get(name, {}), hand_made=hand)
         floor = hand["coverage_fraction"]
         # leg -> (the budget given, the row's key, the ratio to the hand-made campaign: (figure, hand-made figure))
         legs = {

@@ -103,9 +103,13 @@ def hold_schedule(
                 want = n_cycles
             spans = [want, *range(min(want, k + hold), k, -1)]
             others = [w for i, w in enumerate(where) if i != j and w is not None and ends[i] > k]
+            # Children moving together (not staggered) are there to save steps, not to be backsights: the cell
+            # nearest where the child stands (at the objective's shortest child range or more), not the farthest.
+            near = None if stagger else (stops_xy[k] if where[j] is None else where[j])
             pick = None
             for e in dict.fromkeys(spans):
-                pick = _best_cell(stops_xy[k : e + 1], seen[k : e + 1], cells_xy, others, reach)
+                span = (stops_xy[k : e + 1], seen[k : e + 1])
+                pick = _best_cell(*span, cells_xy, others, reach, near, config.objective.min_child_range_m)
                 if pick is not None:
                     break
             if pick is None:
@@ -117,12 +121,24 @@ def hold_schedule(
 
 
 def _best_cell(
-    span_xy: FloatArray, span_seen: np.ndarray, cells_xy: FloatArray, others: list[FloatArray], reach_m: float
+    span_xy: FloatArray,
+    span_seen: np.ndarray,
+    cells_xy: FloatArray,
+    others: list[FloatArray],
+    reach_m: float,
+    near: FloatArray | None = None,
+    min_range_m: float = 0.0,
 ) -> int | None:
+    """The cell every stop of the span sees: the one whose shortest shot is longest, or with ``near`` the one
+    nearest it among those at ``min_range_m`` or more from every stop of the span (any, where none is)."""
     d = np.linalg.norm(cells_xy[None, :, :] - span_xy[:, None, :], axis=2)  # (span, M)
     ok = span_seen.all(axis=0) & (d.max(axis=0) <= reach_m) & (d.min(axis=0) >= MIN_SEPARATION_M)
     for w in others:
         ok &= np.linalg.norm(cells_xy - w, axis=1) >= MIN_SEPARATION_M
     if not ok.any():
         return None
-    return int(np.argmax(np.where(ok, d.min(axis=0), -np.inf)))
+    if near is None:
+        return int(np.argmax(np.where(ok, d.min(axis=0), -np.inf)))
+    ranged = ok & (d.min(axis=0) >= min_range_m)
+    pool = ranged if ranged.any() else ok
+    return int(np.argmin(np.where(pool, np.linalg.norm(cells_xy - near, axis=1), np.inf)))
