@@ -122,3 +122,38 @@ def test_integer_cells_by_columns_are_the_bytes_written_by_rows(tmp_path: Path) 
     atomic_write_rows(tmp_path / "rows.csv", header, [list(row) for row in zip(*columns, strict=True)])
     assert (tmp_path / "columns.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
     assert (tmp_path / "columns.csv").read_text().splitlines()[2] == "100000000000000000000,False,1,1e-300,'=b"
+
+
+def test_the_marginals_checked_at_once_flag_what_one_by_one_flagged(plain) -> None:  # noqa: ANN001
+    """A marginal with a NaN or infinite entry or a negative variance is refused (its name in one
+    line) when it is asked for, as when each was checked on its own; a negative covariance is not."""
+    from cpsgraph.errors import GraphError
+    from cpsgraph.estimation import adjusted
+
+    def blocks(width: int, n: int) -> np.ndarray:
+        return np.repeat(np.eye(width)[None], n, axis=0)
+
+    point, pose = blocks(3, 4), blocks(6, 3)
+    point[0, 1, 1] = -1e-30  # a negative variance
+    point[1, 0, 2] = point[1, 2, 0] = -0.5  # a negative covariance: allowed
+    point[2, 2, 0] = np.inf
+    pose[1, 4, 5] = np.nan
+
+    class Normal:  # the two members _tangent_marginals reads
+        columns = {k: list(range(3)) for k in (10, 11, 12, 13)} | {k: list(range(6)) for k in (20, 21, 22)}
+
+        def joints(self, key_lists: list[list[int]], widths: tuple[int, ...]) -> np.ndarray:
+            return point if widths == (3,) else pose
+
+    tangent, invalid = adjusted._tangent_marginals(Normal())  # noqa: SLF001
+    one_by_one = {k for k, S in tangent.items() if not (np.all(np.isfinite(S)) and np.all(np.diag(S) >= 0.0))}
+    assert invalid == one_by_one == {10, 12, 21}
+    name = plain.stations[2]
+    key = plain._key(name)  # noqa: SLF001
+    saved = plain._tangent_invalid, plain._covariance_cache.pop(name)  # noqa: SLF001
+    plain._tangent_invalid = frozenset({key})  # noqa: SLF001
+    try:
+        with pytest.raises(GraphError, match=f"^marginal covariance of {name} is not finite and non-negative$"):
+            plain.covariance(name)
+    finally:
+        plain._tangent_invalid, plain._covariance_cache[name] = saved  # noqa: SLF001

@@ -59,6 +59,7 @@ class AdjustedSolution(Solution):
     # shots by the M-estimator, the adjustment's does not).
     marginals_from_adjustment: bool = False
     _tangent: dict[int, FloatArray] | None = field(default=None, repr=False, compare=False)
+    _tangent_invalid: frozenset[int] = field(default=frozenset(), repr=False, compare=False)
 
     def consider_covariance(self, name: str) -> FloatArray:
         """World-frame consider covariance (white marginal + the budget's systematic part; as
@@ -73,13 +74,12 @@ class AdjustedSolution(Solution):
         linear = self.adjustment.linear if self.adjustment is not None else None
         if self._tangent is None and self.marginals_from_adjustment and linear is not None:
             if linear.values is self.values:
-                self._tangent = _tangent_marginals(linear.normal)
+                self._tangent, self._tangent_invalid = _tangent_marginals(linear.normal)
         if self._tangent is None or key not in self._tangent:
             return super()._marginal(key)
-        S = self._tangent[key]
-        if not (np.all(np.isfinite(S)) and np.all(np.diag(S) >= 0.0)):
+        if key in self._tangent_invalid:
             raise GraphError(f"marginal covariance of {self._name_of(key)} is not finite and non-negative")
-        return S
+        return self._tangent[key]
 
     def keep_marginals(self) -> None:
         """Every stop's and point's world covariance computed now (cached), so that the adjustment's
@@ -107,17 +107,22 @@ class AdjustedSolution(Solution):
         return relative_precision(self.built, self.values, listed, tolerance, probability, excluded, linear)
 
 
-def _tangent_marginals(normal: _Normal) -> dict[int, FloatArray]:
+def _tangent_marginals(normal: _Normal) -> tuple[dict[int, FloatArray], frozenset[int]]:
     """Every variable's tangent marginal from a :class:`~cpsgraph.estimation.quality._Normal`'s
-    selected inversion, variables of one width gathered at once."""
+    selected inversion, variables of one width gathered at once; and the variables whose marginal
+    is not finite or has a negative variance, checked at once too (one check per marginal was
+    0.14 s of 15 000 at 5000 cycles, under the profiler)."""
     by_width: dict[int, list[int]] = {}
     for key, columns in normal.columns.items():
         by_width.setdefault(len(columns), []).append(key)
     out: dict[int, FloatArray] = {}
+    invalid: set[int] = set()
     for width, keys in by_width.items():
         blocks = normal.joints([[k] for k in keys], (width,))
         out.update(zip(keys, blocks, strict=True))
-    return out
+        valid = np.isfinite(blocks).all(axis=(1, 2)) & (np.diagonal(blocks, axis1=1, axis2=2) >= 0.0).all(axis=1)
+        invalid.update(keys[i] for i in np.flatnonzero(~valid).tolist())
+    return out, frozenset(invalid)
 
 
 def _with(solution: Solution, **extra: object) -> AdjustedSolution:
