@@ -704,17 +704,23 @@ def agreement_residuals(
 
 def _joint_prior(joint: gtsam.JointMarginal, keys: list[int], values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
     """A Gaussian prior N(values, joint marginal) on ``keys`` (each in its tangent at ``values``), as
-    LinearContainerFactors: the information's Cholesky factor R (δᵀΛδ = |Rδ|²), one block row each."""
+    LinearContainerFactors: the whitening R = L⁻¹ of the marginal's Cholesky factor (δᵀP⁻¹δ = |Rδ|²),
+    one block row each."""
     P = np.block([[joint.at(a, b) for b in keys] for a in keys])
-    # held control (sigma 0) has a near-singular marginal: 1e-7 m keeps it whitened, held (as shots_agree)
-    R = np.linalg.cholesky(np.linalg.inv(P + (1e-7) ** 2 * np.eye(len(P)))).T  # upper: row i has keys i..n
+    P = 0.5 * (P + P.T)
+    # held control (sigma 0) and the level pins (1e-9 rad) make the marginal near-singular: 1e-7 m (rad)
+    # keeps them whitened, held (as shots_agree).  Not inv(P) then Cholesky: with variances from 1e-18 to
+    # 1e-2 that lost positive definiteness (measured: benchmarks/bench_live.py's campaign)
+    L = np.linalg.cholesky(P + (1e-7) ** 2 * np.eye(len(P)))
+    # |R δ|² = δᵀ P⁻¹ δ, R lower: block row i has keys 0..i (numpy: scipy's solve_triangular took 6 ms here)
+    R = np.tril(np.linalg.inv(L))
     sizes = [joint.at(k, k).shape[0] for k in keys]
     edges = np.concatenate([[0], np.cumsum(sizes)])
     out = gtsam.NonlinearFactorGraph()
     for i in range(len(keys)):
         rows = slice(edges[i], edges[i + 1])
         blocks = []
-        for j in range(i, len(keys)):
+        for j in range(i + 1):
             blocks += [keys[j], R[rows, edges[j] : edges[j + 1]]]
         unit = gtsam.noiseModel.Unit.Create(sizes[i])
         factor = gtsam.JacobianFactor(*blocks, np.zeros(sizes[i]), unit)
@@ -725,8 +731,8 @@ def _joint_prior(joint: gtsam.JointMarginal, keys: list[int], values: gtsam.Valu
 def _minimum(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
     """The least-squares error of ``graph`` at its minimum (Levenberg-Marquardt from ``values``)."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(1e-12)
+    params.setRelativeErrorTol(1e-10)  # the statistic to ~1e-9 of its χ² units
+    params.setAbsoluteErrorTol(1e-10)
     return float(graph.error(gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()))
 
 
