@@ -731,8 +731,11 @@ def _joint_prior(joint: gtsam.JointMarginal, keys: list[int], values: gtsam.Valu
 def _minimum(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
     """The least-squares error of ``graph`` at its minimum (Levenberg-Marquardt from ``values``)."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-10)  # the statistic to ~1e-9 of its χ² units
-    params.setAbsoluteErrorTol(1e-10)
+    # the statistic to ~1e-7 of itself.  At 1e-10, 10 km from the origin (bench_live's 1000 stops) the
+    # coordinates' float noise kept LM from meeting it: 100 iterations (its cap), 2.7 ms per call
+    params.setRelativeErrorTol(1e-7)
+    params.setAbsoluteErrorTol(1e-9)
+    params.setMaxIterations(30)
     return float(graph.error(gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()))
 
 
