@@ -29,6 +29,7 @@ def test_a_loose_sigma_target_is_met_by_children_holding_still_and_the_run_agree
     chosen = next(p for p in front["front"] if p["chosen"])
     assert chosen["children_hold_moves"] > 1
     assert summary["campaign_duration_s"] < plain["campaign_duration_s"]  # the shortest plain plan covering the floor
+    assert "&id" not in (tmp_path / "plan" / "plan.yaml").read_text()  # plain YAML a crew can read (no anchors)
     plan_yaml = read_yaml(tmp_path / "plan" / "plan.yaml")
     dance = plan_yaml["scenario"]["dance"]
     child_steps = [s["move"] for s in dance if "move" in s and "parent" not in s["move"]]

@@ -64,7 +64,7 @@ def held_experiment(
     dance: list[dict[str, Any]] = []
     for k, arrive in enumerate(arrivals):
         moving = [names[j] for j in movers[k]]
-        dance += [{"move": moving}, {"shoot": moving}] if moving else []
+        dance += [{"move": moving}, {"shoot": list(moving)}] if moving else []  # two lists: no YAML anchors
         dance += [{"move": [PARENT]}, dict(arrive)]
     scenario["dance"] = dance
     held = f"holding still {hold} parent moves" + ("" if stagger else ", together")
