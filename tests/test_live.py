@@ -384,24 +384,31 @@ class _Scripted:
         pass
 
 
-def _scripted_run(tmp_path: Path, campaign, script: dict, **live):  # noqa: ANN003
-    """The whole LiveRun (re-shooting on) of ``campaign``'s dance against a scripted instrument."""
+def _scripted_run(tmp_path: Path, campaign, script: dict, resume_at: int | None = None, **live):  # noqa: ANN003
+    """The whole LiveRun (re-shooting on) of ``campaign``'s dance against a scripted instrument;
+    ``resume_at``: the run stops after that many phases (closed, no ``end``: what a kill leaves) and a
+    ``--resume`` run continues with the robots' state (the simulated robots' resume events) and the rest."""
     from cpsgraph.live import LiveConfig
     from cpsgraph.live.run import LiveRun, RunConfig
-    from cpsgraph.sim.instrument_server import build_phases, write_control
+    from cpsgraph.sim.instrument_server import _resume_events, build_phases, write_control
 
-    events = [e for phase in build_phases(campaign, np.random.default_rng(0)) for e in phase.events]
-    for e in events:
+    phases = build_phases(campaign, np.random.default_rng(0))
+    for e in (e for phase in phases for e in phase.events):
         if e["event"] == "stop" and e["robot"] == "parent":
             e["roll_rad"], e["pitch_rad"] = campaign.log.station_tilt[e["stop"]]
+    cut = len(phases) if resume_at is None else resume_at
+    sessions = [[e for phase in phases[:cut] for e in phase.events]]
+    if resume_at is not None:
+        sessions.append(_resume_events(phases, cut) + [e for phase in phases[cut + 1 :] for e in phase.events])
     write_control(campaign, tmp_path / "camp")
     answers: list[dict] = []
     instrument = _Scripted(campaign, script)
     config = RunConfig(live=LiveConfig(**live), fsync=False, recording=False)
-    run = LiveRun(tmp_path / "camp", instrument, answers.append, config)
-    instrument.run = run
-    run.run([json.dumps(e) for e in events] + ['{"event": "end"}'])
-    run.close()
+    for n, events in enumerate(sessions):
+        run = LiveRun(tmp_path / "camp", instrument, answers.append, config, resume=n > 0)
+        instrument.run = run
+        run.run([json.dumps(e) for e in events] + (['{"event": "end"}'] if n == len(sessions) - 1 else []))
+        run.close()
     rejected = (tmp_path / "camp" / "live" / "rejected.csv").read_text().splitlines()[1:]
     return answers, read_log(tmp_path / "camp" / "log"), rejected, instrument
 
@@ -422,33 +429,47 @@ def _checked_stop(log) -> tuple[int, int]:
 
 
 def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
-    """Clean shots, a prediction that is off: the new stop's odometry heading is δ off (the smallest
-    δ in 5 mrad steps, 3-4 of its assumed sigmas, at which the stop's first shot passes its tests and the
-    second fails at α: found by replaying the log).  The second shot fails and re-measures failing
-    too (the same clean value: the prediction's error, not the shot's); the two shots agree with each other
-    (``LiveCampaign.shots_agree``), so both enter as measured: one re-shoot answer, of the second shot,
-    not two (the rule before this change implicated the first shot as well and re-shot it)."""
+    """Clean shots, a prediction that is off where the first shot cannot see it: the new stop's odometry
+    turned by φ about the stop's first target (position and heading together: the shot to it reads the
+    same; the smallest φ in 5 mrad steps at which the stop's second shot fails at α while the first
+    passes its tests, found by replaying the log).  A heading alone off is no longer such a case: the
+    iterated test sees it at the first shot as much as at the second (measured: never the second alone).
+    The second shot fails and re-measures failing too (the same clean value: the prediction's error,
+    not the shot's); the two shots agree with each other (``LiveCampaign.shots_agree``), so both enter
+    as measured: one re-shoot answer, of the second shot, not two (the rule before session 4
+    implicated the first shot as well and re-shot it)."""
     import dataclasses
 
     from scipy.stats import chi2
 
+    from cpsgraph.geometry import rot_z
     from cpsgraph.live.replay import replay_log
     from cpsgraph.live.run import sidak_alpha
 
     log = reference.log
     first, second = _checked_stop(log)
     station = log.shot_station[first]
+    centre = reference.p_world_point[log.shot_target[first]][:2]
 
-    def heading_off(delta: float):
-        odometry = [(a, b, f, left, d + delta if b == station else d) for a, b, f, left, d in log.odometry]
+    def turned(phi: float):
+        odometry = []
+        for a, b, f, left, d in log.odometry:
+            if b == station:  # the odometry's end point turned by phi about the first target (horizontal)
+                T0 = reference.T_world_station[a]
+                yaw0 = T0.rotation().yaw()
+                end = T0.translation()[:2] + rot_z(yaw0)[:2, :2] @ np.array([f, left])
+                moved = centre + rot_z(phi)[:2, :2] @ (end - centre)
+                f, left = rot_z(yaw0)[:2, :2].T @ (moved - T0.translation()[:2])
+                d += phi
+            odometry.append((a, b, float(f), float(left), d))
         return dataclasses.replace(log, odometry=odometry)
 
-    for delta in np.arange(0.005, 0.2, 0.005):
-        tests = replay_log(heading_off(delta))
+    for phi in np.arange(0.005, 0.3, 0.005):
+        tests = replay_log(turned(phi))
         if tests[second].test.statistic > chi2.ppf(0.99, 3):
             break
     assert tests[first].test.statistic < chi2.ppf(1 - sidak_alpha(0.01), 3)
-    campaign = dataclasses.replace(reference, log=heading_off(delta))
+    campaign = dataclasses.replace(reference, log=turned(phi))
     again = {(station, log.shot_target[second]): lambda n, run: log.shots_rae[second]}  # re-measured as clean
     answers, live_log, rejected, instrument = _scripted_run(tmp_path, campaign, again)
     reshoots = [a["target"] for a in answers if a["answer"] == "reshoot" and a["station"] == station]
@@ -458,13 +479,30 @@ def test_false_alarm_on_a_second_shot_is_one_reshoot(tmp_path, reference):
     assert not entered["innovation"]["passed"] and not entered["flagged"]  # failed twice, then vindicated
     assert entered["agreement"]["passed"] and entered["agreement"]["dof"] == 2
     # the stop's first two shots are the campaign's first redundancy: their agreement (scipy least
-    # squares, the stop free) is the running global test of the graph iSAM2 then holds (GTSAM's error)
+    # squares, the stop free) is the running global test of the graph iSAM2 then holds (GTSAM's error),
+    # which is taken at the estimate the stop's odometry factor still pulls: not below it, 0.1 % above here
     released = next(a for a in here if a["answer"] == "released")["global_test"]
     assert released["dof"] == 2 and released["global_test_passed"]
-    assert entered["agreement"]["statistic"] == pytest.approx(released["chi2"], rel=1e-3)
+    assert entered["agreement"]["statistic"] <= released["chi2"] * (1 + 1e-9)
+    assert entered["agreement"]["statistic"] == pytest.approx(released["chi2"], rel=3e-3)
     k = _row(live_log, station, log.shot_target[first])
     np.testing.assert_allclose(live_log.shots_rae[k], log.shots_rae[first], rtol=0, atol=1e-12)  # as measured
     assert instrument.count[(station, log.shot_target[first])] == 2  # the shot and its check, no re-shoot
+    # the cleared shot's QC is the same after --resume: its test failed, it entered unflagged (before,
+    # resume read it back as passed); the run stopped after the stop's phase, then resumed
+    from cpsgraph.sim.instrument_server import build_phases
+
+    def qc(run) -> dict:  # noqa: ANN001
+        return next(
+            v for v in run.live.verdicts()["shots"] if (v["station"], v["target"]) == (station, log.shot_target[second])
+        )
+
+    phase = next(i for i, p in enumerate(build_phases(campaign, np.random.default_rng(0))) if p.station == station)
+    resumed = _scripted_run(tmp_path / "resumed", campaign, again, resume_at=phase + 1)
+    assert [(a["answer"], a.get("target")) for a in resumed[0]].count(("end", None)) == 1
+    assert qc(resumed[3].run) == qc(instrument.run)
+    assert not qc(resumed[3].run)["passed"] and not qc(resumed[3].run)["flagged"]
+    assert qc(resumed[3].run)["statistic"] == entered["innovation"]["statistic"]
 
 
 def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference):
@@ -490,13 +528,16 @@ def test_blunder_on_a_first_shot_is_implicated_by_the_second(tmp_path, reference
         assert abs(wrap_angle(live_log.shots_rae[k, 1] - az)) < 1e-4
 
 
-def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
-    """``log/log.yaml`` ``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor
-    1.00009, convergence 2.1°): the live run reduces every shot and odometry leg to the grid as it
-    arrives (the control's yaw turned by the convergence), so its estimate equals `cpsgraph solve`'s
-    (reduce_to_crs, then the batch solve) of the journal to 0.1 mm; the same journal solved unreduced
-    is centimetres away (the reduction is seen).  Re-shooting off, the instrument answering simulate's
-    shots."""
+@pytest.mark.parametrize("named_in", ["log/log.yaml", "campaign.yaml, resumed"])
+def test_live_reduces_a_crs_as_solve_does(tmp_path, reference, named_in):
+    """``crs: EPSG:32633`` with the control at E 700 km, N 5500 km (scale factor 1.00009, convergence
+    2.1°), named in ``log/log.yaml`` or in ``campaign.yaml`` only (then the run is also stopped halfway,
+    without ``end``, and continued by ``--resume``: the replayed journal is reduced as it is read): the
+    live run reduces every shot and odometry leg to the grid as it arrives (the control's yaw turned by
+    the convergence), so its estimate equals `cpsgraph solve`'s (reduce_to_crs, then the batch solve)
+    of the journal to 0.1 mm; the same journal solved unreduced is centimetres away (the reduction is
+    seen), and the journal holds simulate's shots as measured.  Re-shooting off, the instrument answering
+    simulate's shots."""
     import dataclasses
 
     import gtsam
@@ -508,6 +549,15 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
     east_north = np.array([700_000.0, 5_500_000.0, 0.0])
     log = reference.log
     control = {n: dataclasses.replace(c, xyz_m=c.xyz_m + east_north) for n, c in log.control.items()}
+    # the simulated world's x, y are the grid's: a yaw counted from true north (the control's, as the
+    # CRS file says) is the world's minus the convergence.  Before, the fixture gave the world's yaw as
+    # the true-north one: the live run then aimed 2.1° off and ATR locked onto the wrong child (swaps
+    # that solve and live both absorbed alike)
+    _, grid = reduce_to_crs(dataclasses.replace(log, control=control), "EPSG:32633")
+    control = {
+        n: c if c.yaw_rad is None else dataclasses.replace(c, yaw_rad=c.yaw_rad - grid.convergence_rad)
+        for n, c in control.items()
+    }
     moved = gtsam.Pose3(gtsam.Rot3(), east_north)
     campaign = dataclasses.replace(
         reference,
@@ -516,13 +566,113 @@ def test_live_reduces_a_log_yaml_crs_as_solve_does(tmp_path, reference):
         p_world_point={n: p + east_north for n, p in reference.p_world_point.items()},
     )
     (tmp_path / "camp" / "log").mkdir(parents=True)
-    (tmp_path / "camp" / "log" / "log.yaml").write_text(yaml.safe_dump({"format_version": 1, "crs": "EPSG:32633"}))
-    answers, journal, _, _ = _scripted_run(tmp_path, campaign, {}, reshoot=False)
+    resume_at = None
+    if named_in == "log/log.yaml":
+        (tmp_path / "camp" / "log" / "log.yaml").write_text(yaml.safe_dump({"format_version": 1, "crs": "EPSG:32633"}))
+    else:
+        (tmp_path / "camp" / "campaign.yaml").write_text(yaml.safe_dump({"crs": "EPSG:32633"}))
+        resume_at = 12
+    answers, journal, _, _ = _scripted_run(tmp_path, campaign, {}, resume_at=resume_at, reshoot=False)
     assert answers[-1]["answer"] == "end"
+    measured = dict(zip(zip(log.shot_station, log.shot_target, strict=True), log.shots_rae, strict=True))
+    assert journal.n_shots == log.n_shots  # every shot once, as measured (nothing lost or doubled)
+    for s, t, z in zip(journal.shot_station, journal.shot_target, journal.shots_rae, strict=True):
+        np.testing.assert_allclose(z, measured[(s, t)], rtol=0, atol=1e-12)  # Hz/V round trip: 4e-16 rad
     stops = json.loads((tmp_path / "camp" / LIVE_JSON).read_text())["stops"]
-    grid_log, grid = reduce_to_crs(journal)
+    grid_log, grid = reduce_to_crs(journal, "EPSG:32633" if resume_at else "")
     assert grid is not None and abs(grid.scale_factor - 1.0) > 5e-5 and abs(grid.convergence_rad) > 0.03
     batch, unreduced = solve(grid_log, method="batch"), solve(journal, method="batch")
     worst = max(np.linalg.norm(batch.position(n) - stops[n]["xyz_m"]) for n in journal.stations)
     assert worst < 1e-4
     assert max(np.linalg.norm(unreduced.position(n) - stops[n]["xyz_m"]) for n in journal.stations) > 1e-2
+
+
+def _live_before(log, n: int):
+    """A LiveCampaign fed the log's first n shots as replay_log feeds them (the stop of shot n not released)."""
+    from cpsgraph.live import LiveCampaign
+
+    live = LiveCampaign(log.control)
+    odometry = {b: (a, f, left, d) for a, b, f, left, d in log.odometry}
+    for i in range(n + 1):
+        s = log.shot_station[i]
+        if i == 0 or s != log.shot_station[i - 1]:
+            if i > 0:
+                live.release_stop(log.shot_station[i - 1])
+            live.add_attitude(s, *log.station_tilt[s])
+            if s in odometry:
+                live.add_odometry(odometry[s][0], s, *odometry[s][1:])
+        if i < n:
+            live.add_shot(s, log.shot_target[i], log.shots_rae[i], log.shot_sigmas_rae[i])
+    return live
+
+
+@pytest.mark.parametrize("sigmas_off", [0.0, 1.5, 3.0])
+def test_second_shot_statistic_is_the_batch_increment(reference, sigmas_off):
+    """A new stop's second shot (odometry + the first shot predict it): its statistic is the shot's χ²
+    increment of the whole graph, 2 × (error with the shot − without it), each Levenberg-Marquardt to
+    convergence on every factor iSAM2 holds (GTSAM batch: the independent reference), with the stop's
+    odometry heading ``sigmas_off`` of its assumed sigma off.  The linear vᵀS⁻¹v of the old rule read
+    (measured) 2.90 / 5.53 / 11.25 against the increment's 2.74 / 4.23 / 6.98: the 0.02 rad heading bends
+    the stop's posterior about the first target (docs/live.md); over 200 clean campaigns it put 1.43 %
+    of second shots above the 1 % critical value."""
+    import dataclasses
+
+    import gtsam
+
+    from cpsgraph.estimation import factors
+
+    log = reference.log
+    first, second = _checked_stop(log)
+    station = log.shot_station[first]
+    _, _, forward, left, _ = next(o for o in log.odometry if o[1] == station)
+    sigma_yaw = 0.002 * math.hypot(forward, left) / 1.02  # OdometryPredictionConfig: rad per metre, slip removed
+    odometry = [(*o[:4], o[4] + sigmas_off * sigma_yaw if o[1] == station else o[4]) for o in log.odometry]
+    log = dataclasses.replace(log, odometry=odometry)
+    live = _live_before(log, second)
+    z, sig = log.shots_rae[second], log.shot_sigmas_rae[second]
+    test = live.test_shot(station, log.shot_target[second], z, sig)
+
+    graph = gtsam.NonlinearFactorGraph()
+    all_factors = live.isam.getFactorsUnsafe()
+    for i in range(all_factors.size()):
+        if all_factors.at(i) is not None:
+            graph.add(all_factors.at(i))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    without = graph.error(gtsam.LevenbergMarquardtOptimizer(graph, live.estimate_values, params).optimize())
+    graph.add(factors.level_shot_factor(live.keys[station], live.keys[log.shot_target[second]], z, sig))
+    with_shot = graph.error(gtsam.LevenbergMarquardtOptimizer(graph, live.estimate_values, params).optimize())
+    assert test.testable and live.placed_by_odometry(station)
+    # the local problem holds the previous stop and the targets by iSAM2's marginal: 0.3 % (measured)
+    assert test.statistic == pytest.approx(2.0 * (with_shot - without), rel=5e-3)
+
+
+def test_shots_agree_jacobian_is_the_numerical_derivative(reference):
+    """``shots_agree``'s hand-written Jacobian (scipy least_squares' ``jac``) equals central differences
+    of its residual at perturbed states of a real stop (two shots, correlated target priors)."""
+    from cpsgraph.live.campaign import agreement_residuals
+
+    log = reference.log
+    first, second = _checked_stop(log)
+    live = _live_before(log, first)
+    station = log.shot_station[first]
+    live.station_pose(station)
+    targets = [log.shot_target[first], log.shot_target[second]]
+    z = [log.shots_rae[first], log.shots_rae[second]]
+    sig = [log.shot_sigmas_rae[first], log.shot_sigmas_rae[second]]
+    p_hat = np.concatenate([live.position(t) for t in targets])
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6)) * 1e-3
+    L = np.linalg.cholesky(A @ A.T + 1e-6 * np.eye(6))
+    residual, jacobian = agreement_residuals(z, sig, L, p_hat)
+    xyz, yaw = live.station_pose(station)
+    for _ in range(3):
+        u = np.concatenate([xyz, [yaw], p_hat]) + rng.normal(size=10) * np.r_[[0.1] * 3, 0.02, [0.01] * 6]
+        numerical = np.empty((len(residual(u)), len(u)))
+        for j in range(len(u)):
+            h = np.zeros(len(u))
+            h[j] = 1e-6 if j != 3 else 1e-8
+            numerical[:, j] = (residual(u + h) - residual(u - h)) / (2 * h[j])
+        scale = np.abs(numerical).max(axis=1, keepdims=True)  # per residual row (sigmas differ by 1e5)
+        assert np.all(np.abs(jacobian(u) - numerical) <= 1e-5 * np.abs(numerical) + 1e-6 * scale)
