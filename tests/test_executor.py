@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -54,20 +52,10 @@ def _table(comparison: dict) -> dict:
     }
 
 
-def test_local_and_ray_give_identical_comparison_tables(tmp_path, monkeypatch):
-    pytest.importorskip("ray")
-    # Ray's session files and any home-folder state go to throwaway folders (short path: Ray's sockets).
-    monkeypatch.setenv("HOME", str(tmp_path))
-    ray_temp = tempfile.mkdtemp(prefix="cpsg-ray-", dir="/tmp")
-    monkeypatch.setenv("CPSGRAPH_RAY_TEMP_DIR", ray_temp)
-    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+def test_local_and_ray_give_identical_comparison_tables(tmp_path, private_ray):  # noqa: ANN001
     config = _small_compare(tmp_path)
     local = run_compare(config, tmp_path / "local", executor="local", progress=False)
-    try:
-        on_ray = run_compare(config, tmp_path / "ray", executor="ray", progress=False)
-    finally:
-        shutil.rmtree(ray_temp, ignore_errors=True)
+    on_ray = run_compare(config, tmp_path / "ray", executor="ray", progress=False)
     assert set(METRICS) - {"runtime_s"} <= set(_table(local)["cps"])
     assert _table(on_ray) == _table(local)
     trials_local = json.loads((tmp_path / "local" / "trials.json").read_text())

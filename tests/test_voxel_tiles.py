@@ -84,7 +84,7 @@ def test_any_executor_gives_the_same_map(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (an optional extra)")
-def test_ray_merges_the_tiles_identically(tmp_path: Path) -> None:
+def test_ray_merges_the_tiles_identically(tmp_path: Path, private_ray: str) -> None:
     from cpsgraph.studies.executor import tile_executor
 
     vmap = _mapped(_rooms(8), tmp_path / "tiles")
