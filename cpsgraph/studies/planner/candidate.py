@@ -160,10 +160,7 @@ def replay(
     """Replay the plan noise-free as ``cpsgraph run`` would: predicted (white) sigma, coverage, duration;
     ``done_scans`` (T_world_body of scans a restarted campaign took) count as covered too."""
     scenario, scanner = scenario_and_scanner(experiment, site)
-    campaign = simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
-    positions, yaws = campaign.truth_geometry()
-    last = campaign.parent_stops[-1]
-    C = sequential_information_covariances(campaign.log, positions, yaws)[last]
+    campaign = noise_free_campaign(scenario, site)
     coverage = CoverageAccumulator(*target_samples(site, config), config.target_spacing_m)
     noiseless = scanner.model_copy(update={"range_sigma_m": 0.0})
     rng = np.random.default_rng(0)
@@ -173,7 +170,7 @@ def replay(
         scan = simulate_scan(site.raycaster, T, noiseless, rng)
         coverage.add(scan_to_world(scan.points_scanner_xyz, T, scan.T_body_scanner))
     summary = {
-        "predicted_final_sigma_xy_m": float(np.sqrt(C[0, 0] + C[1, 1])),
+        "predicted_final_sigma_xy_m": white_sigma_xy_m(campaign),
         "coverage_fraction": coverage.fraction,
         "n_stops": len(campaign.parent_stops),
         "n_scans": len(campaign.scan_stations),
@@ -181,6 +178,18 @@ def replay(
         "campaign_duration_s": campaign_duration_s(campaign, config.robots.speed_m_s, scanner.scan_duration_s),
     }
     return campaign, coverage, summary
+
+
+def noise_free_campaign(scenario: Any, site: Site) -> SimulatedCampaign:  # a ScenarioConfig
+    """The scenario simulated without noise on the site's line of sight (every replay of a plan)."""
+    return simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
+
+
+def white_sigma_xy_m(campaign: SimulatedCampaign) -> float:
+    """The predicted (white) horizontal sigma of the campaign's last parent stop."""
+    positions, yaws = campaign.truth_geometry()
+    C = sequential_information_covariances(campaign.log, positions, yaws)[campaign.parent_stops[-1]]
+    return float(np.sqrt(C[0, 0] + C[1, 1]))
 
 
 def target_samples(site: Site, config: PlanConfig) -> tuple[FloatArray, FloatArray]:

@@ -20,8 +20,7 @@ import numpy as np
 
 from cpsgraph.geometry import FloatArray
 from cpsgraph.sim.error_sources import measurable
-from cpsgraph.sim.simulate import simulate
-from cpsgraph.studies.planner.candidate import scenario_and_scanner
+from cpsgraph.studies.planner.candidate import noise_free_campaign, scenario_and_scanner
 from cpsgraph.studies.planner.config import PlanConfig
 from cpsgraph.studies.planner.reliability import predicted_reliability
 from cpsgraph.studies.planner.site import Site
@@ -115,5 +114,4 @@ class LandmarkSites:
 def landmarks_redundancy(experiment: dict[str, Any], site: Site, config: PlanConfig) -> np.ndarray:
     """Every shot component's redundancy number of the experiment's noise-free replay (no scans)."""
     scenario, _ = scenario_and_scanner(dict(experiment, scene_file=str(site.source.resolve())), site)
-    campaign = simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
-    return predicted_reliability(campaign, config.method).redundancy
+    return predicted_reliability(noise_free_campaign(scenario, site), config.method).redundancy

@@ -16,11 +16,12 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
-import numpy as np
-
-from cpsgraph.estimation.analytic import sequential_information_covariances
-from cpsgraph.sim.simulate import simulate
-from cpsgraph.studies.planner.candidate import child_candidates, scenario_and_scanner
+from cpsgraph.studies.planner.candidate import (
+    child_candidates,
+    noise_free_campaign,
+    scenario_and_scanner,
+    white_sigma_xy_m,
+)
 from cpsgraph.studies.planner.config import PlanConfig
 from cpsgraph.studies.planner.duration import campaign_duration_s
 from cpsgraph.studies.planner.front import Candidate
@@ -48,13 +49,11 @@ def rescheduled(base: Candidate, experiment: dict[str, Any], site: Site, hold: i
     """The candidate with another dance of the same parent route, replayed noise-free: white σ and duration anew;
     the scans are the base's (the same stops, the same true poses), so is the coverage."""
     scenario, scanner = scenario_and_scanner(dict(experiment, scene_file=str(site.source.resolve())), site)
-    campaign = simulate(scenario.model_copy(update={"noise": False}), line_of_sight=site.raycaster.line_of_sight)
-    positions, yaws = campaign.truth_geometry()
-    C = sequential_information_covariances(campaign.log, positions, yaws)[campaign.parent_stops[-1]]
+    campaign = noise_free_campaign(scenario, site)
     speed = base.config.robots.speed_m_s
     summary = dict(
         base.summary,
-        predicted_final_sigma_xy_m=float(np.sqrt(C[0, 0] + C[1, 1])),
+        predicted_final_sigma_xy_m=white_sigma_xy_m(campaign),
         campaign_duration_s=campaign_duration_s(campaign, speed, scanner.scan_duration_s),
     )
     return replace(base, experiment=experiment, campaign=campaign, summary=summary, consider=None, hold=hold)
