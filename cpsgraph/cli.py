@@ -22,7 +22,7 @@ import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -37,6 +37,13 @@ stop_on_signals(program_only=True)  # before numpy, pydantic load (0.2 + 0.5 s):
 
 from cpsgraph.io.atomic import prepare_output  # noqa: E402
 from cpsgraph.studies.config import command_inputs  # noqa: E402
+
+if TYPE_CHECKING:  # the solve command's helpers (their modules load when the command runs)
+    from cpsgraph.campaign.crs import GridReduction
+    from cpsgraph.campaign.log import CampaignLog
+    from cpsgraph.estimation.adjusted import AdjustedSolution
+    from cpsgraph.estimation.relative_precision import RelativePrecisions, Tolerance
+    from cpsgraph.io.report_worker import FigureWorker
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="CPS factor-graph estimation: simulate, solve, run experiments."
@@ -217,6 +224,44 @@ def _fewer_gc_passes(command: Callable[..., None]) -> Callable[..., None]:
     return run
 
 
+# Set by a command once everything it wrote is closed and in place (``solve``): the ``cpsgraph``
+# program then ends without the interpreter's teardown, which frees every module and object the
+# command made one by one and collects once more: 0.17-0.25 s after a 1000-cycle solve's last line
+# (wall to exit, against os._exit at that point; measured at load ~1).  Exit handlers still run.
+_AT_EXIT = {"skip_teardown": False}
+
+
+def _solve_wrote_everything() -> None:
+    _AT_EXIT["skip_teardown"] = True
+
+
+def _is_program() -> bool:
+    """This process is the ``cpsgraph`` program (its console script, ``python -m cpsgraph.cli``),
+    not a caller of :func:`main` (the tests, a benchmark), whose interpreter goes on."""
+    main_module = sys.modules.get("__main__")
+    spec = getattr(main_module, "__spec__", None)
+    script = os.path.basename(getattr(main_module, "__file__", None) or "")
+    return script == "cpsgraph" or getattr(spec, "name", None) == "cpsgraph.cli"
+
+
+def _leave_without_teardown(code: int) -> None:
+    """Exit handlers, stdout and stderr flushed, then ``os._exit(code)``; an ordinary return where a
+    thread that is no daemon still runs (the interpreter would wait for it) or the handlers cannot
+    be run."""
+    import atexit
+    import threading
+
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)
+    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
+    if run_handlers is None or any(t.is_alive() and not t.daemon for t in others):
+        return
+    run_handlers()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
+
+
 @app.command()
 @_fewer_gc_passes
 def solve(
@@ -263,29 +308,23 @@ def solve(
     the first and each --pair, against --tolerance).  Exit 0: the global test
     passes; 3: it fails (results written); 4: no test possible (dof 0) or unverifiable after
     --snoop (results written); 2: bad input, a rank-deficient network or a solve that did not converge."""
-    from cpsgraph.campaign.crs import reduce_to_crs
-    from cpsgraph.campaign.log import read_log
     from cpsgraph.estimation.adjusted import solve_adjusted
     from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
     from cpsgraph.estimation.relative_precision import Tolerance, parse_pair
-    from cpsgraph.estimation.snooping import ROBUST_K
-    from cpsgraph.io.estimates import add_deliverables, solution_summary, write_solution
+    from cpsgraph.io.estimates import write_solution
     from cpsgraph.io.report_worker import FigureWorker
 
-    if method not in ("batch", "isam2"):
-        raise CpsError(f"--method must be batch or isam2, not {method!r}")
-    if model not in ("fast", "reference"):
-        raise CpsError(f"--model must be fast or reference, not {model!r}")
-    if robust is not None and robust not in ROBUST_K:
-        raise CpsError(f"--robust must be huber, cauchy or gnc, not {robust!r}")
-    if snoop and robust:
-        raise CpsError("--snoop and --robust are alternatives: give one")
-    if angle_unit not in ("dms", "gon", "mrad"):
-        raise CpsError(f"--angle-unit must be dms, gon or mrad, not {angle_unit!r}")
-    if sigma_act not in ("apriori", "aposteriori"):
-        raise CpsError(f"--sigma-act must be apriori or aposteriori, not {sigma_act!r}")
-    if vce and robust:
-        raise CpsError("--vce and --robust are alternatives: variance components need least squares")
+    settings = {
+        "method": method,
+        "model": model,
+        "alpha_w": alpha_w,
+        "snoop": snoop,
+        "robust": robust or "none",
+        "vce": vce,
+        "angle_unit": angle_unit,
+        "sigma_act": sigma_act,
+    }
+    _check_solve_options(settings, robust)
     named_pairs = [parse_pair(p) for p in pair or []]
     allowed = Tolerance.parse(tolerance)
     for name, value in (("--alpha", alpha), ("--alpha-w", alpha_w)):
@@ -293,12 +332,7 @@ def solve(
             raise CpsError(f"{name} must be in (0, 1), not {value}")
     inputs = command_inputs(log_dir, *_truth_files(log_dir))  # the truth outside the log is read too
     prepare_output(out, overwrite, inputs=inputs)
-    log, grid = reduce_to_crs(read_log(log_dir))  # log.yaml crs: reduced to its grid (campaign/crs.py)
-    known = set(log.stations) | set(log.points)
-    for a, b in named_pairs:
-        for name in (a, b):
-            if name not in known:
-                raise CpsError(f"--pair {a},{b}: {name!r} is no stop or point of {log_dir}")
+    log, grid = _solve_input(log_dir, named_pairs)
     figures = FigureWorker.start()  # report.html's figures: a forked process imports matplotlib meanwhile
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
     # Raises on a rank-deficient network before anything is written.
@@ -312,9 +346,74 @@ def solve(
         robust=robust,
         vce=vce,  # type: ignore[arg-type]
     )
+    relative = _marginals_and_figures(solution, figures, named_pairs, allowed)
+    summary = _solve_summary(solution, log_dir, model, robust, grid, relative)
+    write_solution(
+        out,
+        solution,
+        summary,
+        solution.adjustment,
+        settings,
+        overwrite=overwrite,
+        inputs=inputs,
+        components=solution.variance_components,
+        relative=relative,
+        figures=figures,
+    )
+    _print_solved(out, method, vce, solution, summary, relative, allowed)
+    _solve_wrote_everything()
+    if solution.adjustment.status != "passed":
+        raise typer.Exit(EXIT_CODES[solution.adjustment.status])
+
+
+def _check_solve_options(settings: dict[str, Any], robust: str | None) -> None:
+    """``solve``'s choices checked before anything is read: one line naming the option."""
+    from cpsgraph.estimation.snooping import ROBUST_K
+
+    method, model = settings["method"], settings["model"]
+    if method not in ("batch", "isam2"):
+        raise CpsError(f"--method must be batch or isam2, not {method!r}")
+    if model not in ("fast", "reference"):
+        raise CpsError(f"--model must be fast or reference, not {model!r}")
+    if robust is not None and robust not in ROBUST_K:
+        raise CpsError(f"--robust must be huber, cauchy or gnc, not {robust!r}")
+    if settings["snoop"] and robust:
+        raise CpsError("--snoop and --robust are alternatives: give one")
+    if settings["angle_unit"] not in ("dms", "gon", "mrad"):
+        raise CpsError(f"--angle-unit must be dms, gon or mrad, not {settings['angle_unit']!r}")
+    if settings["sigma_act"] not in ("apriori", "aposteriori"):
+        raise CpsError(f"--sigma-act must be apriori or aposteriori, not {settings['sigma_act']!r}")
+    if settings["vce"] and robust:
+        raise CpsError("--vce and --robust are alternatives: variance components need least squares")
+
+
+def _solve_input(log_dir: Path, named_pairs: list[tuple[str, str]]) -> tuple[CampaignLog, GridReduction | None]:
+    """The log reduced to its CRS grid (log.yaml ``crs``; None without) with every ``--pair`` name
+    checked against its stops and points."""
+    from cpsgraph.campaign.crs import reduce_to_crs
+    from cpsgraph.campaign.log import read_log
+
+    log, grid = reduce_to_crs(read_log(log_dir))  # log.yaml crs: reduced to its grid (campaign/crs.py)
+    known = set(log.stations) | set(log.points)
+    for a, b in named_pairs:
+        for name in (a, b):
+            if name not in known:
+                raise CpsError(f"--pair {a},{b}: {name!r} is no stop or point of {log_dir}")
+    return log, grid
+
+
+def _marginals_and_figures(
+    solution: AdjustedSolution,
+    figures: FigureWorker | None,
+    named_pairs: list[tuple[str, str]],
+    allowed: Tolerance,
+) -> RelativePrecisions:
+    """The marginals and the relative precisions from the adjustment's elimination, which is then
+    freed (peak memory); the figures' data handed to the worker as soon as each is known (it draws
+    the histogram while the marginals are computed here, then the plan while the files are written)."""
     adjustment = solution.adjustment
     assert adjustment is not None
-    if figures is not None:  # drawn there while the marginals, the relative precision and the files are computed here
+    if figures is not None:
         from cpsgraph.io.report import histogram_figure, plan_of
 
         figures.submit_histogram(histogram_figure(adjustment))
@@ -323,34 +422,40 @@ def solve(
         figures.submit_plan(plan_of(solution, adjustment))
     relative = solution.relative_precision(named_pairs, allowed)
     adjustment.linear = None  # its last user: the elimination freed before the outputs (peak memory)
+    return relative
+
+
+def _solve_summary(
+    solution: AdjustedSolution,
+    log_dir: Path,
+    model: str,
+    robust: str | None,
+    grid: GridReduction | None,
+    relative: RelativePrecisions,
+) -> dict:
+    """summary.json's content: the solution's, the adjustment's, the CRS, the error budget and the deliverables."""
+    from cpsgraph.io.estimates import add_deliverables, solution_summary
+
     summary = solution_summary(solution, str(log_dir), model, _truth_positions(log_dir))
-    summary.update(robust=robust, adjustment=adjustment.summary())
+    summary.update(robust=robust, adjustment=solution.adjustment.summary())
     if grid is not None:  # every coordinate written is the CRS's
         summary["crs"] = grid.summary()
     summary["error_budget"] = solution.budget.summary(solution) if solution.budget is not None else None
     add_deliverables(summary, solution.variance_components, relative)
-    settings = {
-        "method": method,
-        "model": model,
-        "alpha_w": alpha_w,
-        "snoop": snoop,
-        "robust": robust or "none",
-        "vce": vce,
-        "angle_unit": angle_unit,
-        "sigma_act": sigma_act,
-    }
-    write_solution(
-        out,
-        solution,
-        summary,
-        adjustment,
-        settings,
-        overwrite=overwrite,
-        inputs=inputs,
-        components=solution.variance_components,
-        relative=relative,
-        figures=figures,
-    )
+    return summary
+
+
+def _print_solved(
+    out: Path,
+    method: str,
+    vce: bool,
+    solution: AdjustedSolution,
+    summary: dict,
+    relative: RelativePrecisions,
+    allowed: Tolerance,
+) -> None:
+    """``solve``'s result lines: the variance factors, the relative precision, what was written and the test."""
+    adjustment = solution.adjustment
     if solution.variance_components is not None:
         factors = ", ".join(f"{g.group} {g.sigma_factor:.2f}" for g in solution.variance_components.groups)
         _print(f"sigma factors ({'re-weighted' if vce else 'one step; --vce iterates and re-weights'}): {factors}")
@@ -368,8 +473,6 @@ def solve(
         f"{len(adjustment.suspected)} flagged, {len(adjustment.removed)} removed",
         highlight=False,
     )
-    if adjustment.status != "passed":
-        raise typer.Exit(EXIT_CODES[adjustment.status])
 
 
 @app.command("map")
@@ -762,6 +865,7 @@ def _terminated(signum: int, frame: object) -> None:
 
 def main() -> None:
     previous = stop_on_signals()  # again for in-process callers: forget the signals of an earlier run
+    _AT_EXIT["skip_teardown"] = False
     lines_before = progress_lines(True)  # progress as plain lines when stderr is not a terminal (rich: only on one)
     logging.basicConfig(level=os.environ.get("CPSGRAPH_LOG", "WARNING"), format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -778,6 +882,8 @@ def main() -> None:
         _terminated(signum, None)
     restore_signals(previous)  # the program: the import-time handlers again; an in-process caller: its own
     progress_lines(lines_before)
+    if _AT_EXIT["skip_teardown"] and _is_program():
+        _leave_without_teardown(code)
     if code:
         sys.exit(code)
 
