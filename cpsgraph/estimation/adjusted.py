@@ -15,33 +15,30 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
-from cpsgraph.estimation.budget import BudgetResult, apply_budget, budget_of, solve_with_budget
-from cpsgraph.estimation.build import ExtraFactor, Model, build_graph
-from cpsgraph.estimation.quality import DEFAULT_ALPHA, DEFAULT_ALPHA_W, Adjustment, _Normal, adjust, log_alpha
-from cpsgraph.estimation.relative_precision import (
-    DEFAULT_PROBABILITY,
-    RelativePrecisions,
-    Tolerance,
-    relative_precision,
-    standard_pairs,
-    with_named,
-)
-from cpsgraph.estimation.snooping import Robust, solve_with_quality_control
+from cpsgraph.estimation.build import ExtraFactor, Model
 from cpsgraph.estimation.solve import Method, Solution
 from cpsgraph.estimation.solve import solve as plain_solve
-from cpsgraph.estimation.variance_components import (
-    VarianceComponents,
-    excluded_of,
-    one_step_from_adjustment,
-    reweighted_log,
-    variance_components_of,
-)
 from cpsgraph.geometry import FloatArray
+
+# The quality control (quality, budget, snooping, variance components, relative precision) loads
+# where it is used: a plain solve (``cpsgraph.solve(log)``) needs none of it, and it brings SciPy
+# (scipy.sparse, scipy.special: 0.3 s of ``from cpsgraph import read_log, solve`` measured;
+# tests/test_solve_imports.py).
+if TYPE_CHECKING:
+    from cpsgraph.estimation.budget import BudgetResult
+    from cpsgraph.estimation.quality import Adjustment, _Normal
+    from cpsgraph.estimation.relative_precision import RelativePrecisions, Tolerance
+    from cpsgraph.estimation.snooping import Robust
+    from cpsgraph.estimation.variance_components import VarianceComponents
+
+DEFAULT_ALPHA_W = 0.001  # quality.DEFAULT_ALPHA_W, the signatures' default (the same: tests/test_solve_imports.py)
+DEFAULT_PROBABILITY = 0.95  # relative_precision.DEFAULT_PROBABILITY (likewise)
 
 
 @dataclass
@@ -96,6 +93,9 @@ class AdjustedSolution(Solution):
     ) -> RelativePrecisions:
         """95 % relative ellipses of consecutive stops and every stop to the first (``standard``)
         and of ``pairs``, checked against ``tolerance`` (ALTA/NSPS 2 cm + 50 ppm)."""
+        from cpsgraph.estimation.relative_precision import relative_precision, standard_pairs, with_named
+        from cpsgraph.estimation.variance_components import excluded_of
+
         listed = with_named(standard_pairs(self.stations) if standard else [], list(pairs))
         linear = self.adjustment.linear if self.adjustment is not None else None
         if self.marginals_from_adjustment and linear is not None and linear.values is self.values:
@@ -139,6 +139,9 @@ def adjust_solution(
 ) -> AdjustedSolution:
     """The adjustment of a solution in hand (no snooping); the variance components one step at the
     logged weights, or Förstner's iteration to convergence with ``iterate_vce``."""
+    from cpsgraph.estimation.quality import DEFAULT_ALPHA, adjust, log_alpha
+    from cpsgraph.estimation.variance_components import one_step_from_adjustment, variance_components_of
+
     alpha = alpha if alpha is not None else (log_alpha(solution.log) or DEFAULT_ALPHA)
     adjustment = adjust(solution.built, solution.values, alpha=alpha, alpha_w=alpha_w)
     components = (
@@ -163,6 +166,16 @@ def solve_adjusted(
     """Solve with quality control (``snoop``: the DIA; ``robust``: M-estimation).  ``vce``:
     estimate the groups' variance components (iterated), re-solve the log with its sigmas scaled
     by them, adjust again, and estimate once more (``variance_components.after``: near 1)."""
+    from cpsgraph.estimation.budget import apply_budget, budget_of, solve_with_budget
+    from cpsgraph.estimation.build import build_graph
+    from cpsgraph.estimation.quality import DEFAULT_ALPHA, log_alpha
+    from cpsgraph.estimation.snooping import solve_with_quality_control
+    from cpsgraph.estimation.variance_components import (
+        one_step_from_adjustment,
+        reweighted_log,
+        variance_components_of,
+    )
+
     if vce and robust:
         raise GraphError("variance component estimation needs least squares: give --vce or --robust, not both")
     alpha = alpha if alpha is not None else (log_alpha(log) or DEFAULT_ALPHA)
