@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -377,18 +378,21 @@ def _tied_first(D: _Design) -> _Design:
     eliminated first, its ties pass the information on, so the last member of a rigid cluster
     carries the cluster's pivot (measured: the Gama network's smallest pivot 1e-6 -> 0.3)."""
     A = D.A.tocsr()
-    loose = np.asarray(A[~D.tight].multiply(A[~D.tight]).sum(axis=0)).ravel()
     names = D.names
-    variables = list(dict.fromkeys(names))
-    columns: dict[str, list[int]] = {}
-    for j, name in enumerate(names):
-        columns.setdefault(name, []).append(j)
     partners: dict[str, set[str]] = {}
     tight_rows = A[D.tight].tocsr()
     for r in range(tight_rows.shape[0]):
         in_row = {names[j] for j in tight_rows.indices[tight_rows.indptr[r] : tight_rows.indptr[r + 1]]}
         for name in in_row:
             partners.setdefault(name, set()).update(in_row - {name})
+    if not any(partners.values()):  # no constraint joins two unknowns: nothing is tied
+        return D
+    observed = A[~D.tight]  # once (it was taken twice: 0.01 s of 14 000 rows at 1000 cycles)
+    loose = np.asarray(observed.multiply(observed).sum(axis=0)).ravel()
+    variables = list(dict.fromkeys(names))
+    columns: dict[str, list[int]] = {}
+    for j, name in enumerate(names):
+        columns.setdefault(name, []).append(j)
     tied = [v for v in variables if partners.get(v) and (loose[columns[v]] <= 0).any()]
     if not tied:
         return D
@@ -439,19 +443,19 @@ def design(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key] = f
     shot_set = set(shot_factor_ids(built)) | set(built.part_factor_index.values())
     shot_set |= set(built.tie_factor_index.values()) | set(built.shot_set_factor_index.values())
     for f in range(built.graph.size()):
+        if f in shot_set:
+            continue
         factor = built.graph.at(f)
-        if f in shot_set or factor is None:
+        if factor is None:
             continue
         linear = factor.linearize(values)
         A_f, b_f = linear.jacobian()
-        keep = np.abs(A_f).max(axis=1) >= VOID_WHITENED
+        largest = np.abs(A_f).max(axis=1)
+        keep = largest >= VOID_WHITENED
         if not keep.any():
             continue
-        keys = list(linear.keys())
-        widths = [rows.width[k] for k in keys]
-        splits = np.cumsum(widths)[:-1]
-        tight = np.abs(A_f[keep]).max(axis=1) > TIGHT_WHITENED
-        rows.add(keys, np.split(A_f[keep], splits, axis=1), -b_f[keep], tight)  # GTSAM's b is minus the error
+        tight = largest[keep] > TIGHT_WHITENED
+        rows.add_factor(list(linear.keys()), A_f[keep], -b_f[keep], tight)  # GTSAM's b is minus the error
     A = rows.matrix(len(names))
     return _tied_first(_Design(A, rows.e, components, names, dims, np.asarray(translation), rows.tight, rows.groups))
 
@@ -477,6 +481,22 @@ class _Rows:
         cols = np.concatenate([np.arange(self.start[k], self.start[k] + self.width[k]) for k in keys])
         self._append(np.hstack(blocks), np.broadcast_to(cols, (m, len(cols))), e, tight)
         self.groups.append(_Group(lo, self.n, list(keys), [np.ascontiguousarray(b, float) for b in blocks]))
+
+    def add_factor(self, keys: list[int], A: FloatArray, e: FloatArray, tight: FloatArray) -> None:
+        """:meth:`add` of one factor's rows ``A`` over all its ``keys`` (the blocks its columns): the
+        same arrays with a tenth of the NumPy calls (one per-factor add of the 1000 attitude factors
+        of a 1000-cycle chain was 0.09 s of its 0.16 s design)."""
+        lo, m = self.n, len(e)
+        edges = [0, *itertools.accumulate(self.width[k] for k in keys)]
+        cols = [j for k in keys for j in range(self.start[k], self.start[k] + self.width[k])]
+        self._data.append(np.asarray(A, float).ravel())
+        self._cols.append(np.tile(np.asarray(cols, np.int64), m))
+        self._nnz.append(np.full(m, len(cols), np.int64))
+        self._e.append(np.asarray(e, float).ravel())
+        self._tight.append(np.asarray(tight, bool).ravel())
+        self.n += m
+        blocks = [np.ascontiguousarray(A[:, a:b], float) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+        self.groups.append(_Group(lo, self.n, list(keys), blocks))
 
     def _append(self, data: FloatArray, cols: FloatArray, e: FloatArray, tight: FloatArray) -> None:
         """Dense rows ``data`` (m x k) at columns ``cols`` (m x k), every entry stored (zeros too)."""
@@ -895,8 +915,11 @@ class _Normal:
                 Sigma_ss = _block_of(owner, separator, self.position)
                 K = R_inv @ clique.S
                 cross = -K @ Sigma_ss
-                top = np.hstack([R_inv @ R_inv.T - cross @ K.T, cross])
-                cov = np.vstack([top, np.hstack([cross.T, Sigma_ss])])
+                cov = np.empty((n_f + len(Sigma_ss),) * 2)  # filled block by block (not 3 stacks: 0.01 s)
+                cov[:n_f, :n_f] = R_inv @ R_inv.T - cross @ K.T
+                cov[:n_f, n_f:] = cross
+                cov[n_f:, :n_f] = cross.T
+                cov[n_f:, n_f:] = Sigma_ss
             else:
                 cov = R_inv @ R_inv.T
             clique.covariance = cov
@@ -1324,14 +1347,7 @@ def adjust(
     lambda0 = (critical + norm_ppf(POWER_BETA)) ** 2
     groups = _component_groups(D)
     blocks = _redundancy_blocks(normal, groups)
-    for g, R in zip(groups, blocks, strict=True):
-        for j, c in enumerate(D.components[g.lo : g.hi]):
-            r = float(np.clip(R[j, j], 0.0, 1.0))
-            c.redundancy = r
-            if dof > 0 and r > 1e-9:
-                c.w = (c.residual / c.sigma) / math.sqrt(r)
-                c.mdb = c.sigma * math.sqrt(lambda0 / r)
-                c.flagged = abs(c.w) > critical
+    _set_redundancies(D.components, groups, blocks, dof, critical, lambda0)
     tests = _shot_tests(D.components, groups, blocks, alpha_w) if dof > 0 else []
     # a tie set is no shot, nor a correlated set over several shots
     shots = [t for t in tests if t is not None and t.shot is not None and _one_observation(D.components, t)]
@@ -1343,6 +1359,30 @@ def adjust(
     adjustment = Adjustment(dof, vtpv, sigma0, test, D.components, critical, alpha_w, m, n, notes=notes, shots=shots)
     adjustment.linear = Linearised(built, values, excluded, D, normal)
     return adjustment
+
+
+def _set_redundancies(
+    components: list[Component],
+    groups: list[_Group],
+    blocks: list[FloatArray],
+    dof: int,
+    critical: float,
+    lambda0: float,
+) -> None:
+    """Each component's redundancy number (the diagonal of its group's block, clipped to [0, 1]) and,
+    with redundancy, its w, MDB and flag.  The diagonals clipped in one call (np.clip a component at
+    a time was 0.05 of the 0.66 s quality control at 1000 cycles: 12 000 calls); the same numbers."""
+    if not groups:
+        return
+    index = np.concatenate([np.arange(g.lo, g.hi) for g in groups]).tolist()
+    diagonal = np.concatenate([np.diagonal(R) for R in blocks])
+    for k, r in zip(index, np.clip(diagonal, 0.0, 1.0).tolist(), strict=True):
+        c = components[k]
+        c.redundancy = r
+        if dof > 0 and r > 1e-9:
+            c.w = (c.residual / c.sigma) / math.sqrt(r)
+            c.mdb = c.sigma * math.sqrt(lambda0 / r)
+            c.flagged = abs(c.w) > critical
 
 
 def _one_observation(components: list[Component], test: ShotTest) -> bool:
@@ -1390,11 +1430,22 @@ def _redundancy_blocks(normal: _Normal, groups: list[_Group]) -> list[FloatArray
         for i, block in zip(index, normal.joints([groups[i].keys for i in index], widths), strict=True):
             S[i] = block
     for (m, _), index in _by_shape(groups, lambda g: sum(b.shape[1] for b in g.blocks)).items():
-        A = np.stack([np.hstack(groups[i].blocks) for i in index])
+        A = _stacked_rows([groups[i] for i in index])
         R = np.eye(m) - np.einsum("nij,njk,nlk->nil", A, np.stack([S[i] for i in index]), A)
         for j, i in enumerate(index):
             out[i] = R[j]
     return out
+
+
+def _stacked_rows(groups: list[_Group]) -> FloatArray:
+    """The groups' rows (one shape: rows x all their columns) stacked (n, rows, width): block by
+    block where they have the same block widths (a shot's pose and point: one stack each instead of
+    an hstack per group, 0.03 s of 4000 at 1000 cycles), the same array."""
+    widths = {tuple(b.shape[1] for b in g.blocks) for g in groups}
+    if len(widths) != 1:
+        return np.stack([np.hstack(g.blocks) for g in groups])
+    n_blocks = len(groups[0].blocks)
+    return np.concatenate([np.stack([g.blocks[j] for g in groups]) for j in range(n_blocks)], axis=2)
 
 
 def _shot_tests(
