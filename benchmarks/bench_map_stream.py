@@ -44,6 +44,7 @@ from cpsgraph.campaign.rig import RigConfig  # noqa: E402
 from cpsgraph.campaign.scans import Scan, read_scan  # noqa: E402
 from cpsgraph.geometry import transform_points  # noqa: E402
 
+_PROCESSES = (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
 GOAL_RATIO = 2.0
 GOAL_PEAK_GIB = 2.0
 HALF_WIDTH_M, HEIGHT_M, SPACING_M = 4.0, 3.0, 5.0
@@ -121,9 +122,11 @@ def warm_imports() -> None:
 
 
 def process_cpu_s() -> float:
-    """CPU seconds of this process so far, all threads (lazrs' worker threads included)."""
+    """CPU seconds of this process so far, all threads (lazrs' worker threads included), and of its
+    finished children (the map writer process, :mod:`cpsgraph.mapping.writer_process`)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime + children.ru_utime + children.ru_stime
 
 
 def phase_floor(workdir: Path, stops: int, fmt: str) -> dict:
@@ -161,7 +164,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
     seconds = time.perf_counter() - t0
     cpu_seconds = process_cpu_s() - cpu0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
-    main_thread = ("read", "transform", "wait", "result", "ply")  # voxelise, laz and e57 run in worker threads
+    main_thread = ("read", "transform", "share", "wait", "result", "ply")  # voxelise, laz, e57 run beside
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
     return {
@@ -202,7 +205,10 @@ def main() -> int:
             if args.phase == "floor"
             else phase_map(args.workdir, args.stops, args.format, args.voxel, args.layout)
         )
-        result["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        # this process's peak plus its largest child's (the writer process): an upper bound of the sum at
+        # any moment (the shared-memory blocks count in both)
+        result["peak_rss_bytes"] = sum(resource.getrusage(who).ru_maxrss * 1024 for who in _PROCESSES)
+        result["child_peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
         print(json.dumps(result))
         return 0
 
@@ -246,7 +252,7 @@ def main() -> int:
         "(the work done, all threads, timed part only; on a loaded machine the steadier figure)"
     )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
-    print("              (voxelise, laz and e57 in worker threads of their own, overlapping the reading)")
+    print("              (voxelise in a worker thread; laz and e57 in the writer process, overlapping the reading)")
     print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))
     print(
         f"voxel map     {mapped['voxels']} voxels of {args.voxel} m; at most {mapped['peak_voxels_in_memory']} "
@@ -254,7 +260,8 @@ def main() -> int:
     )
     print(
         f"peak memory   {peak_gib:.2f} GiB RSS (goal < {GOAL_PEAK_GIB:.0f} GB): "
-        f"{'met' if peak_gib * 2**30 < GOAL_PEAK_GIB * 1e9 else 'NOT met'}"
+        f"{'met' if peak_gib * 2**30 < GOAL_PEAK_GIB * 1e9 else 'NOT met'} "
+        f"(this process + the writer process's {mapped['child_peak_rss_bytes'] / 2**30:.2f} GiB)"
     )
     print("outputs       " + ", ".join(f"{k} {v / 1e6:.0f} MB" for k, v in sorted(mapped["bytes"].items())))
     return 0

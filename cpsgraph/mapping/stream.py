@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import os
 import queue
 import threading
 import time
@@ -55,6 +56,7 @@ from cpsgraph.io.e57 import open_e57_writer
 from cpsgraph.io.formats import write_ply_parts
 from cpsgraph.io.laz import las_intensity, open_laz_writer
 from cpsgraph.mapping.voxels import StreamingVoxelMap, TileGroup, VoxelMap
+from cpsgraph.mapping.writer_process import WriterProcess
 from cpsgraph.progress import check_stop
 
 logger = logging.getLogger(__name__)
@@ -93,6 +95,7 @@ def stream_campaign_map(
     T_local_project: Any = None,
     spill_dir: str | Path | None = None,
     evaluate: Callable[[Item], None] | None = None,
+    writer_process: bool | None = None,
 ) -> StreamResult:
     """Map the scans of ``stops`` (``(station, scan file)``) with the poses ``T_world_body[station]``.
 
@@ -111,7 +114,10 @@ def stream_campaign_map(
     before the first scan), else 6; colour, return numbers and GPS time go through per point.
     ``spill_dir``: the voxel map's tiles go to disk there (out of core; removed by the caller after
     :func:`write_voxel_map`).  ``evaluate(item)``: called for each scan in a worker thread of its own
-    (``item`` = scan id, station, :class:`~cpsgraph.campaign.scans.Scan`, world points, T_world_scanner)."""
+    (``item`` = scan id, station, :class:`~cpsgraph.campaign.scans.Scan`, world points, T_world_scanner).
+    ``writer_process``: ``map.laz`` and ``map.e57`` written by a child process
+    (:mod:`cpsgraph.mapping.writer_process`; the same files) instead of threads; None: when the machine
+    has two cores or more and the scan files hold at least :data:`PROCESS_MIN_SCAN_BYTES`."""
     missing = [station for station, _ in stops if station not in T_world_body]
     if missing:
         raise MappingError(f"no pose for scanned station(s) {', '.join(missing[:5])}")
@@ -119,18 +125,23 @@ def stream_campaign_map(
     voxel_map = StreamingVoxelMap(voxel_size_m, spill_dir=spill_dir)
     clock = _StageClock()
     with contextlib.ExitStack() as stack:
-        outputs = []  # the files first: the threads are joined (and raise) before any file is closed
+        laz_options = e57_options = None
         if laz_path is not None:
             bounds = scan_bounds([T_world_body[station] for station, _ in stops], rig)
             rgb = any_colour([source for _, source in stops])
-            laz = stack.enter_context(open_laz_writer(laz_path, bounds_xyz_m=bounds, crs_wkt=crs_wkt, rgb=rgb))
-            outputs.append(("laz", _laz_writer(laz)))
+            laz_options = {"path": laz_path, "bounds_xyz_m": bounds, "crs_wkt": crs_wkt, "rgb": rgb}
         if e57_path is not None:
-            e57 = stack.enter_context(open_e57_writer(e57_path, crs_wkt=crs_wkt))
-            outputs.append(("e57", _e57_writer(e57, horizontal_scale)))
+            e57_options = {"path": e57_path, "crs_wkt": crs_wkt, "horizontal_scale": horizontal_scale}
+        child = None
+        writers: list[Any] = []  # the files first: the workers are joined (and raise) before any file is closed
+        if (laz_options or e57_options) and _use_writer_process(writer_process, stops):
+            child = stack.enter_context(WriterProcess(laz_options, e57_options))
+            writers.append(_SharedCopy(child, clock))
+        else:
+            for stage, write in _writers_here(stack, laz_options, e57_options):
+                writers.append(stack.enter_context(_WriterThread(stage, write, clock)))
         if evaluate is not None:
-            outputs.append(("evaluate", evaluate))
-        writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
+            writers.append(stack.enter_context(_WriterThread("evaluate", evaluate, clock)))
         with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
             for scan_id, (station, path) in enumerate(stops):
                 check_stop()  # a signal swallowed while Open3D was first imported (the first read) stops here
@@ -155,9 +166,52 @@ def stream_campaign_map(
                 logger.debug("streamed %s: %d points", station, len(scan))
                 del scan, points_world, item
         clock.run("result", voxel_map.finish)  # the last tiles merged (and spilled)
+    if child is not None:  # the child's own clocks (its stages overlap the caller's)
+        clock.seconds.update(child.stage_seconds)
+        clock.cpu_seconds.update(child.stage_cpu_seconds)
     return StreamResult(
         voxel_map, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds
     )
+
+
+PROCESS_MIN_SCAN_BYTES = 16_000_000  # below this the child's start (~1 s of imports) outweighs the overlap
+
+
+def _use_writer_process(choice: bool | None, stops: Sequence[tuple[str, ScanInput]]) -> bool:
+    if choice is not None:
+        return choice
+    if (os.cpu_count() or 1) < 2:
+        return False
+    paths = {source.path if isinstance(source, ScanSource) else Path(source) for _, source in stops}
+    total = 0
+    for path in paths:
+        with contextlib.suppress(OSError):  # a missing file is read_scan's one line, later
+            total += path.stat().st_size
+    return total >= PROCESS_MIN_SCAN_BYTES
+
+
+def _writers_here(
+    stack: contextlib.ExitStack, laz_options: dict | None, e57_options: dict | None
+) -> list[tuple[str, Callable[[Item], None]]]:
+    """The writers opened in this process, for the threads."""
+    writers = []
+    if laz_options is not None:
+        writers.append(("laz", laz_scan_writer(stack.enter_context(open_laz_writer(**laz_options)))))
+    if e57_options is not None:
+        options = dict(e57_options)
+        scale = options.pop("horizontal_scale")
+        writers.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
+    return writers
+
+
+class _SharedCopy:
+    """The child writer process seen as a worker: ``submit`` copies the scan into shared memory (timed)."""
+
+    def __init__(self, child: WriterProcess, clock: _StageClock) -> None:
+        self._child, self._clock = child, clock
+
+    def submit(self, item: Item) -> None:
+        self._clock.run("share", self._child.submit, item)
 
 
 def any_colour(sources: Sequence[ScanInput]) -> bool:
@@ -218,7 +272,7 @@ class _StageClock:
 Item = tuple[int, str, Any, Any, Any]  # scan id, station, Scan, world points, T_world_scanner
 
 
-def _laz_writer(laz: Any) -> Callable[[Item], None]:
+def laz_scan_writer(laz: Any) -> Callable[[Item], None]:
     def write(item: Item) -> None:
         scan_id, _, scan, points_world, _ = item
         returns = None if scan.return_number is None else (scan.return_number, scan.number_of_returns)
@@ -241,7 +295,7 @@ def _grid_scaled(horizontal_scale: float) -> np.ndarray:
     return np.diag([horizontal_scale, horizontal_scale, 1.0])
 
 
-def _e57_writer(e57: Any, horizontal_scale: float = 1.0) -> Callable[[Item], None]:
+def e57_scan_writer(e57: Any, horizontal_scale: float = 1.0) -> Callable[[Item], None]:
     def write(item: Item) -> None:
         _, station, scan, _, T_world_scanner = item
         if len(scan):  # E57 holds no empty scan: a stop that saw nothing is left out
