@@ -6,18 +6,22 @@ benchmark ``benchmarks/bench_map_stream.py`` measures it).  For each stop, in or
 T_body_scanner``, hand them to the workers: the tiled voxel map
 (:class:`~cpsgraph.mapping.voxels.StreamingVoxelMap`, out of core with ``spill_dir``), the LAZ (world
 frame, scan id, intensity, colour, returns, time), the E57 (scanner frame + pose ``T_world_scanner``)
-and an optional ``evaluate`` (the accuracy against a simulated truth), then drop them.  Each worker is
-a thread of its own fed through a queue of two scans, so at most four scans' points are in memory at
-once (the one being read, and up to two queued and one being processed by the slowest worker).  Then
+and an optional ``evaluate`` (the accuracy against a simulated truth), then drop them.  The voxel map
+and ``evaluate`` are threads of their own fed through a queue of two scans; ``map.laz`` and ``map.e57``
+are written by a child process (:mod:`cpsgraph.mapping.writer_process`, fed through two shared-memory
+blocks) on a campaign of at least :data:`PROCESS_MIN_SCAN_BYTES` of scan files, else by two more
+threads.  So at most a few scans' points are in memory at once whatever the campaign's size.  Then
 :func:`write_voxel_map` merges the voxel map tile by tile into ``map.ply`` (an ``executor`` may merge
 the tiles elsewhere: ``--executor ray``), so neither the map nor the raw points are ever whole in memory.
 
-Why threads: lazrs' compression, libE57's writes and numpy's sorts and bincounts spend most of their time
-with the GIL released, so on a multi-core machine they overlap each other and the reading (measured on
-the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.21 us, LAZ 0.31 us, E57
-0.13 us, transform 0.03 us; with one writer thread the LAZ and E57 writes were serialised behind each
-other, and the voxel map behind the reading).  An error in a worker is raised in the caller at the next
-scan (or at the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
+Why a process for the writers: every stage holds the GIL most of its time, so threads in one process
+run one after the other (measured: a pure-Python spinner beside each stage in a thread kept 10 % of
+its speed beside the read, 15 % beside the LAZ append, 21 % beside the E57 append, 38 % beside the
+voxeliser; lazrs compresses and decompresses in its own thread pool while the calling thread waits
+holding the GIL).  CPU time per raw point on the benchmark's rooms: read 0.43 us, LAZ 0.31 us, E57
+0.18 us, voxelise 0.15 us, transform 0.04 us; the child takes the LAZ and the E57 (0.49 us) off the
+caller's 0.62 us.  An error in a worker (or the child) is raised in the caller at the next scan (or at
+the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
 
 Coordinates: everything is double precision from the scan file to the outputs, at any coordinate size
 (docs/scale.md).  ``map.laz``'s offset and scale are chosen before the first scan from where the points
