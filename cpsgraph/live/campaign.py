@@ -594,10 +594,7 @@ class LiveCampaign:
         if len(shots) < 2 or len(set(names)) < len(names) or not all(n in self.keys for n in (station, *names)):
             return Innovation(testable=False)
         keys = [self.keys[t] for t in names]
-        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
-        P = np.block([[joint.at(a, b) for b in keys] for a in keys])
-        # control targets held (sigma 0) have a singular marginal: 1e-7 m keeps them whitened, held
-        L = np.linalg.cholesky(P + (1e-7) ** 2 * np.eye(len(P)))
+        L = _marginal_cholesky(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
         p_hat = np.concatenate([self._point(k) for k in keys])
         T = self._pose(self.keys[station])
         u0 = np.concatenate([T.translation(), [float(T.rotation().yaw())], p_hat])
@@ -702,16 +699,21 @@ def agreement_residuals(
     return residual, jacobian
 
 
+def _marginal_cholesky(joint: gtsam.JointMarginal, keys: list[int]) -> FloatArray:
+    """The lower Cholesky factor L of the joint marginal P of ``keys`` (LLᵀ = P + (1e-7)² I, P symmetrised)."""
+    P = np.block([[joint.at(a, b) for b in keys] for a in keys])
+    P = 0.5 * (P + P.T)
+    # held control (sigma 0) and the level pins (1e-9 rad) make the marginal near-singular: 1e-7 m (rad)
+    # keeps them whitened, held.  Not inv(P) then Cholesky: with variances from 1e-18 to 1e-2 that lost
+    # positive definiteness (measured: benchmarks/bench_live.py's campaign)
+    return np.linalg.cholesky(P + (1e-7) ** 2 * np.eye(len(P)))
+
+
 def _joint_prior(joint: gtsam.JointMarginal, keys: list[int], values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
     """A Gaussian prior N(values, joint marginal) on ``keys`` (each in its tangent at ``values``), as
     LinearContainerFactors: the whitening R = L⁻¹ of the marginal's Cholesky factor (δᵀP⁻¹δ = |Rδ|²),
     one block row each."""
-    P = np.block([[joint.at(a, b) for b in keys] for a in keys])
-    P = 0.5 * (P + P.T)
-    # held control (sigma 0) and the level pins (1e-9 rad) make the marginal near-singular: 1e-7 m (rad)
-    # keeps them whitened, held (as shots_agree).  Not inv(P) then Cholesky: with variances from 1e-18 to
-    # 1e-2 that lost positive definiteness (measured: benchmarks/bench_live.py's campaign)
-    L = np.linalg.cholesky(P + (1e-7) ** 2 * np.eye(len(P)))
+    L = _marginal_cholesky(joint, keys)
     # |R δ|² = δᵀ P⁻¹ δ, R lower: block row i has keys 0..i (numpy: scipy's solve_triangular took 6 ms here)
     R = np.tril(np.linalg.inv(L))
     sizes = [joint.at(k, k).shape[0] for k in keys]
