@@ -328,38 +328,35 @@ class LiveRun:
             return self.config.new_stop_window_rad
         return self.config.search_window_rad
 
+    def _fault(self, station: str, target: str, reason: str) -> None:
+        self.answer({"answer": "fault", "station": station, "target": target, "reason": reason})
+
+    def _measure(self, station: str, target: str, aim: tuple[float, float]) -> np.ndarray | None:
+        """One measurement (r, az, el) towards ``aim``, or None after answering a fault (the instrument's,
+        or a range outside the instrument's, which is not logged)."""
+        try:
+            m = self.instrument.measure(aim[0], aim[1], self._window(station))
+        except InstrumentError as exc:
+            self._fault(station, target, str(exc))
+            return None
+        z = np.array([m.slope_m, azimuth_from_hz(m.hz_rad), math.pi / 2 - m.v_rad])
+        if not self.config.live.total_station.in_range(z[0]):
+            self._fault(station, target, f"measured range {z[0]:.3f} m outside the instrument's range (not logged)")
+            return None
+        return z
+
     def _shoot(self, station: str, target: str) -> None:
         aim = self._aim(station, target)
         if aim is None:
-            self.answer(
-                {
-                    "answer": "fault",
-                    "station": station,
-                    "target": target,
-                    "reason": "cannot aim: no estimate of the target and no approx_xyz_m in its stop event",
-                }
-            )
+            self._fault(station, target, "cannot aim: no estimate of the target and no approx_xyz_m in its stop event")
             return
         failing: list[np.ndarray] = []
         cfg = self.config.live
         for attempt in range(1, cfg.max_reshoots + 2):
-            try:
-                m = self.instrument.measure(aim[0], aim[1], self._window(station))
-            except InstrumentError as exc:
-                self.answer({"answer": "fault", "station": station, "target": target, "reason": str(exc)})
+            z = self._measure(station, target, aim)
+            if z is None:
                 return
             start = time.perf_counter()
-            z = np.array([m.slope_m, azimuth_from_hz(m.hz_rad), math.pi / 2 - m.v_rad])
-            if not cfg.total_station.in_range(z[0]):
-                self.answer(
-                    {
-                        "answer": "fault",
-                        "station": station,
-                        "target": target,
-                        "reason": f"measured range {z[0]:.3f} m outside the instrument's range (not logged)",
-                    }
-                )
-                return
             test = self.live.test_shot(station, target, z)
             checked = attempt == 1 and cfg.reshoot and cfg.check_first_shot and self._first_of_new_stop(station, target)
             if checked and test.testable:
@@ -374,46 +371,57 @@ class LiveRun:
                     failing.extend(check)
                     continue
                 start = time.perf_counter()
-            confirmed = any(_agree(z, f, self.live, cfg.alpha) for f in failing)
-            # Only a confirmed failure (the re-measurement agrees with the failing one and fails too) may
-            # implicate the stop's provisional first shot: a false alarm re-measures passing and is one
-            # α-level event, one re-shoot.  Before, any agreeing re-measurement implicated it, passing or
-            # not: 7 of 22 re-shoots in 25 clean runs were such implicated first shots (docs/live.md).
-            if confirmed and not test.passed and self._implicates_provisional(station, target, z, test, attempt, start):
-                return
-            if test.passed or not cfg.reshoot or confirmed:
-                self._accept(station, target, z, test, flagged=bool(not test.passed), attempts=attempt, start=start)
+            if self._settled(station, target, z, test, failing, attempt, start):
                 return
             failing.append(z)
-            self.journal.rejected(station, target, z, test.statistic, f"innovation test failed (attempt {attempt})")
-            if attempt <= cfg.max_reshoots:
-                self.answer(
-                    {
-                        "answer": "reshoot",
-                        "station": station,
-                        "target": target,
-                        "statistic": test.statistic,
-                        "p_value": test.p_value,
-                        "w": list(test.w),
-                    }
-                )
-        self.answer(
-            {
-                "answer": "given_up",
-                "station": station,
-                "target": target,
-                "reason": f"{cfg.max_reshoots + 1} measurements failed the innovation test and none confirmed another",
-            }
-        )
+            self._reshoot(station, target, z, test, attempt)
+        reason = f"{cfg.max_reshoots + 1} measurements failed the innovation test and none confirmed another"
+        self.answer({"answer": "given_up", "station": station, "target": target, "reason": reason})
+
+    def _settled(
+        self,
+        station: str,
+        target: str,
+        z: np.ndarray,
+        test: Innovation,
+        failing: list[np.ndarray],
+        attempt: int,
+        start: float,
+    ) -> bool:
+        """Accept the measurement, or let a confirmed failure implicate the stop's provisional first shot:
+        True when the shot is done with (no re-shoot)."""
+        cfg = self.config.live
+        confirmed = any(_agree(z, f, self.live, cfg.alpha) for f in failing)
+        # Only a confirmed failure (the re-measurement agrees with the failing one and fails too) may
+        # implicate the stop's provisional first shot: a false alarm re-measures passing and is one
+        # α-level event, one re-shoot.  Before, any agreeing re-measurement implicated it, passing or
+        # not: 7 of 22 re-shoots in 25 clean runs were such implicated first shots (docs/live.md).
+        if confirmed and not test.passed and self._implicates_provisional(station, target, z, test, attempt, start):
+            return True
+        if test.passed or not cfg.reshoot or confirmed:
+            self._accept(station, target, z, test, flagged=bool(not test.passed), attempts=attempt, start=start)
+            return True
+        return False
+
+    def _reshoot(self, station: str, target: str, z: np.ndarray, test: Innovation, attempt: int) -> None:
+        """Journal the failing measurement and, while re-shoots are left, ask for another."""
+        self.journal.rejected(station, target, z, test.statistic, f"innovation test failed (attempt {attempt})")
+        if attempt <= self.config.live.max_reshoots:
+            self.answer(
+                {
+                    "answer": "reshoot",
+                    "station": station,
+                    "target": target,
+                    "statistic": test.statistic,
+                    "p_value": test.p_value,
+                    "w": list(test.w),
+                }
+            )
 
     def _first_of_new_stop(self, station: str, target: str) -> bool:
         """The stop's first shot to a located point while only odometry places the stop: its test sees
         the range but hardly the direction (the odometry's yaw is good to ~0.02 rad)."""
-        return (
-            self.live.placed_by_odometry(station)
-            and self.live.tied_shots(station) == 0
-            and target in self.live.keys
-        )
+        return self.live.placed_by_odometry(station) and self.live.tied_shots(station) == 0 and target in self.live.keys
 
     def _check_measurement(
         self, station: str, target: str, aim: tuple[float, float], z: np.ndarray
