@@ -6,18 +6,22 @@ benchmark ``benchmarks/bench_map_stream.py`` measures it).  For each stop, in or
 T_body_scanner``, hand them to the workers: the tiled voxel map
 (:class:`~cpsgraph.mapping.voxels.StreamingVoxelMap`, out of core with ``spill_dir``), the LAZ (world
 frame, scan id, intensity, colour, returns, time), the E57 (scanner frame + pose ``T_world_scanner``)
-and an optional ``evaluate`` (the accuracy against a simulated truth), then drop them.  Each worker is
-a thread of its own fed through a queue of two scans, so at most four scans' points are in memory at
-once (the one being read, and up to two queued and one being processed by the slowest worker).  Then
+and an optional ``evaluate`` (the accuracy against a simulated truth), then drop them.  The voxel map
+and ``evaluate`` are threads of their own fed through a queue of two scans; ``map.laz`` and ``map.e57``
+are written by a child process (:mod:`cpsgraph.mapping.writer_process`, fed through two shared-memory
+blocks) on a campaign of at least :data:`PROCESS_MIN_SCAN_BYTES` of scan files, else by two more
+threads.  So at most a few scans' points are in memory at once whatever the campaign's size.  Then
 :func:`write_voxel_map` merges the voxel map tile by tile into ``map.ply`` (an ``executor`` may merge
 the tiles elsewhere: ``--executor ray``), so neither the map nor the raw points are ever whole in memory.
 
-Why threads: lazrs' compression, libE57's writes and numpy's sorts and bincounts spend most of their time
-with the GIL released, so on a multi-core machine they overlap each other and the reading (measured on
-the benchmark's corridor, CPU time per raw point: read 0.35 us, voxelise 0.21 us, LAZ 0.31 us, E57
-0.13 us, transform 0.03 us; with one writer thread the LAZ and E57 writes were serialised behind each
-other, and the voxel map behind the reading).  An error in a worker is raised in the caller at the next
-scan (or at the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
+Why a process for the writers: every stage holds the GIL most of its time, so threads in one process
+run one after the other (measured: a pure-Python spinner beside each stage in a thread kept 10 % of
+its speed beside the read, 15 % beside the LAZ append, 21 % beside the E57 append, 38 % beside the
+voxeliser; lazrs compresses and decompresses in its own thread pool while the calling thread waits
+holding the GIL).  CPU time per raw point on the benchmark's rooms: read 0.43 us, LAZ 0.31 us, E57
+0.18 us, voxelise 0.15 us, transform 0.04 us; the child takes the LAZ and the E57 (0.49 us) off the
+caller's 0.62 us.  An error in a worker (or the child) is raised in the caller at the next scan (or at
+the end); the output files then never appear (:mod:`cpsgraph.io.atomic`).
 
 Coordinates: everything is double precision from the scan file to the outputs, at any coordinate size
 (docs/scale.md).  ``map.laz``'s offset and scale are chosen before the first scan from where the points
@@ -37,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import os
 import queue
 import threading
 import time
@@ -55,6 +60,7 @@ from cpsgraph.io.e57 import open_e57_writer
 from cpsgraph.io.formats import write_ply_parts
 from cpsgraph.io.laz import las_intensity, open_laz_writer
 from cpsgraph.mapping.voxels import StreamingVoxelMap, TileGroup, VoxelMap
+from cpsgraph.mapping.writer_process import WriterProcess
 from cpsgraph.progress import check_stop
 
 logger = logging.getLogger(__name__)
@@ -93,6 +99,7 @@ def stream_campaign_map(
     T_local_project: Any = None,
     spill_dir: str | Path | None = None,
     evaluate: Callable[[Item], None] | None = None,
+    writer_process: bool | None = None,
 ) -> StreamResult:
     """Map the scans of ``stops`` (``(station, scan file)``) with the poses ``T_world_body[station]``.
 
@@ -111,7 +118,10 @@ def stream_campaign_map(
     before the first scan), else 6; colour, return numbers and GPS time go through per point.
     ``spill_dir``: the voxel map's tiles go to disk there (out of core; removed by the caller after
     :func:`write_voxel_map`).  ``evaluate(item)``: called for each scan in a worker thread of its own
-    (``item`` = scan id, station, :class:`~cpsgraph.campaign.scans.Scan`, world points, T_world_scanner)."""
+    (``item`` = scan id, station, :class:`~cpsgraph.campaign.scans.Scan`, world points, T_world_scanner).
+    ``writer_process``: ``map.laz`` and ``map.e57`` written by a child process
+    (:mod:`cpsgraph.mapping.writer_process`; the same files) instead of threads; None: when the machine
+    has two cores or more and the scan files hold at least :data:`PROCESS_MIN_SCAN_BYTES`."""
     missing = [station for station, _ in stops if station not in T_world_body]
     if missing:
         raise MappingError(f"no pose for scanned station(s) {', '.join(missing[:5])}")
@@ -119,18 +129,23 @@ def stream_campaign_map(
     voxel_map = StreamingVoxelMap(voxel_size_m, spill_dir=spill_dir)
     clock = _StageClock()
     with contextlib.ExitStack() as stack:
-        outputs = []  # the files first: the threads are joined (and raise) before any file is closed
+        laz_options = e57_options = None
         if laz_path is not None:
             bounds = scan_bounds([T_world_body[station] for station, _ in stops], rig)
             rgb = any_colour([source for _, source in stops])
-            laz = stack.enter_context(open_laz_writer(laz_path, bounds_xyz_m=bounds, crs_wkt=crs_wkt, rgb=rgb))
-            outputs.append(("laz", _laz_writer(laz)))
+            laz_options = {"path": laz_path, "bounds_xyz_m": bounds, "crs_wkt": crs_wkt, "rgb": rgb}
         if e57_path is not None:
-            e57 = stack.enter_context(open_e57_writer(e57_path, crs_wkt=crs_wkt))
-            outputs.append(("e57", _e57_writer(e57, horizontal_scale)))
+            e57_options = {"path": e57_path, "crs_wkt": crs_wkt, "horizontal_scale": horizontal_scale}
+        child = None
+        writers: list[Any] = []  # the files first: the workers are joined (and raise) before any file is closed
+        if (laz_options or e57_options) and _use_writer_process(writer_process, stops):
+            child = stack.enter_context(WriterProcess(laz_options, e57_options))
+            writers.append(_SharedCopy(child, clock))
+        else:
+            for stage, write in _writers_here(stack, laz_options, e57_options):
+                writers.append(stack.enter_context(_WriterThread(stage, write, clock)))
         if evaluate is not None:
-            outputs.append(("evaluate", evaluate))
-        writers = [stack.enter_context(_WriterThread(stage, write, clock)) for stage, write in outputs]
+            writers.append(stack.enter_context(_WriterThread("evaluate", evaluate, clock)))
         with _WriterThread("voxelise", _voxeliser(voxel_map), clock) as voxeliser:
             for scan_id, (station, path) in enumerate(stops):
                 check_stop()  # a signal swallowed while Open3D was first imported (the first read) stops here
@@ -155,9 +170,52 @@ def stream_campaign_map(
                 logger.debug("streamed %s: %d points", station, len(scan))
                 del scan, points_world, item
         clock.run("result", voxel_map.finish)  # the last tiles merged (and spilled)
+    if child is not None:  # the child's own clocks (its stages overlap the caller's)
+        clock.seconds.update(child.stage_seconds)
+        clock.cpu_seconds.update(child.stage_cpu_seconds)
     return StreamResult(
         voxel_map, [station for station, _ in stops], voxel_map.n_points, clock.seconds, clock.cpu_seconds
     )
+
+
+PROCESS_MIN_SCAN_BYTES = 16_000_000  # below this the child's start (~1 s of imports) outweighs the overlap
+
+
+def _use_writer_process(choice: bool | None, stops: Sequence[tuple[str, ScanInput]]) -> bool:
+    if choice is not None:
+        return choice
+    if (os.cpu_count() or 1) < 2:
+        return False
+    paths = {source.path if isinstance(source, ScanSource) else Path(source) for _, source in stops}
+    total = 0
+    for path in paths:
+        with contextlib.suppress(OSError):  # a missing file is read_scan's one line, later
+            total += path.stat().st_size
+    return total >= PROCESS_MIN_SCAN_BYTES
+
+
+def _writers_here(
+    stack: contextlib.ExitStack, laz_options: dict | None, e57_options: dict | None
+) -> list[tuple[str, Callable[[Item], None]]]:
+    """The writers opened in this process, for the threads."""
+    writers = []
+    if laz_options is not None:
+        writers.append(("laz", laz_scan_writer(stack.enter_context(open_laz_writer(**laz_options)))))
+    if e57_options is not None:
+        options = dict(e57_options)
+        scale = options.pop("horizontal_scale")
+        writers.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
+    return writers
+
+
+class _SharedCopy:
+    """The child writer process seen as a worker: ``submit`` copies the scan into shared memory (timed)."""
+
+    def __init__(self, child: WriterProcess, clock: _StageClock) -> None:
+        self._child, self._clock = child, clock
+
+    def submit(self, item: Item) -> None:
+        self._clock.run("share", self._child.submit, item)
 
 
 def any_colour(sources: Sequence[ScanInput]) -> bool:
@@ -218,7 +276,7 @@ class _StageClock:
 Item = tuple[int, str, Any, Any, Any]  # scan id, station, Scan, world points, T_world_scanner
 
 
-def _laz_writer(laz: Any) -> Callable[[Item], None]:
+def laz_scan_writer(laz: Any) -> Callable[[Item], None]:
     def write(item: Item) -> None:
         scan_id, _, scan, points_world, _ = item
         returns = None if scan.return_number is None else (scan.return_number, scan.number_of_returns)
@@ -241,7 +299,7 @@ def _grid_scaled(horizontal_scale: float) -> np.ndarray:
     return np.diag([horizontal_scale, horizontal_scale, 1.0])
 
 
-def _e57_writer(e57: Any, horizontal_scale: float = 1.0) -> Callable[[Item], None]:
+def e57_scan_writer(e57: Any, horizontal_scale: float = 1.0) -> Callable[[Item], None]:
     def write(item: Item) -> None:
         _, station, scan, _, T_world_scanner = item
         if len(scan):  # E57 holds no empty scan: a stop that saw nothing is left out
