@@ -71,6 +71,54 @@ def test_a_killed_worker_is_one_line(network) -> None:  # noqa: ANN001
         worker.result()
 
 
+def _drawn_where(figure: object) -> str:
+    """A stand-in for report_figures.draw: which kind of figure, drawn in which process."""
+    return f"{type(figure).__name__} {os.getpid()}"
+
+
+def test_the_plan_and_the_histogram_are_drawn_side_by_side(network, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """Two processes draw (the plan's drawer forked by the warm worker), neither of them this one, and
+    the drawer is gone (reaped by the worker) once the worker has answered."""
+    _, solution, adjustment = network
+    monkeypatch.setattr(report_figures, "draw", _drawn_where)
+    worker = _started()
+    worker_pid = worker.pid
+    worker.submit(report.figures_of(solution, adjustment))
+    plan, histogram = worker.result()
+    (plan_kind, plan_pid), (histogram_kind, histogram_pid) = plan.split(), histogram.split()
+    assert (plan_kind, histogram_kind) == ("PlanFigure", "HistogramFigure")
+    assert int(histogram_pid) == worker_pid and int(plan_pid) not in (worker_pid, os.getpid())
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(plan_pid), 0)  # not even a zombie: the worker reaped it before answering
+
+
+@pytest.mark.parametrize(
+    ("failure", "line"),
+    [("raise", "RuntimeError: no plan"), ("kill", "killed by SIGKILL")],
+)
+def test_a_failing_or_killed_plan_drawer_is_one_line(
+    network,  # noqa: ANN001
+    monkeypatch: pytest.MonkeyPatch,
+    failure: str,
+    line: str,
+) -> None:
+    _, solution, adjustment = network
+
+    def plan_fails(figure: object) -> str:
+        if isinstance(figure, report_figures.PlanFigure):
+            if failure == "kill":
+                os.kill(os.getpid(), signal.SIGKILL)
+            raise RuntimeError("no plan\nsecond line")
+        return _drawn_where(figure)
+
+    monkeypatch.setattr(report_figures, "draw", plan_fails)
+    worker = _started()
+    worker.submit(report.figures_of(solution, adjustment))
+    with pytest.raises(OutputError) as raised:
+        worker.result()
+    assert str(raised.value) == f"report.html: drawing its figures failed in the worker process: {line}"
+
+
 def test_an_abandoned_worker_is_ended_and_reaped() -> None:
     worker = _started()
     pid = worker.pid
