@@ -102,6 +102,11 @@ class DanceStep(StrictModel):
     move: list[str] = Field(default_factory=list)
     shoot: list[str] = Field(default_factory=list)
     scan: bool = False
+    while_scanning: bool = Field(
+        False,
+        description="the children's moves start when the step before starts its scan (the parent stands still, "
+        "its pose fixed by the shots before): a timing of the crew's day, nothing the log records",
+    )
 
 
 def fig1_dance(children: list[str]) -> list[DanceStep]:
@@ -112,6 +117,14 @@ def fig1_dance(children: list[str]) -> list[DanceStep]:
         DanceStep(move=[PARENT]),
         DanceStep(shoot=children, scan=True),
     ]
+
+
+def _while_scanning_moves_children(steps: list[DanceStep]) -> None:
+    """A ``while_scanning`` step moves children only and neither shoots nor scans (it overlaps the scan of the
+    step before, if that step scans; the timing is the planner's duration model, the simulation ignores it)."""
+    for i, step in enumerate(steps):
+        if step.while_scanning and (PARENT in step.move or not step.move or step.shoot or step.scan):
+            raise ValueError(f"dance step {i}: while_scanning moves children only (no parent, no shots, no scan)")
 
 
 class InstrumentsConfig(StrictModel):
@@ -179,6 +192,7 @@ class ScenarioConfig(StrictModel):
                     raise ValueError(f"dance step {i}: unknown robot {name!r} (known: {sorted(known)})")
             if PARENT in step.shoot:
                 raise ValueError(f"dance step {i}: the parent cannot shoot itself")
+        _while_scanning_moves_children(self.dance_steps())
         return self
 
     def dance_steps(self) -> list[DanceStep]:

@@ -2,35 +2,26 @@
 
 The schedule is the planner's duration model (:mod:`cpsgraph.studies.planner.duration`): dance step k
 lasts as long as its longest move at the robots' speed, then the scans of the stops the parent reached
-in it (37.8 s each, the CPS-V's).  A stop is stamped when its step's moves end (the parent has arrived);
-the last step's end is :func:`~cpsgraph.studies.planner.duration.campaign_duration_s`.  Before this, TUM
-files were stamped with CPS step numbers and evo read 14 km/h for a 0.5 m/s robot.
+in it (37.8 s each, the CPS-V's); a children's step marked ``while_scanning`` starts with the scan before
+it.  A stop is stamped when its step's moves end (the parent has arrived); the last step's end is
+:func:`~cpsgraph.studies.planner.duration.campaign_duration_s`.  Before this, TUM files were stamped
+with CPS step numbers and evo read 14 km/h for a 0.5 m/s robot.
 """
 
 from __future__ import annotations
 
 from cpsgraph.sensors.laser_scanner import REAL_SCAN_DURATION_S
 from cpsgraph.sim.simulate import SimulatedCampaign
-from cpsgraph.studies.planner.duration import DEFAULT_SPEED_M_S, step_move_lengths
+from cpsgraph.studies.planner import duration
+from cpsgraph.studies.planner.duration import DEFAULT_SPEED_M_S
 
 
 def step_times_s(
     campaign: SimulatedCampaign, speed_m_s: float = DEFAULT_SPEED_M_S, scan_duration_s: float = REAL_SCAN_DURATION_S
 ) -> dict[int, tuple[float, float]]:
-    """Dance step -> (its moves' end, its end) in seconds from the campaign's start."""
-    moves = step_move_lengths(campaign)
-    scans_in_step: dict[int, int] = {}
-    for stop in campaign.scan_stations:
-        step = campaign.cps_step[stop]
-        scans_in_step[step] = scans_in_step.get(step, 0) + 1
-    steps = sorted({*moves, *scans_in_step, *(campaign.cps_step[s] for s in campaign.parent_stops)})
-    times: dict[int, tuple[float, float]] = {}
-    t_s = 0.0
-    for step in steps:
-        arrived_s = t_s + max(moves.get(step, [0.0])) / speed_m_s
-        t_s = arrived_s + scans_in_step.get(step, 0) * scan_duration_s
-        times[step] = (arrived_s, t_s)
-    return times
+    """Dance step -> (its moves' end, its end) in seconds from the campaign's start (the planner's timeline,
+    children's ``while_scanning`` steps starting with the scan before them)."""
+    return duration.step_times_s(campaign, speed_m_s, scan_duration_s)
 
 
 def stop_times_s(

@@ -28,6 +28,9 @@ class RobotsConfig(StrictModel):
     max_slope: float = Field(0.15, gt=0.0, description="steepest ground a robot drives on (dz/dxy)")
     parent_instrument_height_m: float = Field(1.0, ge=0.0)
     prism_height_m: float = Field(0.6, ge=0.0)
+    children_move_while_scanning: bool = Field(
+        True, description="the children drive to their next points while the parent scans (duration.py)"
+    )
 
 
 class ObjectiveConfig(StrictModel):

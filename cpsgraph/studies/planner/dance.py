@@ -22,14 +22,24 @@ def child_names(n: int) -> list[str]:
     return [f"child{i + 1}" for i in range(n)]
 
 
-def planned_dance(n_cycles: int, children: list[str], scan_stops: set[int]) -> list[dict[str, Any]]:
+def planned_dance(
+    n_cycles: int, children: list[str], scan_stops: set[int], while_scanning: bool = False
+) -> list[dict[str, Any]]:
+    """``while_scanning``: the children's move of a cycle starting at a scan station (and the first, beside the
+    first stop's scan) starts with that scan (``duration.py``)."""
     steps: list[dict[str, Any]] = []
     for k in range(n_cycles):
         arrive: dict[str, Any] = {"shoot": list(children)}
         if k + 1 in scan_stops:
             arrive["scan"] = True
-        steps += [{"move": list(children)}, {"shoot": list(children)}, {"move": [PARENT]}, arrive]
+        steps += [children_move(children, while_scanning and (k == 0 or k in scan_stops))]
+        steps += [{"shoot": list(children)}, {"move": [PARENT]}, arrive]
     return steps
+
+
+def children_move(children: list[str], while_scanning: bool) -> dict[str, Any]:
+    """A children's move step (a new list each: the YAML written has no anchors)."""
+    return {"move": list(children), "while_scanning": True} if while_scanning else {"move": list(children)}
 
 
 def _xy_list(xy: FloatArray) -> list[list[float]]:
@@ -58,7 +68,7 @@ def experiment_config(
             "formation": {
                 "children": [{"name": c, "stops_xy_m": _xy_list(per_child[:, i])} for i, c in enumerate(names)]
             },
-            "dance": planned_dance(len(stops_xy) - 1, names, scan_stops),
+            "dance": planned_dance(len(stops_xy) - 1, names, scan_stops, config.robots.children_move_while_scanning),
             "instruments": config.instruments.model_dump(mode="json"),
             "errors": config.errors.model_dump(mode="json"),
             "parent_instrument_height_m": config.robots.parent_instrument_height_m,

@@ -24,6 +24,7 @@ from cpsgraph.geometry import FloatArray
 from cpsgraph.sim.error_sources import measurable
 from cpsgraph.sim.scenario import PARENT
 from cpsgraph.studies.planner.config import PlanConfig
+from cpsgraph.studies.planner.dance import children_move
 from cpsgraph.studies.planner.site import Site
 
 HOLDS = (2, 3)  # parent moves a child holds still: its point is shot from 3 or 4 stops
@@ -61,10 +62,12 @@ def held_experiment(
     for child, own in zip(scenario["formation"]["children"], points, strict=True):
         child["stops_xy_m"] = [[round(float(x), 3), round(float(y), 3)] for x, y in own]
     arrivals = scenario["dance"][3::4]  # planned_dance: move, shoot, move parent, arrive (shoot all, maybe scan)
+    overlap = config.robots.children_move_while_scanning
     dance: list[dict[str, Any]] = []
     for k, arrive in enumerate(arrivals):
         moving = [names[j] for j in movers[k]]
-        dance += [{"move": moving}, {"shoot": list(moving)}] if moving else []  # two lists: no YAML anchors
+        scanned = k == 0 or bool(arrivals[k - 1].get("scan"))  # the stop the parent stands on was scanned
+        dance += [children_move(moving, overlap and scanned), {"shoot": list(moving)}] if moving else []
         dance += [{"move": [PARENT]}, dict(arrive)]
     scenario["dance"] = dance
     held = f"holding still {hold} parent moves" + ("" if stagger else ", together")
