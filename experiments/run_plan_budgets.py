@@ -7,7 +7,11 @@ duration model), coverage (noise-free scans, the run's coverage function), consi
 (``cpsgraph.studies.planner.consider``). Then ``cpsgraph plan`` with
 
 * ``--max-duration`` = hand-made duration, ``--min-coverage`` = hand-made coverage: consider sigma / hand-made's;
-* ``--target-sigma`` = hand-made consider sigma, ``--min-coverage`` = hand-made coverage: duration / hand-made's.
+* ``--target-sigma`` = hand-made consider sigma, ``--min-coverage`` = hand-made coverage: duration / hand-made's,
+  and / the hand-made campaign's with its children driving while the parent scans, as the plans' do.
+
+``--scenes l_building_mesh`` (any name of SITES + ``_mesh``): a site made here from parameters, with a hand-made
+loop (SITES; the L-shaped building is a site the planner has not seen).
 
     .venv/bin/python experiments/run_plan_budgets.py [--runs runs] [--scenes NAME ...] [--out plan_budgets.json]
 """
@@ -32,44 +36,63 @@ from cpsgraph.studies.mapping_run import load_mapping_experiment  # noqa: E402
 
 SCENES = ["indoor_hall", "outdoor_building", "long_distance", "u_courtyard_mesh"]
 
-# A U-shaped building round a courtyard open to the south, on a 2 % slope in x (the new user's site of issue 21).
-U_SITE = {
-    "ground": {"min_xy_m": [-24.0, -24.0], "max_xy_m": [54.0, 54.0], "step_m": 2.0},
-    "boxes": [
-        {"name": "west", "center_xyz_m": [4.0, 15.0, 3.05], "size_xyz_m": [8.0, 30.0, 7.1]},
-        {"name": "east", "center_xyz_m": [26.0, 15.0, 3.35], "size_xyz_m": [8.0, 30.0, 7.7]},
-        {"name": "north", "center_xyz_m": [15.0, 26.0, 3.2], "size_xyz_m": [14.0, 8.0, 7.4]},
-    ],
+# Sites made here from parameters (a mesh, as a new user brings one), each with a hand-made loop round the
+# outside 6 m off the walls, the outdoor experiment's formation and dance (a scan every second stop).
+SITES = {
+    # a U-shaped building round a courtyard open to the south, on a 2 % slope in x (the new user's site of issue 21)
+    "u_courtyard": {
+        "scene": {
+            "ground": {"min_xy_m": [-24.0, -24.0], "max_xy_m": [54.0, 54.0], "step_m": 2.0},
+            "boxes": [
+                {"name": "west", "center_xyz_m": [4.0, 15.0, 3.05], "size_xyz_m": [8.0, 30.0, 7.1]},
+                {"name": "east", "center_xyz_m": [26.0, 15.0, 3.35], "size_xyz_m": [8.0, 30.0, 7.7]},
+                {"name": "north", "center_xyz_m": [15.0, 26.0, 3.2], "size_xyz_m": [14.0, 8.0, 7.4]},
+            ],
+        },
+        "terrain": {"z0_m": 0.0, "slope_x": 0.02, "slope_y": 0.0},
+        "loop": [[-6, -6], [36, -6], [36, 36], [-6, 36], [-6, -4]],
+        "n_stops": 27,
+    },
+    # an L-shaped building (a 40 x 10 m wing, 9 m high, and a 10 x 30 m wing, 6 m high) on a 1.5 % slope in y,
+    # the planner never saw (session 6); the loop follows the L's six outer walls
+    "l_building": {
+        "scene": {
+            "ground": {"min_xy_m": [-30.0, -20.0], "max_xy_m": [50.0, 60.0], "step_m": 2.0},
+            "boxes": [
+                {"name": "south_wing", "center_xyz_m": [10.0, 5.0, 4.5], "size_xyz_m": [40.0, 10.0, 9.4]},
+                {"name": "east_wing", "center_xyz_m": [25.0, 25.0, 3.3], "size_xyz_m": [10.0, 30.0, 7.4]},
+            ],
+        },
+        "terrain": {"z0_m": 0.0, "slope_x": 0.0, "slope_y": 0.015},
+        "loop": [[-16, -6], [36, -6], [36, 46], [14, 46], [14, 16], [-16, 16], [-16, -4]],
+        "n_stops": 33,
+    },
 }
-U_TERRAIN = {"z0_m": 0.0, "slope_x": 0.02, "slope_y": 0.0}
 
 
-def write_u_site(root: Path) -> tuple[Path, Path, Path]:
-    """The mesh (PLY), its scene file (kind mesh) and the hand-made loop's experiment config."""
+def write_site(name: str, root: Path) -> tuple[Path, Path, Path]:
+    """The site's mesh (PLY), its scene file (kind mesh), the hand-made loop's experiment config, the plan config."""
     from cpsgraph._open3d import import_open3d
     from cpsgraph.sim.scene import SceneConfig, build_scene_mesh
     from cpsgraph.sim.terrain import TerrainConfig
 
+    site = SITES[name]
     root.mkdir(parents=True, exist_ok=True)
-    mesh_path = root / "u_courtyard.ply"
-    mesh = build_scene_mesh(SceneConfig.model_validate(U_SITE), TerrainConfig.model_validate(U_TERRAIN))
+    mesh_path = root / f"{name}.ply"
+    mesh = build_scene_mesh(SceneConfig.model_validate(site["scene"]), TerrainConfig.model_validate(site["terrain"]))
     assert import_open3d().io.write_triangle_mesh(str(mesh_path), mesh)
-    scene_path = root / "u_courtyard_scene.yaml"
-    scene_path.write_text(yaml.safe_dump({"scene": {"mesh": {"file": mesh_path.name}}, "terrain": U_TERRAIN}))
+    scene_path = root / f"{name}_scene.yaml"
+    scene_path.write_text(yaml.safe_dump({"scene": {"mesh": {"file": mesh_path.name}}, "terrain": site["terrain"]}))
     outdoor = read_yaml(HERE / "outdoor_building.yaml")
-    scenario = dict(outdoor["scenario"], name="u_courtyard_hand_made")
-    # the hand-made loop: counter-clockwise round the outside, 6 m off the walls, the outdoor experiment's
-    # formation and dance (a scan every second stop), instruments and error sources
-    scenario["route"] = {"waypoints_xy_m": [[-6, -6], [36, -6], [36, 36], [-6, 36], [-6, -4]], "step_m": 6.28}
-    scenario["route"]["n_stops"] = 27
-    experiment = dict(outdoor, name="u_courtyard_hand_made", scene_file=scene_path.name, scenario=scenario)
+    scenario = dict(outdoor["scenario"], name=f"{name}_hand_made")
+    scenario["route"] = {"waypoints_xy_m": site["loop"], "step_m": 6.28, "n_stops": site["n_stops"]}
+    experiment = dict(outdoor, name=f"{name}_hand_made", scene_file=scene_path.name, scenario=scenario)
     experiment.pop("paper", None)
-    hand_path = root / "u_courtyard_hand_made.yaml"
+    hand_path = root / f"{name}_hand_made.yaml"
     hand_path.write_text(yaml.safe_dump(experiment, sort_keys=False))
-    plan_config = root / "plan_u_courtyard.yaml"
-    plan_config.write_text(
-        yaml.safe_dump({"name": "plan_u_courtyard", "like_experiment": hand_path.name, "start": {"xy_m": [-6.0, -6.0]}})
-    )
+    plan_config = root / f"plan_{name}.yaml"
+    start = {"xy_m": [float(v) for v in site["loop"][0]]}
+    plan_config.write_text(yaml.safe_dump({"name": f"plan_{name}", "like_experiment": hand_path.name, "start": start}))
     return mesh_path, hand_path, plan_config
 
 
@@ -96,6 +119,10 @@ def hand_made_figures(path: Path) -> dict:
     budget = consider_budget(config.scenario, raycaster.line_of_sight, config.method)
     return {
         "campaign_duration_s": campaign_duration_s(campaign, scan_duration_s=config.scanner.scan_duration_s),
+        # the same campaign with its children driving while the parent scans, as the plans do (duration.py)
+        "campaign_duration_while_scanning_s": campaign_duration_s(
+            campaign, scan_duration_s=config.scanner.scan_duration_s, while_scanning=True
+        ),
         "coverage_fraction": coverage.fraction,
         "consider_sigma_xy_m": budget.sigma_xy_m,
         "n_scans": len(campaign.scan_stations),
@@ -133,8 +160,9 @@ def plan_with(scene: Path, config: Path, out: Path, budgets: dict) -> dict:
 
 
 def scene_inputs(name: str, runs: Path) -> tuple[Path, Path, Path]:
-    if name == "u_courtyard_mesh":
-        return write_u_site(runs / "u_courtyard")
+    if name.endswith("_mesh") and name.removesuffix("_mesh") in SITES:
+        site = name.removesuffix("_mesh")
+        return write_site(site, runs / site)
     return HERE.parent / "datasets" / f"{name}.yaml", HERE / f"{name}.yaml", HERE / f"plan_{name}.yaml"
 
 
@@ -166,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                 ratio: plan[figure] / hand[hand_figure],
                 "coverage_at_least_hand_made": plan["coverage_fraction"] >= floor,
             }
+            if leg == "sigma":  # against the hand-made campaign as danced, and with the plans' overlap applied
+                hand_overlapped = hand["campaign_duration_while_scanning_s"]
+                row[key]["duration_over_hand_made_while_scanning"] = plan["campaign_duration_s"] / hand_overlapped
         table[name] = row
         print(f"{name}: {json.dumps(row)}", flush=True)
     with atomic_path(args.out) as tmp:

@@ -92,6 +92,7 @@ class Candidate:
             "child_move_weight_per_m": self.config.objective.child_move_weight_per_m,
             "n_stations_asked": self.n_stations,
             "children_hold_moves": self.hold,
+            "children_move_while_scanning": self.config.robots.children_move_while_scanning,
         }
 
 
@@ -133,7 +134,8 @@ def unique(candidates: list[Candidate]) -> list[Candidate]:
     """One candidate per distinct plan (two legs often give the same stops)."""
     seen: dict[bytes, Candidate] = {}
     for c in candidates:
-        key = np.round(np.vstack([c.stops_xy, *c.formation.children_xy]), 3).tobytes() + bytes([c.hold])
+        children = [np.asarray(ch["stops_xy_m"], float) for ch in c.experiment["scenario"]["formation"]["children"]]
+        key = np.round(np.vstack([c.stops_xy, *children]), 3).tobytes() + bytes([c.hold])  # the children as danced
         seen.setdefault(key, c)
     return list(seen.values())
 

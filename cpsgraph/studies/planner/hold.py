@@ -44,24 +44,34 @@ def stop_sight(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, config: P
 
 
 def held_experiment(
-    experiment: dict[str, Any], site: Site, cells_xy: FloatArray, config: PlanConfig, hold: int, stagger: bool = True
+    experiment: dict[str, Any],
+    site: Site,
+    cells_xy: FloatArray,
+    config: PlanConfig,
+    hold: int,
+    stagger: bool = True,
+    at_scans: bool = False,
 ) -> dict[str, Any] | None:
     """The planned experiment danced with children holding still ``hold`` parent moves (None: at some cycle no
     child stop is in sight of both ends of the parent's move); ``stagger``: the children take turns (one moves
     while the other is a backsight), otherwise they move together (paper §5: the parent moves, stops and measures
-    repeatedly while the children stay - fewer children's steps)."""
+    repeatedly while the children stay - fewer children's steps); ``at_scans`` (together only): up to ``hold``
+    moves, ending where possible at a scan station, so that their next move is made while the parent scans."""
     out = copy.deepcopy(experiment)
     scenario = out["scenario"]
     stops_xy = np.asarray(scenario["route"]["stops_xy_m"], float)
     names = [c["name"] for c in scenario["formation"]["children"]]
+    arrivals = scenario["dance"][3::4]  # planned_dance: move, shoot, move parent, arrive (shoot all, maybe scan)
+    scan_stops = {0} | {k + 1 for k, arrive in enumerate(arrivals) if arrive.get("scan")}
     seen = stop_sight(site, stops_xy, cells_xy, config)
-    schedule = hold_schedule(stops_xy, seen, cells_xy, len(names), hold, config, stagger)
+    schedule = hold_schedule(
+        stops_xy, seen, cells_xy, len(names), hold, config, stagger, scan_stops if at_scans else None
+    )
     if schedule is None:
         return None
     points, movers = schedule
     for child, own in zip(scenario["formation"]["children"], points, strict=True):
         child["stops_xy_m"] = [[round(float(x), 3), round(float(y), 3)] for x, y in own]
-    arrivals = scenario["dance"][3::4]  # planned_dance: move, shoot, move parent, arrive (shoot all, maybe scan)
     overlap = config.robots.children_move_while_scanning
     dance: list[dict[str, Any]] = []
     for k, arrive in enumerate(arrivals):
@@ -70,7 +80,8 @@ def held_experiment(
         dance += [children_move(moving, overlap and scanned), {"shoot": list(moving)}] if moving else []
         dance += [{"move": [PARENT]}, dict(arrive)]
     scenario["dance"] = dance
-    held = f"holding still {hold} parent moves" + ("" if stagger else ", together")
+    held = f"holding still {'up to ' if at_scans else ''}{hold} parent moves" + ("" if stagger else ", together")
+    held += ", moving on at scan stations" if at_scans else ""
     out["description"] = out["description"].replace("moving every cycle", held)
     return out
 
@@ -83,6 +94,7 @@ def hold_schedule(
     hold: int,
     config: PlanConfig,
     stagger: bool = True,
+    scan_stops: set[int] | None = None,
 ) -> tuple[list[list[FloatArray]], list[list[int]]] | None:
     """Each child's points and the children moving at each cycle.  A child moving at cycle k takes the span of
     stops k .. e with e the farthest of k + hold (the second child's first span one longer, so the children
@@ -90,7 +102,8 @@ def hold_schedule(
     stops only; a shorter span where no cell sees it (one move, an unchecked point, only where no cell sees three
     stops).  Its cell is the one seen from the whole span whose shortest shot is longest (an azimuth's share of a
     check grows with ``q``, i.e. the range squared), no farther than ``child_max_offset_m + max_leg_m`` from any of
-    the span's stops."""
+    the span's stops.  With ``scan_stops`` the spans ending at a scan station (or the campaign's end) are tried
+    first, longest first: the children's next move then starts with that station's scan (``duration.py``)."""
     n_cycles = len(stops_xy) - 1
     reach = config.objective.child_max_offset_m + config.objective.max_leg_m
     ends = [0] * n_children
@@ -105,6 +118,8 @@ def hold_schedule(
             if n_cycles - want == 1:  # one more move would leave the last point shot from two stops
                 want = n_cycles
             spans = [want, *range(min(want, k + hold), k, -1)]
+            if scan_stops is not None:  # a stable sort: the ends at scan stations first, each group longest first
+                spans.sort(key=lambda e: e not in scan_stops and e != n_cycles)
             others = [w for i, w in enumerate(where) if i != j and w is not None and ends[i] > k]
             # Children moving together (not staggered) are there to save steps, not to be backsights: the cell
             # nearest where the child stands (at the objective's shortest child range or more), not the farthest.

@@ -25,8 +25,10 @@ from cpsgraph.studies.planner.candidate import (
 from cpsgraph.studies.planner.config import PlanConfig
 from cpsgraph.studies.planner.duration import campaign_duration_s
 from cpsgraph.studies.planner.front import Candidate
-from cpsgraph.studies.planner.hold import HOLDS, held_experiment
+from cpsgraph.studies.planner.hold import held_experiment
 from cpsgraph.studies.planner.site import Site
+
+STILL_HOLDS = (2, 3, 4, 5)  # parent moves the children hold still together
 
 
 def still_children_candidates(
@@ -38,11 +40,19 @@ def still_children_candidates(
     for c in candidates:
         if c.coverage_fraction < floor or c.hold != 1:
             continue
-        for hold in HOLDS:
-            experiment = held_experiment(c.experiment, site, cells, config, hold, stagger=False)
+        for hold, at_scans in still_holds(config):
+            experiment = held_experiment(c.experiment, site, cells, config, hold, stagger=False, at_scans=at_scans)
             if experiment is not None:
                 out.append(rescheduled(c, experiment, site, hold))
     return out
+
+
+def still_holds(config: PlanConfig) -> list[tuple[int, bool]]:
+    """(hold, at scans) of the still-children dances tried: holds of 2-5 parent moves, and with the children
+    driving while the parent scans the same holds ending where possible at scan stations."""
+    return [
+        (h, a) for h in STILL_HOLDS for a in (False, True) if a is False or config.robots.children_move_while_scanning
+    ]
 
 
 def rescheduled(base: Candidate, experiment: dict[str, Any], site: Site, hold: int) -> Candidate:
