@@ -169,14 +169,24 @@ def test_duration_counts_moves_in_parallel_and_scans(planned):
     assert sum(len(v) for v in moves.values()) == len(campaign.parent_stops) - 1 + n_children * (
         len(campaign.parent_stops) - 1
     )
-    by_hand = sum(max(v) for v in moves.values()) / 0.5 + 37.8 * len(campaign.scan_stations)
+    serial = sum(max(v) for v in moves.values()) / 0.5 + 37.8 * len(campaign.scan_stations)
+    assert campaign_duration_s(campaign, while_scanning=False) == pytest.approx(serial)
+    # the plan's children drive while the parent scans: a cycle starting at a scanned stop hides up to 37.8 s of
+    # its children's step (tests/test_planner_while_scanning.py times a small campaign by hand)
+    scanned = {campaign.cps_step[s] for s in campaign.scan_stations}
+    arrivals = {campaign.cps_step[s] for s in campaign.parent_stops}  # the steps in which the parent reached a stop
+    child_steps = sorted(k for k in moves if k not in arrivals)
+    hidden = sum(min(max(moves[k]) / 0.5, 37.8) for k in child_steps if max(a for a in arrivals if a < k) in scanned)
+    by_hand = serial - hidden
+    assert hidden > 0.0
     assert campaign_duration_s(campaign) == pytest.approx(by_hand)
     assert summary["campaign_duration_s"] == pytest.approx(by_hand)
     # where the time goes: the parent's steps (its moves) and the children's, by the planned dance's order
     parts = duration_parts(campaign)
     parent = sum(max(moves[campaign.cps_step[s]]) for s in campaign.parent_stops[1:]) / 0.5
     assert parts["parent_moves_s"] == pytest.approx(parent)
-    assert parts["scans_s"] + parts["parent_moves_s"] + parts["child_moves_s"] == pytest.approx(by_hand)
+    assert parts["scans_s"] + parts["parent_moves_s"] + parts["child_moves_s"] == pytest.approx(serial)
+    assert parts["overlapped_s"] == pytest.approx(hidden)
     assert parts["floor_s"] == pytest.approx(parts["scans_s"] + campaign.distance_traveled_m / 0.5)
     assert 0.0 < parts["scan_overlap_s"] <= min(parts["scans_s"], parts["child_moves_s"])
 

@@ -29,6 +29,7 @@ from cpsgraph.studies.planner.site import Site
 
 HOLDS = (2, 3)  # parent moves a child holds still: its point is shot from 3 or 4 stops
 MIN_SEPARATION_M = 4.0  # a held child keeps two footprints' distance from the other children and the stops
+NEAREST = 600  # cells per child among which two children moving together are paired (all, on the scenes' grids)
 
 
 def stop_sight(site: Site, stops_xy: FloatArray, cells_xy: FloatArray, config: PlanConfig) -> np.ndarray:
@@ -102,8 +103,9 @@ def hold_schedule(
     stops only; a shorter span where no cell sees it (one move, an unchecked point, only where no cell sees three
     stops).  Its cell is the one seen from the whole span whose shortest shot is longest (an azimuth's share of a
     check grows with ``q``, i.e. the range squared), no farther than ``child_max_offset_m + max_leg_m`` from any of
-    the span's stops.  With ``scan_stops`` the spans ending at a scan station (or the campaign's end) are tried
-    first, longest first: the children's next move then starts with that station's scan (``duration.py``)."""
+    the span's stops.  With ``scan_stops`` the spans of two moves or more ending at a scan station (or the
+    campaign's end) are tried first, longest first: the children's next move then starts with that station's scan
+    (``duration.py``)."""
     n_cycles = len(stops_xy) - 1
     reach = config.objective.child_max_offset_m + config.objective.max_leg_m
     ends = [0] * n_children
@@ -118,12 +120,31 @@ def hold_schedule(
             if n_cycles - want == 1:  # one more move would leave the last point shot from two stops
                 want = n_cycles
             spans = [want, *range(min(want, k + hold), k, -1)]
-            if scan_stops is not None:  # a stable sort: the ends at scan stations first, each group longest first
-                spans.sort(key=lambda e: e not in scan_stops and e != n_cycles)
+            if scan_stops is not None:  # stable: spans of 2 or more moves ending at a scan station first, longest first
+                spans.sort(key=lambda e: (e not in scan_stops and e != n_cycles) or e - k < 2)
             others = [w for i, w in enumerate(where) if i != j and w is not None and ends[i] > k]
             # Children moving together (not staggered) are there to save steps, not to be backsights: the cell
             # nearest where the child stands (at the objective's shortest child range or more), not the farthest.
             near = None if stagger else (stops_xy[k] if where[j] is None else where[j])
+            if not stagger and n_children == 2:  # both at once: the step lasts as long as the longer move
+                pair = _together(
+                    stops_xy,
+                    seen,
+                    cells_xy,
+                    spans,
+                    k,
+                    [stops_xy[k] if w is None else w for w in where],
+                    reach,
+                    config.objective.min_child_range_m,
+                )
+                if pair is None:
+                    return None
+                e, picks = pair
+                for i, pick in enumerate(picks):
+                    where[i], ends[i] = cells_xy[pick], e
+                    points[i].append(cells_xy[pick])
+                    movers[k].append(i)
+                break
             pick = None
             for e in dict.fromkeys(spans):
                 span = (stops_xy[k : e + 1], seen[k : e + 1])
@@ -136,6 +157,40 @@ def hold_schedule(
             points[j].append(cells_xy[pick])
             movers[k].append(j)
     return points, movers
+
+
+def _together(
+    stops_xy: FloatArray,
+    seen: np.ndarray,
+    cells_xy: FloatArray,
+    spans: list[int],
+    k: int,
+    from_xy: list[FloatArray],
+    reach_m: float,
+    min_range_m: float,
+) -> tuple[int, tuple[int, int]] | None:
+    """Two children moving together at cycle k: the first span (of ``spans``, in order) some cell pair sees, and
+    the pair whose longer move is shortest (then the shorter), cells at ``min_range_m`` or more from the span's
+    stops where any are, apart by two footprints (``MIN_SEPARATION_M``)."""
+    for e in dict.fromkeys(spans):
+        d = np.linalg.norm(cells_xy[None, :, :] - stops_xy[k : e + 1, None, :], axis=2)  # (span, M)
+        ok = seen[k : e + 1].all(axis=0) & (d.max(axis=0) <= reach_m) & (d.min(axis=0) >= MIN_SEPARATION_M)
+        ranged = ok & (d.min(axis=0) >= min_range_m)
+        pool = np.flatnonzero(ranged if ranged.any() else ok)
+        if len(pool) < 2:
+            continue
+        moves = [np.linalg.norm(cells_xy[pool] - w, axis=1) for w in from_xy]
+        # each child's NEAREST nearest cells (the whole pool where it is smaller)
+        near = [pool[np.argsort(m)[:NEAREST]] for m in moves]
+        m0, m1 = (np.linalg.norm(cells_xy[n] - w, axis=1) for n, w in zip(near, from_xy, strict=True))
+        apart = np.linalg.norm(cells_xy[near[0]][:, None, :] - cells_xy[near[1]][None, :, :], axis=2)
+        longer = np.where(apart >= MIN_SEPARATION_M, np.maximum(m0[:, None], m1[None, :]), np.inf)
+        if not np.isfinite(longer).any():
+            continue
+        score = longer + 1e-6 * (m0[:, None] + m1[None, :])
+        a, b = np.unravel_index(int(np.argmin(score)), score.shape)
+        return e, (int(near[0][a]), int(near[1][b]))
+    return None
 
 
 def _best_cell(
