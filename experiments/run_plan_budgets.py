@@ -19,6 +19,7 @@ loop (SITES; the L-shaped building is a site the planner has not seen).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -96,7 +97,7 @@ def write_site(name: str, root: Path) -> tuple[Path, Path, Path]:
     return mesh_path, hand_path, plan_config
 
 
-def hand_made_figures(path: Path) -> dict:
+def hand_made_figures(path: Path, scene_path: Path, plan_config: Path) -> dict:
     """Duration, coverage and consider sigma of a hand-made experiment, replayed as the planner replays a plan."""
     from cpsgraph.mapping.assemble import scan_to_world
     from cpsgraph.mapping.coverage import CoverageAccumulator
@@ -128,11 +129,13 @@ def hand_made_figures(path: Path) -> dict:
         "n_scans": len(campaign.scan_stations),
         "n_stops": len(campaign.parent_stops),
         "duration_parts": duration_parts(campaign, scan_duration_s=config.scanner.scan_duration_s),
+        "drivable": children_on_drivable_paths(scene_path, plan_config, campaign),
     }
 
 
-def planned_parts(plan_yaml: Path) -> dict:
-    """:func:`duration_parts` of a written plan, replayed noise-free on its scene."""
+def planned_parts(plan_yaml: Path, scene_path: Path, plan_config: Path) -> tuple[dict, dict]:
+    """:func:`duration_parts` of a written plan, replayed noise-free on its scene, and its children on drivable
+    paths."""
     from cpsgraph.sim.scene import SceneRaycaster
     from cpsgraph.sim.simulate import simulate
     from cpsgraph.studies.planner.duration import duration_parts
@@ -140,7 +143,51 @@ def planned_parts(plan_yaml: Path) -> dict:
     config, scene, terrain = load_mapping_experiment(read_yaml(plan_yaml), plan_yaml)
     sight = SceneRaycaster.from_scene(scene, terrain).line_of_sight
     campaign = simulate(config.scenario.model_copy(update={"noise": False}), line_of_sight=sight)
-    return duration_parts(campaign, scan_duration_s=config.scanner.scan_duration_s)
+    parts = duration_parts(campaign, scan_duration_s=config.scanner.scan_duration_s)
+    return parts, children_on_drivable_paths(scene_path, plan_config, campaign)
+
+
+def children_on_drivable_paths(scene: Path, plan_config: Path, campaign) -> dict:
+    """The duration model times a child's move as a straight line (docs/planner.md, Limits): the same campaign
+    with every child's move as long as its shortest path on the planner's drivable grid (8-neighbour Dijkstra, not
+    pulled straight: an upper estimate), and the children's total straight and drivable lengths."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from cpsgraph.studies.planner.duration import campaign_duration_s, step_times_s
+    from cpsgraph.studies.planner.plan import load_plan_config
+    from cpsgraph.studies.planner.route import _graph, nearest_free_cell
+    from cpsgraph.studies.planner.site import load_site
+
+    config = load_plan_config(plan_config)
+    site = load_site(scene, config)
+    graph, free = _graph(site, 0.0, 0.0)
+    node = {cell: i for i, cell in enumerate(free)}
+    moves: dict[int, list[float]] = {}
+    stops = campaign.parent_stops
+    xyz = {s: campaign.T_world_station[s].translation() for s in stops}
+    for a, b in itertools.pairwise(stops):
+        moves.setdefault(campaign.cps_step[b], []).append(float(np.linalg.norm(xyz[b] - xyz[a])))
+    straight = drivable = 0.0
+    for slot in campaign.scenario.formation.children:
+        previous, k = xyz[stops[0]][:2], 0
+        while (name := f"{slot.name}_{k:04d}") in campaign.p_world_point:
+            p = campaign.p_world_point[name][:2]
+            ia, ib = (node[nearest_free_cell(site, xy)] for xy in (previous, p))
+            path_m = max(float(dijkstra(graph, directed=False, indices=ia)[ib]), float(np.linalg.norm(p - previous)))
+            moves.setdefault(campaign.cps_step[name], []).append(path_m)
+            straight, drivable = straight + float(np.linalg.norm(p - previous)), drivable + path_m
+            previous, k = p, k + 1
+    times = step_times_s(campaign, config.robots.speed_m_s, config.scanner.scan_duration_s, moves=moves)
+    serial = step_times_s(campaign, config.robots.speed_m_s, config.scanner.scan_duration_s, False, moves)
+    overlapped = step_times_s(campaign, config.robots.speed_m_s, config.scanner.scan_duration_s, True, moves)
+    return {
+        "children_straight_m": straight,
+        "children_drivable_m": drivable,
+        "straight_duration_s": campaign_duration_s(campaign, config.robots.speed_m_s, config.scanner.scan_duration_s),
+        "campaign_duration_s": max(end for _, end in times.values()),
+        "campaign_duration_serial_s": max(end for _, end in serial.values()),
+        "campaign_duration_while_scanning_s": max(end for _, end in overlapped.values()),
+    }
 
 
 def plan_with(scene: Path, config: Path, out: Path, budgets: dict) -> dict:
@@ -149,13 +196,15 @@ def plan_with(scene: Path, config: Path, out: Path, budgets: dict) -> dict:
     t0 = time.perf_counter()
     summary = run_plan(scene, out, config, overwrite=True, budgets=budgets)
     front = json.loads((out / "plan_front.json").read_text())
+    parts, drivable = planned_parts(out / "plan.yaml", scene, config)
     return dict(
         summary,
         wall_s=time.perf_counter() - t0,
         front_points=len(front["front"]),
         n_candidates=front["n_candidates"],
         n_consider_evaluated=front["n_consider_evaluated"],
-        duration_parts=planned_parts(out / "plan.yaml"),
+        duration_parts=parts,
+        drivable=drivable,
     )
 
 
@@ -177,15 +226,21 @@ def main(argv: list[str] | None = None) -> int:
     table: dict[str, dict] = json.loads(args.out.read_text()) if args.out.exists() else {}
     for name in args.scenes:
         scene, hand_path, plan_config = scene_inputs(name, args.runs)
-        hand = hand_made_figures(hand_path)
+        hand = hand_made_figures(hand_path, scene, plan_config)
         row: dict = dict(table.get(name, {}), hand_made=hand)
         floor = hand["coverage_fraction"]
         # leg -> (the budget given, the row's key, the ratio to the hand-made campaign: (figure, hand-made figure))
         legs = {
-            "duration": ({"max_duration_s": hand["campaign_duration_s"]}, "max_duration",
-                         ("sigma_over_hand_made", "predicted_final_sigma_xy_consider_m", "consider_sigma_xy_m")),
-            "sigma": ({"target_sigma_m": hand["consider_sigma_xy_m"]}, "target_sigma",
-                      ("duration_over_hand_made", "campaign_duration_s", "campaign_duration_s")),
+            "duration": (
+                {"max_duration_s": hand["campaign_duration_s"]},
+                "max_duration",
+                ("sigma_over_hand_made", "predicted_final_sigma_xy_consider_m", "consider_sigma_xy_m"),
+            ),
+            "sigma": (
+                {"target_sigma_m": hand["consider_sigma_xy_m"]},
+                "target_sigma",
+                ("duration_over_hand_made", "campaign_duration_s", "campaign_duration_s"),
+            ),
         }
         for leg in args.legs:
             budget, key, (ratio, figure, hand_figure) = legs[leg]
@@ -197,6 +252,14 @@ def main(argv: list[str] | None = None) -> int:
             if leg == "sigma":  # against the hand-made campaign as danced, and with the plans' overlap applied
                 hand_overlapped = hand["campaign_duration_while_scanning_s"]
                 row[key]["duration_over_hand_made_while_scanning"] = plan["campaign_duration_s"] / hand_overlapped
+                # both campaigns with their children's moves on drivable paths (an upper estimate, both ways)
+                drive, hand_drive = plan["drivable"], hand["drivable"]
+                row[key]["drivable_duration_over_hand_made"] = (
+                    drive["campaign_duration_s"] / (hand_drive["campaign_duration_s"])
+                )
+                row[key]["drivable_duration_over_hand_made_while_scanning"] = (
+                    drive["campaign_duration_s"] / (hand_drive["campaign_duration_while_scanning_s"])
+                )
         table[name] = row
         print(f"{name}: {json.dumps(row)}", flush=True)
     with atomic_path(args.out) as tmp:

@@ -68,13 +68,15 @@ def step_times_s(
     speed_m_s: float = DEFAULT_SPEED_M_S,
     scan_duration_s: float = REAL_SCAN_DURATION_S,
     while_scanning: bool | None = None,
+    moves: dict[int, list[float]] | None = None,
 ) -> dict[int, tuple[float, float]]:
-    """Dance step -> (its moves' end, its end) in seconds from the campaign's start.  A step starts when the one
+    """Dance step -> (its moves' end, its end) in seconds from the campaign's start (``moves``: other lengths of
+    :func:`step_move_lengths`' moves, e.g. the children's drivable paths).  A step starts when the one
     before ends and lasts as long as its longest move, then the scans of the stop it reached (a stop's step is the
     parent's move there; the shots in between take no time); a ``while_scanning`` step right after a scan starts
     with that scan (its children drive while the parent scans) and ends no earlier than the scan, so the next step
     (the shots of the children that moved) waits for both."""
-    moves = step_move_lengths(campaign)
+    moves = step_move_lengths(campaign) if moves is None else moves
     scans_in_step: dict[int, int] = defaultdict(int)
     for stop in campaign.scan_stations:
         scans_in_step[campaign.cps_step[stop]] += 1
