@@ -188,7 +188,7 @@ def test_duration_counts_moves_in_parallel_and_scans(planned):
     assert parts["scans_s"] + parts["parent_moves_s"] + parts["child_moves_s"] == pytest.approx(serial)
     assert parts["overlapped_s"] == pytest.approx(hidden)
     assert parts["floor_s"] == pytest.approx(parts["scans_s"] + campaign.distance_traveled_m / 0.5)
-    assert 0.0 < parts["scan_overlap_s"] <= min(parts["scans_s"], parts["child_moves_s"])
+    assert 0.0 < parts["scan_overlap_s"] <= min(parts["scans_s"], parts["child_moves_s"]) + 1e-9
 
 
 def test_bad_plan_input_is_one_clear_error(tmp_path):

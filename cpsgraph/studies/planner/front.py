@@ -41,6 +41,7 @@ LEG_SHARES = (1.0, 0.75, 0.5)  # candidate longest legs: these shares of objecti
 MOVE_WEIGHT_FACTORS = (5.0, 20.0)
 DENSE_PREFIXES = 8  # every station count up to this, then counts ~15 % apart
 PREFIX_GROWTH = 1.15
+TIE_S = 1e-6  # durations this close are one: the choice then takes the lower consider sigma
 
 
 @dataclass(eq=False)
@@ -161,10 +162,15 @@ def evaluate_consider(
     if budgets.max_duration_s is not None and budgets.priority == "coverage" and feasible:
         most = max(c.coverage_fraction for c in feasible)
         feasible = [c for c in feasible if c.coverage_fraction >= most]
+    # Equal durations happen (children's steps hidden whole in the scans, duration.py): the choice takes the lower
+    # sigma of those, so every candidate as short as the first that meets the target (or the shortest) is filled.
     if budgets.target_sigma_m is not None:
+        met = np.inf
         for c in sorted(feasible, key=lambda c: c.duration_s):  # the first to meet the target is the choice
-            if c.white_sigma_m <= budgets.target_sigma_m and fill(c) <= budgets.target_sigma_m:
+            if c.duration_s > met + TIE_S:
                 break
+            if c.white_sigma_m <= budgets.target_sigma_m and fill(c) <= budgets.target_sigma_m:
+                met = min(met, c.duration_s)
     elif budgets.max_duration_s is not None:
         best = np.inf
         for c in sorted(feasible, key=lambda c: c.white_sigma_m):
@@ -172,7 +178,10 @@ def evaluate_consider(
                 break
             best = min(best, fill(c))
     elif feasible:
-        fill(min(feasible, key=lambda c: c.duration_s))
+        shortest = min(c.duration_s for c in feasible)
+        for c in feasible:
+            if c.duration_s <= shortest + TIE_S:
+                fill(c)
     cheap = [c for c in candidates if not any(_white_dominates(o, c) for o in candidates if o is not c)]
     cheap.sort(key=lambda c: c.duration_s)
     for i in np.unique(np.linspace(0, len(cheap) - 1, min(front_points, len(cheap))).round().astype(int)):
@@ -229,12 +238,18 @@ def choose(candidates: list[Candidate], budgets: BudgetsConfig, floor: float) ->
                 f"plan: no candidate reaches --target-sigma {budgets.target_sigma_m * 1000:.1f} mm "
                 f"(the lowest consider sigma within the other budgets: {lowest * 1000:.1f} mm)"
             )
-        return min(meeting, key=lambda c: (c.duration_s, c.sigma_m))
+        return min(meeting, key=lambda c: (_tied(c.duration_s, meeting), c.sigma_m))
     if budgets.max_duration_s is not None and budgets.priority == "coverage":
         return min(done, key=lambda c: (-c.coverage_fraction, c.sigma_m, c.duration_s))
     if budgets.max_duration_s is not None:
         return min(done, key=lambda c: (c.sigma_m, c.duration_s))
-    return min(done, key=lambda c: (c.duration_s, c.sigma_m))
+    return min(done, key=lambda c: (_tied(c.duration_s, done), c.sigma_m))
+
+
+def _tied(duration_s: float, among: list[Candidate]) -> float:
+    """A duration as the choice compares it: within ``TIE_S`` of the shortest among ``among`` counts as it."""
+    shortest = min(c.duration_s for c in among)
+    return shortest if duration_s <= shortest + TIE_S else duration_s
 
 
 def front_record(
