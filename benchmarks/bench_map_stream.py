@@ -1,7 +1,7 @@
 """Stream a large campaign into a map: points per second end to end vs merely reading the same files.
 
 Run: ``nice -n 10 python benchmarks/bench_map_stream.py [--stops 300] [--points 250000] [--format laz]
-[--layout corridor|rooms]``.
+[--layout corridor|rooms] [--writers process|threads]``.
 
 1. Generates (once per work folder) ``--stops`` synthetic scans of ``--points`` points each, by
    analytic ray casting of uniformly random directions (0.3-80 m, 10 mm range noise), points in the
@@ -16,6 +16,9 @@ Run: ``nice -n 10 python benchmarks/bench_map_stream.py [--stops 300] [--points 
    transform, voxelise at ``--voxel`` out of core, append to ``map.laz`` and ``map.e57``) and
    :func:`cpsgraph.mapping.stream.write_voxel_map` (``map.ply``, merged tile by tile).  Its peak RSS is
    the memory figure (goal < 2 GB for 300 x 250 k points, flat in the stop count).
+   ``--writers``: ``map.laz`` and ``map.e57`` written by the child process of
+   :mod:`cpsgraph.mapping.writer_process` (the default, what ``cpsgraph map`` does on a campaign this
+   size) or by threads of the mapping process (the serial path: every stage holds the GIL).
 4. The floor is run again after the end-to-end run; the ratio uses the faster floor (the harder test).
 
 Prints points/s of each, the ratio (goal: within 2x of the floor), the CPU seconds of each (all threads,
@@ -137,7 +140,9 @@ def phase_floor(workdir: Path, stops: int, fmt: str) -> dict:
     return {"points": n, "seconds": time.perf_counter() - t0, "cpu_seconds": process_cpu_s() - cpu0}
 
 
-def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str = "corridor") -> dict:
+def phase_map(
+    workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str = "corridor", writers: str = "process"
+) -> dict:
     from cpsgraph.mapping.stream import stream_campaign_map, write_voxel_map
 
     rig = RigConfig()
@@ -155,6 +160,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
         out / "map.laz",
         out / "map.e57",
         spill_dir=out / ".voxel-tiles",
+        writer_process=writers == "process",
     )
     t_ply = time.perf_counter()
     n_voxels = write_voxel_map(result.voxels, out / "map.ply")
@@ -164,7 +170,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
     seconds = time.perf_counter() - t0
     cpu_seconds = process_cpu_s() - cpu0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
-    main_thread = ("read", "transform", "share", "wait", "result", "ply")  # voxelise, laz, e57 run beside
+    main_thread = ("read", "transform", "wait", "result", "ply")  # voxelise, laz, e57 run beside
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
     return {
@@ -183,7 +189,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
 def run_phase(name: str, args: argparse.Namespace) -> dict:
     command = [sys.executable, __file__, "--phase", name, "--workdir", str(args.workdir), "--stops", str(args.stops)]
     command += ["--points", str(args.points), "--format", args.format, "--voxel", str(args.voxel)]
-    command += ["--layout", args.layout]
+    command += ["--layout", args.layout, "--writers", args.writers]
     output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(output.strip().splitlines()[-1])
 
@@ -195,6 +201,9 @@ def main() -> int:
     parser.add_argument("--format", choices=["laz", "e57", "ply"], default="laz")
     parser.add_argument("--voxel", type=float, default=0.05, help="voxel size of the map, m")
     parser.add_argument("--layout", choices=["corridor", "rooms"], default="corridor", help="rooms: low overlap")
+    parser.add_argument(
+        "--writers", choices=["process", "threads"], default="process", help="map.laz and map.e57 written by"
+    )
     parser.add_argument("--workdir", type=Path, default=None, help="keep the generated scans here (reused)")
     parser.add_argument("--phase", choices=["floor", "map"], default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -203,7 +212,7 @@ def main() -> int:
         result = (
             phase_floor(args.workdir, args.stops, args.format)
             if args.phase == "floor"
-            else phase_map(args.workdir, args.stops, args.format, args.voxel, args.layout)
+            else phase_map(args.workdir, args.stops, args.format, args.voxel, args.layout, args.writers)
         )
         # this process's peak plus its largest child's (the writer process): an upper bound of the sum at
         # any moment (the shared-memory blocks count in both)
@@ -230,7 +239,7 @@ def main() -> int:
     peak_gib = mapped["peak_rss_bytes"] / 2**30
     print(
         f"campaign      {args.layout}: {args.stops} stops x {args.points} points = {n / 1e6:.1f} M points "
-        f"({args.format} scans)"
+        f"({args.format} scans; map.laz and map.e57 written by {args.writers})"
     )
     if generate_s:
         print(f"generated     in {generate_s:.0f} s (not timed below)")

@@ -98,7 +98,7 @@ def test_the_child_process_writes_the_same_files_as_the_threads(tmp_path: Path, 
         for name in ("intensity", "rgb"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     np.testing.assert_array_equal(results[True].voxel_map.points_xyz, results[False].voxel_map.points_xyz)
-    assert set(results[True].stage_seconds) >= {"read", "share", "voxelise", "laz", "e57"}  # the child's clocks
+    assert set(results[True].stage_seconds) >= {"read", "wait", "voxelise", "laz", "e57"}  # the child's clocks
 
 
 def test_a_failure_in_the_child_is_one_line_and_leaves_no_file(tmp_path: Path) -> None:

@@ -74,8 +74,9 @@ class StreamResult:
     scan_names: list[str]  # station of each scan id
     n_points: int  # raw points streamed
     stage_seconds: dict[str, float]  # wall time per stage: read, transform, wait (the caller blocked on a
-    # full worker queue), result (the voxel map's arrays) in the caller's thread; voxelise, laz, e57 in worker
-    # threads of their own, overlapping the others
+    # full worker queue, or on a free shared block of the writer process and the copy into it), result (the
+    # voxel map's arrays) in the caller's thread; voxelise in a worker thread, laz and e57 in worker threads
+    # or the writer process (its own clocks), overlapping the others
     stage_cpu_seconds: dict[str, float] = field(default_factory=dict)  # CPU time of the stage's thread, per stage
     # (time.thread_time: what the stage costs whatever else runs on the machine; lazrs' own worker threads
     # for parallel compression are not counted)
@@ -140,7 +141,7 @@ def stream_campaign_map(
         writers: list[Any] = []  # the files first: the workers are joined (and raise) before any file is closed
         if (laz_options or e57_options) and _use_writer_process(writer_process, stops):
             child = stack.enter_context(WriterProcess(laz_options, e57_options))
-            writers.append(_SharedCopy(child, clock))
+            writers.append(child)
         else:
             for stage, write in _writers_here(stack, laz_options, e57_options):
                 writers.append(stack.enter_context(_WriterThread(stage, write, clock)))
@@ -206,16 +207,6 @@ def _writers_here(
         scale = options.pop("horizontal_scale")
         writers.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
     return writers
-
-
-class _SharedCopy:
-    """The child writer process seen as a worker: ``submit`` copies the scan into shared memory (timed)."""
-
-    def __init__(self, child: WriterProcess, clock: _StageClock) -> None:
-        self._child, self._clock = child, clock
-
-    def submit(self, item: Item) -> None:
-        self._clock.run("share", self._child.submit, item)
 
 
 def any_colour(sources: Sequence[ScanInput]) -> bool:

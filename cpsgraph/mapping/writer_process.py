@@ -191,6 +191,7 @@ def _child_environment() -> dict[str, str]:
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+    env.setdefault("RAYON_NUM_THREADS", "1")  # lazrs compresses on one thread: the caller has the other core
     return env
 
 
