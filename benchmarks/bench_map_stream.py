@@ -260,6 +260,10 @@ def main() -> int:
         f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time "
         "(the work done, all threads, timed part only; on a loaded machine the steadier figure)"
     )
+    print(
+        f"cores used    floor {floor_cpu_s / floor_s:.2f}, end to end {mapped['cpu_seconds'] / mapped['seconds']:.2f} "
+        "(CPU / wall: at most 2 on this machine; under another load the wall ratio says little)"
+    )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
     print("              (voxelise in a worker thread; laz and e57 in the writer process, overlapping the reading)")
     print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))

@@ -171,7 +171,7 @@ def stream_campaign_map(
                 logger.debug("streamed %s: %d points", station, len(scan))
                 del scan, points_world, item
         clock.run("result", voxel_map.finish)  # the last tiles merged (and spilled)
-    if child is not None:  # the child's own clocks (its stages overlap the caller's)
+    if child is not None:  # the child's own clocks (laz, e57, idle, files_close: they overlap the caller's)
         clock.seconds.update(child.stage_seconds)
         clock.cpu_seconds.update(child.stage_cpu_seconds)
     return StreamResult(

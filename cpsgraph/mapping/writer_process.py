@@ -255,7 +255,9 @@ def _serve(conn: Connection, laz_options: dict | None, e57_options: dict | None)
             scale = options.pop("horizontal_scale", 1.0)
             writes.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
         attached: dict[int, SharedMemory] = {}  # slot -> the caller's block, attached once
+        idle_since = time.perf_counter()
         while (message := conn.recv())[0] == "scan":
+            seconds["idle"] = seconds.get("idle", 0.0) + time.perf_counter() - idle_since  # waiting for scans
             _, slot, name, layout, scan_id, station, T_world_scanner = message
             scan = _scan_view(attached, slot, name, layout)
             item = (scan_id, station, scan, _view(attached[slot], layout, "points_world"), T_world_scanner)
@@ -266,10 +268,13 @@ def _serve(conn: Connection, laz_options: dict | None, e57_options: dict | None)
                 cpu_seconds[stage] = cpu_seconds.get(stage, 0.0) + time.thread_time() - start_cpu
             del item, scan
             conn.send(("done", slot))
+            idle_since = time.perf_counter()
         for block in attached.values():
             _detach(block)
         if message[0] != "close":
             raise _Abort
+        closing = time.perf_counter()
+    seconds["files_close"] = time.perf_counter() - closing  # the files finished and renamed into place
     conn.send(("closed", seconds, cpu_seconds))
 
 
