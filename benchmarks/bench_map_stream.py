@@ -218,6 +218,8 @@ def main() -> int:
         # any moment (the shared-memory blocks count in both)
         result["peak_rss_bytes"] = sum(resource.getrusage(who).ru_maxrss * 1024 for who in _PROCESSES)
         result["child_peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)
+        result["child_cpu_seconds"] = children.ru_utime + children.ru_stime  # the writer process, imports included
         print(json.dumps(result))
         return 0
 
@@ -262,7 +264,8 @@ def main() -> int:
     )
     print(
         f"cores used    floor {floor_cpu_s / floor_s:.2f}, end to end {mapped['cpu_seconds'] / mapped['seconds']:.2f} "
-        "(CPU / wall: at most 2 on this machine; under another load the wall ratio says little)"
+        f"(CPU / wall: at most 2 on this machine; under another load the wall ratio says little); "
+        f"the writer process's CPU {mapped['child_cpu_seconds']:.1f} s"
     )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
     print("              (voxelise in a worker thread; laz and e57 in the writer process, overlapping the reading)")
