@@ -1,7 +1,7 @@
 """Stream a large campaign into a map: points per second end to end vs merely reading the same files.
 
 Run: ``nice -n 10 python benchmarks/bench_map_stream.py [--stops 300] [--points 250000] [--format laz]
-[--layout corridor|rooms]``.
+[--layout corridor|rooms] [--writers process|threads]``.
 
 1. Generates (once per work folder) ``--stops`` synthetic scans of ``--points`` points each, by
    analytic ray casting of uniformly random directions (0.3-80 m, 10 mm range noise), points in the
@@ -16,6 +16,9 @@ Run: ``nice -n 10 python benchmarks/bench_map_stream.py [--stops 300] [--points 
    transform, voxelise at ``--voxel`` out of core, append to ``map.laz`` and ``map.e57``) and
    :func:`cpsgraph.mapping.stream.write_voxel_map` (``map.ply``, merged tile by tile).  Its peak RSS is
    the memory figure (goal < 2 GB for 300 x 250 k points, flat in the stop count).
+   ``--writers``: ``map.laz`` and ``map.e57`` written by the child process of
+   :mod:`cpsgraph.mapping.writer_process` (the default, what ``cpsgraph map`` does on a campaign this
+   size) or by threads of the mapping process (the serial path: every stage holds the GIL).
 4. The floor is run again after the end-to-end run; the ratio uses the faster floor (the harder test).
 
 Prints points/s of each, the ratio (goal: within 2x of the floor), the CPU seconds of each (all threads,
@@ -44,6 +47,7 @@ from cpsgraph.campaign.rig import RigConfig  # noqa: E402
 from cpsgraph.campaign.scans import Scan, read_scan  # noqa: E402
 from cpsgraph.geometry import transform_points  # noqa: E402
 
+_PROCESSES = (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
 GOAL_RATIO = 2.0
 GOAL_PEAK_GIB = 2.0
 HALF_WIDTH_M, HEIGHT_M, SPACING_M = 4.0, 3.0, 5.0
@@ -121,9 +125,11 @@ def warm_imports() -> None:
 
 
 def process_cpu_s() -> float:
-    """CPU seconds of this process so far, all threads (lazrs' worker threads included)."""
+    """CPU seconds of this process so far, all threads (lazrs' worker threads included), and of its
+    finished children (the map writer process, :mod:`cpsgraph.mapping.writer_process`)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime + children.ru_utime + children.ru_stime
 
 
 def phase_floor(workdir: Path, stops: int, fmt: str) -> dict:
@@ -134,7 +140,9 @@ def phase_floor(workdir: Path, stops: int, fmt: str) -> dict:
     return {"points": n, "seconds": time.perf_counter() - t0, "cpu_seconds": process_cpu_s() - cpu0}
 
 
-def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str = "corridor") -> dict:
+def phase_map(
+    workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str = "corridor", writers: str = "process"
+) -> dict:
     from cpsgraph.mapping.stream import stream_campaign_map, write_voxel_map
 
     rig = RigConfig()
@@ -152,6 +160,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
         out / "map.laz",
         out / "map.e57",
         spill_dir=out / ".voxel-tiles",
+        writer_process=writers == "process",
     )
     t_ply = time.perf_counter()
     n_voxels = write_voxel_map(result.voxels, out / "map.ply")
@@ -161,7 +170,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
     seconds = time.perf_counter() - t0
     cpu_seconds = process_cpu_s() - cpu0
     stages = {**result.stage_seconds, "ply": seconds - (t_ply - t0)}
-    main_thread = ("read", "transform", "wait", "result", "ply")  # voxelise, laz and e57 run in worker threads
+    main_thread = ("read", "transform", "wait", "result", "ply")  # voxelise, laz, e57 run beside
     stages["close"] = seconds - sum(stages.get(k, 0.0) for k in main_thread)  # writers draining and closing
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
     return {
@@ -180,7 +189,7 @@ def phase_map(workdir: Path, stops: int, fmt: str, voxel_m: float, layout: str =
 def run_phase(name: str, args: argparse.Namespace) -> dict:
     command = [sys.executable, __file__, "--phase", name, "--workdir", str(args.workdir), "--stops", str(args.stops)]
     command += ["--points", str(args.points), "--format", args.format, "--voxel", str(args.voxel)]
-    command += ["--layout", args.layout]
+    command += ["--layout", args.layout, "--writers", args.writers]
     output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
     return json.loads(output.strip().splitlines()[-1])
 
@@ -192,6 +201,9 @@ def main() -> int:
     parser.add_argument("--format", choices=["laz", "e57", "ply"], default="laz")
     parser.add_argument("--voxel", type=float, default=0.05, help="voxel size of the map, m")
     parser.add_argument("--layout", choices=["corridor", "rooms"], default="corridor", help="rooms: low overlap")
+    parser.add_argument(
+        "--writers", choices=["process", "threads"], default="process", help="map.laz and map.e57 written by"
+    )
     parser.add_argument("--workdir", type=Path, default=None, help="keep the generated scans here (reused)")
     parser.add_argument("--phase", choices=["floor", "map"], default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -200,9 +212,14 @@ def main() -> int:
         result = (
             phase_floor(args.workdir, args.stops, args.format)
             if args.phase == "floor"
-            else phase_map(args.workdir, args.stops, args.format, args.voxel, args.layout)
+            else phase_map(args.workdir, args.stops, args.format, args.voxel, args.layout, args.writers)
         )
-        result["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        # this process's peak plus its largest child's (the writer process): an upper bound of the sum at
+        # any moment (the shared-memory blocks count in both)
+        result["peak_rss_bytes"] = sum(resource.getrusage(who).ru_maxrss * 1024 for who in _PROCESSES)
+        result["child_peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)
+        result["child_cpu_seconds"] = children.ru_utime + children.ru_stime  # the writer process, imports included
         print(json.dumps(result))
         return 0
 
@@ -224,7 +241,7 @@ def main() -> int:
     peak_gib = mapped["peak_rss_bytes"] / 2**30
     print(
         f"campaign      {args.layout}: {args.stops} stops x {args.points} points = {n / 1e6:.1f} M points "
-        f"({args.format} scans)"
+        f"({args.format} scans; map.laz and map.e57 written by {args.writers})"
     )
     if generate_s:
         print(f"generated     in {generate_s:.0f} s (not timed below)")
@@ -245,8 +262,13 @@ def main() -> int:
         f"CPU ratio     {mapped['cpu_seconds'] / floor_cpu_s:.2f}x the floor's CPU time "
         "(the work done, all threads, timed part only; on a loaded machine the steadier figure)"
     )
+    print(
+        f"cores used    floor {floor_cpu_s / floor_s:.2f}, end to end {mapped['cpu_seconds'] / mapped['seconds']:.2f} "
+        f"(CPU / wall: at most 2 on this machine; under another load the wall ratio says little); "
+        f"the writer process's CPU {mapped['child_cpu_seconds']:.1f} s"
+    )
     print("stages        " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stages"].items()))
-    print("              (voxelise, laz and e57 in worker threads of their own, overlapping the reading)")
+    print("              (voxelise in a worker thread; laz and e57 in the writer process, overlapping the reading)")
     print("stage CPU     " + ", ".join(f"{k} {v:.1f} s" for k, v in mapped["stage_cpu"].items()))
     print(
         f"voxel map     {mapped['voxels']} voxels of {args.voxel} m; at most {mapped['peak_voxels_in_memory']} "
@@ -254,7 +276,8 @@ def main() -> int:
     )
     print(
         f"peak memory   {peak_gib:.2f} GiB RSS (goal < {GOAL_PEAK_GIB:.0f} GB): "
-        f"{'met' if peak_gib * 2**30 < GOAL_PEAK_GIB * 1e9 else 'NOT met'}"
+        f"{'met' if peak_gib * 2**30 < GOAL_PEAK_GIB * 1e9 else 'NOT met'} "
+        f"(this process + the writer process's {mapped['child_peak_rss_bytes'] / 2**30:.2f} GiB)"
     )
     print("outputs       " + ", ".join(f"{k} {v / 1e6:.0f} MB" for k, v in sorted(mapped["bytes"].items())))
     return 0
