@@ -25,7 +25,12 @@ SCENE = Path(__file__).parent / "data" / "plan_small_hall.yaml"
 @pytest.fixture(scope="module")
 def planned(tmp_path_factory):
     root = tmp_path_factory.mktemp("systematics")
-    (root / "c.yaml").write_text(yaml.safe_dump(small_plan_config(front_points=0)))
+    config = small_plan_config(front_points=0)
+    # The plan this check was made on: the shortest covering the floor with the children waiting for the scans
+    # (its corner-cube shift is worth carrying). Driving while scanning changes only the clock, and so which
+    # candidate is the shortest: then it is one whose shift is 3.6 mm (session 6).
+    config["robots"] = {"children_move_while_scanning": False}
+    (root / "c.yaml").write_text(yaml.safe_dump(config))
     run_plan(SCENE, root / "plan", root / "c.yaml")
     data = read_yaml(root / "plan" / "plan.yaml")
     config, scene, terrain = load_mapping_experiment(data, root / "plan" / "plan.yaml")
