@@ -179,7 +179,10 @@ def stream_campaign_map(
     )
 
 
-PROCESS_MIN_SCAN_BYTES = 16_000_000  # below this the child's start (~1 s of imports) outweighs the overlap
+# Below this the writer threads: the child's start (~1 s of imports) and its copies outweigh the overlap
+# (measured: the indoor run's 137 MB of scans took 16.8 / 15.3 s with the child against 14.4 / 14.6 s
+# with the threads, load 2.6-3.2); 256 MB is ~90 LAZ scans of 250 k points, ~20 s of mapping.
+PROCESS_MIN_SCAN_BYTES = 256_000_000
 
 
 def _use_writer_process(choice: bool | None, stops: Sequence[tuple[str, ScanInput]]) -> bool:
