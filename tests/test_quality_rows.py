@@ -154,6 +154,22 @@ def test_coincident_horizontal_distance_is_refused_as_before(campaign) -> None: 
         quality.design(built, values)
 
 
+def test_target_on_the_stops_vertical_is_refused_by_name(campaign) -> None:  # noqa: ANN001
+    """A measured polar shot whose target is moved plumb above its stop has no azimuth Jacobian: one error
+    naming the shot (before, NaN rows went on into the quality control with a divide warning)."""
+    log = campaign.log
+    built, values = _solved(log)
+    shot = 0
+    p = values.atPoint3(built.keys[log.shot_target[shot]])
+    pose = values.atPose3(built.keys[log.shot_station[shot]])
+    values.update(built.keys[log.shot_target[shot]], np.array([*pose.translation()[:2], p[2]]))
+    with (
+        np.errstate(all="raise"),
+        pytest.raises(quality.GraphError, match=r"shot \d+: the target lies on the stop's vertical"),
+    ):
+        quality.design(built, values)
+
+
 def _reference_information_one_by_one(D, columns):  # noqa: ANN001, ANN202
     """The rank test's reference information by its definition, variable by variable."""
     loose: dict = {}

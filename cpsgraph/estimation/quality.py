@@ -566,6 +566,18 @@ def _stack_points(values: gtsam.Values, keys: FloatArray) -> FloatArray:
     return np.array([values.atPoint3(k) for k in unique.tolist()], float).reshape(-1, 3)[inverse]
 
 
+def _refuse_undefined_directions(measured: FloatArray, H_point: FloatArray) -> None:
+    """A measured polar part whose Jacobian is not finite (the target on the stop's vertical: no azimuth
+    to linearise) is refused by name; before, its NaN rows went on into the quality control."""
+    bad = measured & ~np.isfinite(H_point).all(axis=2)
+    if bad.any():
+        shot, part = np.argwhere(bad)[0]
+        raise GraphError(
+            f"shot {int(shot)}: the target lies on the stop's vertical; its {kinds.SHOT_RAE[int(part)].name} has no "
+            "direction to linearise along"
+        )
+
+
 def _target_jacobians(d: FloatArray) -> FloatArray:
     """d(r, az, el)/d(target) of offsets ``d`` (n, 3), as :func:`cpsgraph.geometry.shot_jacobians`."""
     rho2 = d[:, 0] ** 2 + d[:, 1] ** 2
@@ -634,7 +646,8 @@ def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]
     H_pose = np.zeros((n, n_kinds, 6))
     H_point = np.zeros((n, n_kinds, 3))
     polar = np.ascontiguousarray(np.nan_to_num(value[:, : len(kinds.SHOT_RAE)]))
-    error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, polar)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a target plumb above its stop: checked below
+        error[:, :3], H_pose[:, :3], H_point[:, :3] = _rae_all(shot_frame(built), R, t, p_prism, polar)
     measured = kinds.measured(value)
     for key in excluded:
         if not isinstance(key, Observation) and 0 <= key[0] < n and 0 <= key[1] < n_kinds:
@@ -646,6 +659,7 @@ def _shot_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key]
             seen = p_prism if entry.depends_on_heights else p_target
             e, Hp, Hq = kinds.part_errors_and_jacobians(entry, R[h], t[h], seen[h], value[h, entry.index])
             error[h, entry.index], H_pose[h, entry.index], H_point[h, entry.index] = e, Hp, Hq
+    _refuse_undefined_directions(measured[:, :3], H_point[:, :3])  # after the parts: their own messages first
     shot, comp = np.nonzero(measured)
     s = sigma[shot, comp]
     rows.add_pose_point_rows(
