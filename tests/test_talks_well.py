@@ -96,6 +96,30 @@ def test_results_on_stdout_diagnostics_on_stderr(
     assert code == 2 and out == "" and err.startswith("error: ") and "log folder not found" in err
 
 
+def test_snooping_reports_each_adaptation_when_piped(
+    simulated_log: tuple[Path, subprocess.CompletedProcess],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`solve --snoop` on a blundered log: a progress line as the DIA starts and one per adaptation on
+    stderr (each step can take minutes on a contaminated network), the result on stdout."""
+    from cpsgraph import read_log, write_log
+    from cpsgraph.progress import is_progress_line
+
+    log = read_log(simulated_log[0])
+    log.shots_rae[10, 0] += 0.5  # a 0.5 m range blunder
+    write_log(log, tmp_path / "blundered")
+    code, out, err = cli_here(
+        capsys, monkeypatch, "solve", str(tmp_path / "blundered"), "--out", str(tmp_path / "sol"), "--snoop"
+    )
+    assert code == 0 and "global test passed" in out, err
+    lines = err.splitlines()
+    assert lines and all(is_progress_line(line) for line in lines), err
+    assert lines[0].startswith("data snooping: 0 adapted, sigma0 ")
+    assert any(line.startswith("data snooping: 1 adapted, sigma0 ") for line in lines[1:]), err
+
+
 # ----------------------------------------------------------------------------- TUM in seconds
 
 

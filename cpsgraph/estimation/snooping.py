@@ -47,6 +47,7 @@ from cpsgraph.estimation.shot_sets import shot_set_factor, void_set_factor
 from cpsgraph.estimation.solve import NotConvergedError, Solution, lm_params, solve_built
 from cpsgraph.estimation.ties import tie_set_factor, void_tie_factor
 from cpsgraph.geometry import FloatArray
+from cpsgraph.progress import check_stop, progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -467,15 +468,47 @@ def solve_with_quality_control(
     if unconverged is not None:
         adjustment.global_test.passed = False  # a screening, not a test
     state = _State(built, set(), solution, adjustment)
-    removed: list[dict[str, object]] = []
-    adapted: list[dict[str, object]] = []
-    linear_removals: list[tuple[dict[str, object], set[Key]]] = []
-    while snoop and state.adjustment.global_test.passed is False:
-        if max_removals is not None and len(adapted) >= max_removals:
-            break
+    dia = _Dia(state)
+    if snoop and state.adjustment.global_test.passed is False:
+        with progress_bar() as bar:  # each step can take long: Gama's zoltan-test_3d_dms (126 flagged) ~50 s
+            task = bar.add_task(dia.description(), total=None)
+            while dia.state.adjustment.global_test.passed is False and dia.step(
+                hypotheses, method, alpha, alpha_w, max_removals
+            ):
+                bar.update(task, description=dia.description(), advance=1)
+    state, removed, adapted, linear_removals = dia.state, dia.removed, dia.adapted, dia.linear_removals
+    if unconverged is not None and state.solution is least_squares:
+        raise unconverged  # nothing adapted: still no answer
+    if state.adjustment.global_test.passed and linear_removals:
+        _verify_removals(state, linear_removals, method, alpha, alpha_w)
+    state.adjustment.removed = removed
+    state.adjustment.hypotheses = adapted
+    if adapted:  # the test as it stood before the DIA (a screening when the least squares had not converged)
+        state.adjustment.before_snooping = adjustment.test_block() | {"converged": unconverged is None}
+    return QualityControlled(state.solution, state.adjustment, robust)
+
+
+@dataclasses.dataclass
+class _Dia:
+    """The DIA's state between steps: the adapted network, and what was removed or adapted so far."""
+
+    state: _State
+    removed: list[dict[str, object]] = dataclasses.field(default_factory=list)
+    adapted: list[dict[str, object]] = dataclasses.field(default_factory=list)
+    linear_removals: list[tuple[dict[str, object], set[Key]]] = dataclasses.field(default_factory=list)
+
+    def description(self) -> str:
+        return f"data snooping: {len(self.adapted)} adapted, sigma0 {self.state.adjustment.sigma0:.3g}"
+
+    def step(self, hypotheses: Hypotheses, method: str, alpha: float, alpha_w: float, max_removals: int | None) -> bool:
+        """Identify the hypothesis of largest statistic and adapt it; False when none is left to adapt."""
+        check_stop()
+        if max_removals is not None and len(self.adapted) >= max_removals:
+            return False
+        state = self.state
         tried = _first_adaptable(state, _linear_candidates(state.adjustment, hypotheses), method, alpha, alpha_w)
         if tried is None:
-            break
+            return False
         kind, components, statistic, linear = tried
         shot = components[0].shot  # None: a tie's part (no swap, no other shots of its target)
         q = len(components)
@@ -491,23 +524,14 @@ def solve_with_quality_control(
         if "swap" in hypotheses and shot is not None and _swap_possible(state, shot):
             swap = _accepted_swap(state, shot, linear, method, alpha, alpha_w)
         if swap is not None:
-            next_state, described = swap
+            self.state, described = swap
         else:
-            removed.extend(c.identity() for c in components)
-            next_state = linear
-            linear_removals.append((described, {c.key for c in components}))
-        adapted.append(described)
+            self.removed.extend(c.identity() for c in components)
+            self.state = linear
+            self.linear_removals.append((described, {c.key for c in components}))
+        self.adapted.append(described)
         logger.info("DIA adapted %s", described)
-        state = next_state
-    if unconverged is not None and state.solution is least_squares:
-        raise unconverged  # nothing adapted: still no answer
-    if state.adjustment.global_test.passed and linear_removals:
-        _verify_removals(state, linear_removals, method, alpha, alpha_w)
-    state.adjustment.removed = removed
-    state.adjustment.hypotheses = adapted
-    if adapted:  # the test as it stood before the DIA (a screening when the least squares had not converged)
-        state.adjustment.before_snooping = adjustment.test_block() | {"converged": unconverged is None}
-    return QualityControlled(state.solution, state.adjustment, robust)
+        return True
 
 
 def _verify_removals(
