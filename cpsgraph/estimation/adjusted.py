@@ -22,6 +22,7 @@ import numpy as np
 from cpsgraph.campaign.log import CampaignLog
 from cpsgraph.errors import GraphError
 from cpsgraph.estimation.build import ExtraFactor, Model
+from cpsgraph.estimation.levels import DEFAULT_ALPHA_W, DEFAULT_PROBABILITY
 from cpsgraph.estimation.solve import Method, Solution
 from cpsgraph.estimation.solve import solve as plain_solve
 from cpsgraph.geometry import FloatArray
@@ -36,9 +37,6 @@ if TYPE_CHECKING:
     from cpsgraph.estimation.relative_precision import RelativePrecisions, Tolerance
     from cpsgraph.estimation.snooping import Robust
     from cpsgraph.estimation.variance_components import VarianceComponents
-
-DEFAULT_ALPHA_W = 0.001  # quality.DEFAULT_ALPHA_W, the signatures' default (the same: tests/test_solve_imports.py)
-DEFAULT_PROBABILITY = 0.95  # relative_precision.DEFAULT_PROBABILITY (likewise)
 
 
 @dataclass

@@ -40,6 +40,7 @@ from cpsgraph.errors import GraphError
 from cpsgraph.estimation import kinds
 from cpsgraph.estimation.build import BuiltGraph
 from cpsgraph.estimation.factors import body_shot_error_and_jacobians
+from cpsgraph.estimation.levels import DEFAULT_ALPHA, DEFAULT_ALPHA_W
 from cpsgraph.estimation.quantiles import chi2_ppf, ncx2_ppf, norm_ppf
 from cpsgraph.estimation.shot_sets import shot_set_factor
 from cpsgraph.estimation.ties import tie_set_factor
@@ -47,8 +48,6 @@ from cpsgraph.geometry import FloatArray
 
 COMPONENTS = kinds.NAMES  # the registry's kinds (the list itself: a kind registered later is in it)
 POWER_BETA = 0.8  # Baarda's usual power of the w-test (the issue's β = 0.8)
-DEFAULT_ALPHA = 0.05  # global test
-DEFAULT_ALPHA_W = 0.001  # per-component w-test (Baarda's B-method value: critical |w| 3.29)
 # An unknown counts as under-determined when, given the unknowns nearer the datum (far end of the
 # network eliminated first), some direction of it is known to less than this fraction of what one
 # observation tells of it (:func:`_reference_information`; measured pivots in :func:`_typical_information`).
@@ -474,27 +473,14 @@ class _Rows:
         self._tight: list[FloatArray] = []
         self.groups: list[_Group] = []
 
-    def add(self, keys: list[int], blocks: list[FloatArray], e: FloatArray, tight: FloatArray) -> None:
-        """Rows over ``keys`` (one whitened block per key, equal row counts), errors ``e``."""
-        lo = self.n
-        m = len(e)
-        cols = np.concatenate([np.arange(self.start[k], self.start[k] + self.width[k]) for k in keys])
-        self._append(np.hstack(blocks), np.broadcast_to(cols, (m, len(cols))), e, tight)
-        self.groups.append(_Group(lo, self.n, list(keys), [np.ascontiguousarray(b, float) for b in blocks]))
-
     def add_factor(self, keys: list[int], A: FloatArray, e: FloatArray, tight: FloatArray) -> None:
-        """:meth:`add` of one factor's rows ``A`` over all its ``keys`` (the blocks its columns): the
-        same arrays with a tenth of the NumPy calls (one per-factor add of the 1000 attitude factors
-        of a 1000-cycle chain was 0.09 s of its 0.16 s design)."""
-        lo, m = self.n, len(e)
+        """One factor's whitened rows ``A`` over all its ``keys`` (its columns, block by key), errors ``e``,
+        and its group.  Taken whole, not split per key first: a tenth of the NumPy calls (the per-key
+        add of the 1000 attitude factors of a 1000-cycle chain was 0.09 s of its 0.16 s design)."""
+        lo = self.n
         edges = [0, *itertools.accumulate(self.width[k] for k in keys)]
-        cols = [j for k in keys for j in range(self.start[k], self.start[k] + self.width[k])]
-        self._data.append(np.asarray(A, float).ravel())
-        self._cols.append(np.tile(np.asarray(cols, np.int64), m))
-        self._nnz.append(np.full(m, len(cols), np.int64))
-        self._e.append(np.asarray(e, float).ravel())
-        self._tight.append(np.asarray(tight, bool).ravel())
-        self.n += m
+        cols = np.array([j for k in keys for j in range(self.start[k], self.start[k] + self.width[k])], np.int64)
+        self._append(np.asarray(A, float), np.broadcast_to(cols, (len(e), len(cols))), e, tight)
         blocks = [np.ascontiguousarray(A[:, a:b], float) for a, b in zip(edges[:-1], edges[1:], strict=True)]
         self.groups.append(_Group(lo, self.n, list(keys), blocks))
 
@@ -724,7 +710,6 @@ def _tie_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key],
         linear = factor.linearize(values)
         A_f, b_f = linear.jacobian()
         keys = list(linear.keys())
-        splits = np.cumsum([rows.width[k] for k in keys])[:-1]
         e = -np.asarray(b_f, float)  # GTSAM's b is minus the whitened error
         for r, i in enumerate(kept):
             t = log.ties[i]
@@ -734,7 +719,7 @@ def _tie_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[Key],
                     tie_observation(built, i), t.row, t.point_from, t.point_to, t.component, t.value, t.sigma, residual
                 )
             )
-        rows.add(keys, np.split(A_f, splits, axis=1), e, np.zeros(len(e), bool))
+        rows.add_factor(keys, A_f, e, np.zeros(len(e), bool))
     return components
 
 
@@ -771,8 +756,7 @@ def _shot_set_rows(built: BuiltGraph, values: gtsam.Values, excluded: frozenset[
                     float(e[r] * sigma),
                 )
             )
-        splits = np.cumsum([rows.width[k] for k in keys])[:-1]
-        rows.add(keys, np.split(A_f, splits, axis=1), e, np.zeros(len(e), bool))
+        rows.add_factor(keys, A_f, e, np.zeros(len(e), bool))
     return components
 
 

@@ -34,11 +34,11 @@ import numpy as np
 
 from cpsgraph.errors import ConfigError, GraphError
 from cpsgraph.estimation.build import BuiltGraph
+from cpsgraph.estimation.levels import DEFAULT_PROBABILITY
 from cpsgraph.estimation.quality import Linearised, _Design, _Group, _Normal, design, rhs_chunk
 from cpsgraph.estimation.quantiles import chi2_ppf
 from cpsgraph.geometry import FloatArray
 
-DEFAULT_PROBABILITY = 0.95
 ALTA_NSPS_A_M = 0.02  # ALTA/NSPS 2021 Minimum Standard Detail Requirements, section 3.E
 ALTA_NSPS_B_PPM = 50.0
 

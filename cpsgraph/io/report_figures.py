@@ -222,11 +222,6 @@ def histogram_png(histogram: HistogramFigure) -> str:
     return _png(figure)
 
 
-def render(plan: PlanFigure, histogram: HistogramFigure) -> tuple[str, str]:
-    """Both figures (base64 PNGs): the plan's and the histogram's."""
-    return draw(plan), draw(histogram)
-
-
 def draw(figure: PlanFigure | HistogramFigure) -> str:
     """One figure's base64 PNG: :func:`plan_png` or :func:`histogram_png` by its data's type."""
     if isinstance(figure, PlanFigure):

@@ -166,9 +166,15 @@ def _serve(histogram_fd: int, plan_fd: int, result_fd: int) -> None:
     except BaseException as exc:  # noqa: BLE001 (any failure is the command's, in one line)
         _end(drawer)
         answer = ("error", _one_line(exc))
+    _answer_and_exit(result_fd, answer)
+
+
+def _answer_and_exit(fd: int, answer: tuple[str, object]) -> None:
+    """Write ``answer`` on the pipe ``fd`` and end this forked process (``os._exit``: none of the
+    parent's exit handlers or buffered output run twice)."""
     try:
-        with os.fdopen(result_fd, "wb") as results:
-            pickle.dump(answer, results, protocol=pickle.HIGHEST_PROTOCOL)
+        with os.fdopen(fd, "wb") as out:
+            pickle.dump(answer, out, protocol=pickle.HIGHEST_PROTOCOL)
     finally:
         os._exit(0)
 
@@ -198,11 +204,7 @@ def _fork_drawer(plan_fd: int, *close: int) -> tuple[int, int]:
             os._exit(0)
         except BaseException as exc:  # noqa: BLE001 (reported by the worker, in one line)
             answer = ("error", _one_line(exc))
-        try:
-            with os.fdopen(answer_write, "wb") as out:
-                pickle.dump(answer, out, protocol=pickle.HIGHEST_PROTOCOL)
-        finally:
-            os._exit(0)
+        _answer_and_exit(answer_write, answer)
     os.close(answer_write)
     os.close(plan_fd)
     return pid, answer_read

@@ -143,7 +143,7 @@ def stream_campaign_map(
             child = stack.enter_context(WriterProcess(laz_options, e57_options))
             writers.append(child)
         else:
-            for stage, write in _writers_here(stack, laz_options, e57_options):
+            for stage, write in open_scan_writers(stack, laz_options, e57_options):
                 writers.append(stack.enter_context(_WriterThread(stage, write, clock)))
         if evaluate is not None:
             writers.append(stack.enter_context(_WriterThread("evaluate", evaluate, clock)))
@@ -198,16 +198,17 @@ def _use_writer_process(choice: bool | None, stops: Sequence[tuple[str, ScanInpu
     return total >= PROCESS_MIN_SCAN_BYTES
 
 
-def _writers_here(
+def open_scan_writers(
     stack: contextlib.ExitStack, laz_options: dict | None, e57_options: dict | None
 ) -> list[tuple[str, Callable[[Item], None]]]:
-    """The writers opened in this process, for the threads."""
+    """``map.laz``'s and ``map.e57``'s per-scan writers, opened on ``stack`` (the threads' here, the writer
+    process's there: :mod:`cpsgraph.mapping.writer_process`)."""
     writers = []
     if laz_options is not None:
         writers.append(("laz", laz_scan_writer(stack.enter_context(open_laz_writer(**laz_options)))))
     if e57_options is not None:
         options = dict(e57_options)
-        scale = options.pop("horizontal_scale")
+        scale = options.pop("horizontal_scale", 1.0)
         writers.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
     return writers
 

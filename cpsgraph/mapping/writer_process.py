@@ -240,20 +240,12 @@ def child_main(fd: int) -> None:
 
 
 def _serve(conn: Connection, laz_options: dict | None, e57_options: dict | None) -> None:
-    from cpsgraph.io.e57 import open_e57_writer
-    from cpsgraph.io.laz import open_laz_writer
-    from cpsgraph.mapping.stream import e57_scan_writer, laz_scan_writer
+    from cpsgraph.mapping.stream import open_scan_writers
 
     seconds: dict[str, float] = {}
     cpu_seconds: dict[str, float] = {}
     with contextlib.ExitStack() as stack:
-        writes = []
-        if laz_options is not None:
-            writes.append(("laz", laz_scan_writer(stack.enter_context(open_laz_writer(**laz_options)))))
-        if e57_options is not None:
-            options = dict(e57_options)
-            scale = options.pop("horizontal_scale", 1.0)
-            writes.append(("e57", e57_scan_writer(stack.enter_context(open_e57_writer(**options)), scale)))
+        writes = open_scan_writers(stack, laz_options, e57_options)
         attached: dict[int, SharedMemory] = {}  # slot -> the caller's block, attached once
         idle_since = time.perf_counter()
         while (message := conn.recv())[0] == "scan":

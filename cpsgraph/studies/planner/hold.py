@@ -180,9 +180,10 @@ def _together(
         if len(pool) < 2:
             continue
         moves = [np.linalg.norm(cells_xy[pool] - w, axis=1) for w in from_xy]
-        # each child's NEAREST nearest cells (the whole pool where it is smaller)
-        near = [pool[np.argsort(m)[:NEAREST]] for m in moves]
-        m0, m1 = (np.linalg.norm(cells_xy[n] - w, axis=1) for n, w in zip(near, from_xy, strict=True))
+        # each child's NEAREST nearest cells (the whole pool where it is smaller) and its moves to them
+        order = [np.argsort(m)[:NEAREST] for m in moves]
+        near = [pool[o] for o in order]
+        m0, m1 = (m[o] for m, o in zip(moves, order, strict=True))
         apart = np.linalg.norm(cells_xy[near[0]][:, None, :] - cells_xy[near[1]][None, :, :], axis=2)
         longer = np.where(apart >= MIN_SEPARATION_M, np.maximum(m0[:, None], m1[None, :]), np.inf)
         if not np.isfinite(longer).any():
